@@ -1,0 +1,470 @@
+"""Read and validate a plant file into a frozen PlantSpec (stage 1 of the pipeline).
+
+The YAML is composed into nodes first, so every value keeps its line; every error names the
+file, the key (`f[1]`, `design.tdc.delay`) and the line.
+"""
+from __future__ import annotations
+
+import difflib
+import math
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import sympy as sp
+import yaml
+
+from .errors import PlantError
+from .expr import Limits, check_name, parse_expression
+
+NAME_PATTERN = re.compile(r"[a-z][a-z0-9_]*\Z")
+MAX_YAML_NODES = 100_000
+MAX_FILE_BYTES = 1_000_000
+TOP_KEYS = ("name", "description", "states", "inputs", "outputs", "parameters", "f", "g", "h",
+            "operating_point", "internal_coordinates", "design", "simulation")
+REQUIRED_KEYS = ("name", "states", "inputs", "outputs", "f", "g", "h")
+
+
+@dataclass(frozen=True)
+class ReferenceModelSpec:
+    """y^(r) = sum_i a_mi y^(i-1) + b_m r, from coefficients or from poles."""
+    coefficients: tuple[float, ...] | None
+    poles: tuple[complex, ...] | None
+    gain: float | None
+
+
+@dataclass(frozen=True)
+class TdcSpec:
+    b_hat: float
+    delay: float
+
+
+@dataclass(frozen=True)
+class TdoSpec:
+    gains: tuple[float, ...] | None
+    poles: tuple[complex, ...] | None
+    alpha: float
+    delay: float
+
+
+@dataclass(frozen=True)
+class PidSpec:
+    """u = kp e + ki int(e) + kd de/dt, e = r - y; the derivative filtered at `cutoff` rad/s."""
+    kp: float
+    ki: float
+    kd: float
+    cutoff: float
+
+
+@dataclass(frozen=True)
+class DesignSpec:
+    sample_time: float
+    reference_model: ReferenceModelSpec
+    tdc: TdcSpec
+    tdo: TdoSpec
+    input_limits: tuple[float, float] | None
+    precision: str
+    check_region: Mapping[str, tuple[float, float]] | None
+    numdiff_cutoff: float
+    pid: PidSpec | None
+
+
+@dataclass(frozen=True)
+class SimulationSpec:
+    duration: float
+    initial_state: Mapping[str, float]
+    reference_kind: str
+    reference_value: float
+    noise_kind: str
+    noise_amplitude: float
+    noise_seed: int
+    integrator: str
+    substeps: int
+
+
+@dataclass(frozen=True)
+class PlantSpec:
+    """A validated plant: names, SymPy expressions, numbers, and where each key stood."""
+    file: str
+    name: str
+    description: str
+    states: tuple[sp.Symbol, ...]
+    inputs: tuple[sp.Symbol, ...]
+    outputs: tuple[str, ...]
+    parameters: Mapping[sp.Symbol, float]
+    f: tuple[sp.Expr, ...]
+    g: tuple[sp.Expr, ...]
+    h: tuple[sp.Expr, ...]
+    operating_point: Mapping[sp.Symbol, float]
+    internal_coordinates: tuple[sp.Expr, ...] | None
+    design: DesignSpec | None
+    simulation: SimulationSpec | None
+    lines: Mapping[str, int] = field(repr=False, compare=False)
+
+    def error(self, key: str, message: str) -> PlantError:
+        """A PlantError at `key` of this file, with the key's line where known."""
+        return PlantError(message, self.file, key, line_of(self.lines, key))
+
+    @property
+    def x0(self) -> tuple[float, ...]:
+        return tuple(self.operating_point[x] for x in self.states)
+
+
+def line_of(lines: Mapping[str, int], key: str) -> int | None:
+    """The line of `key`, or of the nearest enclosing key that has one."""
+    while key:
+        if key in lines:
+            return lines[key]
+        key = re.sub(r"(\[[^\]]*\]|\.[^.\[]*|^[^.\[]*)$", "", key)
+    return None
+
+
+# ---------------------------------------------------------------- YAML with lines
+
+def _compose(text: str, file: str) -> tuple[Any, dict[str, int]]:
+    """YAML text -> (plain Python value, {key path: line}); aliases are counted as expanded."""
+    try:
+        node = yaml.compose(text, Loader=yaml.SafeLoader)
+    except yaml.MarkedYAMLError as exc:
+        mark = exc.problem_mark or exc.context_mark
+        line = mark.line + 1 if mark else None
+        raise PlantError(f"YAML syntax error: {exc.problem or exc.context}", file, "", line) from None
+    except yaml.YAMLError as exc:
+        raise PlantError(f"YAML error: {exc}", file) from None
+    except RecursionError:
+        raise PlantError("YAML nested too deeply", file) from None
+    if node is None:
+        raise PlantError("the file is empty; a plant file is a mapping with keys "
+                         + ", ".join(REQUIRED_KEYS), file, "", 1)
+    lines: dict[str, int] = {}
+    budget = [MAX_YAML_NODES]
+    constructor = yaml.SafeLoader("")
+    return _value(node, "", lines, budget, constructor, file, 0), lines
+
+
+def _value(node, path, lines, budget, constructor, file, depth):
+    budget[0] -= 1
+    if budget[0] < 0:
+        raise PlantError(f"the YAML expands to more than {MAX_YAML_NODES} values (an alias bomb?)",
+                         file, path, node.start_mark.line + 1)
+    if depth > 50:
+        raise PlantError("YAML nested more than 50 levels deep", file, path, node.start_mark.line + 1)
+    lines.setdefault(path, node.start_mark.line + 1)
+    if isinstance(node, yaml.MappingNode):
+        out: dict = {}
+        for key_node, value_node in node.value:
+            if not isinstance(key_node, yaml.ScalarNode):
+                raise PlantError("mapping keys must be plain names", file, path, key_node.start_mark.line + 1)
+            key = str(constructor.construct_object(key_node))
+            sub = f"{path}.{key}" if path else key
+            if key in out:
+                raise PlantError(f"duplicate key {key!r}", file, sub, key_node.start_mark.line + 1)
+            lines[sub] = key_node.start_mark.line + 1
+            out[key] = _value(value_node, sub, lines, budget, constructor, file, depth + 1)
+        return out
+    if isinstance(node, yaml.SequenceNode):
+        return [_value(item, f"{path}[{i}]", lines, budget, constructor, file, depth + 1)
+                for i, item in enumerate(node.value)]
+    try:
+        return constructor.construct_object(node)
+    except yaml.YAMLError as exc:
+        raise PlantError(f"bad value: {exc}", file, path, node.start_mark.line + 1) from None
+
+
+# ---------------------------------------------------------------- validation helpers
+
+class _Reader:
+    """Typed accessors over the composed YAML that raise located PlantErrors."""
+
+    def __init__(self, file: str, lines: Mapping[str, int]):
+        self.file = file
+        self.lines = lines
+
+    def error(self, key: str, message: str) -> PlantError:
+        return PlantError(message, self.file, key, line_of(self.lines, key))
+
+    def mapping(self, value: Any, key: str, allowed: tuple[str, ...], required: tuple[str, ...] = ()) -> dict:
+        if not isinstance(value, dict):
+            raise self.error(key, f"must be a mapping with keys {', '.join(allowed)}; got {_kind(value)}")
+        for k in value:
+            if k not in allowed:
+                near = difflib.get_close_matches(str(k), allowed, n=1)
+                hint = f" (did you mean {near[0]!r}?)" if near else f" (allowed: {', '.join(allowed)})"
+                raise self.error(f"{key}.{k}" if key else str(k), f"unknown key {k!r}{hint}")
+        for k in required:
+            if k not in value:
+                raise self.error(key, f"missing required key {k!r}")
+        return value
+
+    def number(self, value: Any, key: str, positive: bool = False) -> float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise self.error(key, f"must be a number, got {_kind(value)}")
+        number = float(value)
+        if not math.isfinite(number):
+            raise self.error(key, f"must be a finite number, got {value}")
+        if positive and number <= 0:
+            raise self.error(key, f"must be positive, got {value}")
+        return number
+
+    def integer(self, value: Any, key: str, minimum: int) -> int:
+        if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+            raise self.error(key, f"must be a whole number >= {minimum}, got {value!r}")
+        return value
+
+    def numbers(self, value: Any, key: str) -> tuple[float, ...]:
+        if not isinstance(value, list) or not value:
+            raise self.error(key, f"must be a non-empty list of numbers, got {_kind(value)}")
+        return tuple(self.number(v, f"{key}[{i}]") for i, v in enumerate(value))
+
+    def complex_numbers(self, value: Any, key: str) -> tuple[complex, ...]:
+        if not isinstance(value, list) or not value:
+            raise self.error(key, f"must be a non-empty list of numbers (complex as \"-1+2j\"), got {_kind(value)}")
+        out = []
+        for i, v in enumerate(value):
+            if isinstance(v, bool):
+                raise self.error(f"{key}[{i}]", f"must be a number, got {v!r}")
+            if isinstance(v, (int, float)):
+                out.append(complex(v))
+                continue
+            try:
+                out.append(complex(str(v).replace(" ", "")))
+            except ValueError:
+                raise self.error(f"{key}[{i}]", f"{v!r} is not a number (write complex poles as \"-1+2j\")") from None
+            if not (math.isfinite(out[-1].real) and math.isfinite(out[-1].imag)):
+                raise self.error(f"{key}[{i}]", f"must be finite, got {v!r}")
+        return tuple(out)
+
+    def names(self, value: Any, key: str, taken: Mapping[str, str]) -> tuple[str, ...]:
+        if not isinstance(value, list) or not value:
+            raise self.error(key, f"must be a non-empty list of names, got {_kind(value)}")
+        out = []
+        for i, name in enumerate(value):
+            sub = f"{key}[{i}]"
+            if not isinstance(name, str):
+                raise self.error(sub, f"must be a name, got {_kind(name)}")
+            why = check_name(name)
+            if why:
+                raise self.error(sub, why)
+            if name in taken or name in out:
+                where = taken.get(name, key)
+                raise self.error(sub, f"duplicate name {name!r} (already declared in {where})")
+            out.append(name)
+        return tuple(out)
+
+
+def _kind(value: Any) -> str:
+    if value is None:
+        return "nothing"
+    if isinstance(value, bool):
+        return f"{value!r}"
+    if isinstance(value, (int, float, str)):
+        return f"{value!r}"
+    return {dict: "a mapping", list: "a list"}.get(type(value), type(value).__name__)
+
+
+# ---------------------------------------------------------------- the plant
+
+def load_plant(path: str | Path, limits: Limits = Limits()) -> PlantSpec:
+    """Read, parse and validate a plant file."""
+    file = str(path)
+    try:
+        raw = Path(path).read_bytes()
+    except OSError as exc:
+        raise PlantError(f"cannot read the file: {exc.strerror}", file) from None
+    if len(raw) > MAX_FILE_BYTES:
+        raise PlantError(f"the file has {len(raw)} bytes, more than {MAX_FILE_BYTES}", file)
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise PlantError(f"the file is not UTF-8 text (byte {exc.start})", file) from None
+    return parse_plant(text, file, limits)
+
+
+def parse_plant(text: str, file: str = "<plant>", limits: Limits = Limits()) -> PlantSpec:
+    """Parse and validate plant-file text."""
+    data, lines = _compose(text, file)
+    rd = _Reader(file, lines)
+    if not isinstance(data, dict):
+        raise rd.error("", f"a plant file is a mapping with keys {', '.join(REQUIRED_KEYS)}; got {_kind(data)}")
+    rd.mapping(data, "", TOP_KEYS, REQUIRED_KEYS)
+
+    name = data["name"]
+    if not isinstance(name, str) or not NAME_PATTERN.match(name) or len(name) > 40:
+        raise rd.error("name", f"must match [a-z][a-z0-9_]* (at most 40 characters; it prefixes every "
+                               f"generated C symbol), got {name!r}")
+    description = data.get("description", "")
+    if description is None:
+        description = ""
+    if not isinstance(description, str):
+        raise rd.error("description", f"must be text, got {_kind(description)}")
+
+    taken: dict[str, str] = {}
+    states = rd.names(data["states"], "states", taken)
+    taken.update({s: "states" for s in states})
+    inputs = rd.names(data["inputs"], "inputs", taken)
+    taken.update({s: "inputs" for s in inputs})
+    outputs = rd.names(data["outputs"], "outputs", taken)
+    taken.update({s: "outputs" for s in outputs})
+    raw_parameters = data.get("parameters") or {}
+    if not isinstance(raw_parameters, dict):
+        raise rd.error("parameters", f"must be a mapping name: nominal value, got {_kind(raw_parameters)}")
+    parameter_names = rd.names(list(raw_parameters), "parameters", taken) if raw_parameters else ()
+    parameter_values = {p: rd.number(raw_parameters[p], f"parameters.{p}") for p in parameter_names}
+
+    symbol = {n: sp.Symbol(n, real=True) for n in (*states, *parameter_names)}
+    input_symbols = tuple(sp.Symbol(u, real=True) for u in inputs)
+    if len(inputs) != 1:
+        raise rd.error("inputs", f"iol-gen handles single-input plants; {len(inputs)} inputs are declared")
+    if len(outputs) != 1:
+        raise rd.error("outputs", f"iol-gen handles single-output plants; {len(outputs)} outputs are declared")
+
+    def expressions(key: str, value: Any, length: int) -> tuple[sp.Expr, ...]:
+        if not isinstance(value, list):
+            raise rd.error(key, f"must be a list of {length} expressions, got {_kind(value)}")
+        if len(value) != length:
+            raise rd.error(key, f"must have {length} entries (one per {'state' if key != 'h' else 'output'}), "
+                                f"got {len(value)}")
+        return tuple(_expression(rd, f"{key}[{i}]", v, symbol, inputs, limits) for i, v in enumerate(value))
+
+    f = expressions("f", data["f"], len(states))
+    raw_g = data["g"]
+    if isinstance(raw_g, dict):
+        rd.mapping(raw_g, "g", inputs, inputs)
+        g = expressions(f"g.{inputs[0]}", raw_g[inputs[0]], len(states))
+    else:
+        g = expressions("g", raw_g, len(states))
+    h = expressions("h", data["h"], len(outputs))
+
+    raw_op = data.get("operating_point") or {}
+    rd.mapping(raw_op, "operating_point", states)
+    operating_point = {symbol[s]: rd.number(raw_op.get(s, 0.0), f"operating_point.{s}") for s in states}
+
+    internal = None
+    if data.get("internal_coordinates") is not None:
+        internal = expressions("internal_coordinates", data["internal_coordinates"],
+                               len(data["internal_coordinates"]) if isinstance(data["internal_coordinates"], list) else 0)
+        if not internal:
+            raise rd.error("internal_coordinates", "must list n - r expressions; remove the key to have them found")
+
+    design = _design(rd, data["design"], states) if data.get("design") is not None else None
+    simulation = _simulation(rd, data["simulation"], states) if data.get("simulation") is not None else None
+
+    return PlantSpec(
+        file=file, name=name, description=description.strip(),
+        states=tuple(symbol[s] for s in states), inputs=input_symbols, outputs=outputs,
+        parameters={symbol[p]: v for p, v in parameter_values.items()},
+        f=f, g=g, h=h, operating_point=operating_point, internal_coordinates=internal,
+        design=design, simulation=simulation, lines=dict(lines),
+    )
+
+
+def _expression(rd: _Reader, key: str, value: Any, symbol: Mapping[str, sp.Symbol],
+                inputs: tuple[str, ...], limits: Limits) -> sp.Expr:
+    local = dict(symbol)
+    try:
+        return parse_expression(value, local, limits)
+    except PlantError as exc:
+        bad = next((u for u in inputs if isinstance(value, str) and re.search(rf"\b{re.escape(u)}\b", value)), None)
+        if bad and "unknown name" in exc.message:
+            message = (f"the input {bad!r} may not appear in {key.split('[')[0]}: the plant is "
+                       f"x' = f(x) + g(x) u, so f, g and h are functions of states and parameters only")
+            raise rd.error(key, message) from None
+        raise rd.error(key, exc.message) from None
+
+
+def _design(rd: _Reader, raw: Any, states: tuple[str, ...]) -> DesignSpec:
+    keys = ("sample_time", "reference_model", "tdc", "tdo", "input_limits", "precision",
+            "check_region", "numdiff", "pid")
+    rd.mapping(raw, "design", keys, ("sample_time", "reference_model", "tdc", "tdo"))
+    sample_time = rd.number(raw["sample_time"], "design.sample_time", positive=True)
+
+    rm = rd.mapping(raw["reference_model"], "design.reference_model", ("coefficients", "poles", "gain"))
+    if ("coefficients" in rm) == ("poles" in rm):
+        raise rd.error("design.reference_model", "give either coefficients or poles (exactly one of them)")
+    reference_model = ReferenceModelSpec(
+        coefficients=rd.numbers(rm["coefficients"], "design.reference_model.coefficients") if "coefficients" in rm else None,
+        poles=rd.complex_numbers(rm["poles"], "design.reference_model.poles") if "poles" in rm else None,
+        gain=rd.number(rm["gain"], "design.reference_model.gain") if "gain" in rm else None,
+    )
+
+    tdc_raw = rd.mapping(raw["tdc"], "design.tdc", ("b_hat", "delay"), ("b_hat", "delay"))
+    tdc = TdcSpec(b_hat=rd.number(tdc_raw["b_hat"], "design.tdc.b_hat"),
+                  delay=rd.number(tdc_raw["delay"], "design.tdc.delay", positive=True))
+
+    tdo_raw = rd.mapping(raw["tdo"], "design.tdo", ("gains", "poles", "alpha", "delay"), ("alpha", "delay"))
+    if ("gains" in tdo_raw) == ("poles" in tdo_raw):
+        raise rd.error("design.tdo", "give either gains or poles (exactly one of them)")
+    tdo = TdoSpec(
+        gains=rd.numbers(tdo_raw["gains"], "design.tdo.gains") if "gains" in tdo_raw else None,
+        poles=rd.complex_numbers(tdo_raw["poles"], "design.tdo.poles") if "poles" in tdo_raw else None,
+        alpha=rd.number(tdo_raw["alpha"], "design.tdo.alpha"),
+        delay=rd.number(tdo_raw["delay"], "design.tdo.delay", positive=True),
+    )
+
+    input_limits = None
+    if raw.get("input_limits") is not None:
+        low_high = rd.numbers(raw["input_limits"], "design.input_limits")
+        if len(low_high) != 2 or not low_high[0] < low_high[1]:
+            raise rd.error("design.input_limits", f"must be [low, high] with low < high, got {list(low_high)}")
+        input_limits = (low_high[0], low_high[1])
+
+    precision = raw.get("precision", "double")
+    if precision not in ("double", "float"):
+        raise rd.error("design.precision", f"must be double or float, got {precision!r}")
+
+    check_region = None
+    if raw.get("check_region") is not None:
+        region = rd.mapping(raw["check_region"], "design.check_region", states)
+        check_region = {}
+        for s, bounds in region.items():
+            pair = rd.numbers(bounds, f"design.check_region.{s}")
+            if len(pair) != 2 or pair[0] > pair[1]:
+                raise rd.error(f"design.check_region.{s}", f"must be [low, high] with low <= high, got {list(pair)}")
+            check_region[s] = (pair[0], pair[1])
+
+    numdiff_cutoff = 100.0
+    if raw.get("numdiff") is not None:
+        nd = rd.mapping(raw["numdiff"], "design.numdiff", ("cutoff",))
+        if "cutoff" in nd:
+            numdiff_cutoff = rd.number(nd["cutoff"], "design.numdiff.cutoff", positive=True)
+
+    pid = None
+    if raw.get("pid") is not None:
+        p = rd.mapping(raw["pid"], "design.pid", ("kp", "ki", "kd", "cutoff"), ("kp",))
+        pid = PidSpec(kp=rd.number(p["kp"], "design.pid.kp"), ki=rd.number(p.get("ki", 0.0), "design.pid.ki"),
+                      kd=rd.number(p.get("kd", 0.0), "design.pid.kd"),
+                      cutoff=rd.number(p.get("cutoff", 1000.0), "design.pid.cutoff", positive=True))
+
+    return DesignSpec(sample_time=sample_time, reference_model=reference_model, tdc=tdc, tdo=tdo,
+                      input_limits=input_limits, precision=precision, check_region=check_region,
+                      numdiff_cutoff=numdiff_cutoff, pid=pid)
+
+
+def _simulation(rd: _Reader, raw: Any, states: tuple[str, ...]) -> SimulationSpec:
+    keys = ("duration", "initial_state", "reference", "noise", "integrator", "substeps")
+    rd.mapping(raw, "simulation", keys, ("duration",))
+    duration = rd.number(raw["duration"], "simulation.duration", positive=True)
+    initial = rd.mapping(raw.get("initial_state") or {}, "simulation.initial_state", states)
+    initial_state = {s: rd.number(v, f"simulation.initial_state.{s}") for s, v in initial.items()}
+    ref = rd.mapping(raw.get("reference") or {"kind": "step", "value": 1.0}, "simulation.reference",
+                     ("kind", "value"))
+    kind = ref.get("kind", "step")
+    if kind != "step":
+        raise rd.error("simulation.reference.kind", f"must be step, got {kind!r}")
+    value = rd.number(ref.get("value", 1.0), "simulation.reference.value")
+    noise = rd.mapping(raw.get("noise") or {}, "simulation.noise", ("kind", "amplitude", "seed"))
+    noise_kind = noise.get("kind", "uniform")
+    if noise_kind not in ("uniform", "gaussian"):
+        raise rd.error("simulation.noise.kind", f"must be uniform or gaussian, got {noise_kind!r}")
+    amplitude = rd.number(noise.get("amplitude", 0.0), "simulation.noise.amplitude")
+    if amplitude < 0:
+        raise rd.error("simulation.noise.amplitude", f"must be >= 0, got {amplitude}")
+    seed = rd.integer(noise.get("seed", 0), "simulation.noise.seed", 0)
+    integrator = raw.get("integrator", "cvodes")
+    if integrator not in ("cvodes", "rk4"):
+        raise rd.error("simulation.integrator", f"must be cvodes or rk4, got {integrator!r}")
+    substeps = rd.integer(raw.get("substeps", 10), "simulation.substeps", 1)
+    return SimulationSpec(duration=duration, initial_state=initial_state, reference_kind=kind,
+                          reference_value=value, noise_kind=noise_kind, noise_amplitude=amplitude,
+                          noise_seed=seed, integrator=integrator, substeps=substeps)
