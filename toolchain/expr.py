@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import ast
 import keyword
+import re
 from dataclasses import dataclass
 from typing import Mapping
 
@@ -23,6 +24,7 @@ FUNCTIONS: Mapping[str, tuple[int, object]] = {
 }
 CONSTANTS: Mapping[str, sp.Expr] = {"pi": sp.pi}
 RESERVED = frozenset(FUNCTIONS) | frozenset(CONSTANTS)
+_TOKEN = re.compile(r"[A-Za-z_]\w*|\d[\d_]*\.?[\d_]*(?:[eE][-+]?\d+)?|\.\d+|\*\*|[-+*/%@&|^~<>=!]=?")
 
 
 @dataclass(frozen=True)
@@ -60,6 +62,10 @@ def parse_expression(text: object, symbols: Mapping[str, sp.Symbol], limits: Lim
     if len(text) > limits.max_chars:
         raise PlantError(f"expression has {len(text)} characters, more than the limit {limits.max_chars} "
                          f"(raise it with --max-expression-chars)")
+    tokens = len(_TOKEN.findall(text))
+    if tokens > limits.max_nodes:
+        raise PlantError(f"expression has {tokens} names, numbers and operators, more than the limit "
+                         f"{limits.max_nodes} (raise it with --max-expression-nodes)")
     try:
         tree = ast.parse(text.strip(), mode="eval")
     except SyntaxError as exc:
@@ -126,18 +132,30 @@ class _Builder:
         op = type(node.op)
         if op not in (ast.Add, ast.Sub, ast.Mult, ast.Div, ast.Pow):
             raise PlantError(f"operator {_describe(node.op)} is not allowed (allowed: + - * / **)")
+        if op is ast.Pow:
+            return self._power(node, depth)
+        # a + b - c + ... is a left-deep chain: walk it without recursion, so long sums are not "deep"
+        family = (ast.Add, ast.Sub) if op in (ast.Add, ast.Sub) else (ast.Mult, ast.Div)
+        chain: list[tuple[type, ast.AST]] = []
+        head: ast.AST = node
+        while isinstance(head, ast.BinOp) and type(head.op) in family:
+            chain.append((type(head.op), head.right))
+            head = head.left
+        terms = [self.build(head, depth)]
+        for kind, operand in reversed(chain):
+            value = self.build(operand, depth)
+            if kind is ast.Sub:
+                value = -value
+            elif kind is ast.Div:
+                if value == 0:
+                    raise PlantError(f"division by zero in {ast.get_source_segment(self.source, node)!r}")
+                value = 1 / value
+            terms.append(value)
+        return sp.Add(*terms) if family[0] is ast.Add else sp.Mul(*terms)
+
+    def _power(self, node: ast.BinOp, depth: int) -> sp.Expr:
         left = self.build(node.left, depth)
         right = self.build(node.right, depth)
-        if op is ast.Add:
-            return left + right
-        if op is ast.Sub:
-            return left - right
-        if op is ast.Mult:
-            return left * right
-        if op is ast.Div:
-            if right == 0:
-                raise PlantError(f"division by zero in {ast.get_source_segment(self.source, node)!r}")
-            return left / right
         if right.is_number and not (abs(right) <= self.limits.max_exponent):
             raise PlantError(f"exponent {right} in {ast.get_source_segment(self.source, node)!r} exceeds "
                              f"the limit {self.limits.max_exponent} (raise it with --max-exponent)")

@@ -113,11 +113,12 @@ class PlantSpec:
 
 def line_of(lines: Mapping[str, int], key: str) -> int | None:
     """The line of `key`, or of the nearest enclosing key that has one."""
-    while key:
+    while True:
         if key in lines:
             return lines[key]
+        if not key:
+            return None
         key = re.sub(r"(\[[^\]]*\]|\.[^.\[]*|^[^.\[]*)$", "", key)
-    return None
 
 
 # ---------------------------------------------------------------- YAML with lines
@@ -129,7 +130,10 @@ def _compose(text: str, file: str) -> tuple[Any, dict[str, int]]:
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark or exc.context_mark
         line = mark.line + 1 if mark else None
-        raise PlantError(f"YAML syntax error: {exc.problem or exc.context}", file, "", line) from None
+        context = ""
+        if exc.context and exc.context_mark and exc.problem:
+            context = f" ({exc.context}, which starts on line {exc.context_mark.line + 1})"
+        raise PlantError(f"YAML syntax error: {exc.problem or exc.context}{context}", file, "", line) from None
     except yaml.YAMLError as exc:
         raise PlantError(f"YAML error: {exc}", file) from None
     except RecursionError:

@@ -1,0 +1,158 @@
+"""The plant reader: every user error is one located PlantError; valid files give the documented defaults."""
+from __future__ import annotations
+
+import pytest
+import sympy as sp
+
+from toolchain.errors import PlantError
+from toolchain.spec import load_plant, parse_plant
+
+from conftest import MINIMAL, PLANTS
+
+
+def error_of(text: str) -> PlantError:
+    with pytest.raises(PlantError) as info:
+        parse_plant(text, "p.yaml")
+    return info.value
+
+
+def test_minimal_plant_defaults():
+    plant = parse_plant(MINIMAL, "p.yaml")
+    assert plant.name == "demo"
+    assert [str(s) for s in plant.states] == ["x1", "x2"]
+    assert plant.operating_point == {plant.states[0]: 0.0, plant.states[1]: 0.0}
+    assert plant.parameters == {}
+    assert plant.design is None and plant.simulation is None and plant.internal_coordinates is None
+
+
+def test_every_shipped_plant_reads():
+    for path in sorted(PLANTS.glob("*.yaml")):
+        assert load_plant(path).name == path.stem
+
+
+def test_sympy_builtin_names_are_user_symbols():
+    text = MINIMAL.replace("f: [x2, -x1]", "f: [x2, -I*x1 + E*S*N*Q + beta*gamma]") + \
+        "parameters: {I: 2, E: 3, S: 1, N: 1, Q: 1, beta: 1, gamma: 1}\n"
+    plant = parse_plant(text, "p.yaml")
+    expr = plant.f[1]
+    names = {str(s) for s in expr.free_symbols}
+    assert names == {"I", "E", "S", "N", "Q", "beta", "gamma", "x1"}
+    assert not expr.has(sp.I) and not expr.has(sp.E)
+
+
+def test_decimals_are_exact():
+    plant = parse_plant(MINIMAL.replace("f: [x2, -x1]", "f: [x2, -0.1*x1]"), "p.yaml")
+    assert plant.f[1] == -sp.Rational(1, 10) * plant.states[0]
+
+
+# (text, key, line, fragment of the message)
+BAD = [
+    ("states: [x1\n", "", 2, "YAML syntax error"),
+    ("", "", 1, "empty"),
+    ("- 1\n- 2\n", "", 1, "mapping"),
+    (MINIMAL.replace("name: demo", "name: Demo"), "name", 1, "[a-z]"),
+    (MINIMAL.replace("name: demo\n", ""), "", 1, "missing required key 'name'"),
+    (MINIMAL + "colour: red\n", "colour", 8, "unknown key"),
+    (MINIMAL + "operating_piont: {x1: 0}\n", "operating_piont", 8, "did you mean 'operating_point'"),
+    (MINIMAL.replace("f: [x2, -x1]", "f: [x2]"), "f", 5, "must have 2 entries"),
+    (MINIMAL.replace("g: [0, 1]", "g: 1"), "g", 6, "list"),
+    (MINIMAL.replace("states: [x1, x2]", "states: [x1, x1]"), "states[1]", 2, "duplicate name"),
+    (MINIMAL.replace("outputs: [y]", "outputs: [x1]"), "outputs[0]", 4, "duplicate name"),
+    (MINIMAL.replace("f: [x2, -x1]", "f: [x2, -x3]"), "f[1]", 5, "unknown name 'x3'"),
+    (MINIMAL.replace("f: [x2, -x1]", "f: [x2, -x1 + u]"), "f[1]", 5, "input 'u' may not appear"),
+    (MINIMAL.replace("h: [x1]", "h: [u]"), "h[0]", 7, "input 'u' may not appear"),
+    (MINIMAL + "parameters: {m: heavy}\n", "parameters.m", 8, "must be a number"),
+    (MINIMAL + "parameters: {m: .nan}\n", "parameters.m", 8, "finite"),
+    (MINIMAL.replace("f: [x2, -x1]", "f: [x2, x1.real]"), "f[1]", 5, "attribute access"),
+    (MINIMAL.replace("f: [x2, -x1]", "f: [x2, 'x1[0]']"), "f[1]", 5, "subscripting"),
+    (MINIMAL.replace("f: [x2, -x1]", "f: [x2, '(lambda: 1)()']"), "f[1]", 5, "call of"),
+    (MINIMAL.replace("f: [x2, -x1]", "f: [x2, 'lambda: 1']"), "f[1]", 5, "lambda"),
+    (MINIMAL.replace("f: [x2, -x1]", "f: [x2, '__import__(\"os\").system(\"true\")']"), "f[1]", 5, "not allowed"),
+    (MINIMAL.replace("f: [x2, -x1]", "f: [x2, open(x1)]"), "f[1]", 5, "call of 'open'"),
+    (MINIMAL.replace("f: [x2, -x1]", "f: [x2, 'x1 if x2 else 0']"), "f[1]", 5, "conditional"),
+    (MINIMAL.replace("f: [x2, -x1]", "f: [x2, 'x1 +']"), "f[1]", 5, "cannot parse"),
+    (MINIMAL.replace("f: [x2, -x1]", "f: [x2, 'sin(x1, x2)']"), "f[1]", 5, "takes 1 argument"),
+    (MINIMAL.replace("f: [x2, -x1]", "f: [x2, '1/0']"), "f[1]", 5, "division by zero"),
+    (MINIMAL.replace("f: [x2, -x1]", "f: [x2, 'x1**100000']"), "f[1]", 5, "exponent"),
+    (MINIMAL.replace("f: [x2, -x1]", "f: [x2, '2**2**2**2**2']"), "f[1]", 5, "exponent"),
+    (MINIMAL.replace("f: [x2, -x1]", "f: [x2, " + "'" + "+".join(["x1"] * 3000) + "']"), "f[1]", 5, "limit"),
+    (MINIMAL.replace("f: [x2, -x1]", "f: [x2, " + "'" + "-(" * 120 + "x1" + ")" * 120 + "']"), "f[1]", 5, "nested"),
+    (MINIMAL.replace("f: [x2, -x1]", "f: [x2, null]"), "f[1]", 5, "expected an expression"),
+    (MINIMAL.replace("f: [x2, -x1]", "f: [x2, true]"), "f[1]", 5, "expected an expression"),
+    (MINIMAL.replace("states: [x1, x2]", "states: [x1, lambda]").replace("x2", "lambda"), "states[1]", 2, "keyword"),
+    (MINIMAL.replace("states: [x1, x2]", "states: [x1, sin]").replace("f: [x2, -x1]", "f: [x1, -x1]"), "states[1]", 2,
+     "built-in"),
+    (MINIMAL.replace("states: [x1, x2]", "states: [x1, 2x]"), "states[1]", 2, "identifier"),
+    (MINIMAL + "operating_point: {x9: 1}\n", "operating_point.x9", 8, "unknown key"),
+    (MINIMAL + "operating_point: {x1: one}\n", "operating_point.x1", 8, "must be a number"),
+    (MINIMAL + "internal_coordinates: []\n", "internal_coordinates", 8, "n - r"),
+    (MINIMAL.replace("inputs: [u]", "inputs: [u, v]"), "inputs", 3, "single-input"),
+    ("name: demo\nname: other\n", "name", 2, "duplicate key"),
+    ("a: &a [1, 1, 1, 1, 1, 1, 1, 1, 1, 1]\nb: &b [*a, *a, *a, *a, *a, *a, *a, *a, *a, *a]\n"
+     "c: &c [*b, *b, *b, *b, *b, *b, *b, *b, *b, *b]\nd: &d [*c, *c, *c, *c, *c, *c, *c, *c, *c, *c]\n"
+     "e: &e [*d, *d, *d, *d, *d, *d, *d, *d, *d, *d]\nf: [*e, *e, *e, *e, *e, *e, *e, *e, *e, *e]\n", None, None, "alias bomb"),
+]
+
+
+@pytest.mark.parametrize("text, key, line, fragment", BAD, ids=[b[3] for b in BAD])
+def test_bad_plant_file_is_located(text, key, line, fragment):
+    err = error_of(text)
+    assert fragment in err.message
+    assert err.file == "p.yaml"
+    if key is not None:
+        assert err.key == key
+        assert err.line == line
+    assert str(err).startswith("p.yaml")
+
+
+DESIGN = MINIMAL + """\
+design:
+  sample_time: 0.001
+  reference_model: {coefficients: [-4, -2]}
+  tdc: {b_hat: 4, delay: 0.01}
+  tdo: {gains: [-100, -1000], alpha: 0.8, delay: 0.001}
+"""
+
+BAD_DESIGN = [
+    (DESIGN.replace("sample_time: 0.001", "sample_time: -1"), "design.sample_time", "positive"),
+    (DESIGN.replace("{coefficients: [-4, -2]}", "{coefficients: [-4, -2], poles: [-1, -2]}"),
+     "design.reference_model", "either coefficients or poles"),
+    (DESIGN.replace("{coefficients: [-4, -2]}", "{poles: [-1, 'x+2j']}"), "design.reference_model.poles[1]",
+     "not a number"),
+    (DESIGN.replace("alpha: 0.8, ", ""), "design.tdo", "missing required key 'alpha'"),
+    (DESIGN.replace("delay: 0.01}", "delay: 0.01, gain: 1}"), "design.tdc.gain", "unknown key"),
+    (DESIGN + "  precision: quad\n", "design.precision", "double or float"),
+    (DESIGN + "  input_limits: [1, -1]\n", "design.input_limits", "low < high"),
+    (DESIGN + "  check_region: {x7: [0, 1]}\n", "design.check_region.x7", "unknown key"),
+]
+
+
+@pytest.mark.parametrize("text, key, fragment", BAD_DESIGN, ids=[b[2] for b in BAD_DESIGN])
+def test_bad_design_block_is_located(text, key, fragment):
+    err = error_of(text)
+    assert fragment in err.message
+    assert err.key == key
+    assert err.line is not None and err.line >= 8
+
+
+def test_design_and_simulation_defaults():
+    plant = parse_plant(DESIGN + "simulation: {duration: 2}\n", "p.yaml")
+    assert plant.design.precision == "double"
+    assert plant.design.input_limits is None
+    assert plant.design.numdiff_cutoff == 100.0
+    assert plant.simulation.reference_kind == "step" and plant.simulation.reference_value == 1.0
+    assert plant.simulation.noise_amplitude == 0.0 and plant.simulation.noise_kind == "uniform"
+
+
+def test_complex_poles_parse():
+    plant = parse_plant(DESIGN.replace("{coefficients: [-4, -2]}", "{poles: ['-1+2j', '-1-2j']}"), "p.yaml")
+    assert plant.design.reference_model.poles == (complex(-1, 2), complex(-1, -2))
+
+
+def test_unreadable_file(tmp_path):
+    with pytest.raises(PlantError, match="cannot read"):
+        load_plant(tmp_path / "missing.yaml")
+    binary = tmp_path / "bin.yaml"
+    binary.write_bytes(b"\xff\xfe\x00")
+    with pytest.raises(PlantError, match="UTF-8"):
+        load_plant(binary)

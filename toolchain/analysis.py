@@ -1,0 +1,320 @@
+"""Input/output structure of a plant (stage 2): Lie derivatives, relative degree, normal form, zero dynamics.
+
+Lie derivatives live in a shared DAG (toolchain.dag) with exact constants; they are turned into SymPy only
+where a person reads them and they are small enough to read.
+"""
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import numpy as np
+import sympy as sp
+
+from .dag import Graph, GraphTooLarge
+from .errors import PlantError
+from .spec import PlantSpec
+
+READABLE_TREE_SIZE = 4_000     # larger expressions are printed with shared subexpressions
+SYMBOLIC_ZERO_TREE_SIZE = 2_000
+SAMPLE_POINTS = 6
+
+
+@dataclass(frozen=True)
+class ZeroDynamics:
+    equations: tuple[sp.Expr, ...] | None          # eta_dot on z = 0, in eta1 ... eta(n-r); None if unknown
+    eigenvalues: tuple[complex, ...]               # of the linearized zero dynamics at the operating point
+    classification: str                            # minimum_phase | non_minimum_phase | inconclusive | none
+
+
+@dataclass(frozen=True)
+class Analysis:
+    """Everything `iol-gen analyze` reports. Expression fields are DAG nodes of `graph`."""
+    plant: PlantSpec
+    graph: Graph
+    relative_degree: int | None
+    well_defined: bool
+    output_derivatives: tuple[int, ...]            # L_f^k h, k = 0 ... r-1
+    a: int | None                                  # L_f^r h
+    b: int | None                                  # L_g L_f^(r-1) h
+    b_at_operating_point: float | None
+    internal_coordinates: tuple[sp.Expr, ...] | None
+    internal_coordinates_source: str               # given | found | unknown | none
+    jacobian_det: sp.Expr | None
+    zero_dynamics: ZeroDynamics | None
+    warnings: tuple[str, ...]
+
+    def b_function(self) -> Callable[[np.ndarray], np.ndarray]:
+        """b(x) at states (m, n) with parameters at nominal values."""
+        evaluate = self.graph.numeric_function([self.b], self.plant.states, self.plant.parameters)
+        return lambda points: evaluate(points)[:, 0]
+
+
+@dataclass(frozen=True)
+class AnalysisLimits:
+    max_nodes: int = 2_000_000
+
+
+def analyze(plant: PlantSpec, limits: AnalysisLimits = AnalysisLimits()) -> Analysis:
+    """Analyse a validated plant. Raises PlantError for internal coordinates that fail their checks."""
+    graph = Graph(max_nodes=limits.max_nodes)
+    try:
+        return _analyze(plant, graph)
+    except GraphTooLarge as exc:
+        raise plant.error("f", f"the analysis stopped: {exc} (raise the bound with --max-nodes)") from None
+
+
+def _analyze(plant: PlantSpec, graph: Graph) -> Analysis:
+    cache: dict = {}
+    states = plant.states
+    n = len(states)
+    f_nodes = [graph.from_sympy(e, cache) for e in plant.f]
+    g_nodes = [graph.from_sympy(e, cache) for e in plant.g]
+    f_field = graph.field(states, f_nodes)
+    g_field = graph.field(states, g_nodes)
+    rng = np.random.default_rng(20261212)
+    samples = _sample_points(plant, rng)
+    warnings: list[str] = []
+
+    derivatives = [graph.from_sympy(plant.h[0], cache)]
+    relative_degree = None
+    b = None
+    for k in range(n):
+        candidate = graph.lie(derivatives[-1], g_field)
+        verdict = identically_zero(graph, candidate, samples)
+        if verdict == "unproven":
+            warnings.append(f"L_g L_f^{k} h looks zero at every sample point but could not be proven zero; "
+                            f"it is treated as nonzero")
+        if verdict != "zero":
+            relative_degree, b = k + 1, candidate
+            break
+        derivatives.append(graph.lie(derivatives[-1], f_field))
+
+    if relative_degree is None:
+        return Analysis(plant, graph, None, False, tuple(derivatives[:n]), None, None, None, None, "none",
+                        None, None, tuple(warnings))
+
+    a = graph.lie(derivatives[-1], f_field)
+    output_derivatives = tuple(derivatives)
+    b0 = _value_at_operating_point(graph, b, plant)
+    well_defined = b0 is not None and b0 != 0.0
+    if not well_defined:
+        warnings.append(f"b = L_g L_f^{relative_degree - 1} h vanishes at the operating point: the relative "
+                        f"degree {relative_degree} is the generic one, not well defined there")
+
+    if not _is_equilibrium(plant):
+        warnings.append("the operating point is not an equilibrium (no constant u makes f + g u vanish there): "
+                        "the zero-dynamics eigenvalues are those of the linearization at that point only")
+
+    internal, source, jacobian_det, equations = None, "none", None, None
+    eigenvalues: tuple[complex, ...] = ()
+    classification = "none"
+    if relative_degree < n:
+        internal, source = _internal_coordinates(plant, graph, output_derivatives, g_field, samples)
+        if internal is not None:
+            jacobian_det, equations = _normal_form(plant, graph, output_derivatives, internal)
+        if well_defined:
+            eigenvalues = _zero_dynamics_eigenvalues(plant, graph, output_derivatives, f_nodes, g_nodes, a, b)
+            classification = classify(eigenvalues)
+        else:
+            classification = "inconclusive"
+    zero_dynamics = ZeroDynamics(equations, eigenvalues, classification)
+    return Analysis(plant, graph, relative_degree, well_defined, output_derivatives, a, b, b0,
+                    internal, source, jacobian_det, zero_dynamics, tuple(warnings))
+
+
+# ------------------------------------------------------------------ exact zero test
+
+def _sample_points(plant: PlantSpec, rng: np.random.Generator) -> list[dict]:
+    """Random points near the operating point; parameters perturbed too (zero means zero for all of them)."""
+    points = []
+    for _ in range(SAMPLE_POINTS):
+        point = {x: v + rng.uniform(-1.0, 1.0) for x, v in plant.operating_point.items()}
+        point.update({p: v * rng.uniform(0.5, 1.5) + rng.uniform(-0.1, 0.1) for p, v in plant.parameters.items()})
+        points.append(point)
+    return points
+
+
+def identically_zero(graph: Graph, node: int, samples: Sequence[dict]) -> str:
+    """'zero' only when proven, 'nonzero' when shown, 'unproven' when it looks zero but is not proven.
+
+    Structure first (the DAG folds exact zeros), numbers next (a value far above its rounding bound proves
+    nonzero), symbolic last (SymPy simplification on a small tree, else 60-digit evaluation).
+    """
+    if node == graph.zero:
+        return "zero"
+    if graph.value_of(node) is not None:
+        return "nonzero"
+    values = {s: np.array([p[s] for p in samples]) for s in samples[0]}
+    (value,), (magnitude,) = graph.evaluate([node], values)
+    value, magnitude = np.broadcast_to(value, (len(samples),)), np.broadcast_to(magnitude, (len(samples),))
+    finite = np.isfinite(value) & np.isfinite(magnitude)
+    if np.any(finite & (np.abs(value) > 1e-8 * magnitude)):
+        return "nonzero"
+    if graph.tree_size(node) <= SYMBOLIC_ZERO_TREE_SIZE:
+        expr = graph.to_sympy(node)
+        if sp.expand(expr) == 0 or sp.simplify(expr) == 0:
+            return "zero"
+        return "unproven"
+    for point in samples[:3]:
+        precise = graph.evaluate_precise(node, point)
+        scale = max(1.0, float(np.max(magnitude[finite]))) if np.any(finite) else 1.0
+        if not (abs(precise) < 1e-45 * scale):
+            return "nonzero"
+    return "zero"
+
+
+def _value_at_operating_point(graph: Graph, node: int, plant: PlantSpec) -> float | None:
+    point = {**plant.operating_point, **plant.parameters}
+    (value,), (magnitude,) = graph.evaluate([node], {s: np.array([v]) for s, v in point.items()})
+    value, magnitude = float(np.ravel(value)[0]), float(np.ravel(magnitude)[0])
+    if not np.isfinite(value):
+        return None
+    if abs(value) > 1e-9 * magnitude:
+        return value
+    if graph.tree_size(node) <= SYMBOLIC_ZERO_TREE_SIZE:
+        exact = graph.to_sympy(node).subs({s: sp.Rational(v) for s, v in point.items()})
+        return 0.0 if sp.simplify(exact) == 0 else float(exact)
+    precise = graph.evaluate_precise(node, point)
+    return 0.0 if abs(precise) < 1e-45 * max(1.0, magnitude) else float(precise)
+
+
+def _is_equilibrium(plant: PlantSpec) -> bool:
+    point = {**plant.operating_point, **plant.parameters}
+    f0 = np.array([float(e.subs(point)) for e in plant.f])
+    g0 = np.array([float(e.subs(point)) for e in plant.g])
+    u0 = float(g0 @ f0 / (g0 @ g0)) * -1 if g0 @ g0 > 0 else 0.0
+    residual = f0 + g0 * u0
+    return bool(np.linalg.norm(residual) <= 1e-9 * max(1.0, np.linalg.norm(f0)))
+
+
+# ------------------------------------------------------------------ internal coordinates
+
+def _internal_coordinates(plant, graph, output_derivatives, g_field, samples):
+    """Check the given eta, or find eta with L_g eta = 0 from constant null-space directions of g."""
+    n, r = len(plant.states), len(output_derivatives)
+    z = [graph.to_sympy(node) for node in output_derivatives] if all(
+        graph.tree_size(node) <= READABLE_TREE_SIZE for node in output_derivatives) else None
+    if plant.internal_coordinates is not None:
+        eta = plant.internal_coordinates
+        if len(eta) != n - r:
+            raise plant.error("internal_coordinates", f"needs n - r = {n} - {r} = {n - r} expressions, "
+                                                      f"got {len(eta)}")
+        for j, e in enumerate(eta):
+            lg = graph.lie(graph.from_sympy(e), g_field)
+            if identically_zero(graph, lg, samples) != "zero":
+                raise plant.error(f"internal_coordinates[{j}]",
+                                  f"L_g eta{j + 1} = {sp.simplify(graph.to_sympy(lg))} is not identically zero: "
+                                  f"eta{j + 1} = {e} is not an internal coordinate (its derivative contains u)")
+        if z is not None and not _nonsingular(plant, [*z, *eta]):
+            raise plant.error("internal_coordinates", f"the Jacobian of (z, eta) is singular at the operating "
+                                                      f"point: (z, eta) is not a change of coordinates there")
+        return tuple(eta), "given"
+    if z is None:
+        return None, "unknown"
+    candidates = _null_space_directions(plant)
+    for combination in itertools.combinations(candidates, n - r):
+        if _nonsingular(plant, [*z, *combination]):
+            return tuple(combination), "found"
+    return None, "unknown"
+
+
+def _null_space_directions(plant: PlantSpec) -> list[sp.Expr]:
+    """Linear functions c.x with c constant and c.g(x) = 0 for all x, with small integer coefficients."""
+    g = sp.Matrix(plant.g)
+    if any(e.has(*plant.states) for e in plant.g):
+        vectors = [sp.Matrix([1 if i == j else 0 for i in range(len(plant.states))])
+                   for j, e in enumerate(plant.g) if e == 0]
+    else:
+        vectors = (g.T).nullspace()
+    out = []
+    for v in vectors:
+        denominators = [sp.fraction(sp.nsimplify(c))[1] for c in v]
+        v = v * sp.ilcm(*denominators) if denominators else v
+        nonzero = [int(c) for c in v if c != 0]
+        common = math.gcd(*nonzero) * (1 if nonzero[0] > 0 else -1)
+        out.append(sp.expand(sum((c / common) * x for c, x in zip(v, plant.states))))
+    return out
+
+
+def _nonsingular(plant: PlantSpec, coordinates: Sequence[sp.Expr]) -> bool:
+    point = {**plant.operating_point, **plant.parameters}
+    jac = np.array([[float(sp.diff(c, x).subs(point)) for x in plant.states] for c in coordinates])
+    return bool(np.linalg.matrix_rank(jac) == len(plant.states))
+
+
+def _normal_form(plant, graph, output_derivatives, internal):
+    """The Jacobian determinant of (z, eta), and eta_dot on z = 0 written in eta (when it can be found)."""
+    if any(graph.tree_size(node) > READABLE_TREE_SIZE for node in output_derivatives):
+        return None, None
+    z = [graph.to_sympy(node) for node in output_derivatives]
+    coordinates = sp.Matrix([*z, *internal])
+    jacobian_det = sp.factor(sp.expand(coordinates.jacobian(plant.states).det()))
+    eta_symbols = sp.symbols(f"eta1:{len(internal) + 1}", real=True)
+    eta_dot = [sp.expand(sum(sp.diff(e, x) * fx for x, fx in zip(plant.states, plant.f))) for e in internal]
+    equations = [*(zk for zk in z), *(e - s for e, s in zip(internal, eta_symbols))]
+    solved = _eliminate(eta_dot, equations, list(plant.states))
+    return jacobian_det, (tuple(sp.simplify(e) for e in solved) if solved is not None else None)
+
+
+def _eliminate(targets, equations, unknowns, depth=0):
+    """Rewrite `targets` free of `unknowns` using `equations` (= 0), solving linear ones one at a time."""
+    if not any(t.has(*unknowns) for t in targets):
+        return targets
+    if depth > 8 or not equations:
+        return None
+    for i, eq in enumerate(equations):
+        expanded = sp.expand(eq)
+        for x in unknowns:
+            if not expanded.has(x) or not expanded.is_polynomial(x) or sp.degree(expanded, x) != 1:
+                continue
+            coefficient = expanded.coeff(x, 1)
+            if coefficient == 0 or coefficient.has(*unknowns):
+                continue
+            value = -(expanded - coefficient * x) / coefficient
+            rest = [sp.expand(e.subs(x, value)) for j, e in enumerate(equations) if j != i]
+            found = _eliminate([sp.expand(t.subs(x, value)) for t in targets], rest,
+                               [u for u in unknowns if u != x], depth + 1)
+            if found is not None:
+                return found
+    return None
+
+
+# ------------------------------------------------------------------ zero dynamics
+
+def _zero_dynamics_eigenvalues(plant, graph, output_derivatives, f_nodes, g_nodes, a, b) -> tuple[complex, ...]:
+    """Eigenvalues of the linearized zero dynamics: the eta-block of the closed loop f + g u*, u* = -a/b,
+    in coordinates (z, N^T x) with N the null space of dz/dx at the operating point."""
+    states = plant.states
+    n, r = len(states), len(output_derivatives)
+    unit_fields = [graph.field(states, [graph.one if i == j else graph.zero for i in range(n)]) for j in range(n)]
+    point = {**plant.operating_point, **plant.parameters}
+    values = {s: np.array([v]) for s, v in point.items()}
+    u_star = graph.neg(graph.div(a, b))
+    closed_loop = [graph.add(fi, graph.mul(gi, u_star)) for fi, gi in zip(f_nodes, g_nodes)]
+    roots = [graph.lie(c, e) for c in closed_loop for e in unit_fields]
+    roots += [graph.lie(zk, e) for zk in output_derivatives for e in unit_fields]
+    results, _ = graph.evaluate(roots, values)
+    numbers = np.array([float(np.ravel(v)[0]) for v in results])
+    jac_f = numbers[: n * n].reshape(n, n)
+    jac_z = numbers[n * n:].reshape(r, n)
+    _, _, vt = np.linalg.svd(jac_z)
+    null = vt[r:].T
+    transform = np.vstack([jac_z, null.T])
+    transformed = transform @ jac_f @ np.linalg.inv(transform)
+    eigenvalues = np.linalg.eigvals(transformed[r:, r:])
+    return tuple(complex(v) for v in sorted(eigenvalues, key=lambda v: (v.real, v.imag)))
+
+
+def classify(eigenvalues: Sequence[complex]) -> str:
+    if not eigenvalues:
+        return "none"
+    scale = max(1.0, max(abs(v) for v in eigenvalues))
+    tolerance = 1e-9 * scale
+    if any(v.real > tolerance for v in eigenvalues):
+        return "non_minimum_phase"
+    if any(abs(v.real) <= tolerance for v in eigenvalues):
+        return "inconclusive"
+    return "minimum_phase"

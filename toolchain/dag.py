@@ -1,0 +1,400 @@
+"""Expressions as a shared DAG with exact constants, and Lie derivatives by forward differentiation.
+
+Iterated Lie derivatives swell as trees (a 9-state chain reaches millions of operations in SymPy) but
+stay small as DAGs: each node is stored once (hash-consed) and differentiated once per vector field.
+Nodes are small integers; children always have smaller ids, so id order is a topological order.
+"""
+from __future__ import annotations
+
+import math
+from typing import Callable, Iterable, Mapping, Sequence
+
+import mpmath
+import numpy as np
+import sympy as sp
+
+UNARY = ("sin", "cos", "tan", "asin", "acos", "atan", "sinh", "cosh", "tanh", "exp", "log", "abs", "sign")
+_SYMPY_FUNCTION = {"sin": sp.sin, "cos": sp.cos, "tan": sp.tan, "asin": sp.asin, "acos": sp.acos,
+                   "atan": sp.atan, "sinh": sp.sinh, "cosh": sp.cosh, "tanh": sp.tanh, "exp": sp.exp,
+                   "log": sp.log, "abs": sp.Abs, "sign": sp.sign, "atan2": sp.atan2}
+_FROM_SYMPY = {v: k for k, v in _SYMPY_FUNCTION.items()}
+
+
+class GraphTooLarge(Exception):
+    """The DAG grew past its node budget."""
+
+
+class Graph:
+    """A hash-consed expression DAG. Node kinds: sym, const, add, mul, pow, atan2, and UNARY functions."""
+
+    def __init__(self, max_nodes: int = 2_000_000):
+        self.kind: list[str] = []
+        self.args: list[tuple] = []
+        self._index: dict[tuple, int] = {}
+        self._derivatives: dict[tuple[int, int], int] = {}
+        self._fields: dict[tuple[int, ...], int] = {}
+        self._symbol_index: dict[sp.Symbol, int] = {}
+        self.max_nodes = max_nodes
+        self.zero = self.const(sp.Integer(0))
+        self.one = self.const(sp.Integer(1))
+
+    # -- construction ------------------------------------------------------------------
+    def _node(self, kind: str, args: tuple) -> int:
+        key = (kind, args)
+        found = self._index.get(key)
+        if found is not None:
+            return found
+        if len(self.kind) >= self.max_nodes:
+            raise GraphTooLarge(f"more than {self.max_nodes} expression nodes")
+        self.kind.append(kind)
+        self.args.append(args)
+        self._index[key] = len(self.kind) - 1
+        return len(self.kind) - 1
+
+    def symbol(self, s: sp.Symbol) -> int:
+        node = self._node("sym", (s,))
+        self._symbol_index[s] = node
+        return node
+
+    def const(self, value: sp.Expr) -> int:
+        return self._node("const", (sp.nsimplify(value) if isinstance(value, sp.Float) else value,))
+
+    def value_of(self, node: int) -> sp.Expr | None:
+        return self.args[node][0] if self.kind[node] == "const" else None
+
+    def add(self, a: int, b: int) -> int:
+        if a == self.zero:
+            return b
+        if b == self.zero:
+            return a
+        va, vb = self.value_of(a), self.value_of(b)
+        if va is not None and vb is not None:
+            return self.const(va + vb)
+        return self._node("add", (min(a, b), max(a, b)))
+
+    def mul(self, a: int, b: int) -> int:
+        if a == self.zero or b == self.zero:
+            return self.zero
+        if a == self.one:
+            return b
+        if b == self.one:
+            return a
+        va, vb = self.value_of(a), self.value_of(b)
+        if va is not None and vb is not None:
+            return self.const(va * vb)
+        return self._node("mul", (min(a, b), max(a, b)))
+
+    def neg(self, a: int) -> int:
+        return self.mul(self.const(sp.Integer(-1)), a)
+
+    def sub(self, a: int, b: int) -> int:
+        return self.add(a, self.neg(b))
+
+    def pow(self, base: int, exponent: int) -> int:
+        ve = self.value_of(exponent)
+        if ve == 0:
+            return self.one
+        if ve == 1:
+            return base
+        vb = self.value_of(base)
+        if vb is not None and ve is not None and (ve.is_integer or vb.is_positive):
+            return self.const(vb ** ve)
+        return self._node("pow", (base, exponent))
+
+    def div(self, a: int, b: int) -> int:
+        return self.mul(a, self.pow(b, self.const(sp.Integer(-1))))
+
+    def func(self, name: str, *args: int) -> int:
+        values = [self.value_of(a) for a in args]
+        if all(v is not None for v in values):
+            folded = _SYMPY_FUNCTION[name](*values)
+            if folded.is_Rational:
+                return self.const(folded)
+        return self._node(name, tuple(args))
+
+    def from_sympy(self, expr: sp.Expr, cache: dict | None = None) -> int:
+        """Insert a SymPy expression (from the plant reader) into the graph."""
+        cache = {} if cache is None else cache
+        if expr in cache:
+            return cache[expr]
+        if expr.is_Symbol:
+            node = self.symbol(expr)
+        elif expr.is_Number or expr is sp.pi or expr.is_NumberSymbol:
+            node = self.const(expr)
+        elif expr.is_Add:
+            node = self.zero
+            for arg in expr.args:
+                node = self.add(node, self.from_sympy(arg, cache))
+        elif expr.is_Mul:
+            node = self.one
+            for arg in expr.args:
+                node = self.mul(node, self.from_sympy(arg, cache))
+        elif expr.is_Pow:
+            node = self.pow(self.from_sympy(expr.base, cache), self.from_sympy(expr.exp, cache))
+        elif type(expr) in _FROM_SYMPY:
+            node = self.func(_FROM_SYMPY[type(expr)], *(self.from_sympy(a, cache) for a in expr.args))
+        else:
+            raise ValueError(f"unsupported expression {expr}")
+        cache[expr] = node
+        return node
+
+    # -- differentiation ------------------------------------------------------------------
+    def field(self, symbols: Sequence[sp.Symbol], components: Sequence[int]) -> int:
+        """Register a vector field (components along `symbols`); returns its handle."""
+        key = tuple(components)
+        if key not in self._fields:
+            self._fields[key] = len(self._fields)
+            self._field_map = getattr(self, "_field_map", {})
+            self._field_map[self._fields[key]] = {s: c for s, c in zip(symbols, components)}
+        return self._fields[key]
+
+    def lie(self, node: int, field: int) -> int:
+        """The directional derivative of `node` along a registered vector field (its Lie derivative)."""
+        memo = self._derivatives
+        components = self._field_map[field]
+        stack = [node]
+        while stack:
+            top = stack[-1]
+            if (top, field) in memo:
+                stack.pop()
+                continue
+            kind, args = self.kind[top], self.args[top]
+            children = [a for a in args if isinstance(a, int)] if kind not in ("sym", "const") else []
+            pending = [c for c in children if (c, field) not in memo]
+            if pending:
+                stack.extend(pending)
+                continue
+            stack.pop()
+            memo[(top, field)] = self._derivative(top, kind, args, components, field)
+        return memo[(node, field)]
+
+    def _derivative(self, node: int, kind: str, args: tuple, components: Mapping, field: int) -> int:
+        d = lambda a: self._derivatives[(a, field)]  # noqa: E731  (children are done first)
+        if kind == "sym":
+            return components.get(args[0], self.zero)
+        if kind == "const":
+            return self.zero
+        if kind == "add":
+            return self.add(d(args[0]), d(args[1]))
+        if kind == "mul":
+            a, b = args
+            return self.add(self.mul(d(a), b), self.mul(a, d(b)))
+        if kind == "pow":
+            base, exponent = args
+            if self.value_of(exponent) is not None:
+                lower = self.pow(base, self.const(self.value_of(exponent) - 1))
+                return self.mul(self.mul(exponent, lower), d(base))
+            # d(a^b) = a^b (b' log a + b a'/a)
+            return self.mul(node, self.add(self.mul(d(exponent), self.func("log", base)),
+                                           self.mul(exponent, self.div(d(base), base))))
+        if kind == "atan2":
+            a, b = args
+            return self.div(self.sub(self.mul(b, d(a)), self.mul(a, d(b))),
+                            self.add(self.mul(a, a), self.mul(b, b)))
+        (a,) = args
+        da = d(a)
+        if da == self.zero or kind == "sign":
+            return self.zero
+        half = self.const(sp.Rational(1, 2))
+        if kind == "sin":
+            outer = self.func("cos", a)
+        elif kind == "cos":
+            outer = self.neg(self.func("sin", a))
+        elif kind == "tan":
+            outer = self.add(self.one, self.mul(node, node))
+        elif kind in ("asin", "acos"):
+            outer = self.pow(self.sub(self.one, self.mul(a, a)), self.neg(half))
+            outer = outer if kind == "asin" else self.neg(outer)
+        elif kind == "atan":
+            outer = self.div(self.one, self.add(self.one, self.mul(a, a)))
+        elif kind == "sinh":
+            outer = self.func("cosh", a)
+        elif kind == "cosh":
+            outer = self.func("sinh", a)
+        elif kind == "tanh":
+            outer = self.sub(self.one, self.mul(node, node))
+        elif kind == "exp":
+            outer = node
+        elif kind == "log":
+            outer = self.div(self.one, a)
+        elif kind == "abs":
+            outer = self.func("sign", a)
+        else:
+            raise ValueError(kind)
+        return self.mul(outer, da)
+
+    # -- inspection ------------------------------------------------------------------
+    def reachable(self, roots: Iterable[int]) -> list[int]:
+        """The nodes below `roots`, in topological (id) order."""
+        seen: set[int] = set()
+        stack = list(roots)
+        while stack:
+            n = stack.pop()
+            if n in seen:
+                continue
+            seen.add(n)
+            if self.kind[n] not in ("sym", "const"):
+                stack.extend(self.args[n])
+        return sorted(seen)
+
+    def tree_size(self, root: int) -> int:
+        """Operations the expression would have written out as a tree (may be astronomically large)."""
+        size: dict[int, int] = {}
+        for n in self.reachable([root]):
+            size[n] = 1 if self.kind[n] in ("sym", "const") else 1 + sum(size[a] for a in self.args[n])
+        return size[root]
+
+    def depends_on(self, root: int) -> frozenset[sp.Symbol]:
+        return frozenset(self.args[n][0] for n in self.reachable([root]) if self.kind[n] == "sym")
+
+    def to_sympy(self, root: int) -> sp.Expr:
+        out: dict[int, sp.Expr] = {}
+        for n in self.reachable([root]):
+            kind, args = self.kind[n], self.args[n]
+            if kind in ("sym", "const"):
+                out[n] = args[0]
+            elif kind == "add":
+                out[n] = out[args[0]] + out[args[1]]
+            elif kind == "mul":
+                out[n] = out[args[0]] * out[args[1]]
+            elif kind == "pow":
+                out[n] = out[args[0]] ** out[args[1]]
+            else:
+                out[n] = _SYMPY_FUNCTION[kind](*(out[a] for a in args))
+        return out[root]
+
+    # -- numbers ------------------------------------------------------------------
+    def evaluate(self, roots: Sequence[int], values: Mapping[sp.Symbol, np.ndarray]) -> tuple[list, list]:
+        """Values of `roots` at sample points (arrays), and magnitudes bounding their rounding error."""
+        with np.errstate(all="ignore"):
+            val: dict[int, np.ndarray] = {}
+            mag: dict[int, np.ndarray] = {}
+            for n in self.reachable(roots):
+                kind, args = self.kind[n], self.args[n]
+                if kind == "sym":
+                    val[n] = np.asarray(values[args[0]], dtype=float)
+                    mag[n] = np.abs(val[n])
+                elif kind == "const":
+                    val[n] = np.asarray(float(args[0]))
+                    mag[n] = np.abs(val[n])
+                elif kind == "add":
+                    val[n] = val[args[0]] + val[args[1]]
+                    mag[n] = mag[args[0]] + mag[args[1]]
+                elif kind == "mul":
+                    val[n] = val[args[0]] * val[args[1]]
+                    mag[n] = mag[args[0]] * mag[args[1]]
+                else:
+                    val[n] = _numpy_function(kind, [val[a] for a in args])
+                    mag[n] = np.abs(val[n]) + sum(mag[a] for a in args) * (kind == "pow")
+        return [val[r] for r in roots], [mag[r] for r in roots]
+
+    def evaluate_precise(self, root: int, values: Mapping[sp.Symbol, float], digits: int = 60) -> mpmath.mpf:
+        """The value at one point in `digits`-digit arithmetic (for deciding near-zero results)."""
+        with mpmath.workdps(digits):
+            val: dict[int, object] = {}
+            for n in self.reachable([root]):
+                kind, args = self.kind[n], self.args[n]
+                if kind == "sym":
+                    val[n] = mpmath.mpf(values[args[0]])
+                elif kind == "const":
+                    val[n] = mpmath.mpmathify(sp.N(args[0], digits + 10))
+                elif kind == "add":
+                    val[n] = val[args[0]] + val[args[1]]
+                elif kind == "mul":
+                    val[n] = val[args[0]] * val[args[1]]
+                else:
+                    val[n] = _mpmath_function(kind, [val[a] for a in args])
+            return val[root]
+
+    def numeric_function(self, roots: Sequence[int], symbols: Sequence[sp.Symbol],
+                         fixed: Mapping[sp.Symbol, float]) -> Callable[[np.ndarray], np.ndarray]:
+        """points (m, len(symbols)) -> values (m, len(roots)), other symbols fixed at `fixed`."""
+        def evaluate(points: np.ndarray) -> np.ndarray:
+            points = np.atleast_2d(np.asarray(points, dtype=float))
+            values = {s: points[:, i] for i, s in enumerate(symbols)}
+            values.update({s: np.full(points.shape[0], v) for s, v in fixed.items()})
+            results, _ = self.evaluate(roots, values)
+            return np.stack([np.broadcast_to(r, (points.shape[0],)) for r in results], axis=1)
+        return evaluate
+
+
+def _numpy_function(kind: str, args: list[np.ndarray]) -> np.ndarray:
+    if kind == "pow":
+        base, exponent = args
+        return np.power(base, exponent) if np.all(base > 0) or np.all(exponent == np.round(exponent)) \
+            else np.where(base > 0, np.power(np.abs(base), exponent), np.nan)
+    if kind == "atan2":
+        return np.arctan2(args[0], args[1])
+    table = {"sin": np.sin, "cos": np.cos, "tan": np.tan, "asin": np.arcsin, "acos": np.arccos,
+             "atan": np.arctan, "sinh": np.sinh, "cosh": np.cosh, "tanh": np.tanh, "exp": np.exp,
+             "log": np.log, "abs": np.abs, "sign": np.sign}
+    return table[kind](args[0])
+
+
+def _mpmath_function(kind: str, args: list):
+    if kind == "pow":
+        return mpmath.power(args[0], args[1])
+    if kind == "atan2":
+        return mpmath.atan2(args[0], args[1])
+    if kind == "abs":
+        return abs(args[0])
+    if kind == "sign":
+        return mpmath.sign(args[0])
+    return getattr(mpmath, kind)(args[0])
+
+
+def is_finite(x: float) -> bool:
+    return isinstance(x, float) and math.isfinite(x)
+
+
+def shared_form(graph: Graph, roots: Sequence[int], prefix: str = "_t") -> tuple[list[tuple[str, str]], list[str]]:
+    """Print `roots` in SymPy syntax, each node used more than once named once: (temporaries, root texts).
+
+    Temporaries are numbered in topological order, so the text is deterministic and linear in DAG size.
+    """
+    order = graph.reachable(roots)
+    uses: dict[int, int] = {}
+    for n in order:
+        if graph.kind[n] not in ("sym", "const"):
+            for a in graph.args[n]:
+                uses[a] = uses.get(a, 0) + 1
+    named: dict[int, str] = {}
+    temporaries: list[tuple[str, str]] = []
+    text: dict[int, tuple[str, int]] = {}
+    for n in order:
+        text[n] = _node_text(graph, n, text)
+        if uses.get(n, 0) > 1 and graph.kind[n] not in ("sym", "const"):
+            name = f"{prefix}{len(temporaries) + 1}"
+            temporaries.append((name, text[n][0]))
+            named[n] = name
+            text[n] = (name, 4)
+    return temporaries, [text[r][0] for r in roots]
+
+
+def _node_text(graph: Graph, n: int, text: Mapping[int, tuple[str, int]]) -> tuple[str, int]:
+    """(text, precedence): 1 sum, 2 product, 3 power, 4 atom."""
+    kind, args = graph.kind[n], graph.args[n]
+
+    def wrap(a: int, precedence: int) -> str:
+        s, p = text[a]
+        return s if p >= precedence else f"({s})"
+
+    if kind == "sym":
+        return str(args[0]), 4
+    if kind == "const":
+        value = args[0]
+        s = str(value)
+        return s, (4 if value.is_Integer and value >= 0 or value.is_NumberSymbol else 1)
+    if kind == "add":
+        left, right = text[args[0]][0], text[args[1]][0]
+        return (f"{left} - {right[1:]}" if right.startswith("-") and text[args[1]][1] >= 2
+                else f"{left} + {right}"), 1
+    if kind == "mul":
+        a, b = args
+        if graph.value_of(a) == -1:
+            return f"-{wrap(b, 2)}", 2
+        return f"{wrap(a, 2)}*{wrap(b, 3)}", 2
+    if kind == "pow":
+        return f"{wrap(args[0], 4)}**{wrap(args[1], 4)}", 3
+    name = {"abs": "Abs"}.get(kind, kind)
+    return f"{name}({', '.join(text[a][0] for a in args)})", 4

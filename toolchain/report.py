@@ -1,0 +1,136 @@
+"""The analysis as people read it (whiteboard equations) and as programs read it (the contract's JSON)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import sympy as sp
+
+from .analysis import READABLE_TREE_SIZE, Analysis
+from .dag import shared_form
+
+
+@dataclass(frozen=True)
+class PrintedExpressions:
+    """Expression texts in SymPy syntax; `subexpressions` is non-empty when they were too large to spell out."""
+    output_derivatives: tuple[str, ...]
+    a: str | None
+    b: str | None
+    subexpressions: tuple[tuple[str, str], ...]
+
+
+def readable(expr: sp.Expr) -> sp.Expr:
+    """The expanded form when it is no longer than the given one."""
+    expanded = sp.expand(expr)
+    return expanded if sp.count_ops(expanded) <= sp.count_ops(expr) else expr
+
+
+def print_expressions(analysis: Analysis) -> PrintedExpressions:
+    graph = analysis.graph
+    roots = list(analysis.output_derivatives)
+    if analysis.a is not None:
+        roots += [analysis.a, analysis.b]
+    if all(graph.tree_size(node) <= READABLE_TREE_SIZE for node in roots):
+        texts = [str(readable(graph.to_sympy(node))) for node in roots]
+        temporaries: list[tuple[str, str]] = []
+    else:
+        temporaries, texts = shared_form(graph, roots)
+    r = len(analysis.output_derivatives)
+    has_ab = analysis.a is not None
+    return PrintedExpressions(tuple(texts[:r]), texts[r] if has_ab else None, texts[r + 1] if has_ab else None,
+                              tuple(temporaries))
+
+
+def _pair(v: complex) -> list[float]:
+    return [float(v.real), float(v.imag)]
+
+
+def analysis_json(analysis: Analysis) -> dict:
+    """The `analyze --json` object of plant-format.md (plus documented extra keys)."""
+    printed = print_expressions(analysis)
+    plant = analysis.plant
+    out: dict = {
+        "name": plant.name,
+        "relative_degree": analysis.relative_degree,
+        "well_defined": analysis.well_defined,
+        "output_derivatives": list(printed.output_derivatives) if analysis.relative_degree else [],
+        "a": printed.a,
+        "b": printed.b,
+    }
+    if printed.subexpressions:
+        out["subexpressions"] = [list(pair) for pair in printed.subexpressions]
+    if analysis.internal_coordinates is not None:
+        out["internal_coordinates"] = [str(e) for e in analysis.internal_coordinates]
+        if analysis.jacobian_det is not None:
+            out["jacobian_det"] = str(analysis.jacobian_det)
+    zd = analysis.zero_dynamics
+    if zd is not None:
+        block: dict = {}
+        if zd.equations is not None:
+            block["equations"] = [str(e) for e in zd.equations]
+        if analysis.well_defined and analysis.relative_degree < len(plant.states):
+            block["eigenvalues"] = [_pair(v) for v in zd.eigenvalues]
+        block["classification"] = zd.classification
+        out["zero_dynamics"] = block
+    out["internal_coordinates_source"] = analysis.internal_coordinates_source
+    out["b_at_operating_point"] = analysis.b_at_operating_point
+    out["warnings"] = list(analysis.warnings)
+    return out
+
+
+def analysis_text(analysis: Analysis) -> str:
+    """The normal form as a control engineer writes it on a whiteboard."""
+    plant = analysis.plant
+    printed = print_expressions(analysis)
+    n = len(plant.states)
+    r = analysis.relative_degree
+    u = plant.inputs[0]
+    lines = [f"{plant.name}  ({plant.file})",
+             f"  x = ({', '.join(map(str, plant.states))}),  input {u},  output {plant.outputs[0]} = {plant.h[0]}"]
+    if plant.description:
+        lines.append("  " + plant.description.splitlines()[0][:100])
+    lines.append("")
+    if r is None:
+        lines.append(f"Relative degree: none. L_g L_f^k h = 0 for k = 0 ... {n - 1}: the input never reaches the output.")
+        return "\n".join(lines + _warnings(analysis)) + "\n"
+    state = (f"well defined at the operating point, b(x0) = {analysis.b_at_operating_point:.6g}"
+             if analysis.well_defined else "NOT well defined at the operating point: b(x0) = 0")
+    lines += [f"Relative degree r = {r}  ({state})", ""]
+    if printed.subexpressions:
+        lines.append(f"Shared subexpressions ({len(printed.subexpressions)}; the expressions are too large to spell out):")
+        lines += [f"  {name} = {text}" for name, text in printed.subexpressions]
+        lines.append("")
+    lines.append("Normal form (z = y, y', ..., y^(r-1)):")
+    lines += [f"  z{k + 1} = {text}" for k, text in enumerate(printed.output_derivatives)]
+    lines += [f"  z{k + 1}' = z{k + 2}" for k in range(r - 1)]
+    lines += [f"  z{r}' = a(x) + b(x) {u}", f"    a(x) = {printed.a}", f"    b(x) = {printed.b}"]
+    if analysis.internal_coordinates is not None:
+        source = {"given": "given; checked", "found": "found"}[analysis.internal_coordinates_source]
+        lines += [f"  eta{j + 1} = {e}" for j, e in enumerate(analysis.internal_coordinates)]
+        lines.append(f"    ({source}: L_g eta = 0, det d(z, eta)/dx = {analysis.jacobian_det})")
+    elif r < n:
+        lines.append("  eta: internal coordinates not known (give internal_coordinates to have them checked)")
+    zd = analysis.zero_dynamics
+    lines.append("")
+    if r == n:
+        lines.append("Zero dynamics: none (r = n, the system is fully linearizable).")
+    else:
+        lines.append("Zero dynamics (z = 0):")
+        if zd.equations is not None:
+            lines += [f"  eta{j + 1}' = {e}" for j, e in enumerate(zd.equations)]
+        else:
+            lines.append("  equations not found in closed form")
+        if analysis.well_defined:
+            values = ", ".join(_complex_text(v) for v in zd.eigenvalues)
+            lines.append(f"  linearized at the operating point: eigenvalues {values}")
+        lines.append(f"  => {zd.classification.replace('_', ' ')}")
+    return "\n".join(lines + _warnings(analysis)) + "\n"
+
+
+def _complex_text(v: complex) -> str:
+    if abs(v.imag) <= 1e-12 * max(1.0, abs(v)):
+        return f"{v.real:.6g}"
+    return f"{v.real:.6g}{v.imag:+.6g}j"
+
+
+def _warnings(analysis: Analysis) -> list[str]:
+    return ["", *[f"warning: {w}" for w in analysis.warnings]] if analysis.warnings else []
