@@ -77,6 +77,7 @@ def _analyze(plant: PlantSpec, graph: Graph) -> Analysis:
     rng = np.random.default_rng(20261212)
     samples = _sample_points(plant, rng)
     warnings: list[str] = []
+    at_x0 = _at_operating_point(plant)
 
     derivatives = [graph.from_sympy(plant.h[0], cache)]
     relative_degree = None
@@ -104,7 +105,7 @@ def _analyze(plant: PlantSpec, graph: Graph) -> Analysis:
         warnings.append(f"b = L_g L_f^{relative_degree - 1} h vanishes at the operating point: the relative "
                         f"degree {relative_degree} is the generic one, not well defined there")
 
-    if not _is_equilibrium(plant):
+    if not _is_equilibrium(at_x0["f"], at_x0["g"]):
         warnings.append("the operating point is not an equilibrium (no constant u makes f + g u vanish there): "
                         "the zero-dynamics eigenvalues are those of the linearization at that point only")
 
@@ -181,13 +182,29 @@ def _value_at_operating_point(graph: Graph, node: int, plant: PlantSpec) -> floa
     return 0.0 if abs(precise) < 1e-45 * max(1.0, magnitude) else float(precise)
 
 
-def _is_equilibrium(plant: PlantSpec) -> bool:
+def _at_operating_point(plant: PlantSpec) -> dict[str, np.ndarray]:
+    """f, g and h at the operating point with nominal parameters; an error where one is undefined."""
     point = {**plant.operating_point, **plant.parameters}
-    f0 = np.array([float(e.subs(point)) for e in plant.f])
-    g0 = np.array([float(e.subs(point)) for e in plant.g])
-    u0 = float(g0 @ f0 / (g0 @ g0)) * -1 if g0 @ g0 > 0 else 0.0
-    residual = f0 + g0 * u0
-    return bool(np.linalg.norm(residual) <= 1e-9 * max(1.0, np.linalg.norm(f0)))
+    values = {}
+    for key in ("f", "g", "h"):
+        numbers = []
+        for i, expr in enumerate(getattr(plant, key)):
+            value = complex(sp.N(expr.subs(point)))
+            if not (np.isfinite(value) and value.imag == 0):
+                where = ", ".join(f"{x} = {v:g}" for x, v in plant.operating_point.items())
+                raise plant.error(f"{key}[{i}]", f"{expr} is not defined (or not real) at the operating point "
+                                                 f"({where}); set operating_point to a point where it is")
+            numbers.append(value.real)
+        values[key] = np.array(numbers)
+    return values
+
+
+def _is_equilibrium(f0: np.ndarray, g0: np.ndarray) -> bool:
+    """Whether some constant u makes f(x0) + g(x0) u vanish (least squares, relative tolerance)."""
+    with np.errstate(all="ignore"):
+        u0 = -float(g0 @ f0 / (g0 @ g0)) if g0 @ g0 > 0 else 0.0
+        residual = np.linalg.norm(f0 + g0 * u0)
+        return bool(residual <= 1e-9 * max(1.0, float(np.linalg.norm(f0))))
 
 
 # ------------------------------------------------------------------ internal coordinates
@@ -231,17 +248,19 @@ def _null_space_directions(plant: PlantSpec) -> list[sp.Expr]:
         vectors = (g.T).nullspace()
     out = []
     for v in vectors:
-        denominators = [sp.fraction(sp.nsimplify(c))[1] for c in v]
-        v = v * sp.ilcm(*denominators) if denominators else v
-        nonzero = [int(c) for c in v if c != 0]
-        common = math.gcd(*nonzero) * (1 if nonzero[0] > 0 else -1)
-        out.append(sp.expand(sum((c / common) * x for c, x in zip(v, plant.states))))
+        if all(c.is_Rational for c in v):       # clean integers: [1/2, 1/2] -> [1, 1], first one positive
+            v = v * sp.ilcm(*[sp.fraction(c)[1] for c in v])
+            nonzero = [int(c) for c in v if c != 0]
+            v = v / (math.gcd(*nonzero) * (1 if nonzero[0] > 0 else -1))
+        out.append(sp.expand(sum(sp.simplify(c) * x for c, x in zip(v, plant.states))))
     return out
 
 
 def _nonsingular(plant: PlantSpec, coordinates: Sequence[sp.Expr]) -> bool:
     point = {**plant.operating_point, **plant.parameters}
-    jac = np.array([[float(sp.diff(c, x).subs(point)) for x in plant.states] for c in coordinates])
+    jac = np.array([[complex(sp.diff(c, x).subs(point)) for x in plant.states] for c in coordinates])
+    if not np.all(np.isfinite(jac)):
+        return False
     return bool(np.linalg.matrix_rank(jac) == len(plant.states))
 
 

@@ -1,0 +1,60 @@
+"""`make bench`: run every benchmark and write BENCHMARKS.md (with the machine it ran on)."""
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from analysis_chain import iol_gen_seconds, plain_sympy_with_timeout  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def machine() -> str:
+    cpu = platform.processor() or "unknown CPU"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, {platform.system()} {platform.machine()}"
+
+
+def analysis_section(sizes: range, plain_timeout: float) -> list[str]:
+    rows = ["## Symbolic analysis: n-state chains (relative degree n)", "",
+            "Reading, analysing and printing the JSON report (`benchmarks/analysis_chain.py`), against the plain "
+            f"SymPy loop of iterated `diff` (stopped after {plain_timeout:.0f} s).", "",
+            "| states | iol-gen [s] | plain SymPy [s] | ratio |", "|---:|---:|---:|---:|"]
+    for n in sizes:
+        ours, degree = iol_gen_seconds(n)
+        assert degree == n, f"chain {n}: relative degree {degree}"
+        plain = plain_sympy_with_timeout(n, plain_timeout)
+        plain_text = f"{plain:.3f}" if plain is not None else f"> {plain_timeout:.0f}"
+        ratio = f"{ours / plain:.4f}" if plain is not None else f"< {ours / plain_timeout:.5f}"
+        rows.append(f"| {n} | {ours:.4f} | {plain_text} | {ratio} |")
+        print(rows[-1], flush=True)
+    return rows + [""]
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--plain-timeout", type=float, default=60.0, help="seconds allowed to plain SymPy per size")
+    parser.add_argument("--output", type=Path, default=ROOT / "BENCHMARKS.md")
+    args = parser.parse_args()
+    lines = ["# Benchmarks", "", f"Written by `make bench` on: {machine()}.", ""]
+    lines += analysis_section(range(2, 13), args.plain_timeout)
+    temporary = args.output.with_suffix(".md.tmp")
+    temporary.write_text("\n".join(lines))
+    temporary.replace(args.output)
+    print(f"wrote {args.output}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,74 @@
+"""The command line: exit codes, one-line errors without tracebacks, the contract's JSON."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+from toolchain.cli import main
+
+from conftest import MINIMAL, PLANTS, ROOT
+
+
+def run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "toolchain.cli", *args], capture_output=True, text=True, cwd=ROOT)
+
+
+def test_analyze_json_has_contract_keys():
+    result = run("analyze", str(PLANTS / "third_order.yaml"), "--json")
+    assert result.returncode == 0, result.stderr
+    out = json.loads(result.stdout)
+    for key in ("name", "relative_degree", "well_defined", "output_derivatives", "a", "b",
+                "internal_coordinates", "jacobian_det", "zero_dynamics"):
+        assert key in out
+    assert set(out["zero_dynamics"]) >= {"equations", "eigenvalues", "classification"}
+
+
+def test_not_well_defined_is_exit_0(capsys):
+    assert main(["analyze", str(PLANTS / "ball_and_beam.yaml"), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["well_defined"] is False
+
+
+def test_human_output_is_whiteboard_equations(capsys):
+    assert main(["analyze", str(PLANTS / "third_order.yaml")]) == 0
+    text = capsys.readouterr().out
+    assert "Relative degree r = 2" in text
+    assert "z2' = a(x) + b(x) u" in text
+    assert "b(x) = 3*x2**2 + 1" in text
+    assert "eta1' = -eta1" in text
+    assert "minimum phase" in text
+
+
+def test_bad_file_one_line_no_traceback(plant_file):
+    path = plant_file(MINIMAL.replace("f: [x2, -x1]", "f: [x2, x1.real]"))
+    result = run("analyze", str(path))
+    assert result.returncode == 2
+    assert result.stdout == ""
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1
+    assert f"{path}:5: f[1]: attribute access" in lines[0]
+    assert "Traceback" not in result.stderr
+
+
+def test_missing_file():
+    result = run("analyze", "no/such/plant.yaml")
+    assert result.returncode == 2 and "cannot read" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_bare_plant_path_runs_main_job():
+    result = run(str(PLANTS / "third_order.yaml"))
+    assert result.returncode == 0, result.stderr
+    assert "Relative degree r = 2" in result.stdout
+
+
+def test_help_teaches():
+    result = run("--help")
+    assert result.returncode == 0
+    assert "examples:" in result.stdout and "exit codes" in result.stdout
+    assert "analyze" in run("analyze", "--help").stdout
+
+
+def test_limits_are_options(plant_file):
+    path = plant_file(MINIMAL.replace("f: [x2, -x1]", "f: [x2, x1**100]"))
+    assert run("analyze", str(path)).returncode == 2
+    assert run("analyze", str(path), "--max-exponent", "200").returncode == 0
