@@ -95,6 +95,8 @@ class _Builder:
                              f"(allowed: numbers, declared names, + - * / **, pi and "
                              f"{', '.join(sorted(FUNCTIONS))})")
         result = method(node, depth + 1)
+        if result.has(sp.I):
+            raise PlantError(f"{ast.get_source_segment(self.source, node) or 'expression'} is not real")
         if result.has(sp.nan, sp.zoo, sp.oo, -sp.oo):
             raise PlantError(f"{ast.get_source_segment(self.source, node) or 'expression'} is undefined "
                              f"(division by zero or an infinite value)")

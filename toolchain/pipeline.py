@@ -1,0 +1,65 @@
+"""The main job: plant file -> analysis -> design and its checks -> generated code, written atomically."""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+from .analysis import Analysis, AnalysisLimits, analyze
+from .design import Design, checks_json, make_design
+from .expr import Limits
+from .lower import lower, operation_counts, state_bytes
+from .output import write_folder
+from .render import render
+from .spec import PlantSpec, load_plant
+
+
+@dataclass(frozen=True)
+class Generation:
+    """What one generation produced: the files (name -> text) and the summary printed with them."""
+    plant: PlantSpec
+    analysis: Analysis
+    design: Design
+    files: dict[str, str]
+    summary: dict
+
+
+def load_and_analyze(path: str | Path, limits: Limits = Limits(),
+                     analysis_limits: AnalysisLimits = AnalysisLimits()) -> tuple[PlantSpec, Analysis]:
+    plant = load_plant(path, limits)
+    return plant, analyze(plant, analysis_limits)
+
+
+def design_for(plant: PlantSpec, analysis: Analysis, force: bool = False) -> Design:
+    """The checked design; a plant without a well-defined relative degree gets no controller."""
+    if analysis.relative_degree is None:
+        raise plant.error("h", "the input never reaches the output (no relative degree): no controller can be designed")
+    if plant.design is None:
+        raise plant.error("design", "the plant file has no design block; it is needed to generate a controller")
+    classification = analysis.zero_dynamics.classification if analysis.zero_dynamics else "none"
+    return make_design(plant, analysis.relative_degree, analysis.b_function(), classification, force=force)
+
+
+def generate(plant: PlantSpec, analysis: Analysis, templates_dir: Path | None = None,
+             force: bool = False) -> Generation:
+    """Design, lower and render; nothing is written (see write_generation)."""
+    design = design_for(plant, analysis, force)
+    spec = lower(design)
+    files = render(spec, templates_dir)
+    counts = operation_counts(spec)
+    summary = {
+        "name": plant.name,
+        "plant_file": Path(plant.file).as_posix(),
+        "relative_degree": design.relative_degree,
+        "precision": design.precision,
+        "files": sorted(files),
+        "operations_per_step": counts,
+        "state_bytes": state_bytes(spec),
+        "checks": checks_json(design),
+    }
+    files = {**files, "summary.json": json.dumps(summary, indent=2, sort_keys=True) + "\n"}
+    return Generation(plant, analysis, design, files, summary)
+
+
+def write_generation(generation: Generation, out_dir: Path) -> None:
+    write_folder(generation.files, out_dir)
