@@ -6,11 +6,14 @@ import json
 import sys
 from typing import Sequence
 
-from .analysis import AnalysisLimits, analyze
+from pathlib import Path
+
+from .analysis import AnalysisLimits
+from .design import format_checks
 from .errors import PlantError
 from .expr import Limits
+from .pipeline import Generation, generate, load_and_analyze, write_generation
 from .report import analysis_json, analysis_text
-from .spec import load_plant
 
 DESCRIPTION = """\
 iol-gen: input/output linearization by time delay control (TDC) with a time delay observer (TDO).
@@ -24,6 +27,8 @@ Python controllers.
 EPILOG = """\
 examples:
   iol-gen plants/third_order.yaml            analyse, check and generate into generated/third_order/
+  iol-gen generate plants/third_order.yaml -o build/ctrl
+                                             the same files written elsewhere
   iol-gen analyze plants/third_order.yaml    the normal form and zero dynamics, as equations
   iol-gen analyze plants/third_order.yaml --json
                                              the same as one JSON object (the contract's keys)
@@ -52,10 +57,23 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true", help="show Python tracebacks of internal errors")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    run = commands.add_parser("run", help="the main job (also: iol-gen PLANT.yaml): analyse, check, generate",
-                              description="Analyse the plant and print the normal form.")
+    run = commands.add_parser(
+        "run", help="the main job (also: iol-gen PLANT.yaml): analyse, check, generate",
+        description="Analyse the plant and print its normal form; when it has a design block, check the "
+                    "design and generate C and Python into generated/NAME/ (atomically: a failed run leaves "
+                    "the previous files untouched).")
     run.add_argument("plant", metavar="PLANT.yaml")
+    _add_generation_options(run)
     _add_limits(run)
+
+    gen = commands.add_parser(
+        "generate", help="check the design and write NAME.h, NAME.c, NAME.py, summary.json to a folder",
+        description="Design checks, then the generated controller written to DIR (replaced atomically).")
+    gen.add_argument("plant", metavar="PLANT.yaml")
+    gen.add_argument("-o", "--output", metavar="DIR", type=Path, required=True, help="output folder")
+    gen.add_argument("--json", action="store_true", help="print the generation summary as JSON")
+    _add_generation_options(gen)
+    _add_limits(gen)
 
     analyze_cmd = commands.add_parser(
         "analyze", help="Lie derivatives, relative degree, normal form, zero dynamics",
@@ -70,16 +88,55 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _add_generation_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--templates", metavar="DIR", type=Path,
+                        help="a folder of templates (controller.h.jinja, controller.c.jinja, "
+                             "controller.py.jinja) that replace the built-in ones of the same name")
+    parser.add_argument("--force", action="store_true",
+                        help="generate even when a design check fails (the failures are still printed)")
+
+
 def _load(args: argparse.Namespace):
     limits = Limits(max_chars=args.max_expression_chars, max_nodes=args.max_expression_nodes,
                     max_exponent=args.max_exponent)
-    plant = load_plant(args.plant, limits)
-    return plant, analyze(plant, AnalysisLimits(max_nodes=args.max_nodes))
+    return load_and_analyze(args.plant, limits, AnalysisLimits(max_nodes=args.max_nodes))
+
+
+def _summary_text(generation: Generation, out_dir: Path) -> str:
+    counts = generation.summary["operations_per_step"]
+    r = generation.design.relative_degree
+    return "\n".join([
+        format_checks(generation.design),
+        f"generated {', '.join(sorted(generation.files))} in {out_dir}/",
+        f"  one step: {counts['additions']} additions, {counts['multiplications']} multiplications, "
+        f"{counts['divisions']} divisions (observer {counts['tdo_additions']} and {counts['tdo_multiplications']}; "
+        f"the paper counts (3r+2) = {3 * r + 2} and (2r+3) = {2 * r + 3})",
+        f"  state: {generation.summary['state_bytes']} bytes ({generation.design.precision})",
+    ]) + "\n"
 
 
 def _run(args: argparse.Namespace) -> int:
-    _, analysis = _load(args)
+    plant, analysis = _load(args)
     print(analysis_text(analysis), end="")
+    if plant.design is None:
+        print("\n(no design block: nothing to generate)")
+        return 0
+    generation = generate(plant, analysis, args.templates, args.force)
+    out_dir = Path("generated") / plant.name
+    write_generation(generation, out_dir)
+    print()
+    print(_summary_text(generation, out_dir), end="")
+    return 0
+
+
+def _generate(args: argparse.Namespace) -> int:
+    plant, analysis = _load(args)
+    generation = generate(plant, analysis, args.templates, args.force)
+    write_generation(generation, args.output)
+    if args.json:
+        print(json.dumps(generation.summary, indent=2, sort_keys=True))
+    else:
+        print(_summary_text(generation, args.output), end="")
     return 0
 
 
@@ -92,7 +149,7 @@ def _analyze(args: argparse.Namespace) -> int:
     return 0
 
 
-HANDLERS = {"run": _run, "analyze": _analyze}
+HANDLERS = {"run": _run, "analyze": _analyze, "generate": _generate}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

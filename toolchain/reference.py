@@ -1,0 +1,296 @@
+"""The CasADi reference: the plant as an integrator, the discrete TDC/TDO law as a Function.
+
+Everything here is built from the plant's SymPy expressions and the Design numbers, never from
+generated code, so that the generated C and Python can be checked against it sample by sample.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping
+
+import casadi as ca
+import numpy as np
+import sympy as sp
+
+from .design import Design
+from .errors import PlantError
+from .spec import PlantSpec
+
+CVODES_OPTIONS = {"abstol": 1e-12, "reltol": 1e-10, "max_num_steps": 100_000,
+                  "disable_internal_warnings": True}   # a failure raises; no SUNDIALS chatter on stderr
+
+_UNARY = {
+    sp.sin: ca.sin, sp.cos: ca.cos, sp.tan: ca.tan,
+    sp.asin: ca.asin, sp.acos: ca.acos, sp.atan: ca.atan,
+    sp.sinh: ca.sinh, sp.cosh: ca.cosh, sp.tanh: ca.tanh,
+    sp.exp: ca.exp, sp.log: ca.log, sp.Abs: ca.fabs, sp.sign: ca.sign,
+}
+_SUPPORTED = "+ - * / **, numbers, pi, E, atan2, sqrt, " + ", ".join(sorted(f.__name__ for f in _UNARY))
+
+Casadi = ca.SX | ca.MX | float
+
+
+# ---------------------------------------------------------------- SymPy -> CasADi
+
+def sympy_to_casadi(expr: sp.Expr, symbols: Mapping[sp.Symbol, Casadi]) -> Casadi:
+    """Translate a SymPy expression tree into CasADi, replacing each symbol by `symbols[symbol]`.
+
+    A constant expression gives a Python float. Shared subtrees are translated once.
+    Raises PlantError (without a location) for a symbol or operation it does not know.
+    """
+    cache: dict[sp.Basic, Casadi] = {}
+
+    def walk(node: sp.Basic) -> Casadi:
+        if node in cache:
+            return cache[node]
+        if node.is_Symbol:
+            if node not in symbols:
+                raise PlantError(f"no value for the symbol {node} when translating to CasADi")
+            result = symbols[node]
+        elif node.is_Rational or node.is_Float or node in (sp.pi, sp.E):
+            result = float(node)
+        elif node.is_Add:
+            result = walk(node.args[0])
+            for term in node.args[1:]:
+                result = result + walk(term)
+        elif node.is_Mul:
+            result = walk(node.args[0])
+            for factor in node.args[1:]:
+                result = result * walk(factor)
+        elif node.is_Pow:
+            result = _power(walk(node.base), node.exp, walk)
+        elif node.func in _UNARY and len(node.args) == 1:
+            result = _UNARY[node.func](walk(node.args[0]))
+        elif node.func is sp.atan2:
+            result = ca.atan2(walk(node.args[0]), walk(node.args[1]))
+        else:
+            raise PlantError(f"cannot translate {node} ({type(node).__name__}) to CasADi; "
+                             f"supported: {_SUPPORTED}")
+        cache[node] = result
+        return result
+
+    if isinstance(expr, (int, float)) and not isinstance(expr, bool):
+        return float(expr)
+    if not isinstance(expr, sp.Basic):
+        raise TypeError(f"expected a SymPy expression, got {type(expr).__name__}")
+    return walk(expr)
+
+
+def _power(base: Casadi, exponent: sp.Expr, walk) -> Casadi:
+    """base ** exponent, with square roots and reciprocals written as such."""
+    if exponent == sp.Rational(1, 2):
+        return ca.sqrt(base)
+    if exponent == sp.Rational(-1, 2):
+        return 1.0 / ca.sqrt(base)
+    if exponent == -1:
+        return 1.0 / base
+    if exponent.is_Integer and exponent < 0:
+        return 1.0 / ca.constpow(base, float(-exponent))
+    if exponent.is_number:
+        return ca.constpow(base, float(exponent))
+    return ca.power(base, walk(exponent))
+
+
+# ---------------------------------------------------------------- the plant
+
+def parameter_values(plant: PlantSpec, parameter_overrides: Mapping[str, float] | None = None
+                     ) -> dict[sp.Symbol, float]:
+    """Nominal parameter values, with `parameter_overrides` (name -> value) applied."""
+    values = dict(plant.parameters)
+    by_name = {p.name: p for p in plant.parameters}
+    for name, value in (parameter_overrides or {}).items():
+        if name not in by_name:
+            known = ", ".join(sorted(by_name)) or "none"
+            raise plant.error("parameters", f"cannot override unknown parameter {name!r} (parameters: {known})")
+        values[by_name[name]] = float(value)
+    return values
+
+
+def _translate(plant: PlantSpec, key: str, expr: sp.Expr, symbols: Mapping[sp.Symbol, Casadi]) -> Casadi:
+    try:
+        return sympy_to_casadi(expr, symbols)
+    except PlantError as exc:
+        raise plant.error(key, exc.message) from None
+
+
+def plant_function(plant: PlantSpec, parameter_overrides: Mapping[str, float] | None = None) -> ca.Function:
+    """casadi Function 'xdot'(x, u) -> f(x) + g(x) u, parameters at their (overridden) values."""
+    x = ca.SX.sym("x", len(plant.states))
+    u = ca.SX.sym("u")
+    symbols: dict[sp.Symbol, Casadi] = dict(parameter_values(plant, parameter_overrides))
+    symbols.update({s: x[i] for i, s in enumerate(plant.states)})
+    g_key = f"g.{plant.inputs[0]}" if f"g.{plant.inputs[0]}" in plant.lines else "g"
+    xdot = [_translate(plant, f"f[{i}]", fi, symbols) + _translate(plant, f"{g_key}[{i}]", gi, symbols) * u
+            for i, (fi, gi) in enumerate(zip(plant.f, plant.g))]
+    return ca.Function("xdot", [x, u], [ca.vertcat(*xdot)], ["x", "u"], ["xdot"])
+
+
+def output_function(plant: PlantSpec, parameter_overrides: Mapping[str, float] | None = None) -> ca.Function:
+    """casadi Function 'y'(x) -> h(x), parameters at their (overridden) values."""
+    x = ca.SX.sym("x", len(plant.states))
+    symbols: dict[sp.Symbol, Casadi] = dict(parameter_values(plant, parameter_overrides))
+    symbols.update({s: x[i] for i, s in enumerate(plant.states)})
+    y = [_translate(plant, f"h[{i}]", hi, symbols) for i, hi in enumerate(plant.h)]
+    return ca.Function("y", [x], [ca.vertcat(*y)], ["x"], ["y"])
+
+
+def make_integrator(plant: PlantSpec, sample_time: float, method: str = "cvodes", substeps: int = 10,
+                    overrides: Mapping[str, float] | None = None) -> ca.Function:
+    """casadi Function 'plant_step'(x_k, u_k) -> x_{k+1}: one sample with the input held (ZOH).
+
+    method 'cvodes': CVODES with abstol 1e-12, reltol 1e-10 (raises RuntimeError where it fails,
+    e.g. on a finite escape time); 'rk4': `substeps` classical Runge-Kutta steps.
+    """
+    xdot = plant_function(plant, overrides)
+    n = len(plant.states)
+    if method == "cvodes":
+        x = ca.SX.sym("x", n)
+        u = ca.SX.sym("u")
+        dae = {"x": x, "p": u, "ode": xdot(x, u)}
+        solver = ca.integrator("plant_cvodes", "cvodes", dae, 0.0, sample_time, CVODES_OPTIONS)
+        x_k, u_k = ca.MX.sym("x", n), ca.MX.sym("u")
+        x_next = solver(x0=x_k, p=u_k)["xf"]
+    elif method == "rk4":
+        if substeps < 1:
+            raise ValueError(f"substeps must be >= 1, got {substeps}")
+        x_k, u_k = ca.SX.sym("x", n), ca.SX.sym("u")
+        h = sample_time / substeps
+        x_next = x_k
+        for _ in range(substeps):
+            k1 = xdot(x_next, u_k)
+            k2 = xdot(x_next + h / 2 * k1, u_k)
+            k3 = xdot(x_next + h / 2 * k2, u_k)
+            k4 = xdot(x_next + h * k3, u_k)
+            x_next = x_next + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    else:
+        raise ValueError(f"method must be 'cvodes' or 'rk4', got {method!r}")
+    return ca.Function("plant_step", [x_k, u_k], [x_next], ["x", "u"], ["x_next"])
+
+
+# ---------------------------------------------------------------- the discrete TDC/TDO law
+
+@dataclass(frozen=True)
+class LawStateLayout:
+    """Where each quantity sits in the reference law's state vector.
+
+    [zhat_1 .. zhat_r | u_{k-1} .. u_{k-D} | w_{k-1} .. w_{k-D} | last applied u], D = max(d, ds).
+    """
+    relative_degree: int
+    history: int
+
+    @property
+    def size(self) -> int:
+        return self.relative_degree + 2 * self.history + 1
+
+    @property
+    def zhat(self) -> slice:
+        return slice(0, self.relative_degree)
+
+    @property
+    def u_history(self) -> slice:
+        return slice(self.relative_degree, self.relative_degree + self.history)
+
+    @property
+    def w_history(self) -> slice:
+        return slice(self.relative_degree + self.history, self.relative_degree + 2 * self.history)
+
+    @property
+    def last_input(self) -> int:
+        return self.size - 1
+
+
+def law_state_layout(design: Design) -> LawStateLayout:
+    """The state-vector layout of reference_law(design)."""
+    d, ds = design.tdc_delay_samples, design.tdo_delay_samples
+    if d < 1 or ds < 1:
+        raise ValueError(f"delays must be at least one sample, got d = {d}, ds = {ds}")
+    return LawStateLayout(design.relative_degree, max(d, ds))
+
+
+def reference_law(design: Design) -> ca.Function:
+    """casadi Function 'tdc_tdo_law'(state, y, r) -> (u, next_state): one sample of ERRATA.md.
+
+    The initial state is all zeros (observer and delay lines at 0). A non-finite y or r leaves
+    the state unchanged and returns the last applied input.
+    """
+    layout = law_state_layout(design)
+    r_deg, d, ds = design.relative_degree, design.tdc_delay_samples, design.tdo_delay_samples
+    state = ca.SX.sym("state", layout.size)
+    y = ca.SX.sym("y")
+    r = ca.SX.sym("r")
+    zhat = [state[i] for i in range(r_deg)]
+    u_past = state[layout.u_history]          # u_past[j] = u_{k-1-j}
+    w_past = state[layout.w_history]          # w_past[j] = w_{k-1-j}
+    ts, b_hat = design.sample_time, design.b_hat
+
+    e = zhat[0] - y
+    model = sum(a * z for a, z in zip(design.reference_coefficients, zhat)) + design.reference_gain * r
+    u = u_past[d - 1] + (1.0 / b_hat) * (-w_past[d - 1] + model)
+    if design.input_limits is not None:
+        low, high = design.input_limits
+        u = ca.fmin(ca.fmax(u, low), high)
+    w = design.alpha * (w_past[ds - 1] - b_hat * u_past[ds - 1] + b_hat * u) + design.tdo_gains[-1] * e
+    zhat_next = [zhat[i] + ts * (zhat[i + 1] + design.tdo_gains[i] * e) for i in range(r_deg - 1)]
+    zhat_next.append(zhat[-1] + ts * w)
+    shifted = ca.vertcat(*zhat_next, u, u_past[:-1], w, w_past[:-1], u)
+
+    finite = ca.logic_and(ca.fabs(y) < ca.inf, ca.fabs(r) < ca.inf)
+    u_out = ca.if_else(finite, u, state[layout.last_input])
+    next_state = ca.if_else(finite, shifted, state)
+    return ca.Function("tdc_tdo_law", [state, y, r], [u_out, next_state],
+                       ["state", "y", "r"], ["u", "next_state"])
+
+
+# ---------------------------------------------------------------- the reference model
+
+def reference_model_matrices(design: Design) -> tuple[np.ndarray, np.ndarray]:
+    """(A_m, B_m) of Eqs. (7)-(8): companion form, last row a_m1 .. a_mr, B_m = [0 .. 0, b_m]."""
+    r_deg = design.relative_degree
+    a = np.zeros((r_deg, r_deg))
+    a[:-1, 1:] = np.eye(r_deg - 1)
+    a[-1, :] = design.reference_coefficients
+    b = np.zeros(r_deg)
+    b[-1] = design.reference_gain
+    return a, b
+
+
+def discretize_zoh(a: np.ndarray, b: np.ndarray, sample_time: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact zero-order-hold discretisation: (e^{A Ts}, int_0^Ts e^{A s} ds B)."""
+    n = a.shape[0]
+    augmented = np.zeros((n + 1, n + 1))
+    augmented[:n, :n] = a
+    augmented[:n, n] = b
+    phi = _expm(augmented * sample_time)
+    return phi[:n, :n], phi[:n, n]
+
+
+def _expm(m: np.ndarray) -> np.ndarray:
+    """Matrix exponential by scaling and squaring with a Taylor series (norm scaled below 1/2)."""
+    norm = np.linalg.norm(m, np.inf)
+    squarings = max(0, int(np.ceil(np.log2(norm / 0.5)))) if norm > 0.5 else 0
+    scaled = m / 2.0 ** squarings
+    result = np.eye(m.shape[0])
+    term = np.eye(m.shape[0])
+    for k in range(1, 30):          # 0.5**30 / 30! is far below double precision
+        term = term @ scaled / k
+        result = result + term
+    for _ in range(squarings):
+        result = result @ result
+    return result
+
+
+def reference_model_response(design: Design, r_sequence, y0: float) -> np.ndarray:
+    """y_m(t_k) of y^(r) = sum a_mi y^(i-1) + b_m r for a piecewise-constant command r_k.
+
+    Starts at y_m(0) = y0 with zero derivatives; exact ZOH discretisation at the sample time.
+    """
+    a, b = reference_model_matrices(design)
+    phi, gamma = discretize_zoh(a, b, design.sample_time)
+    commands = np.asarray(r_sequence, dtype=float)
+    z = np.zeros(design.relative_degree)
+    z[0] = y0
+    y_m = np.empty(len(commands))
+    for k, r_k in enumerate(commands):
+        y_m[k] = z[0]
+        z = phi @ z + gamma * r_k
+    return y_m

@@ -1,0 +1,349 @@
+"""Closed-loop simulation: the plant integrated by CasADi, a controller sampled every Ts.
+
+Controllers: 'tdo' (the CasADi reference of the ERRATA.md law), 'numdiff' (the same TDC fed with
+filtered backward differences, the paper's comparison) and 'pid'. Any other controller, such as
+the generated C or Python, plugs in as `step(y, r) -> u`.
+
+Conventions: samples k = 0 .. N-1 at t_k = k Ts, N = round(duration / Ts). At each sample the
+output y(t_k) = h(x(t_k)) is measured (plus noise), u_k is computed and held over [t_k, t_k+1).
+The loop has diverged when u or a state is non-finite or exceeds DIVERGENCE_FACTOR * (1 + |r|),
+or when the integrator fails; the run then stops and the result says so (it never raises).
+"""
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Mapping, Sequence
+
+import casadi as ca
+import numpy as np
+
+from .design import Design
+from .reference import (law_state_layout, make_integrator, output_function, reference_law,
+                        reference_model_response)
+from .spec import PidSpec, PlantSpec
+
+DIVERGENCE_FACTOR = 1e6
+CONTROLLERS = ("tdo", "numdiff", "pid")
+CONTRACT_KEYS = ("controller", "diverged", "tracking_rms", "tracking_max", "final_output",
+                 "max_abs_input", "samples")
+
+
+@dataclass(frozen=True, eq=False)
+class SimulationResult:
+    """One closed-loop run; arrays have one row per sample that was run."""
+    controller: str
+    diverged: bool
+    tracking_rms: float          # rms of y(t_k) - y_m(t_k)
+    tracking_max: float          # max |y(t_k) - y_m(t_k)|
+    final_output: float          # y at the last sample run
+    max_abs_input: float
+    samples: int
+    t: np.ndarray                # (N,) [s]
+    r: np.ndarray                # (N,) command
+    y: np.ndarray                # (N,) true output h(x)
+    y_measured: np.ndarray       # (N,) output plus noise, what the controller saw
+    y_m: np.ndarray              # (N,) reference-model output
+    u: np.ndarray                # (N,) applied input
+    x: np.ndarray                # (N, n) plant states
+    derivative_estimates: np.ndarray   # (N, r+1): column i estimates y^(i) (empty for pid, step)
+    state_names: tuple[str, ...]
+    output_name: str
+    output_state: int | None     # index of the state that h(x) is, when it is one (not replotted)
+
+
+class _Controller:
+    """One sample of a discrete controller; `estimates` holds its last y, y', ..., y^(r) estimates."""
+    estimates: tuple[float, ...] = ()
+
+    def step(self, y: float, r: float) -> float:
+        raise NotImplementedError
+
+
+class _ReferenceTdo(_Controller):
+    """The CasADi reference law; estimates (zhat_1 .. zhat_r at k, w_k)."""
+
+    def __init__(self, design: Design):
+        self.law = reference_law(design)
+        self.layout = law_state_layout(design)
+        self.state = np.zeros(self.layout.size)
+
+    def step(self, y: float, r: float) -> float:
+        u, next_state = self.law(self.state, y, r)
+        zhat = self.state[self.layout.zhat]
+        self.state = next_state.full().ravel()
+        self.estimates = (*zhat, self.state[self.layout.w_history][0])
+        return float(u)
+
+
+class _LowPass:
+    """First-order low-pass wc / (s + wc), discretised by Tustin, starting at rest at `initial`."""
+
+    def __init__(self, cutoff: float, sample_time: float, initial: float = 0.0):
+        c = cutoff * sample_time / 2.0
+        self.gain = c / (1.0 + c)
+        self.pole = (1.0 - c) / (1.0 + c)
+        self.last_input = initial
+        self.last_output = initial
+
+    def step(self, value: float) -> float:
+        self.last_output = self.pole * self.last_output + self.gain * (value + self.last_input)
+        self.last_input = value
+        return self.last_output
+
+
+class _NumericalDifferentiation(_Controller):
+    """TDC (the u formula of ERRATA.md) fed with low-passed y and filtered backward differences.
+
+    v_0 = LowPass(y); v_i = LowPass((v_{i-1,k} - v_{i-1,k-1}) / Ts) for i = 1 .. r: each order
+    differentiates the filtered signal of the previous one; v_r,k-d plays the role of w_{k-d}.
+    The filters start at rest at the first measurement (the plant is taken as at rest there).
+    """
+
+    def __init__(self, design: Design, cutoff: float):
+        self.design = design
+        self.cutoff = cutoff
+        self.filters: list[_LowPass] = []
+        self.previous: list[float] = []                          # v_{i,k-1}, i = 0 .. r-1
+        self.u_past = [0.0] * design.tdc_delay_samples           # u_past[j] = u_{k-1-j}
+        self.top_past = [0.0] * design.tdc_delay_samples         # v_r at k-1-j
+
+    def step(self, y: float, r: float) -> float:
+        design = self.design
+        if not self.filters:
+            self.filters = [_LowPass(self.cutoff, design.sample_time, initial=y)]
+            self.filters += [_LowPass(self.cutoff, design.sample_time) for _ in range(design.relative_degree)]
+            self.previous = [y] + [0.0] * (design.relative_degree - 1)
+        signals = [self.filters[0].step(y)]
+        for i, lowpass in enumerate(self.filters[1:]):
+            signals.append(lowpass.step((signals[i] - self.previous[i]) / design.sample_time))
+        self.previous = signals[:-1]
+        d = design.tdc_delay_samples
+        model = sum(a * v for a, v in zip(design.reference_coefficients, signals)) + design.reference_gain * r
+        u = _clip(self.u_past[d - 1] + (-self.top_past[d - 1] + model) / design.b_hat, design.input_limits)
+        self.u_past = [u] + self.u_past[:-1]
+        self.top_past = [signals[-1]] + self.top_past[:-1]
+        self.estimates = tuple(signals)
+        return u
+
+
+class _Pid(_Controller):
+    """u = kp e + ki sum(e) Ts + kd LowPass(backward difference of e), e = r - y; clipped, no anti-windup."""
+
+    def __init__(self, pid: PidSpec, sample_time: float, input_limits: tuple[float, float] | None):
+        self.pid = pid
+        self.sample_time = sample_time
+        self.input_limits = input_limits
+        self.filter = _LowPass(pid.cutoff, sample_time)
+        self.integral = 0.0
+        self.last_error: float | None = None
+
+    def step(self, y: float, r: float) -> float:
+        error = r - y
+        previous = error if self.last_error is None else self.last_error
+        self.last_error = error
+        self.integral += self.sample_time * error
+        derivative = self.filter.step((error - previous) / self.sample_time)
+        return _clip(self.pid.kp * error + self.pid.ki * self.integral + self.pid.kd * derivative,
+                     self.input_limits)
+
+
+class _External(_Controller):
+    def __init__(self, step: Callable[[float, float], float]):
+        self._step = step
+
+    def step(self, y: float, r: float) -> float:
+        return float(self._step(y, r))
+
+
+def _clip(u: float, limits: tuple[float, float] | None) -> float:
+    return u if limits is None else min(max(u, limits[0]), limits[1])
+
+
+def _controller(plant: PlantSpec, design: Design, controller: str) -> _Controller:
+    if controller == "tdo":
+        return _ReferenceTdo(design)
+    if plant.design is None:
+        raise plant.error("design", f"the {controller} controller needs the design block")
+    if controller == "numdiff":
+        return _NumericalDifferentiation(design, plant.design.numdiff_cutoff)
+    if plant.design.pid is None:
+        raise plant.error("design.pid", "the pid controller needs design.pid (kp, and optionally ki, kd, cutoff)")
+    return _Pid(plant.design.pid, design.sample_time, design.input_limits)
+
+
+def _sampler(plant: PlantSpec, sample_time: float, method: str, substeps: int,
+             parameter_overrides: Mapping[str, float] | None) -> ca.Function:
+    """(x_k, u_k) -> (x_{k+1}, y_{k+1}): one sample of the plant and its output, in one call."""
+    plant_step = make_integrator(plant, sample_time, method, substeps, parameter_overrides)
+    output = output_function(plant, parameter_overrides)
+    x, u = ca.MX.sym("x", len(plant.states)), ca.MX.sym("u")
+    x_next = plant_step(x, u)
+    return ca.Function("sample", [x, u], [x_next, output(x_next)])
+
+
+def _noise(kind: str, amplitude: float, seed: int, samples: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    if kind == "uniform":
+        return rng.uniform(-amplitude, amplitude, samples)
+    return rng.normal(0.0, amplitude, samples)
+
+
+def initial_state(plant: PlantSpec) -> np.ndarray:
+    """simulation.initial_state over the operating point."""
+    given = plant.simulation.initial_state if plant.simulation else {}
+    return np.array([given.get(s.name, plant.operating_point[s]) for s in plant.states], dtype=float)
+
+
+def simulate(plant: PlantSpec, design: Design, controller: str = "tdo", noise_amplitude: float | None = None,
+             parameter_overrides: Mapping[str, float] | None = None,
+             step: Callable[[float, float], float] | None = None,
+             progress: Callable[[float], None] | None = None) -> SimulationResult:
+    """Run the closed loop over simulation.duration.
+
+    `controller` names the run and picks the built-in law; `step(y, r) -> u`, when given, is used
+    instead (the generated C or Python). `noise_amplitude` overrides simulation.noise.amplitude;
+    `parameter_overrides` (name -> value) change the simulated plant only: model mismatch.
+    """
+    if controller not in CONTROLLERS:
+        raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}, got {controller!r}")
+    simulation = plant.simulation
+    if simulation is None:
+        raise plant.error("simulation", "simulating needs the simulation block (duration, ...)")
+    law = _External(step) if step is not None else _controller(plant, design, controller)
+    sample = _sampler(plant, design.sample_time, simulation.integrator, simulation.substeps, parameter_overrides)
+
+    samples = int(round(simulation.duration / design.sample_time))
+    if samples < 1:
+        raise plant.error("simulation.duration", f"{simulation.duration} s is shorter than one sample "
+                                                 f"({design.sample_time} s)")
+    amplitude = simulation.noise_amplitude if noise_amplitude is None else noise_amplitude
+    noise = _noise(simulation.noise_kind, amplitude, simulation.noise_seed, samples)
+    command = simulation.reference_value
+    bound = DIVERGENCE_FACTOR * (1.0 + abs(command))
+
+    x = initial_state(plant)
+    y = float(output_function(plant, parameter_overrides)(x))
+    xs, ys, measured, us, estimates = [], [], [], [], []
+    diverged = False
+    report_every = max(1, samples // 10)
+    for k in range(samples):
+        if progress is not None and k % report_every == 0:
+            progress(k / samples)
+        u = law.step(y + noise[k], command)
+        xs.append(x)
+        ys.append(y)
+        measured.append(y + noise[k])
+        us.append(u)
+        estimates.append(law.estimates)
+        if not (math.isfinite(u) and abs(u) <= bound):
+            diverged = True
+            break
+        try:
+            x_next, y_next = sample(x, u)
+        except RuntimeError:             # CVODES gives up, e.g. at a finite escape time
+            diverged = True
+            break
+        x, y = x_next.full().ravel(), float(y_next)
+        if not (np.all(np.isfinite(x)) and np.max(np.abs(x)) <= bound):
+            diverged = True
+            break
+    if progress is not None:
+        progress(1.0)
+
+    run = len(us)
+    t = np.arange(run) * design.sample_time
+    r = np.full(run, command)
+    y = np.array(ys)
+    u = np.array(us)
+    y_m = reference_model_response(design, r, y[0])
+    error = y - y_m
+    return SimulationResult(
+        controller=controller, diverged=diverged,
+        tracking_rms=float(np.sqrt(np.mean(error ** 2))), tracking_max=float(np.max(np.abs(error))),
+        final_output=float(y[-1]), max_abs_input=float(np.max(np.abs(u))), samples=run,
+        t=t, r=r, y=y, y_measured=np.array(measured), y_m=y_m, u=u,
+        x=np.array(xs).reshape(run, len(plant.states)),
+        derivative_estimates=np.array(estimates, dtype=float).reshape(run, -1) if law.estimates else np.zeros((run, 0)),
+        state_names=tuple(s.name for s in plant.states), output_name=plant.outputs[0],
+        output_state=plant.states.index(plant.h[0]) if plant.h[0] in plant.states else None,
+    )
+
+
+# ---------------------------------------------------------------- outputs
+
+def result_json(result: SimulationResult) -> dict:
+    """The contract's summary: exactly CONTRACT_KEYS, non-finite numbers as None."""
+    def number(value: float) -> float | None:
+        return float(value) if math.isfinite(value) else None
+    return {
+        "controller": result.controller,
+        "diverged": bool(result.diverged),
+        "tracking_rms": number(result.tracking_rms),
+        "tracking_max": number(result.tracking_max),
+        "final_output": number(result.final_output),
+        "max_abs_input": number(result.max_abs_input),
+        "samples": int(result.samples),
+    }
+
+
+def _estimate_names(result: SimulationResult) -> list[str]:
+    out = result.output_name
+    return [f"{out}_est" if i == 0 else f"d{i}{out}_est" for i in range(result.derivative_estimates.shape[1])]
+
+
+def write_csv(result: SimulationResult, path: str | Path) -> None:
+    """One row per sample: t, r, y, y_measured, y_m, u, the states, the derivative estimates."""
+    out = result.output_name
+    header = ["t", "r", out, f"{out}_measured", f"{out}_m", "u", *result.state_names, *_estimate_names(result)]
+    columns = [result.t, result.r, result.y, result.y_measured, result.y_m, result.u,
+               *result.x.T, *result.derivative_estimates.T]
+    with open(path, "w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(header)
+        for row in zip(*columns):
+            writer.writerow([repr(float(v)) for v in row])
+
+
+def plot_result(results: SimulationResult | Sequence[SimulationResult], path: str | Path) -> None:
+    """PNG in the layout of the paper's Figs. 1-2: y against y_m, the other states, u, the estimates."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    runs = [results] if isinstance(results, SimulationResult) else list(results)
+    first = runs[0]
+    out = first.output_name
+    other_states = [i for i in range(len(first.state_names)) if i != first.output_state]
+    orders = max(run.derivative_estimates.shape[1] for run in runs)
+    panels = 1 + len(other_states) + 1 + max(0, orders - 1)
+    figure = Figure(figsize=(8, 2.2 * panels))
+    FigureCanvasAgg(figure)
+    axes = figure.subplots(panels, 1, sharex=True, squeeze=False)[:, 0]
+
+    axes[0].plot(first.t, first.y_m, "k--", label=f"{out}_m (reference model)")
+    for run in runs:
+        axes[0].plot(run.t, run.y, label=f"{out} ({run.controller})")
+    axes[0].set_ylabel(out)
+    for panel, i in enumerate(other_states, start=1):
+        for run in runs:
+            axes[panel].plot(run.t, run.x[:, i], label=run.controller)
+        axes[panel].set_ylabel(first.state_names[i])
+    axes[1 + len(other_states)].set_ylabel("u")
+    for run in runs:
+        axes[1 + len(other_states)].plot(run.t, run.u, label=run.controller)
+    for order in range(1, orders):
+        axis = axes[1 + len(other_states) + order]
+        for run in runs:
+            if run.derivative_estimates.shape[1] > order:
+                axis.plot(run.t, run.derivative_estimates[:, order], label=run.controller)
+        axis.set_ylabel(f"{out}^({order}) estimate")
+    for axis in axes:
+        axis.grid(True, alpha=0.3)
+        axis.legend(loc="best", fontsize="small")
+    axes[-1].set_xlabel("t [s]")
+    title = ", ".join(f"{run.controller}{' (diverged)' if run.diverged else ''}" for run in runs)
+    figure.suptitle(title)
+    figure.tight_layout()
+    figure.savefig(path, dpi=100)
