@@ -182,3 +182,14 @@ def test_undefined_at_operating_point_is_an_error():
         analyze(parse_plant(text, "p.yaml"))
     assert info.value.key == "f[1]" and info.value.line == 5
     analyze(parse_plant(text + "operating_point: {x1: 1}\n", "p.yaml"))
+
+
+def test_analysis_time_is_bounded():
+    from toolchain.analysis import AnalysisLimits
+    n = 40
+    states = [f"x{i}" for i in range(1, n + 1)]
+    f = [f"x{i + 1}*sin(x{i}) + x{i}**5" for i in range(1, n)] + [f"x{n}**5"]
+    text = (f"name: big\nstates: [{', '.join(states)}]\ninputs: [u]\noutputs: [y]\n"
+            f"f: [{', '.join(f)}]\ng: [{', '.join(['0'] * (n - 1) + ['1'])}]\nh: [x1]\n")
+    with pytest.raises(PlantError, match="--max-seconds|--max-nodes"):
+        analyze(parse_plant(text, "big.yaml"), AnalysisLimits(max_seconds=0.5))

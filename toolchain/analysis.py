@@ -7,8 +7,11 @@ from __future__ import annotations
 
 import itertools
 import math
+import signal
+import threading
+from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Callable, Sequence
+from typing import Callable, Iterator, Sequence
 
 import numpy as np
 import sympy as sp
@@ -55,15 +58,44 @@ class Analysis:
 @dataclass(frozen=True)
 class AnalysisLimits:
     max_nodes: int = 2_000_000
+    max_seconds: float = 120.0
+
+
+class _TimeUp(Exception):
+    pass
+
+
+@contextmanager
+def _time_limit(seconds: float) -> Iterator[None]:
+    """Raise _TimeUp after `seconds` (a SIGALRM timer; only in the main thread, elsewhere unbounded)."""
+    if seconds <= 0 or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def expire(signum, frame):
+        raise _TimeUp()
+
+    previous = signal.signal(signal.SIGALRM, expire)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
 
 
 def analyze(plant: PlantSpec, limits: AnalysisLimits = AnalysisLimits()) -> Analysis:
-    """Analyse a validated plant. Raises PlantError for internal coordinates that fail their checks."""
+    """Analyse a validated plant. Raises PlantError for internal coordinates that fail their checks,
+    and when the work exceeds `limits`."""
     graph = Graph(max_nodes=limits.max_nodes)
     try:
-        return _analyze(plant, graph)
+        with _time_limit(limits.max_seconds):
+            return _analyze(plant, graph)
     except GraphTooLarge as exc:
         raise plant.error("f", f"the analysis stopped: {exc} (raise the bound with --max-nodes)") from None
+    except _TimeUp:
+        raise plant.error("f", f"the analysis took longer than {limits.max_seconds:g} s and was stopped "
+                               f"(raise the bound with --max-seconds)") from None
 
 
 def _analyze(plant: PlantSpec, graph: Graph) -> Analysis:

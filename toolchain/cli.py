@@ -49,6 +49,8 @@ def _add_limits(parser: argparse.ArgumentParser) -> None:
                        help="largest numeric exponent, |p| in x**p (default %(default)s)")
     group.add_argument("--max-nodes", type=int, default=AnalysisLimits.max_nodes, metavar="N",
                        help="nodes of the Lie-derivative graph (default %(default)s)")
+    group.add_argument("--max-seconds", type=float, default=AnalysisLimits.max_seconds, metavar="S",
+                       help="wall time of the symbolic analysis, 0 for none (default %(default)s)")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -99,7 +101,7 @@ def _add_generation_options(parser: argparse.ArgumentParser) -> None:
 def _load(args: argparse.Namespace):
     limits = Limits(max_chars=args.max_expression_chars, max_nodes=args.max_expression_nodes,
                     max_exponent=args.max_exponent)
-    return load_and_analyze(args.plant, limits, AnalysisLimits(max_nodes=args.max_nodes))
+    return load_and_analyze(args.plant, limits, AnalysisLimits(max_nodes=args.max_nodes, max_seconds=args.max_seconds))
 
 
 def _summary_text(generation: Generation, out_dir: Path) -> str:
