@@ -157,3 +157,42 @@ def test_unreadable_file(tmp_path):
     binary.write_bytes(b"\xff\xfe\x00")
     with pytest.raises(PlantError, match="UTF-8"):
         load_plant(binary)
+
+
+TRUE_PLANT = DESIGN + """\
+simulation:
+  duration: 1
+  plant:
+    parameters: {c: 2.5}
+    f: [x2, -c*x1 + abs(u)*u]
+    input_limits: [-1, 1]
+    end_stops: [{state: x1, rate: x2, limits: [0, 1]}]
+    quantization: 1e-3
+"""
+
+
+def test_true_plant_block():
+    plant = parse_plant(TRUE_PLANT, "p.yaml")
+    true = plant.simulation.plant
+    u = plant.inputs[0]
+    assert true.f[1].has(u)                                  # non-affine in the input is allowed here
+    assert {str(p): v for p, v in true.parameters.items()} == {"c": 2.5}
+    assert true.input_limits == (-1.0, 1.0)
+    assert true.end_stops[0].state == plant.states[0] and true.end_stops[0].rate == plant.states[1]
+    assert true.quantization == 1e-3                          # "1e-3" is text to YAML 1.1: read as a number
+
+
+BAD_TRUE_PLANT = [
+    (TRUE_PLANT.replace("f: [x2, -c*x1 + abs(u)*u]", "f: [x2]"), "simulation.plant.f", "2 expressions"),
+    (TRUE_PLANT.replace("-c*x1", "-d*x1"), "simulation.plant.f[1]", "unknown name 'd'"),
+    (TRUE_PLANT.replace("{state: x1,", "{state: x9,"), "simulation.plant.end_stops[0].state", "one of the states"),
+    (TRUE_PLANT.replace("quantization: 1e-3", "quantization: -1"), "simulation.plant.quantization", "positive"),
+    (TRUE_PLANT.replace("{c: 2.5}", "{x1: 2.5}"), "simulation.plant.parameters.x1", "already declared"),
+    (TRUE_PLANT.replace("    quantization", "    colour: red\n    quantization"), "simulation.plant.colour", "unknown"),
+]
+
+
+@pytest.mark.parametrize("text, key, fragment", BAD_TRUE_PLANT, ids=[b[2] for b in BAD_TRUE_PLANT])
+def test_bad_true_plant_is_located(text, key, fragment):
+    err = error_of(text)
+    assert fragment in err.message and err.key == key and err.line is not None and err.line > 12

@@ -8,7 +8,7 @@ from __future__ import annotations
 import difflib
 import math
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -19,6 +19,7 @@ from .errors import PlantError
 from .expr import Limits, check_name, parse_expression
 
 NAME_PATTERN = re.compile(r"[a-z][a-z0-9_]*\Z")
+DECIMAL = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?\Z")
 MAX_YAML_NODES = 100_000
 MAX_FILE_BYTES = 1_000_000
 TOP_KEYS = ("name", "description", "states", "inputs", "outputs", "parameters", "f", "g", "h",
@@ -71,6 +72,25 @@ class DesignSpec:
 
 
 @dataclass(frozen=True)
+class EndStop:
+    """A hard limit of one state (e.g. the stroke); on contact the state is held and its rate zeroed."""
+    state: sp.Symbol
+    rate: sp.Symbol | None
+    low: float
+    high: float
+
+
+@dataclass(frozen=True)
+class TruePlantSpec:
+    """The plant that is simulated when it differs from the design model (`simulation.plant`)."""
+    f: tuple[sp.Expr, ...]                 # x' = f(x, u), may contain the input (non-affine)
+    parameters: Mapping[sp.Symbol, float]  # its own values; names not given keep the design's
+    input_limits: tuple[float, float] | None
+    end_stops: tuple[EndStop, ...]
+    quantization: float | None             # step of the measured output (an encoder count)
+
+
+@dataclass(frozen=True)
 class SimulationSpec:
     duration: float
     initial_state: Mapping[str, float]
@@ -81,6 +101,7 @@ class SimulationSpec:
     noise_seed: int
     integrator: str
     substeps: int
+    plant: TruePlantSpec | None = None
 
 
 @dataclass(frozen=True)
@@ -202,6 +223,8 @@ class _Reader:
         return value
 
     def number(self, value: Any, key: str, positive: bool = False) -> float:
+        if isinstance(value, str) and DECIMAL.match(value.strip()):
+            value = float(value)        # YAML 1.1 reads 1e5 and 6.013e5 as text; YAML 1.2 as numbers
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise self.error(key, f"must be a number, got {_kind(value)}")
         number = float(value)
@@ -352,7 +375,13 @@ def parse_plant(text: str, file: str = "<plant>", limits: Limits = Limits()) -> 
             raise rd.error("internal_coordinates", "must list n - r expressions; remove the key to have them found")
 
     design = _design(rd, data["design"], states) if data.get("design") is not None else None
-    simulation = _simulation(rd, data["simulation"], states) if data.get("simulation") is not None else None
+    simulation = None
+    if data.get("simulation") is not None:
+        simulation = _simulation(rd, data["simulation"], states)
+        raw_true = data["simulation"].get("plant")
+        if raw_true is not None:
+            true_plant = _true_plant(rd, raw_true, states, inputs, symbol, input_symbols[0], taken, limits)
+            simulation = replace(simulation, plant=true_plant)
 
     return PlantSpec(
         file=file, name=name, description=description.strip(),
@@ -446,7 +475,7 @@ def _design(rd: _Reader, raw: Any, states: tuple[str, ...]) -> DesignSpec:
 
 
 def _simulation(rd: _Reader, raw: Any, states: tuple[str, ...]) -> SimulationSpec:
-    keys = ("duration", "initial_state", "reference", "noise", "integrator", "substeps")
+    keys = ("duration", "initial_state", "reference", "noise", "integrator", "substeps", "plant")
     rd.mapping(raw, "simulation", keys, ("duration",))
     duration = rd.number(raw["duration"], "simulation.duration", positive=True)
     initial = rd.mapping(raw.get("initial_state") or {}, "simulation.initial_state", states)
@@ -472,3 +501,62 @@ def _simulation(rd: _Reader, raw: Any, states: tuple[str, ...]) -> SimulationSpe
     return SimulationSpec(duration=duration, initial_state=initial_state, reference_kind=kind,
                           reference_value=value, noise_kind=noise_kind, noise_amplitude=amplitude,
                           noise_seed=seed, integrator=integrator, substeps=substeps)
+
+
+def _true_plant(rd: _Reader, raw: Any, states: tuple[str, ...], inputs: tuple[str, ...],
+                symbol: Mapping[str, sp.Symbol], input_symbol: sp.Symbol, taken: Mapping[str, str],
+                limits: Limits) -> TruePlantSpec:
+    key = "simulation.plant"
+    rd.mapping(raw, key, ("f", "parameters", "input_limits", "end_stops", "quantization"))
+    raw_parameters = raw.get("parameters") or {}
+    if not isinstance(raw_parameters, dict):
+        raise rd.error(f"{key}.parameters", f"must be a mapping name: value, got {_kind(raw_parameters)}")
+    local = dict(symbol)
+    parameters: dict[sp.Symbol, float] = {}
+    for name, value in raw_parameters.items():
+        sub = f"{key}.parameters.{name}"
+        why = check_name(name) if isinstance(name, str) else f"{name!r} is not a name"
+        if why:
+            raise rd.error(sub, why)
+        if taken.get(name) in ("states", "inputs", "outputs"):
+            raise rd.error(sub, f"{name!r} is already declared in {taken[name]}")
+        local.setdefault(name, sp.Symbol(name, real=True))
+        parameters[local[name]] = rd.number(value, sub)
+    local[inputs[0]] = input_symbol
+    if "f" in raw:
+        value = raw["f"]
+        if not isinstance(value, list) or len(value) != len(states):
+            raise rd.error(f"{key}.f", f"must be a list of {len(states)} expressions (one per state), "
+                                       f"got {_kind(value)}")
+        f = []
+        for i, text in enumerate(value):
+            try:
+                f.append(parse_expression(text, local, limits))
+            except PlantError as exc:
+                raise rd.error(f"{key}.f[{i}]", exc.message) from None
+        f = tuple(f)
+    else:
+        f = ()
+    input_limits = None
+    if raw.get("input_limits") is not None:
+        pair = rd.numbers(raw["input_limits"], f"{key}.input_limits")
+        if len(pair) != 2 or not pair[0] < pair[1]:
+            raise rd.error(f"{key}.input_limits", f"must be [low, high] with low < high, got {list(pair)}")
+        input_limits = (pair[0], pair[1])
+    stops = []
+    for i, stop in enumerate(raw.get("end_stops") or []):
+        sub = f"{key}.end_stops[{i}]"
+        rd.mapping(stop, sub, ("state", "rate", "limits"), ("state", "limits"))
+        for part in ("state", "rate"):
+            if part in stop and stop[part] not in states:
+                raise rd.error(f"{sub}.{part}", f"must be one of the states {', '.join(states)}, got {stop[part]!r}")
+        pair = rd.numbers(stop["limits"], f"{sub}.limits")
+        if len(pair) != 2 or not pair[0] < pair[1]:
+            raise rd.error(f"{sub}.limits", f"must be [low, high] with low < high, got {list(pair)}")
+        stops.append(EndStop(symbol[stop["state"]], symbol[stop["rate"]] if "rate" in stop else None,
+                             pair[0], pair[1]))
+    quantization = None
+    if raw.get("quantization") is not None:
+        quantization = rd.number(raw["quantization"], f"{key}.quantization", positive=True)
+    return TruePlantSpec(f=f, parameters=parameters, input_limits=input_limits, end_stops=tuple(stops),
+                         quantization=quantization)
