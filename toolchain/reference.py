@@ -14,7 +14,7 @@ import sympy as sp
 
 from .design import Design
 from .errors import PlantError
-from .spec import PlantSpec
+from .spec import PlantSpec, TruePlantSpec
 
 CVODES_OPTIONS = {"abstol": 1e-12, "reltol": 1e-10, "max_num_steps": 100_000,
                   "disable_internal_warnings": True}   # a failure raises; no SUNDIALS chatter on stderr
@@ -93,11 +93,15 @@ def _power(base: Casadi, exponent: sp.Expr, walk) -> Casadi:
 
 # ---------------------------------------------------------------- the plant
 
-def parameter_values(plant: PlantSpec, parameter_overrides: Mapping[str, float] | None = None
-                     ) -> dict[sp.Symbol, float]:
-    """Nominal parameter values, with `parameter_overrides` (name -> value) applied."""
+def parameter_values(plant: PlantSpec, parameter_overrides: Mapping[str, float] | None = None,
+                     simulated: bool = False) -> dict[sp.Symbol, float]:
+    """Nominal parameter values (with simulation.plant's own values when `simulated`), and
+    `parameter_overrides` (name -> value) applied."""
     values = dict(plant.parameters)
-    by_name = {p.name: p for p in plant.parameters}
+    true_plant = _true_plant(plant) if simulated else None
+    if true_plant is not None:
+        values.update(true_plant.parameters)
+    by_name = {p.name: p for p in values}
     for name, value in (parameter_overrides or {}).items():
         if name not in by_name:
             known = ", ".join(sorted(by_name)) or "none"
@@ -113,35 +117,70 @@ def _translate(plant: PlantSpec, key: str, expr: sp.Expr, symbols: Mapping[sp.Sy
         raise plant.error(key, exc.message) from None
 
 
-def plant_function(plant: PlantSpec, parameter_overrides: Mapping[str, float] | None = None) -> ca.Function:
-    """casadi Function 'xdot'(x, u) -> f(x) + g(x) u, parameters at their (overridden) values."""
+def _true_plant(plant: PlantSpec) -> TruePlantSpec | None:
+    return plant.simulation.plant if plant.simulation is not None else None
+
+
+def plant_function(plant: PlantSpec, parameter_overrides: Mapping[str, float] | None = None,
+                   simulated: bool = False) -> ca.Function:
+    """casadi Function 'xdot'(x, u) -> f(x) + g(x) u, parameters at their (overridden) values.
+
+    With `simulated`, the plant of simulation.plant where one is given: its own dynamics f(x, u)
+    (if any), its parameter values and its input limits (the actuator saturates the applied u).
+    """
     x = ca.SX.sym("x", len(plant.states))
     u = ca.SX.sym("u")
-    symbols: dict[sp.Symbol, Casadi] = dict(parameter_values(plant, parameter_overrides))
+    true_plant = _true_plant(plant) if simulated else None
+    symbols: dict[sp.Symbol, Casadi] = dict(parameter_values(plant, parameter_overrides, simulated))
     symbols.update({s: x[i] for i, s in enumerate(plant.states)})
-    g_key = f"g.{plant.inputs[0]}" if f"g.{plant.inputs[0]}" in plant.lines else "g"
-    xdot = [_translate(plant, f"f[{i}]", fi, symbols) + _translate(plant, f"{g_key}[{i}]", gi, symbols) * u
-            for i, (fi, gi) in enumerate(zip(plant.f, plant.g))]
+    applied = u
+    if true_plant is not None and true_plant.input_limits is not None:
+        applied = ca.fmin(ca.fmax(u, true_plant.input_limits[0]), true_plant.input_limits[1])
+    if true_plant is not None and true_plant.f:
+        symbols[plant.inputs[0]] = applied
+        xdot = [_translate(plant, f"simulation.plant.f[{i}]", fi, symbols) for i, fi in enumerate(true_plant.f)]
+    else:
+        g_key = f"g.{plant.inputs[0]}" if f"g.{plant.inputs[0]}" in plant.lines else "g"
+        xdot = [_translate(plant, f"f[{i}]", fi, symbols) + _translate(plant, f"{g_key}[{i}]", gi, symbols) * applied
+                for i, (fi, gi) in enumerate(zip(plant.f, plant.g))]
     return ca.Function("xdot", [x, u], [ca.vertcat(*xdot)], ["x", "u"], ["xdot"])
 
 
-def output_function(plant: PlantSpec, parameter_overrides: Mapping[str, float] | None = None) -> ca.Function:
+def _end_stops(plant: PlantSpec, x: Casadi) -> Casadi:
+    """The state after the end stops of simulation.plant: held at the limit, the rate into it zeroed."""
+    true_plant = _true_plant(plant)
+    if true_plant is None or not true_plant.end_stops:
+        return x
+    parts = [x[i] for i in range(len(plant.states))]
+    for stop in true_plant.end_stops:
+        i = plant.states.index(stop.state)
+        below, above = parts[i] < stop.low, parts[i] > stop.high
+        if stop.rate is not None:
+            j = plant.states.index(stop.rate)
+            parts[j] = ca.if_else(below, ca.fmax(parts[j], 0), ca.if_else(above, ca.fmin(parts[j], 0), parts[j]))
+        parts[i] = ca.fmin(ca.fmax(parts[i], stop.low), stop.high)
+    return ca.vertcat(*parts)
+
+
+def output_function(plant: PlantSpec, parameter_overrides: Mapping[str, float] | None = None,
+                    simulated: bool = False) -> ca.Function:
     """casadi Function 'y'(x) -> h(x), parameters at their (overridden) values."""
     x = ca.SX.sym("x", len(plant.states))
-    symbols: dict[sp.Symbol, Casadi] = dict(parameter_values(plant, parameter_overrides))
+    symbols: dict[sp.Symbol, Casadi] = dict(parameter_values(plant, parameter_overrides, simulated))
     symbols.update({s: x[i] for i, s in enumerate(plant.states)})
     y = [_translate(plant, f"h[{i}]", hi, symbols) for i, hi in enumerate(plant.h)]
     return ca.Function("y", [x], [ca.vertcat(*y)], ["x"], ["y"])
 
 
 def make_integrator(plant: PlantSpec, sample_time: float, method: str = "cvodes", substeps: int = 10,
-                    overrides: Mapping[str, float] | None = None) -> ca.Function:
+                    overrides: Mapping[str, float] | None = None, simulated: bool = False) -> ca.Function:
     """casadi Function 'plant_step'(x_k, u_k) -> x_{k+1}: one sample with the input held (ZOH).
 
     method 'cvodes': CVODES with abstol 1e-12, reltol 1e-10 (raises RuntimeError where it fails,
-    e.g. on a finite escape time); 'rk4': `substeps` classical Runge-Kutta steps.
+    e.g. on a finite escape time); 'rk4': `substeps` classical Runge-Kutta steps. With `simulated`,
+    the plant of simulation.plant (see plant_function), its end stops applied after each sample.
     """
-    xdot = plant_function(plant, overrides)
+    xdot = plant_function(plant, overrides, simulated)
     n = len(plant.states)
     if method == "cvodes":
         x = ca.SX.sym("x", n)
@@ -164,6 +203,8 @@ def make_integrator(plant: PlantSpec, sample_time: float, method: str = "cvodes"
             x_next = x_next + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     else:
         raise ValueError(f"method must be 'cvodes' or 'rk4', got {method!r}")
+    if simulated:
+        x_next = _end_stops(plant, x_next)
     return ca.Function("plant_step", [x_k, u_k], [x_next], ["x", "u"], ["x_next"])
 
 
@@ -232,9 +273,13 @@ def reference_law(design: Design) -> ca.Function:
     w = design.alpha * (w_past[ds - 1] - b_hat * u_past[ds - 1] + b_hat * u) + design.tdo_gains[-1] * e
     zhat_next = [zhat[i] + ts * (zhat[i + 1] + design.tdo_gains[i] * e) for i in range(r_deg - 1)]
     zhat_next.append(zhat[-1] + ts * w)
-    shifted = ca.vertcat(*zhat_next, u, u_past[:-1], w, w_past[:-1], u)
+    older = range(layout.history - 1)         # (CasADi's [:-1] of a 1-vector is not empty)
+    shifted = ca.vertcat(*zhat_next, u, *[u_past[j] for j in older], w, *[w_past[j] for j in older], u)
 
+    # a sample is dropped when y or r, or any new value, is not finite (as the generated code does)
     finite = ca.logic_and(ca.fabs(y) < ca.inf, ca.fabs(r) < ca.inf)
+    for value in (u, w, *zhat_next):
+        finite = ca.logic_and(finite, ca.fabs(value) < ca.inf)
     u_out = ca.if_else(finite, u, state[layout.last_input])
     next_state = ca.if_else(finite, shifted, state)
     return ca.Function("tdc_tdo_law", [state, y, r], [u_out, next_state],

@@ -177,8 +177,8 @@ def _controller(plant: PlantSpec, design: Design, controller: str) -> _Controlle
 def _sampler(plant: PlantSpec, sample_time: float, method: str, substeps: int,
              parameter_overrides: Mapping[str, float] | None) -> ca.Function:
     """(x_k, u_k) -> (x_{k+1}, y_{k+1}): one sample of the plant and its output, in one call."""
-    plant_step = make_integrator(plant, sample_time, method, substeps, parameter_overrides)
-    output = output_function(plant, parameter_overrides)
+    plant_step = make_integrator(plant, sample_time, method, substeps, parameter_overrides, simulated=True)
+    output = output_function(plant, parameter_overrides, simulated=True)
     x, u = ca.MX.sym("x", len(plant.states)), ca.MX.sym("u")
     x_next = plant_step(x, u)
     return ca.Function("sample", [x, u], [x_next, output(x_next)])
@@ -225,17 +225,20 @@ def simulate(plant: PlantSpec, design: Design, controller: str = "tdo", noise_am
     bound = DIVERGENCE_FACTOR * (1.0 + abs(command))
 
     x = initial_state(plant)
-    y = float(output_function(plant, parameter_overrides)(x))
+    y = float(output_function(plant, parameter_overrides, simulated=True)(x))
+    step_size = simulation.plant.quantization if simulation.plant is not None else None
+    quantize = (lambda value: step_size * round(value / step_size)) if step_size else (lambda value: value)
     xs, ys, measured, us, estimates = [], [], [], [], []
     diverged = False
     report_every = max(1, samples // 10)
     for k in range(samples):
         if progress is not None and k % report_every == 0:
             progress(k / samples)
-        u = law.step(y + noise[k], command)
+        y_measured = quantize(y + noise[k])
+        u = law.step(y_measured, command)
         xs.append(x)
         ys.append(y)
-        measured.append(y + noise[k])
+        measured.append(y_measured)
         us.append(u)
         estimates.append(law.estimates)
         if not (math.isfinite(u) and abs(u) <= bound):

@@ -1,0 +1,393 @@
+"""Design stage: numbers from the design block, bad designs, and the checks of the discrete loop.
+
+Expected values come from hand-computed polynomials, the paper's published gains, ERRATA.md,
+and an independent step-by-step implementation of the ERRATA loop written here.
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+import yaml
+
+from toolchain.design import (checks_json, closed_loop_matrix, format_checks, make_design, spectral_radius,
+                              zoh_integrator_chain)
+from toolchain.errors import PlantError
+from toolchain.spec import PlantSpec, parse_plant
+
+# plants/third_order.yaml (Lee and Chang, Sec. 4): b(x) = 3 x2^2 + 1, r = 2.
+PAPER_PLANT = """\
+name: third_order
+states: [x1, x2, x3]
+inputs: [u]
+outputs: [y]
+f: [x3 - x2**3, -x2, x1**2 - x3]
+g: [0, -1, 1]
+h: [x1]
+"""
+PAPER_DESIGN = {
+    "sample_time": 0.001,
+    "reference_model": {"coefficients": [-4, -2], "gain": 4},
+    "tdc": {"b_hat": 4, "delay": 0.01},
+    "tdo": {"gains": [-100, -1000], "alpha": 0.8, "delay": 0.001},
+    "precision": "double",
+    # b/b_hat = (3 x2^2 + 1) / 4 in [0.25, 0.4375] here: inside the stable interval.
+    "check_region": {"x2": [-0.5, 0.5]},
+}
+
+
+def paper_b(points: np.ndarray) -> np.ndarray:
+    return 3 * points[:, 1] ** 2 + 1
+
+
+def chain_plant(order: int) -> str:
+    """y^(order) = u: b(x) = 1."""
+    states = [f"x{i + 1}" for i in range(order)]
+    return (f"name: chain\nstates: [{', '.join(states)}]\ninputs: [u]\noutputs: [y]\n"
+            f"f: [{', '.join(states[1:] + ['0'])}]\ng: [{', '.join(['0'] * (order - 1) + ['1'])}]\nh: [x1]\n")
+
+
+def unit_b(points: np.ndarray) -> np.ndarray:
+    return np.ones(len(points))
+
+
+def plant_with(plant_text: str = PAPER_PLANT, design: dict = PAPER_DESIGN, extra: str = "", **changes) -> PlantSpec:
+    """The plant with its design block changed: tdc__delay=0.02 sets design.tdc.delay; None removes a key."""
+    block = copy.deepcopy(design)
+    for path, value in changes.items():
+        *parents, leaf = path.split("__")
+        node = block
+        for parent in parents:
+            node = node[parent]
+        if value is None:
+            node.pop(leaf, None)
+        else:
+            node[leaf] = value
+    return parse_plant(plant_text + extra + yaml.safe_dump({"design": block}), "test.yaml")
+
+
+def paper_design(**changes):
+    return make_design(plant_with(**changes), 2, paper_b, "minimum_phase", force=True)
+
+
+# ---------------------------------------------------------------- numbers from poles and gains
+
+def test_paper_numbers_pass_through():
+    design = make_design(plant_with(), 2, paper_b, "minimum_phase")
+    assert design.reference_coefficients == (-4.0, -2.0)
+    assert design.reference_gain == 4.0
+    assert design.tdo_gains == (-100.0, -1000.0)
+    assert (design.tdc_delay_samples, design.tdo_delay_samples) == (10, 1)
+    assert (design.b_hat, design.alpha, design.sample_time) == (4.0, 0.8, 0.001)
+    assert design.checks.passed
+
+
+def test_reference_poles_give_coefficients_and_default_gain():
+    # (s + 2)(s + 3) = s^2 + 5 s + 6 = s^2 - a_m2 s - a_m1
+    design = paper_design(reference_model={"poles": [-2, -3]})
+    assert design.reference_coefficients == pytest.approx((-6.0, -5.0), rel=1e-12)
+    assert design.reference_gain == pytest.approx(6.0, rel=1e-12)
+
+
+def test_complex_reference_poles():
+    # (s + 1)^2 + 4 = s^2 + 2 s + 5
+    design = paper_design(reference_model={"poles": ["-1+2j", "-1-2j"], "gain": 2})
+    assert design.reference_coefficients == pytest.approx((-5.0, -2.0), rel=1e-12)
+    assert design.reference_gain == 2.0
+
+
+def test_default_reference_gain_is_minus_a_m1():
+    assert paper_design(reference_model={"coefficients": [-4, -2]}).reference_gain == 4.0
+    assert paper_design(reference_model={"coefficients": [-9, -3]}).reference_gain == 9.0
+
+
+def test_observer_poles_give_gains():
+    # (s + 50)^2 + 100 = s^2 + 100 s + 2600 = s^2 - K_1 s - K_2
+    design = paper_design(tdo__gains=None, tdo__poles=["-50+10j", "-50-10j"])
+    assert design.tdo_gains == pytest.approx((-100.0, -2600.0), rel=1e-12)
+    # (s + 10)(s + 100) = s^2 + 110 s + 1000
+    design = paper_design(tdo__gains=None, tdo__poles=[-10, -100])
+    assert design.tdo_gains == pytest.approx((-110.0, -1000.0), rel=1e-12)
+
+
+def test_observer_poles_of_the_papers_polynomial_give_the_papers_gains():
+    # ERRATA: K = [-100, -1000] <-> s^2 + 100 s + 1000, roots -50 +/- sqrt(1500)
+    poles = [-50 + math.sqrt(1500), -50 - math.sqrt(1500)]
+    design = paper_design(tdo__gains=None, tdo__poles=poles)
+    assert design.tdo_gains == pytest.approx((-100.0, -1000.0), rel=1e-12)
+
+
+def test_third_order_poles():
+    # (s + 1)(s + 2)(s + 3) = s^3 + 6 s^2 + 11 s + 6
+    chain = {"sample_time": 0.001, "reference_model": {"poles": [-1, -2, -3]},
+             "tdc": {"b_hat": 1, "delay": 0.002}, "tdo": {"poles": [-30, -40, -50], "alpha": 0.8, "delay": 0.001}}
+    design = make_design(plant_with(chain_plant(3), chain), 3, unit_b, "none", force=True)
+    assert design.reference_coefficients == pytest.approx((-6.0, -11.0, -6.0), rel=1e-12)
+    assert design.reference_gain == pytest.approx(6.0, rel=1e-12)
+    # (s + 30)(s + 40)(s + 50) = s^3 + 120 s^2 + 4700 s + 60000
+    assert design.tdo_gains == pytest.approx((-120.0, -4700.0, -60000.0), rel=1e-12)
+
+
+def test_delay_that_is_a_float_multiple_is_accepted():
+    assert paper_design(tdc__delay=0.003).tdc_delay_samples == 3     # 0.003 / 0.001 = 2.9999999999999996
+    assert paper_design(tdc__delay=0.007, tdo__delay=0.003).tdo_delay_samples == 3
+
+
+def test_alpha_one_is_allowed():
+    assert paper_design(tdo__alpha=1).alpha == 1.0
+
+
+# ---------------------------------------------------------------- bad designs
+
+BAD_DESIGNS = [
+    # (changes, key, words the message must contain)
+    ({"tdc__delay": 0.0105}, "design.tdc.delay", ["0.01 s (10 samples)", "0.011 s (11 samples)"]),
+    ({"tdc__delay": 0.01 * (1 + 1e-8)}, "design.tdc.delay", ["whole multiple"]),
+    ({"tdo__delay": 0.0005}, "design.tdo.delay", ["one sample"]),
+    ({"tdo__alpha": 0}, "design.tdo.alpha", ["0 < alpha <= 1"]),
+    ({"tdo__alpha": 1.2}, "design.tdo.alpha", ["1.2"]),
+    ({"tdo__alpha": -0.5}, "design.tdo.alpha", ["-0.5"]),
+    # s^2 + 2 s - 4: poles -1 +/- sqrt(5), 1.236 unstable
+    ({"reference_model": {"coefficients": [4, -2]}}, "design.reference_model", ["1.236"]),
+    ({"reference_model": {"poles": [0.5, -2]}}, "design.reference_model", ["0.5"]),
+    ({"reference_model": {"poles": [-1, 0]}}, "design.reference_model", ["not stable"]),
+    ({"reference_model": {"poles": ["-1+2j", "-1-3j"]}}, "design.reference_model.poles", ["conjugate"]),
+    ({"reference_model": {"coefficients": [-4, -2, -1]}}, "design.reference_model.coefficients", ["r = 2"]),
+    ({"reference_model": {"poles": [-1, -2, -3]}}, "design.reference_model.poles", ["r = 2"]),
+    # s^2 - 100 s + 1000: poles 50 +/- sqrt(1500) = 11.27, 88.73
+    ({"tdo__gains": [100, -1000]}, "design.tdo", ["88.73", "11.27"]),
+    ({"tdo__gains": [-100, 1000]}, "design.tdo", ["not stable"]),
+    ({"tdo__gains": [-100]}, "design.tdo.gains", ["r = 2"]),
+    ({"tdo__gains": None, "tdo__poles": ["-50+10j", -40]}, "design.tdo.poles", ["conjugate"]),
+    ({"tdo__gains": None, "tdo__poles": [-10, -20, -30]}, "design.tdo.poles", ["r = 2"]),
+    ({"tdc__b_hat": 0}, "design.tdc.b_hat", ["0"]),
+]
+
+
+@pytest.mark.parametrize("force", [False, True])
+@pytest.mark.parametrize("changes, key, words", BAD_DESIGNS)
+def test_bad_design_raises_at_its_key(changes, key, words, force):
+    plant = plant_with(**changes)
+    with pytest.raises(PlantError) as caught:
+        make_design(plant, 2, paper_b, "minimum_phase", force=force)
+    error = caught.value
+    assert error.key == key
+    assert error.file == "test.yaml"
+    assert error.line is not None
+    for word in words:
+        assert word in error.message
+
+
+@pytest.mark.parametrize("force", [False, True])
+def test_unknown_precision_raises(force):
+    plant = plant_with()
+    plant = dataclasses.replace(plant, design=dataclasses.replace(plant.design, precision="half"))
+    with pytest.raises(PlantError) as caught:
+        make_design(plant, 2, paper_b, "minimum_phase", force=force)
+    assert caught.value.key == "design.precision"
+
+
+def test_missing_design_block_raises():
+    with pytest.raises(PlantError) as caught:
+        make_design(parse_plant(PAPER_PLANT, "test.yaml"), 2, paper_b, "minimum_phase", force=True)
+    assert caught.value.key == "design"
+
+
+# ---------------------------------------------------------------- the exact discrete loop
+
+def erratum_loop(design, b: float, state: np.ndarray, steps: int) -> np.ndarray:
+    """ERRATA.md's discrete algorithm (command 0) on y^(r) = b u under a zero-order hold, in plain Python.
+
+    `state` uses closed_loop_matrix's layout; returns the states after 1 ... steps samples.
+    """
+    r, d, ds = design.relative_degree, design.tdc_delay_samples, design.tdo_delay_samples
+    history = max(d, ds)
+    ts, b_hat, alpha = design.sample_time, design.b_hat, design.alpha
+    a_m, k = design.reference_coefficients, design.tdo_gains
+    y = [float(v) for v in state[:r]]                        # y, y', ..., y^(r-1)
+    zhat = [float(v) for v in state[r:2 * r]]
+    u_past = [float(v) for v in state[2 * r:2 * r + history]]   # u_{k-1}, u_{k-2}, ...
+    w_past = [float(v) for v in state[2 * r + history:]]
+    trajectory = []
+    for _ in range(steps):
+        e = zhat[0] - y[0]
+        u = u_past[d - 1] + (-w_past[d - 1] + sum(a * z for a, z in zip(a_m, zhat))) / b_hat
+        w = alpha * (w_past[ds - 1] - b_hat * u_past[ds - 1] + b_hat * u) + k[-1] * e
+        zhat = [zhat[i] + ts * (zhat[i + 1] + k[i] * e) for i in range(r - 1)] + [zhat[-1] + ts * w]
+        # y^(r) = b u, u held: each derivative is a Taylor polynomial that ends at the input.
+        y = [sum(y[j] * ts ** (j - i) / math.factorial(j - i) for j in range(i, r))
+             + b * u * ts ** (r - i) / math.factorial(r - i) for i in range(r)]
+        u_past = [u] + u_past[:-1]
+        w_past = [w] + w_past[:-1]
+        trajectory.append(y + zhat + u_past + w_past)
+    return np.array(trajectory)
+
+
+def test_zoh_of_integrator_chains():
+    ts = 0.01
+    ad, bd = zoh_integrator_chain(2, ts)
+    np.testing.assert_allclose(ad, [[1, ts], [0, 1]], rtol=1e-15)
+    np.testing.assert_allclose(bd, [ts ** 2 / 2, ts], rtol=1e-15)
+    ad, bd = zoh_integrator_chain(3, ts)
+    np.testing.assert_allclose(ad, [[1, ts, ts ** 2 / 2], [0, 1, ts], [0, 0, 1]], rtol=1e-15)
+    np.testing.assert_allclose(bd, [ts ** 3 / 6, ts ** 2 / 2, ts], rtol=1e-15)
+
+
+LOOPS = [
+    # (plant text, design block, relative degree, b)
+    (PAPER_PLANT, PAPER_DESIGN, 2, 1.0),
+    (PAPER_PLANT, PAPER_DESIGN, 2, 4.0),
+    (chain_plant(3), {"sample_time": 0.002, "reference_model": {"poles": [-1, -2, -3]},
+                      "tdc": {"b_hat": 2, "delay": 0.004}, "tdo": {"poles": [-30, -40, -50], "alpha": 0.7,
+                                                                 "delay": 0.006}}, 3, 1.5),
+    (chain_plant(1), {"sample_time": 0.01, "reference_model": {"coefficients": [-3]},
+                      "tdc": {"b_hat": 1, "delay": 0.01},
+                      "tdo": {"gains": [-20], "alpha": 0.9, "delay": 0.01}}, 1, 0.8),
+]
+
+
+@pytest.mark.parametrize("plant_text, block, relative_degree, b", LOOPS)
+def test_matrix_matches_step_by_step_loop(plant_text, block, relative_degree, b):
+    design = make_design(plant_with(plant_text, block), relative_degree, unit_b, "none", force=True)
+    matrix = closed_loop_matrix(design, b)
+    state = np.random.default_rng(7).normal(size=matrix.shape[0])
+    expected = erratum_loop(design, b, state, 300)
+    powers = []
+    for _ in range(300):
+        state = matrix @ state
+        powers.append(state)
+    scale = np.abs(expected).max()
+    np.testing.assert_allclose(np.array(powers), expected, rtol=1e-9, atol=1e-11 * scale)
+
+
+@pytest.mark.parametrize("plant_text, block, relative_degree, b", LOOPS)
+def test_spectral_radius_is_that_of_the_full_matrix(plant_text, block, relative_degree, b):
+    design = make_design(plant_with(plant_text, block), relative_degree, unit_b, "none", force=True)
+    for ratio in (0.01, 0.3, 1.0, 2.5):
+        full = np.abs(np.linalg.eigvals(closed_loop_matrix(design, ratio * design.b_hat))).max()
+        assert spectral_radius(design, ratio) == pytest.approx(full, rel=1e-9)
+
+
+def test_loop_depends_on_b_over_b_hat_only():
+    first = paper_design(tdc__b_hat=4)
+    second = paper_design(tdc__b_hat=10)
+    radius = lambda design, b: np.abs(np.linalg.eigvals(closed_loop_matrix(design, b))).max()
+    assert radius(first, 2.0) == pytest.approx(radius(second, 5.0), rel=1e-9)
+
+
+def growth(design, ratio: float, steps: int = 20000) -> float:
+    """How much the step-by-step loop, started with y = 1 and all else 0, grows over its second half."""
+    size = closed_loop_matrix(design, 1.0).shape[0]
+    state = np.zeros(size)
+    state[0] = 1.0
+    peaks = np.abs(erratum_loop(design, ratio * design.b_hat, state, steps)).max(axis=1)
+    return peaks[-steps // 10:].max() / peaks[steps // 2 - steps // 10:steps // 2].max()
+
+
+def test_paper_design_is_unstable_at_b_equal_b_hat():
+    # The textbook condition 0 < b/b_hat < 2 says b = b_hat is safe; the exact loop disagrees.
+    design = paper_design()
+    assert design.checks.stable_ratio_interval is None
+    assert growth(design, 1.0) > 1e10
+    # b(0)/b_hat = 1/4 at the operating point: the loop decays.
+    assert growth(design, 0.25) < 1e-3
+
+
+def test_paper_stable_interval_is_narrow_and_its_edges_are_right():
+    design = paper_design()
+    intervals = design.checks.stable_ratio_intervals
+    assert len(intervals) == 1
+    low, high = intervals[0]
+    assert 0 < low < 0.25 < high < 1            # inside (0, 2), and far narrower
+    # The independent step-by-step loop decays just inside each edge and grows just outside.
+    assert growth(design, low * 2) < 1
+    assert growth(design, high * 0.95) < 1
+    assert growth(design, low * 0.6) > 1
+    assert growth(design, high * 1.05) > 1
+
+
+# ---------------------------------------------------------------- the design checks
+
+def test_default_region_fails_for_the_paper_plant_and_force_returns_the_design():
+    plant = plant_with(check_region=None)
+    with pytest.raises(PlantError) as caught:
+        make_design(plant, 2, paper_b, "minimum_phase")
+    assert caught.value.key == "design"
+
+    design = make_design(plant, 2, paper_b, "minimum_phase", force=True)
+    checks = design.checks
+    # Default region: operating point (0, 0, 0) +/- 1; b = 3 x2^2 + 1 spans [1, 4], b_hat = 4.
+    assert dict(checks.region) == {"x1": (-1.0, 1.0), "x2": (-1.0, 1.0), "x3": (-1.0, 1.0)}
+    assert checks.b_ratio_min == pytest.approx(0.25, rel=1e-12)
+    assert checks.b_ratio_max == pytest.approx(1.0, rel=1e-12)
+    assert checks.spectral_radius_max > 1
+    assert not checks.passed and len(checks.failures) == 1
+    low, high = checks.stable_ratio_intervals[0]
+    assert f"{high:.4g}" in checks.failures[0]
+    assert checks.failures[0] in caught.value.message
+    # The hint b_hat in (b_max / high, b_min / low) = (4 / high, 1 / low).
+    assert f"{4 / high:.4g}" in checks.failures[0] and f"{1 / low:.4g}" in checks.failures[0]
+    text = format_checks(design)
+    assert "FAILED" in text and checks.failures[0] in text
+    summary = json.loads(json.dumps(checks_json(design)))
+    assert summary["passed"] is False and summary["failures"] == list(checks.failures)
+
+
+def test_a_b_hat_inside_the_hint_passes_the_default_region():
+    # b/b_hat = (3 x2^2 + 1) / 10 in [0.1, 0.4]
+    design = make_design(plant_with(check_region=None, tdc__b_hat=10), 2, paper_b, "minimum_phase")
+    assert design.checks.passed
+    assert (design.checks.b_ratio_min, design.checks.b_ratio_max) == pytest.approx((0.1, 0.4), rel=1e-12)
+
+
+def test_region_from_the_plant_file():
+    design = make_design(plant_with(), 2, paper_b, "minimum_phase")
+    checks = design.checks
+    assert dict(checks.region) == {"x1": (0.0, 0.0), "x2": (-0.5, 0.5), "x3": (0.0, 0.0)}
+    assert (checks.b_ratio_min, checks.b_ratio_max) == pytest.approx((0.25, 1.75 / 4), rel=1e-12)
+    assert checks.passed and checks.spectral_radius_max < 1
+    assert "passed" in format_checks(design)
+    assert checks_json(design)["passed"] is True
+
+
+def test_region_states_not_named_stay_at_the_operating_point():
+    plant = plant_with(extra="operating_point: {x2: 2}\n", check_region={"x1": [-1, 1]})
+    checks = make_design(plant, 2, paper_b, "minimum_phase", force=True).checks
+    assert checks.region["x2"] == (2.0, 2.0)
+    assert checks.b_ratio_min == checks.b_ratio_max == pytest.approx(13 / 4, rel=1e-12)
+    default = make_design(plant_with(extra="operating_point: {x2: 2}\n", check_region=None),
+                          2, paper_b, "minimum_phase", force=True).checks
+    assert default.region["x2"] == (1.0, 3.0)
+    assert (default.b_ratio_min, default.b_ratio_max) == pytest.approx((1.0, 7.0), rel=1e-12)
+
+
+def test_b_that_is_not_finite_fails():
+    def b_with_a_pole(points):
+        with np.errstate(divide="ignore"):
+            return 1 / points[:, 1]
+    checks = make_design(plant_with(), 2, b_with_a_pole, "minimum_phase", force=True).checks
+    assert any("not finite" in failure for failure in checks.failures)
+
+
+def test_b_with_the_wrong_sign_fails():
+    checks = make_design(plant_with(tdc__b_hat=-4), 2, paper_b, "minimum_phase", force=True).checks
+    assert checks.b_ratio_max < 0
+    assert any("opposite" in failure for failure in checks.failures)
+
+
+def test_non_minimum_phase_is_rejected():
+    plant = plant_with()
+    with pytest.raises(PlantError) as caught:
+        make_design(plant, 2, paper_b, "non_minimum_phase")
+    assert caught.value.key == "design" and "non-minimum-phase" in caught.value.message
+    checks = make_design(plant, 2, paper_b, "non_minimum_phase", force=True).checks
+    assert len(checks.failures) == 1 and checks.zero_dynamics == "non_minimum_phase"
+
+
+@pytest.mark.parametrize("zero_dynamics", ["minimum_phase", "inconclusive", "none"])
+def test_other_zero_dynamics_pass(zero_dynamics):
+    assert make_design(plant_with(), 2, paper_b, zero_dynamics).checks.passed
