@@ -6,14 +6,25 @@ STAMP  := $(VENV)/.installed
 
 .PHONY: demo test bench generate paper clean
 
+# plants with a design block get checked-in generated code
+DESIGNED := $(shell grep -l '^design:' plants/*.yaml)
+
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
+# The paper's own design fails iol-gen's exact discrete-loop check (see README): --force generates it anyway.
 demo: $(STAMP)
-	$(BIN)/iol-gen plants/third_order.yaml
+	$(BIN)/iol-gen plants/third_order.yaml --force
+
+generate: $(STAMP)
+	@for plant in $(DESIGNED); do \
+	    name=$$(basename $$plant .yaml); \
+	    $(BIN)/iol-gen generate $$plant -o generated/$$name --force > /dev/null || exit 1; \
+	    echo "generated/$$name/"; \
+	done
 
 test: $(STAMP)
 	$(BIN)/pytest -q

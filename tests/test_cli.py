@@ -55,10 +55,41 @@ def test_missing_file():
     assert result.returncode == 2 and "cannot read" in result.stderr and "Traceback" not in result.stderr
 
 
-def test_bare_plant_path_runs_main_job():
-    result = run(str(PLANTS / "third_order.yaml"))
-    assert result.returncode == 0, result.stderr
+def test_bare_plant_path_runs_main_job(tmp_path):
+    plant = tmp_path / "third_order.yaml"
+    plant.write_text((PLANTS / "third_order.yaml").read_text())
+    # the paper's design fails the exact discrete-loop check: the main job stops and says why
+    result = subprocess.run([sys.executable, "-m", "toolchain.cli", str(plant)], capture_output=True, text=True,
+                            cwd=tmp_path)
+    assert result.returncode == 2
     assert "Relative degree r = 2" in result.stdout
+    assert "stable" in result.stderr and "b_hat" in result.stderr and "Traceback" not in result.stderr
+    assert not (tmp_path / "generated").exists()
+    forced = subprocess.run([sys.executable, "-m", "toolchain.cli", str(plant), "--force"], capture_output=True,
+                            text=True, cwd=tmp_path)
+    assert forced.returncode == 0, forced.stderr
+    assert "FAILED" in forced.stdout and "generated anyway" in forced.stdout
+    assert sorted(p.name for p in (tmp_path / "generated" / "third_order").iterdir()) == [
+        "summary.json", "third_order.c", "third_order.h", "third_order.py"]
+
+
+def test_generate_writes_elsewhere_and_json(tmp_path):
+    result = run("generate", str(PLANTS / "third_order.yaml"), "-o", str(tmp_path / "out"), "--force", "--json")
+    assert result.returncode == 0, result.stderr
+    summary = json.loads(result.stdout)
+    assert summary["relative_degree"] == 2 and summary["checks"]["passed"] is False
+    assert (tmp_path / "out" / "third_order.c").is_file()
+
+
+def test_failed_generation_leaves_previous_output(tmp_path):
+    out = tmp_path / "out"
+    assert run("generate", str(PLANTS / "third_order.yaml"), "-o", str(out), "--force").returncode == 0
+    before = {p.name: p.read_text() for p in out.iterdir()}
+    bad = tmp_path / "bad.yaml"
+    bad.write_text((PLANTS / "third_order.yaml").read_text().replace("alpha: 0.8", "alpha: 1.5"))
+    result = run("generate", str(bad), "-o", str(out), "--force")
+    assert result.returncode == 2 and "design.tdo.alpha" in result.stderr
+    assert {p.name: p.read_text() for p in out.iterdir()} == before
 
 
 def test_help_teaches():

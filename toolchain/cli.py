@@ -107,8 +107,11 @@ def _load(args: argparse.Namespace):
 def _summary_text(generation: Generation, out_dir: Path) -> str:
     counts = generation.summary["operations_per_step"]
     r = generation.design.relative_degree
+    checks = format_checks(generation.design)
+    if not generation.design.checks.passed:
+        checks += "\n  (generated anyway: --force)"
     return "\n".join([
-        format_checks(generation.design),
+        checks,
         f"generated {', '.join(sorted(generation.files))} in {out_dir}/",
         f"  one step: {counts['additions']} additions, {counts['multiplications']} multiplications, "
         f"{counts['divisions']} divisions (observer {counts['tdo_additions']} and {counts['tdo_multiplications']}; "

@@ -37,7 +37,11 @@ def design_for(plant: PlantSpec, analysis: Analysis, force: bool = False) -> Des
     if plant.design is None:
         raise plant.error("design", "the plant file has no design block; it is needed to generate a controller")
     classification = analysis.zero_dynamics.classification if analysis.zero_dynamics else "none"
-    return make_design(plant, analysis.relative_degree, analysis.b_function(), classification, force=force)
+    design = make_design(plant, analysis.relative_degree, analysis.b_function(), classification, force=True)
+    if design.checks.failures and not force:
+        raise plant.error("design", "the design fails its checks (--force generates it anyway):\n  - "
+                          + "\n  - ".join(design.checks.failures))
+    return design
 
 
 def generate(plant: PlantSpec, analysis: Analysis, templates_dir: Path | None = None,
