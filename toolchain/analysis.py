@@ -355,8 +355,12 @@ def _zero_dynamics_eigenvalues(plant, graph, output_derivatives, f_nodes, g_node
     null = vt[r:].T
     transform = np.vstack([jac_z, null.T])
     transformed = transform @ jac_f @ np.linalg.inv(transform)
-    eigenvalues = np.linalg.eigvals(transformed[r:, r:])
-    return tuple(complex(v) for v in sorted(eigenvalues, key=lambda v: (v.real, v.imag)))
+    block = transformed[r:, r:]
+    eigenvalues = np.linalg.eigvals(block)
+    rounding = 1e-12 * max(1.0, float(np.linalg.norm(jac_f)))    # parts below this are rounding noise
+    snapped = [complex(v.real if abs(v.real) > rounding else 0.0, v.imag if abs(v.imag) > rounding else 0.0)
+               for v in eigenvalues]
+    return tuple(sorted(snapped, key=lambda v: (v.real, v.imag)))
 
 
 def classify(eigenvalues: Sequence[complex]) -> str:

@@ -1,6 +1,7 @@
 """The analysis as people read it (whiteboard equations) and as programs read it (the contract's JSON)."""
 from __future__ import annotations
 
+import textwrap
 from dataclasses import dataclass
 
 import sympy as sp
@@ -87,7 +88,7 @@ def analysis_text(analysis: Analysis) -> str:
     lines = [f"{plant.name}  ({plant.file})",
              f"  x = ({', '.join(map(str, plant.states))}),  input {u},  output {plant.outputs[0]} = {plant.h[0]}"]
     if plant.description:
-        lines.append("  " + plant.description.splitlines()[0][:100])
+        lines += textwrap.wrap(plant.description, 96, initial_indent="  ", subsequent_indent="  ")[:4]
     lines.append("")
     if r is None:
         lines.append(f"Relative degree: none. L_g L_f^k h = 0 for k = 0 ... {n - 1}: the input never reaches the output.")
