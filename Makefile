@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench generate paper clean
+.PHONY: demo test bench generate paper firmware fuzz clean
 
 # plants with a design block get checked-in generated code
 DESIGNED := $(shell grep -l '^design:' plants/*.yaml)
@@ -31,6 +31,11 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/run.py
+
+# per plant, a folder to copy into a firmware project: NAME.h, NAME.c and an example main.c
+FIRMWARE_FLAGS ?= --force
+firmware: $(STAMP)
+	$(BIN)/python -m toolchain.firmware firmware $(FIRMWARE_FLAGS)
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis build

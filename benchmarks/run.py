@@ -10,6 +10,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from analysis_chain import iol_gen_seconds, plain_sympy_with_timeout  # noqa: E402
+from step_bench import (firmware_size_rows, operation_count_rows, relative_degree_rows,  # noqa: E402
+                        step_cost_rows)
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -42,13 +44,26 @@ def analysis_section(sizes: range, plain_timeout: float) -> list[str]:
     return rows + [""]
 
 
+def _simulate_section() -> list[str]:
+    from simulate_bench import simulate_section
+    return simulate_section()
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--plain-timeout", type=float, default=60.0, help="seconds allowed to plain SymPy per size")
     parser.add_argument("--output", type=Path, default=ROOT / "BENCHMARKS.md")
     args = parser.parse_args()
     lines = ["# Benchmarks", "", f"Written by `make bench` on: {machine()}.", ""]
-    lines += analysis_section(range(2, 13), args.plain_timeout)
+    sections = [
+        ("step cost", lambda: step_cost_rows() + operation_count_rows() + firmware_size_rows()
+         + relative_degree_rows(ROOT / "benchmarks" / "step_cost.png")),
+        ("simulation rate", lambda: _simulate_section()),
+        ("symbolic analysis", lambda: analysis_section(range(2, 13), args.plain_timeout)),
+    ]
+    for title, section in sections:
+        print(f"== {title}", flush=True)
+        lines += section() + [""]
     temporary = args.output.with_suffix(".md.tmp")
     temporary.write_text("\n".join(lines))
     temporary.replace(args.output)

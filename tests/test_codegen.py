@@ -419,7 +419,7 @@ def test_operation_counts(r):
     # the paper, Sec. 3.1: (3r + 2) additions and (2r + 3) multiplications for the observer
     assert (counts["paper_tdo_additions"], counts["paper_tdo_multiplications"]) == \
         (3 * r + 2, 2 * r + 3)
-    assert counts["comparisons"] == 0 and counts["finiteness_checks"] == r + 4
+    assert counts["comparisons"] == 0 and counts["finiteness_checks"] == r + 2      # u, w, zhat_next
     clipped = operation_counts(lower(chain_design(r, input_limits=(-1.0, 1.0))))
     assert clipped["comparisons"] == 2 and clipped["additions"] == counts["additions"]
 

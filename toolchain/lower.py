@@ -79,7 +79,6 @@ class CodegenSpec:
     state_fields: tuple[StateField, ...]
     slots: tuple[Statement, ...]             # ring slots of the delayed samples
     step: tuple[Statement, ...]              # the arithmetic of one sample, in order
-    input_check: Statement                   # condition: y and r are finite
     finite_check: Statement                  # condition: every new value is finite
     commit: tuple[Statement, ...]            # write the new state
     result: str                              # variable holding u_k (same name in C and Python)
@@ -136,8 +135,8 @@ def lower(design: Design) -> CodegenSpec:
     c = _Spelling(real=f"const {real} ", end=";",
                   constant=lambda name: f"{macro}_{name}",
                   field=lambda name: f"s->{name}",
-                  finite=lambda value: f"{prefix}_is_finite({value})",
-                  conjunction=" && ",
+                  finite=lambda value: f"({value} - {value})",
+                  conjunction=" + ",
                   clip=lambda v, lo, hi: f"({v} < {lo}) ? {lo} : (({v} > {hi}) ? {hi} : {v})",
                   advance=f"s->head = (s->head + 1u < {macro}_HISTORY_LENGTH) ? s->head + 1u : 0u;")
     python = _Spelling(real="", end="",
@@ -165,11 +164,9 @@ def lower(design: Design) -> CodegenSpec:
         state_fields=_state_fields(macro, real, r, n),
         slots=_slots(macro, d, ds, n),
         step=zip_statements(step_c, step_py),
-        input_check=Statement(f"{c.finite('y')}{c.conjunction}{c.finite('r')}",
-                              f"{python.finite('y')}{python.conjunction}{python.finite('r')}",
-                              "state", "y_k and r_k finite, else the sample is dropped"),
         finite_check=Statement(finite_c, finite_py, "state",
-                               "every new value finite, else the sample is dropped"),
+                               "every new value finite, else the sample is dropped (y_k reaches w_k "
+                               "through K_r e_k, K_r != 0, and r_k reaches u_k through b_m r_k)"),
         commit=zip_statements(commit_c, commit_py),
         result="u",
         last_input_c=f"s->u_history[(s->head == 0u) ? {macro}_HISTORY_LENGTH - 1u : s->head - 1u]",
@@ -181,13 +178,14 @@ def operation_counts(spec: CodegenSpec) -> dict[str, int]:
     """Floating-point operations of one step, counted in the printed (Python) statements.
 
     Additions count + and -, comparisons the clipping to input_limits; the finiteness guard
-    (one subtraction and one comparison per checked value in C) is counted apart. The paper's
-    count for the observer alone (Sec. 3.1) is returned beside the observer's own count.
+    (in C one subtraction per checked value, their sum and one comparison) is counted apart as
+    the number of values it checks. The paper's count for the observer alone (Sec. 3.1) is
+    returned beside the observer's own count.
     """
     parts = {"tdo": _count([s.python for s in spec.step if s.part == "tdo"]),
              "tdc": _count([s.python for s in spec.step if s.part == "tdc"])}
     total = _count([s.python for s in spec.step])
-    guards = [ast.parse(check.python, mode="eval") for check in (spec.input_check, spec.finite_check)]
+    guard = ast.parse(spec.finite_check.python, mode="eval")
     r = spec.relative_degree
     return {
         "additions": total["additions"],
@@ -199,8 +197,7 @@ def operation_counts(spec: CodegenSpec) -> dict[str, int]:
         "tdo_multiplications": parts["tdo"]["multiplications"],
         "tdc_additions": parts["tdc"]["additions"],
         "tdc_multiplications": parts["tdc"]["multiplications"],
-        "finiteness_checks": sum(isinstance(node, ast.Call)
-                                 for guard in guards for node in ast.walk(guard)),
+        "finiteness_checks": sum(isinstance(node, ast.Call) for node in ast.walk(guard)),
         "paper_tdo_additions": 3 * r + 2,
         "paper_tdo_multiplications": 2 * r + 3,
     }
@@ -324,6 +321,8 @@ def _step(design: Design, say: _Spelling, clipped: bool) -> tuple[list[_Line], s
 
     new_values = [command, "w", *(f"zhat_next_{i + 1}" for i in range(r))]
     finite = say.conjunction.join(say.finite(v) for v in new_values)
+    if say.end:        # C: one test of the sum of (v - v), which is NaN unless every v is finite
+        finite = f"{design.name}_is_number({finite})"
     commit = [(f"{u_history}[{say.field('head')}] = u{say.end}", "state", ""),
               (f"{w_history}[{say.field('head')}] = w{say.end}", "state", "")]
     commit += [(f"{zhat[i]} = zhat_next_{i + 1}{say.end}", "state", "") for i in range(r)]

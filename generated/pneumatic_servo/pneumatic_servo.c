@@ -20,15 +20,15 @@
 #define PNEUMATIC_SERVO_U_MAX 1.0f  /* upper input limit */
 
 /*
- * Whether v is finite, without <math.h>: v - v is 0 for finite v and NaN for an infinity or
- * a NaN, and NaN is the one value for which x <= x is false. (<= rather than ==, so that
- * -Wfloat-equal and MISRA C:2004 rule 13.3 have nothing to say.) IEEE 754 semantics
- * required: -ffast-math or -ffinite-math-only fold this to 1.
+ * Whether v is a number, without <math.h>: NaN is the one value for which v <= v is false.
+ * The step asks it of the sum of (x - x) over its new values: x - x is 0 for a finite x and
+ * NaN for an infinity or a NaN, so the sum is a number exactly when every x is finite.
+ * (<= rather than ==, so that -Wfloat-equal and MISRA C:2004 rule 13.3 have nothing to say.)
+ * IEEE 754 semantics required: -ffast-math or -ffinite-math-only fold this to 1.
  */
-static int pneumatic_servo_is_finite(pneumatic_servo_real_t v)
+static int pneumatic_servo_is_number(pneumatic_servo_real_t v)
 {
-    const pneumatic_servo_real_t difference = v - v;
-    return difference <= difference;
+    return v <= v;
 }
 
 void pneumatic_servo_init(pneumatic_servo_state_t *s)
@@ -48,40 +48,34 @@ void pneumatic_servo_init(pneumatic_servo_state_t *s)
 
 pneumatic_servo_real_t pneumatic_servo_step(pneumatic_servo_state_t *s, pneumatic_servo_real_t y, pneumatic_servo_real_t r)
 {
-    /* y_k and r_k finite, else the sample is dropped */
-    if (!(pneumatic_servo_is_finite(y) && pneumatic_servo_is_finite(r))) {
+    /* ring slot of u_{k-d} and w_{k-d} */
+    const uint32_t slot_d = s->head;
+    /* ring slot of u_{k-ds} and w_{k-ds} */
+    const uint32_t slot_ds = s->head;
+    /* e_k = zhat_1,k - y_k */
+    const pneumatic_servo_real_t e = s->zhat[0] - y;
+    /* (30) u_k = u_{k-d} + (1/b_hat) (-w_{k-d} + sum_i a_mi zhat_i,k + b_m r_k) */
+    const pneumatic_servo_real_t u_unclipped = s->u_history[slot_d] + PNEUMATIC_SERVO_INV_B_HAT * (PNEUMATIC_SERVO_A_M1 * s->zhat[0] - s->w_history[slot_d] + PNEUMATIC_SERVO_A_M2 * s->zhat[1] + PNEUMATIC_SERVO_A_M3 * s->zhat[2] + PNEUMATIC_SERVO_B_M * r);
+    /* u_k clipped to input_limits: the applied input is what is stored */
+    const pneumatic_servo_real_t u = (u_unclipped < PNEUMATIC_SERVO_U_MIN) ? PNEUMATIC_SERVO_U_MIN : ((u_unclipped > PNEUMATIC_SERVO_U_MAX) ? PNEUMATIC_SERVO_U_MAX : u_unclipped);
+    /* (29) w_k = alpha (w_{k-ds} - b_hat u_{k-ds} + b_hat u_k) + K_r e_k, as alpha w_{k-ds} + (alpha b_hat) (u_k - u_{k-ds}) + K_r e_k */
+    const pneumatic_servo_real_t w = PNEUMATIC_SERVO_ALPHA * s->w_history[slot_ds] + PNEUMATIC_SERVO_ALPHA_B_HAT * (u - s->u_history[slot_ds]) + PNEUMATIC_SERVO_K_3 * e;
+    /* zhat_1,k+1 = zhat_1,k + Ts (zhat_2,k + K_1 e_k) */
+    const pneumatic_servo_real_t zhat_next_1 = s->zhat[0] + PNEUMATIC_SERVO_SAMPLE_TIME * (s->zhat[1] + PNEUMATIC_SERVO_K_1 * e);
+    /* zhat_2,k+1 = zhat_2,k + Ts (zhat_3,k + K_2 e_k) */
+    const pneumatic_servo_real_t zhat_next_2 = s->zhat[1] + PNEUMATIC_SERVO_SAMPLE_TIME * (s->zhat[2] + PNEUMATIC_SERVO_K_2 * e);
+    /* zhat_3,k+1 = zhat_3,k + Ts w_k */
+    const pneumatic_servo_real_t zhat_next_3 = s->zhat[2] + PNEUMATIC_SERVO_SAMPLE_TIME * w;
+
+    /* every new value finite, else the sample is dropped (y_k reaches w_k through K_r e_k, K_r != 0, and r_k reaches u_k through b_m r_k) */
+    if (!(pneumatic_servo_is_number((u_unclipped - u_unclipped) + (w - w) + (zhat_next_1 - zhat_next_1) + (zhat_next_2 - zhat_next_2) + (zhat_next_3 - zhat_next_3)))) {
         return s->u_history[(s->head == 0u) ? PNEUMATIC_SERVO_HISTORY_LENGTH - 1u : s->head - 1u];
     }
-    {
-        /* ring slot of u_{k-d} and w_{k-d} */
-        const uint32_t slot_d = s->head;
-        /* ring slot of u_{k-ds} and w_{k-ds} */
-        const uint32_t slot_ds = s->head;
-        /* e_k = zhat_1,k - y_k */
-        const pneumatic_servo_real_t e = s->zhat[0] - y;
-        /* (30) u_k = u_{k-d} + (1/b_hat) (-w_{k-d} + sum_i a_mi zhat_i,k + b_m r_k) */
-        const pneumatic_servo_real_t u_unclipped = s->u_history[slot_d] + PNEUMATIC_SERVO_INV_B_HAT * (PNEUMATIC_SERVO_A_M1 * s->zhat[0] - s->w_history[slot_d] + PNEUMATIC_SERVO_A_M2 * s->zhat[1] + PNEUMATIC_SERVO_A_M3 * s->zhat[2] + PNEUMATIC_SERVO_B_M * r);
-        /* u_k clipped to input_limits: the applied input is what is stored */
-        const pneumatic_servo_real_t u = (u_unclipped < PNEUMATIC_SERVO_U_MIN) ? PNEUMATIC_SERVO_U_MIN : ((u_unclipped > PNEUMATIC_SERVO_U_MAX) ? PNEUMATIC_SERVO_U_MAX : u_unclipped);
-        /* (29) w_k = alpha (w_{k-ds} - b_hat u_{k-ds} + b_hat u_k) + K_r e_k, as alpha w_{k-ds} + (alpha b_hat) (u_k - u_{k-ds}) + K_r e_k */
-        const pneumatic_servo_real_t w = PNEUMATIC_SERVO_ALPHA * s->w_history[slot_ds] + PNEUMATIC_SERVO_ALPHA_B_HAT * (u - s->u_history[slot_ds]) + PNEUMATIC_SERVO_K_3 * e;
-        /* zhat_1,k+1 = zhat_1,k + Ts (zhat_2,k + K_1 e_k) */
-        const pneumatic_servo_real_t zhat_next_1 = s->zhat[0] + PNEUMATIC_SERVO_SAMPLE_TIME * (s->zhat[1] + PNEUMATIC_SERVO_K_1 * e);
-        /* zhat_2,k+1 = zhat_2,k + Ts (zhat_3,k + K_2 e_k) */
-        const pneumatic_servo_real_t zhat_next_2 = s->zhat[1] + PNEUMATIC_SERVO_SAMPLE_TIME * (s->zhat[2] + PNEUMATIC_SERVO_K_2 * e);
-        /* zhat_3,k+1 = zhat_3,k + Ts w_k */
-        const pneumatic_servo_real_t zhat_next_3 = s->zhat[2] + PNEUMATIC_SERVO_SAMPLE_TIME * w;
-
-        /* every new value finite, else the sample is dropped */
-        if (!(pneumatic_servo_is_finite(u_unclipped) && pneumatic_servo_is_finite(w) && pneumatic_servo_is_finite(zhat_next_1) && pneumatic_servo_is_finite(zhat_next_2) && pneumatic_servo_is_finite(zhat_next_3))) {
-            return s->u_history[(s->head == 0u) ? PNEUMATIC_SERVO_HISTORY_LENGTH - 1u : s->head - 1u];
-        }
-        s->u_history[s->head] = u;
-        s->w_history[s->head] = w;
-        s->zhat[0] = zhat_next_1;
-        s->zhat[1] = zhat_next_2;
-        s->zhat[2] = zhat_next_3;
-        s->head = (s->head + 1u < PNEUMATIC_SERVO_HISTORY_LENGTH) ? s->head + 1u : 0u;
-        return u;
-    }
+    s->u_history[s->head] = u;
+    s->w_history[s->head] = w;
+    s->zhat[0] = zhat_next_1;
+    s->zhat[1] = zhat_next_2;
+    s->zhat[2] = zhat_next_3;
+    s->head = (s->head + 1u < PNEUMATIC_SERVO_HISTORY_LENGTH) ? s->head + 1u : 0u;
+    return u;
 }

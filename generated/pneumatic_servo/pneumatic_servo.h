@@ -35,7 +35,7 @@
  *
  * Cost of one pneumatic_servo_step: 14 additions, 13 multiplications, 0 divisions, 2 comparisons
  * (observer: 9 additions, 8 multiplications; the paper counts 11 and 9),
- * plus 7 finiteness checks and the ring index arithmetic.
+ * plus 5 finiteness checks and the ring index arithmetic.
  * State: sizeof(pneumatic_servo_state_t) = 24 bytes where float and uint32_t are aligned to their size.
  *
  * C99 (and C++), no dynamic memory, no globals, no I/O, no library calls.

@@ -16,15 +16,15 @@
 #define THIRD_ORDER_K_2 (-1000.0)  /* K_2 */
 
 /*
- * Whether v is finite, without <math.h>: v - v is 0 for finite v and NaN for an infinity or
- * a NaN, and NaN is the one value for which x <= x is false. (<= rather than ==, so that
- * -Wfloat-equal and MISRA C:2004 rule 13.3 have nothing to say.) IEEE 754 semantics
- * required: -ffast-math or -ffinite-math-only fold this to 1.
+ * Whether v is a number, without <math.h>: NaN is the one value for which v <= v is false.
+ * The step asks it of the sum of (x - x) over its new values: x - x is 0 for a finite x and
+ * NaN for an infinity or a NaN, so the sum is a number exactly when every x is finite.
+ * (<= rather than ==, so that -Wfloat-equal and MISRA C:2004 rule 13.3 have nothing to say.)
+ * IEEE 754 semantics required: -ffast-math or -ffinite-math-only fold this to 1.
  */
-static int third_order_is_finite(third_order_real_t v)
+static int third_order_is_number(third_order_real_t v)
 {
-    const third_order_real_t difference = v - v;
-    return difference <= difference;
+    return v <= v;
 }
 
 void third_order_init(third_order_state_t *s)
@@ -44,35 +44,29 @@ void third_order_init(third_order_state_t *s)
 
 third_order_real_t third_order_step(third_order_state_t *s, third_order_real_t y, third_order_real_t r)
 {
-    /* y_k and r_k finite, else the sample is dropped */
-    if (!(third_order_is_finite(y) && third_order_is_finite(r))) {
+    /* ring slot of u_{k-d} and w_{k-d} */
+    const uint32_t slot_d = s->head;
+    /* ring slot of u_{k-ds} and w_{k-ds} */
+    const uint32_t slot_ds = (s->head >= THIRD_ORDER_TDO_DELAY) ? s->head - THIRD_ORDER_TDO_DELAY : s->head + (THIRD_ORDER_HISTORY_LENGTH - THIRD_ORDER_TDO_DELAY);
+    /* e_k = zhat_1,k - y_k */
+    const third_order_real_t e = s->zhat[0] - y;
+    /* (30) u_k = u_{k-d} + (1/b_hat) (-w_{k-d} + sum_i a_mi zhat_i,k + b_m r_k) */
+    const third_order_real_t u = s->u_history[slot_d] + THIRD_ORDER_INV_B_HAT * (THIRD_ORDER_A_M1 * s->zhat[0] - s->w_history[slot_d] + THIRD_ORDER_A_M2 * s->zhat[1] + THIRD_ORDER_B_M * r);
+    /* (29) w_k = alpha (w_{k-ds} - b_hat u_{k-ds} + b_hat u_k) + K_r e_k, as alpha w_{k-ds} + (alpha b_hat) (u_k - u_{k-ds}) + K_r e_k */
+    const third_order_real_t w = THIRD_ORDER_ALPHA * s->w_history[slot_ds] + THIRD_ORDER_ALPHA_B_HAT * (u - s->u_history[slot_ds]) + THIRD_ORDER_K_2 * e;
+    /* zhat_1,k+1 = zhat_1,k + Ts (zhat_2,k + K_1 e_k) */
+    const third_order_real_t zhat_next_1 = s->zhat[0] + THIRD_ORDER_SAMPLE_TIME * (s->zhat[1] + THIRD_ORDER_K_1 * e);
+    /* zhat_2,k+1 = zhat_2,k + Ts w_k */
+    const third_order_real_t zhat_next_2 = s->zhat[1] + THIRD_ORDER_SAMPLE_TIME * w;
+
+    /* every new value finite, else the sample is dropped (y_k reaches w_k through K_r e_k, K_r != 0, and r_k reaches u_k through b_m r_k) */
+    if (!(third_order_is_number((u - u) + (w - w) + (zhat_next_1 - zhat_next_1) + (zhat_next_2 - zhat_next_2)))) {
         return s->u_history[(s->head == 0u) ? THIRD_ORDER_HISTORY_LENGTH - 1u : s->head - 1u];
     }
-    {
-        /* ring slot of u_{k-d} and w_{k-d} */
-        const uint32_t slot_d = s->head;
-        /* ring slot of u_{k-ds} and w_{k-ds} */
-        const uint32_t slot_ds = (s->head >= THIRD_ORDER_TDO_DELAY) ? s->head - THIRD_ORDER_TDO_DELAY : s->head + (THIRD_ORDER_HISTORY_LENGTH - THIRD_ORDER_TDO_DELAY);
-        /* e_k = zhat_1,k - y_k */
-        const third_order_real_t e = s->zhat[0] - y;
-        /* (30) u_k = u_{k-d} + (1/b_hat) (-w_{k-d} + sum_i a_mi zhat_i,k + b_m r_k) */
-        const third_order_real_t u = s->u_history[slot_d] + THIRD_ORDER_INV_B_HAT * (THIRD_ORDER_A_M1 * s->zhat[0] - s->w_history[slot_d] + THIRD_ORDER_A_M2 * s->zhat[1] + THIRD_ORDER_B_M * r);
-        /* (29) w_k = alpha (w_{k-ds} - b_hat u_{k-ds} + b_hat u_k) + K_r e_k, as alpha w_{k-ds} + (alpha b_hat) (u_k - u_{k-ds}) + K_r e_k */
-        const third_order_real_t w = THIRD_ORDER_ALPHA * s->w_history[slot_ds] + THIRD_ORDER_ALPHA_B_HAT * (u - s->u_history[slot_ds]) + THIRD_ORDER_K_2 * e;
-        /* zhat_1,k+1 = zhat_1,k + Ts (zhat_2,k + K_1 e_k) */
-        const third_order_real_t zhat_next_1 = s->zhat[0] + THIRD_ORDER_SAMPLE_TIME * (s->zhat[1] + THIRD_ORDER_K_1 * e);
-        /* zhat_2,k+1 = zhat_2,k + Ts w_k */
-        const third_order_real_t zhat_next_2 = s->zhat[1] + THIRD_ORDER_SAMPLE_TIME * w;
-
-        /* every new value finite, else the sample is dropped */
-        if (!(third_order_is_finite(u) && third_order_is_finite(w) && third_order_is_finite(zhat_next_1) && third_order_is_finite(zhat_next_2))) {
-            return s->u_history[(s->head == 0u) ? THIRD_ORDER_HISTORY_LENGTH - 1u : s->head - 1u];
-        }
-        s->u_history[s->head] = u;
-        s->w_history[s->head] = w;
-        s->zhat[0] = zhat_next_1;
-        s->zhat[1] = zhat_next_2;
-        s->head = (s->head + 1u < THIRD_ORDER_HISTORY_LENGTH) ? s->head + 1u : 0u;
-        return u;
-    }
+    s->u_history[s->head] = u;
+    s->w_history[s->head] = w;
+    s->zhat[0] = zhat_next_1;
+    s->zhat[1] = zhat_next_2;
+    s->head = (s->head + 1u < THIRD_ORDER_HISTORY_LENGTH) ? s->head + 1u : 0u;
+    return u;
 }

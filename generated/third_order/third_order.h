@@ -35,7 +35,7 @@
  *
  * Cost of one third_order_step: 11 additions, 10 multiplications, 0 divisions, 0 comparisons
  * (observer: 7 additions, 6 multiplications; the paper counts 8 and 7),
- * plus 6 finiteness checks and the ring index arithmetic.
+ * plus 4 finiteness checks and the ring index arithmetic.
  * State: sizeof(third_order_state_t) = 184 bytes where double and uint32_t are aligned to their size.
  *
  * C99 (and C++), no dynamic memory, no globals, no I/O, no library calls.

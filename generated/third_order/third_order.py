@@ -55,9 +55,6 @@ class Controller:
         u_history = self._u_history
         w_history = self._w_history
         head = self._head
-        # y_k and r_k finite, else the sample is dropped
-        if not (isfinite(y) and isfinite(r)):
-            return u_history[head - 1]
         # ring slots are negative for entries before head: a negative index wraps the ring
         slot_d = head - TDC_DELAY  # ring slot of u_{k-d} and w_{k-d}
         slot_ds = head - TDO_DELAY  # ring slot of u_{k-ds} and w_{k-ds}
@@ -71,7 +68,7 @@ class Controller:
         zhat_next_1 = zhat[0] + SAMPLE_TIME * (zhat[1] + K_1 * e)
         # zhat_2,k+1 = zhat_2,k + Ts w_k
         zhat_next_2 = zhat[1] + SAMPLE_TIME * w
-        # every new value finite, else the sample is dropped
+        # every new value finite, else the sample is dropped (y_k reaches w_k through K_r e_k, K_r != 0, and r_k reaches u_k through b_m r_k)
         if not (isfinite(u) and isfinite(w) and isfinite(zhat_next_1) and isfinite(zhat_next_2)):
             return u_history[head - 1]
         u_history[head] = u

@@ -1,0 +1,167 @@
+"""`make firmware`: per plant, a folder a firmware engineer copies into a project.
+
+    python -m toolchain.firmware [OUTDIR] [--plants FILE ...] [--precision float|double] [--force]
+
+For every plant file with a design block (default: plants/*.yaml), OUTDIR/NAME/ (default
+firmware/NAME/) holds NAME.h and NAME.c, as `iol-gen generate` writes them, and main.c: a
+minimal example that calls NAME_step once per sample, whose header comment is the integration
+note (call rate, state size, units, precision, non-finite and saturation behaviour, compile
+flags). Every plant is generated before anything is written; each folder is replaced
+atomically. A design that fails its checks stops the run unless --force is given (then the
+note lists the failures).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import textwrap
+from pathlib import Path
+from typing import Sequence
+
+from .errors import PlantError
+from .lower import PRECISIONS, lower, operation_counts, state_bytes
+from .output import write_folder
+from .pipeline import Generation, generate, load_and_analyze
+from .render import TEMPLATES, _environment
+from .spec import load_plant
+
+EXAMPLE_TEMPLATE = "c/example_main.c.jinja"
+EXAMPLE_SAMPLES = 1000                   # samples the example's main runs before it returns
+REQUIRED_FLAGS = ["-ffp-contract=off"]   # the generated numbers depend on it (see NAME.h)
+STRICT_FLAGS = ["-std=c99", "-pedantic", "-Wall", "-Wextra", "-Werror", "-Wconversion",
+                "-Wdouble-promotion", "-O2", *REQUIRED_FLAGS]
+CORTEX_M4F_FLAGS = ["-mcpu=cortex-m4", "-mthumb", "-mfpu=fpv4-sp-d16", "-mfloat-abi=hard"]
+NOTE_WIDTH = 90                          # characters of a wrapped line of the note
+
+
+def firmware_plants(folder: Path) -> list[Path]:
+    """The plant files in `folder` that have a design block, sorted by name."""
+    return [path for path in sorted(Path(folder).glob("*.yaml"))
+            if load_plant(path).design is not None]
+
+
+def firmware_generation(path: Path, precision: str | None = None, force: bool = False) -> Generation:
+    """The generated controller of one plant file, in `precision` (default: the file's)."""
+    plant, analysis = load_and_analyze(path)
+    if plant.design is None:
+        raise plant.error("design", "the plant file has no design block; it is needed to generate a controller")
+    if precision is not None:
+        if precision not in PRECISIONS:
+            raise PlantError(f"must be one of {', '.join(sorted(PRECISIONS))}, got {precision!r}",
+                             key="--precision")
+        plant = dataclasses.replace(plant, design=dataclasses.replace(plant.design, precision=precision))
+    return generate(plant, analysis, force=force)
+
+
+def firmware_files(generation: Generation) -> dict[str, str]:
+    """NAME.h, NAME.c and the example main.c of one generated controller."""
+    name = generation.plant.name
+    files = {f"{name}.h": generation.files[f"{name}.h"], f"{name}.c": generation.files[f"{name}.c"],
+             "main.c": render_example(generation)}
+    return dict(sorted(files.items()))
+
+
+def render_example(generation: Generation) -> str:
+    """main.c with the integration note, rendered with the same Jinja2 settings as render.py."""
+    spec = lower(generation.design)
+    template = _environment().from_string((TEMPLATES / EXAMPLE_TEMPLATE).read_text(encoding="utf-8"))
+    return template.render(spec=spec, counts=operation_counts(spec), state_bytes=state_bytes(spec),
+                           note=_note(generation), template=f"templates/{EXAMPLE_TEMPLATE}")
+
+
+def package(paths: Sequence[Path], out_dir: Path, precision: str | None = None,
+            force: bool = False) -> list[Path]:
+    """Write OUTDIR/NAME/ for every plant file; returns the folders written."""
+    generations = [firmware_generation(path, precision, force) for path in paths]
+    names = [g.plant.name for g in generations]
+    repeated = sorted({name for name in names if names.count(name) > 1})
+    if repeated:
+        raise PlantError(f"two plant files are named {', '.join(repeated)}; each needs its own folder",
+                         key="name")
+    folders = []
+    for generation in generations:
+        folder = Path(out_dir) / generation.plant.name
+        write_folder(firmware_files(generation), folder)
+        folders.append(folder)
+    return folders
+
+
+def _note(generation: Generation) -> dict:
+    """The printed pieces of the integration note (the template lays them out)."""
+    design, plant = generation.design, generation.plant
+    output = f"{plant.outputs[0]} = {_comment_safe(str(plant.h[0]))} (h[0] of the plant file)"
+    if design.precision == "double":
+        precision = ("On an FPU with single precision only (Cortex-M4F, M33) double runs in "
+                     "software helpers (__aeabi_dadd ...): use design.precision: float, or "
+                     "python -m toolchain.firmware --precision float.")
+    else:
+        precision = ("Single precision runs on the FPU of a Cortex-M4F or M33; nothing is "
+                     "promoted to double.")
+    if design.input_limits is None:
+        saturation = ("none in the controller. TDC needs the input that was really applied in "
+                      "its delay line: where the actuator saturates, set design.input_limits "
+                      "and regenerate, rather than clipping the returned value.")
+    else:
+        low, high = design.input_limits
+        saturation = (f"the returned u is clipped to [{float(low)!r}, {float(high)!r}] "
+                      "(design.input_limits), and the clipped value is what the delay line holds: "
+                      "apply it unchanged.")
+    if design.checks.passed:
+        checks = ["Design checks: passed (iol-gen checks the design before it generates code)."]
+    else:
+        checks = ["Design checks FAILED; generated anyway (--force):"]
+        for failure in design.checks.failures:
+            lines = _wrap(_comment_safe(failure), NOTE_WIDTH - 4)
+            checks += [f"  - {lines[0]}", *(f"    {line}" for line in lines[1:])]
+    return {
+        "sample_time": repr(float(design.sample_time)),
+        "rate": f"{1.0 / design.sample_time:g}",
+        "output": output,
+        "input": str(plant.inputs[0]),
+        "precision": _wrap(precision, NOTE_WIDTH),
+        "saturation": _wrap(saturation, NOTE_WIDTH),
+        "required_flags": " ".join(REQUIRED_FLAGS),
+        "cortex_m4f_flags": " ".join(CORTEX_M4F_FLAGS),
+        "strict_flags": _wrap(" ".join(STRICT_FLAGS), NOTE_WIDTH - 6),
+        "checks": checks,
+        "example_samples": EXAMPLE_SAMPLES,
+    }
+
+
+def _wrap(text: str, width: int) -> list[str]:
+    return textwrap.wrap(text, width, break_long_words=False, break_on_hyphens=False)
+
+
+def _comment_safe(text: str) -> str:
+    """Text that cannot end the C comment it is printed in."""
+    return text.replace("*/", "* /")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m toolchain.firmware", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("out_dir", nargs="?", type=Path, default=Path("firmware"), metavar="OUTDIR",
+                        help="where the per-plant folders go (default: firmware)")
+    parser.add_argument("--plants", nargs="+", type=Path, metavar="FILE",
+                        help="plant files (default: every plants/*.yaml with a design block)")
+    parser.add_argument("--precision", choices=sorted(PRECISIONS),
+                        help="override design.precision of every plant")
+    parser.add_argument("--force", action="store_true",
+                        help="package a design whose checks fail (the note lists the failures)")
+    args = parser.parse_args(argv)
+    try:
+        if args.plants is None and not Path("plants").is_dir():
+            raise PlantError("no plants/ folder here: run from the repository, or name the files "
+                             "with --plants", key="--plants")
+        paths = args.plants if args.plants is not None else firmware_plants(Path("plants"))
+        for folder in package(paths, args.out_dir, args.precision, args.force):
+            print(f"wrote {folder}/")
+    except PlantError as error:
+        print(f"firmware: error: {error}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
