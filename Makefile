@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench generate paper firmware fuzz clean
+.PHONY: demo test bench generate verify paper firmware fuzz clean
 
 # plants with a design block get checked-in generated code
 DESIGNED := $(shell grep -l '^design:' plants/*.yaml)
@@ -31,6 +31,18 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/run.py
+
+# every plant with a design: a fresh generation and the checked-in copy, against the CasADi reference
+verify: $(STAMP)
+	@for plant in $(DESIGNED); do \
+	    name=$$(basename $$plant .yaml); \
+	    $(BIN)/iol-gen verify $$plant || exit 1; \
+	    $(BIN)/iol-gen verify $$plant --generated generated/$$name || exit 1; \
+	done
+
+# the paper's simulation study (Figs. 1-2) and the pneumatic experiment (Figs. 4-6), written to results/
+paper: $(STAMP)
+	$(BIN)/python -m toolchain.paper
 
 # per plant, a folder to copy into a firmware project: NAME.h, NAME.c and an example main.c
 FIRMWARE_FLAGS ?= --force

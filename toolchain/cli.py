@@ -2,18 +2,25 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
-from typing import Sequence
-
+import tempfile
+import time
 from pathlib import Path
+from typing import Callable, Sequence
 
 from .analysis import AnalysisLimits
-from .design import format_checks
+from .design import Design, format_checks
 from .errors import PlantError
 from .expr import Limits
-from .pipeline import Generation, generate, load_and_analyze, write_generation
+from .pipeline import Generation, design_for, generate, load_and_analyze, write_generation
+from .reference import parameter_values
 from .report import analysis_json, analysis_text
+from .simulate import CONTROLLERS, SimulationResult, plot_result, result_json, simulate, write_csv
+from .verify import generated_step, verification_json, verification_text, verify
+
+PROGRESS_AFTER_SECONDS = 2.0     # a run that takes longer reports its progress on stderr
 
 DESCRIPTION = """\
 iol-gen: input/output linearization by time delay control (TDC) with a time delay observer (TDO).
@@ -32,8 +39,14 @@ examples:
   iol-gen analyze plants/third_order.yaml    the normal form and zero dynamics, as equations
   iol-gen analyze plants/third_order.yaml --json
                                              the same as one JSON object (the contract's keys)
+  iol-gen simulate plants/third_order.yaml --plot run.png
+                                             the closed loop (TDC + TDO) against the reference model
+  iol-gen simulate plants/third_order.yaml --controller numdiff --noise 0.01 --json
+  iol-gen verify plants/third_order.yaml     the generated C and Python against the CasADi reference
 
-exit codes: 0 success (also when the relative degree is not well defined: that is a result),
+exit codes: 0 success (also when the relative degree is not well defined, or a simulated loop
+              diverges: those are results),
+            1 verify: the generated code does not match the reference law,
             2 a problem with the plant file or the command line (one line names file, line and key),
             3 an internal error (a bug: please report it with the plant file)
 """
@@ -87,7 +100,85 @@ def _parser() -> argparse.ArgumentParser:
     analyze_cmd.add_argument("plant", metavar="PLANT.yaml")
     analyze_cmd.add_argument("--json", action="store_true", help="print one JSON object instead of equations")
     _add_limits(analyze_cmd)
+
+    sim = commands.add_parser(
+        "simulate", help="the closed loop: plant integrated by CasADi, controller sampled every sample_time",
+        description="Run the closed loop over simulation.duration: the plant integrated by CasADi (CVODES, or\n"
+                    "RK4 as simulation.integrator says), the controller sampled every design.sample_time with the\n"
+                    "input held in between. Tracking compares y(t_k) with the reference model's y_m(t_k). A loop\n"
+                    "that blows up is reported as \"diverged\": true (exit 0). A design whose checks fail is\n"
+                    "simulated anyway (the failures are printed on stderr).",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="controllers: tdo (TDC + TDO, the paper's method), numdiff (the same TDC fed with filtered\n"
+               "  backward differences, design.numdiff.cutoff), pid (design.pid)\n"
+               "--json prints the contract's keys (controller, diverged, tracking_rms, tracking_max,\n"
+               "  final_output, max_abs_input, samples) and implementation, noise_amplitude,\n"
+               "  plant_parameters, checks_passed. Runs longer than a few seconds report progress on stderr.")
+    sim.add_argument("plant", metavar="PLANT.yaml")
+    sim.add_argument("--controller", choices=CONTROLLERS, default="tdo", help="default %(default)s")
+    sim.add_argument("--implementation", choices=("reference", "c", "python"), default="reference",
+                     help="which tdo runs: the CasADi reference law (default), the generated C (compiled with "
+                          "the system C compiler, loaded with ctypes) or the generated Python")
+    sim.add_argument("--noise", type=_non_negative, metavar="A",
+                     help="amplitude of the measurement noise, overriding simulation.noise.amplitude "
+                          "(uniform: +-A; gaussian: sigma A)")
+    sim.add_argument("--plant-param", action="append", type=_assignment, default=[], metavar="NAME=VALUE",
+                     help="change a parameter of the simulated plant only, the design staying as it is "
+                          "(model mismatch); repeatable")
+    sim.add_argument("--duration", type=_positive, metavar="S", help="override simulation.duration [s]")
+    sim.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+    sim.add_argument("--csv", type=Path, metavar="FILE", help="write the trajectory, one row per sample")
+    sim.add_argument("--plot", type=Path, metavar="FILE.png",
+                     help="plot y against y_m, the other states, u and the estimated derivatives (PNG)")
+    _add_limits(sim)
+
+    ver = commands.add_parser(
+        "verify", help="the generated C and Python against the CasADi reference law, sample by sample",
+        description="Close the loop of the simulation block through the CasADi reference law; feed the same "
+                    "measured y_k and command r_k to the generated C (compiled with $CC or gcc -std=c99 -O2 "
+                    "-ffp-contract=off, loaded with ctypes) and to the generated Python; compare their u_k "
+                    "with the reference's. Passes within 1e-9 of the largest |u| in double arithmetic; a float "
+                    "C within 6 standard deviations of a rounding-noise model of the float step (README). "
+                    "Exit 0 when it passes, 1 when it does not.")
+    ver.add_argument("plant", metavar="PLANT.yaml")
+    ver.add_argument("--generated", type=Path, metavar="DIR",
+                     help="verify NAME.h, NAME.c, NAME.py in DIR (e.g. generated/NAME, the checked-in copy) "
+                          "instead of freshly generated files")
+    ver.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+    _add_limits(ver)
     return parser
+
+
+def _assignment(text: str) -> tuple[str, float]:
+    """NAME=VALUE of --plant-param."""
+    name, equals, value = text.partition("=")
+    try:
+        if not (equals and name.strip()):
+            raise ValueError
+        return name.strip(), float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE with a number VALUE, got {text!r}") from None
+
+
+def _non_negative(text: str) -> float:
+    value = _number(text)
+    if not value >= 0:
+        raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text!r}")
+    return value
+
+
+def _positive(text: str) -> float:
+    value = _number(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be a number > 0, got {text!r}")
+    return value
+
+
+def _number(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
 
 
 def _add_generation_options(parser: argparse.ArgumentParser) -> None:
@@ -154,7 +245,85 @@ def _analyze(args: argparse.Namespace) -> int:
     return 0
 
 
-HANDLERS = {"run": _run, "analyze": _analyze, "generate": _generate}
+def _progress(label: str) -> Callable[[float], None]:
+    """Progress on stderr, once a run has taken PROGRESS_AFTER_SECONDS (stdout stays the result)."""
+    start = time.monotonic()
+
+    def report(fraction: float) -> None:
+        elapsed = time.monotonic() - start
+        if elapsed >= PROGRESS_AFTER_SECONDS:
+            print(f"iol-gen: {label}: {fraction:.0%} after {elapsed:.0f} s", file=sys.stderr, flush=True)
+    return report
+
+
+def _note_failed_checks(design: Design) -> None:
+    if not design.checks.passed:
+        print("iol-gen: note: the design fails its checks (simulated anyway):\n  - "
+              + "\n  - ".join(design.checks.failures), file=sys.stderr)
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    plant, analysis = _load(args)
+    overrides = dict(args.plant_param)
+    parameter_values(plant, overrides, simulated=True)            # an unknown name fails here, located
+    if args.duration is not None:
+        if plant.simulation is None:
+            raise plant.error("simulation", "simulating needs the simulation block (duration, ...)")
+        plant = dataclasses.replace(plant, simulation=dataclasses.replace(plant.simulation, duration=args.duration))
+    if args.implementation != "reference" and args.controller != "tdo":
+        raise PlantError(f"--implementation {args.implementation} is a tdo controller; "
+                         f"--controller {args.controller} has only its built-in one", plant.file, "--implementation")
+    design = design_for(plant, analysis, force=True)
+    _note_failed_checks(design)
+    with tempfile.TemporaryDirectory(prefix="iol-gen-simulate-") as scratch:
+        step = None if args.implementation == "reference" else \
+            generated_step(plant, analysis, args.implementation, Path(scratch))
+        result = simulate(plant, design, args.controller, args.noise, overrides, step=step,
+                          progress=_progress(f"simulating {plant.name}"))
+    for option, path, write in (("--csv", args.csv, write_csv), ("--plot", args.plot, plot_result)):
+        if path is not None:
+            try:
+                write(result, path)
+            except OSError as exc:
+                raise PlantError(f"cannot write {path}: {exc.strerror or exc}", plant.file, option) from None
+    noise = plant.simulation.noise_amplitude if args.noise is None else args.noise
+    if args.json:
+        summary = {**result_json(result), "implementation": args.implementation if args.controller == "tdo" else None,
+                   "noise_amplitude": noise, "plant_parameters": overrides, "checks_passed": design.checks.passed}
+        print(json.dumps(summary, indent=2))
+    else:
+        print(_simulation_text(plant.name, result, args.implementation, noise, plant.simulation.noise_kind,
+                               design.sample_time), end="")
+        for path in (args.csv, args.plot):
+            if path is not None:
+                print(f"wrote {path}")
+    return 0
+
+
+def _simulation_text(name: str, result: SimulationResult, implementation: str, noise: float, noise_kind: str,
+                     sample_time: float) -> str:
+    law = {"reference": "the CasADi reference law", "c": "the generated C", "python": "the generated Python"}
+    which = f"tdo ({law[implementation]})" if result.controller == "tdo" else result.controller
+    lines = [f"simulate {name}: {which}, {result.samples} samples of {sample_time:g} s, "
+             f"{noise_kind} measurement noise {noise:g}",
+             f"  tracking y - y_m: rms {result.tracking_rms:.4g}, max {result.tracking_max:.4g}",
+             f"  final output {result.final_output:.6g}, largest |u| {result.max_abs_input:.4g}"]
+    if result.diverged:
+        lines.append(f"  DIVERGED at t = {result.t[-1]:.4g} s (the run stopped there)")
+    return "\n".join(lines) + "\n"
+
+
+def _verify(args: argparse.Namespace) -> int:
+    plant, analysis = _load(args)
+    verification = verify(plant, analysis, args.generated)
+    if args.json:
+        print(json.dumps(verification_json(verification), indent=2))
+    else:
+        print(verification_text(verification), end="")
+    return 0 if verification.passed else 1
+
+
+HANDLERS = {"run": _run, "analyze": _analyze, "generate": _generate, "simulate": _simulate, "verify": _verify}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -13,9 +13,11 @@ from __future__ import annotations
 
 import csv
 import math
+import os
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Mapping, Sequence
+from typing import IO, Callable, Mapping, Sequence
 
 import casadi as ca
 import numpy as np
@@ -298,20 +300,24 @@ def _estimate_names(result: SimulationResult) -> list[str]:
 
 
 def write_csv(result: SimulationResult, path: str | Path) -> None:
-    """One row per sample: t, r, y, y_measured, y_m, u, the states, the derivative estimates."""
+    """One row per sample: t, r, y, y_measured, y_m, u, the states, the derivative estimates.
+    Written atomically (a temporary sibling, then renamed)."""
     out = result.output_name
     header = ["t", "r", out, f"{out}_measured", f"{out}_m", "u", *result.state_names, *_estimate_names(result)]
     columns = [result.t, result.r, result.y, result.y_measured, result.y_m, result.u,
                *result.x.T, *result.derivative_estimates.T]
-    with open(path, "w", newline="") as handle:
+
+    def write(handle) -> None:
         writer = csv.writer(handle)
         writer.writerow(header)
         for row in zip(*columns):
             writer.writerow([repr(float(v)) for v in row])
+    _write_atomically(path, write, binary=False)
 
 
 def plot_result(results: SimulationResult | Sequence[SimulationResult], path: str | Path) -> None:
-    """PNG in the layout of the paper's Figs. 1-2: y against y_m, the other states, u, the estimates."""
+    """PNG in the layout of the paper's Figs. 1-2: y against y_m, the other states, u, the estimates.
+    Written atomically (a temporary sibling, then renamed)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -349,4 +355,23 @@ def plot_result(results: SimulationResult | Sequence[SimulationResult], path: st
     title = ", ".join(f"{run.controller}{' (diverged)' if run.diverged else ''}" for run in runs)
     figure.suptitle(title)
     figure.tight_layout()
-    figure.savefig(path, dpi=100)
+    _write_atomically(path, lambda handle: figure.savefig(handle, format="png", dpi=100), binary=True)
+
+
+def _write_atomically(path: str | Path, write: Callable[[IO], None], binary: bool) -> None:
+    """Replace `path` by what `write(handle)` writes, through a temporary sibling and a rename."""
+    target = Path(path)
+    handle = tempfile.NamedTemporaryFile("wb" if binary else "w", delete=False, dir=target.parent,
+                                         prefix=f".{target.name}.", **({} if binary else {"newline": "", "encoding": "utf-8"}))
+    try:
+        with handle:
+            write(handle)
+            handle.flush()
+            os.fsync(handle.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(handle.name, 0o666 & ~umask)          # as open() would create it, not 0600
+        os.replace(handle.name, target)
+    except BaseException:
+        Path(handle.name).unlink(missing_ok=True)
+        raise

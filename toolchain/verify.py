@@ -1,0 +1,386 @@
+"""Verification (stage 6): the generated C and Python against the CasADi reference law, sample by sample.
+
+The loop is closed through the reference law (`simulate` with the 'tdo' controller: the plant
+integrated by CasADi with the reference's u). At every sample the same measured y_k and command
+r_k then go to the compiled C step and to the generated Python step, and their u_k are compared
+with the reference's. One shared y sequence, not three loops: separately closed loops drift apart
+through the plant (the paper's design has a slowly unstable mode), which says nothing about the code.
+
+Tolerances (max over the run of |u - u_ref|):
+- double arithmetic (the C of a double design, and the Python, which always computes in double):
+  1e-9 times the largest |u_ref| of the run;
+- the C of a float design: `float_tolerance`, a rounding-noise model of the float step carried
+  through the law's own dynamics.
+"""
+from __future__ import annotations
+
+import ctypes
+import dataclasses
+import importlib.util
+import itertools
+import math
+import os
+import shutil
+import subprocess
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+import casadi as ca
+import numpy as np
+
+from .analysis import Analysis
+from .design import Design
+from .errors import PlantError
+from .pipeline import design_for, generate
+from .reference import law_state_layout, reference_law
+from .simulate import SimulationResult, simulate
+from .spec import PlantSpec
+
+DOUBLE_RELATIVE_TOLERANCE = 1e-9        # of the largest |u_ref|: double arithmetic
+FLOAT_UNIT_ROUNDOFF = 2.0 ** -24        # IEEE single, round to nearest
+CONFIDENCE = 6.0                        # standard deviations of the rounding-noise model
+C_FLAGS = ("-std=c99", "-O2", "-ffp-contract=off", "-fPIC", "-shared")
+REAL_BYTES = {"double": 8, "float": 4}
+_loaded = itertools.count()             # distinct names for every library and module loaded
+
+
+class GeneratedCodeError(Exception):
+    """The generated code could not be compiled, loaded or run."""
+
+
+# ---------------------------------------------------------------- loading the generated code
+
+def c_compiler() -> str:
+    """$CC, else gcc, else cc; a PlantError (key CC) when there is none."""
+    compiler = os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
+    if not compiler:
+        raise PlantError("no C compiler found: install gcc or set CC", key="CC")
+    return compiler
+
+
+class CompiledController:
+    """The generated C step in a shared library, loaded with ctypes: `step(y, r) -> u`.
+
+    The state is a byte buffer of sizeof(NAME_state_t), which a two-line helper compiled beside the
+    generated file reports (the generated files are not touched).
+    """
+
+    def __init__(self, library: Path, name: str, precision: str):
+        lib = ctypes.CDLL(str(library))
+        real = ctypes.c_double if precision == "double" else ctypes.c_float
+        lib.iolgen_verify_state_size.restype = ctypes.c_size_t
+        lib.iolgen_verify_real_size.restype = ctypes.c_size_t
+        real_bytes = lib.iolgen_verify_real_size()
+        if real_bytes != REAL_BYTES[precision]:
+            raise GeneratedCodeError(f"{name}_real_t has {real_bytes} bytes, but the design says "
+                                     f"precision: {precision} ({REAL_BYTES[precision]} bytes)")
+        try:
+            self._init = getattr(lib, f"{name}_init")
+            self._step = getattr(lib, f"{name}_step")
+        except AttributeError as exc:
+            raise GeneratedCodeError(f"the compiled C lacks a symbol: {exc}") from None
+        self._init.argtypes, self._init.restype = [ctypes.c_void_p], None
+        self._step.argtypes, self._step.restype = [ctypes.c_void_p, real, real], real
+        self._state = ctypes.create_string_buffer(lib.iolgen_verify_state_size())
+        self._init(self._state)
+
+    def step(self, y: float, r: float) -> float:
+        return float(self._step(self._state, y, r))
+
+
+def compile_controller(source_dir: Path, name: str, precision: str, build_dir: Path,
+                       compiler: str | None = None) -> CompiledController:
+    """Compile source_dir/NAME.c with `gcc -std=c99 -O2 -ffp-contract=off -fPIC -shared` and load it."""
+    build_dir = Path(build_dir)
+    build_dir.mkdir(parents=True, exist_ok=True)
+    probe = build_dir / "iolgen_verify_probe.c"
+    probe.write_text(f'#include <stddef.h>\n#include "{name}.h"\n'
+                     "size_t iolgen_verify_state_size(void);\n"
+                     "size_t iolgen_verify_real_size(void);\n"
+                     f"size_t iolgen_verify_state_size(void) {{ return sizeof({name}_state_t); }}\n"
+                     f"size_t iolgen_verify_real_size(void) {{ return sizeof({name}_real_t); }}\n")
+    library = build_dir / f"lib{name}_{next(_loaded)}.so"
+    command = [compiler or c_compiler(), *C_FLAGS, "-I", str(source_dir), "-o", str(library),
+               str(Path(source_dir) / f"{name}.c"), str(probe)]
+    try:
+        built = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        raise GeneratedCodeError(f"cannot run the C compiler {command[0]}: {exc}") from None
+    if built.returncode != 0:
+        first = "\n".join(built.stderr.strip().splitlines()[:10])
+        raise GeneratedCodeError(f"the C does not compile ({' '.join(command[:len(C_FLAGS) + 1])}):\n{first}")
+    return CompiledController(library, name, precision)
+
+
+def load_python_controller(path: Path):
+    """A `Controller()` of the generated Python module at `path`."""
+    try:
+        spec = importlib.util.spec_from_file_location(f"iolgen_verify_{Path(path).stem}_{next(_loaded)}", path)
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        return module.Controller()
+    except Exception as exc:        # whatever the file does wrong is a verification failure
+        raise GeneratedCodeError(f"the generated Python fails to load: {type(exc).__name__}: {exc}") from None
+
+
+def write_fresh(plant: PlantSpec, analysis: Analysis, folder: Path) -> Design:
+    """Generate the code of `plant` into `folder` (also when the design checks fail); its design."""
+    generation = generate(plant, analysis, force=True)
+    folder.mkdir(parents=True, exist_ok=True)
+    for file_name, text in generation.files.items():
+        (folder / file_name).write_text(text)
+    return generation.design
+
+
+def generated_step(plant: PlantSpec, analysis: Analysis, language: str, build_dir: Path,
+                   compiler: str | None = None) -> Callable[[float, float], float]:
+    """`step(y, r) -> u` of freshly generated code: 'c' (compiled, loaded with ctypes) or 'python'."""
+    source_dir = Path(build_dir) / "generated"
+    design = write_fresh(plant, analysis, source_dir)
+    if language == "c":
+        return compile_controller(source_dir, plant.name, design.precision, Path(build_dir) / "build", compiler).step
+    if language == "python":
+        return load_python_controller(source_dir / f"{plant.name}.py").step
+    raise ValueError(f"language must be 'c' or 'python', got {language!r}")
+
+
+def run_controller(step: Callable[[float, float], float], ys: Sequence[float], rs: Sequence[float]) -> np.ndarray:
+    """u_k = step(y_k, r_k) for the whole sequence."""
+    try:
+        return np.array([step(float(y), float(r)) for y, r in zip(ys, rs)], dtype=float)
+    except Exception as exc:
+        raise GeneratedCodeError(f"the step fails: {type(exc).__name__}: {exc}") from None
+
+
+# ---------------------------------------------------------------- the float tolerance
+
+@dataclass(frozen=True)
+class FloatBound:
+    """The rounding-noise model of a float step (see float_tolerance)."""
+    tolerance: float             # CONFIDENCE * sigma
+    sigma: float                 # standard deviation of u_C - u_ref at the last sample
+    roundings: int               # n: roundings counted per computed value
+    magnitudes: dict[str, float] # M of each computed value, and of y and r
+    noise_gains: dict[str, float]   # sqrt(sum_m g_m^2) from each source to u
+
+
+def law_linearization(design: Design) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(A, B, C, D) of the reference law without input limits: s+ = A s + B [y, r], u = C s + D [y, r]."""
+    law = reference_law(dataclasses.replace(design, input_limits=None))
+    size = law_state_layout(design).size
+    state, inputs = ca.SX.sym("state", size), ca.SX.sym("inputs", 2)
+    u, next_state = law(state, inputs[0], inputs[1])
+    jacobians = ca.Function("jacobians", [state, inputs],
+                            [ca.jacobian(next_state, state), ca.jacobian(next_state, inputs),
+                             ca.jacobian(u, state), ca.jacobian(u, inputs)])
+    return tuple(np.array(m, dtype=float) for m in jacobians(np.zeros(size), np.zeros(2)))
+
+
+def noise_gains(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray, samples: int) -> np.ndarray:
+    """sqrt(d_j^2 + sum_{m=0}^{samples-2} (c A^m b_j)^2) for every column j of b: the l2 norm of the
+    response of u to a unit error entering at column j, over `samples` samples."""
+    row = np.atleast_2d(c)
+    total = np.asarray(d, dtype=float).ravel() ** 2
+    for _ in range(samples - 1):
+        total = total + (row @ b).ravel() ** 2
+        row = row @ a
+    return np.sqrt(total)
+
+
+def _delayed(values: np.ndarray, delay: int) -> np.ndarray:
+    """values[k - delay], 0 before the start (the delay lines start at 0)."""
+    return np.concatenate((np.zeros(delay), values[:-delay])) if delay < len(values) else np.zeros(len(values))
+
+
+def float_tolerance(design: Design, result: SimulationResult) -> FloatBound:
+    """How far the float C may stray from the double reference law over the run `result`.
+
+    Model (the statistical rounding model of floating-point error analysis): every rounding to
+    float is an independent error, uniform within +-u |x| (u = 2^-24), variance u^2 |x|^2 / 3.
+    - Each value the step computes (u_k, w_k, zhat_i,k+1) goes through n = r + 7 roundings at
+      most (its operations and its constants rounded to float; the longest chain, u_k's, has
+      r + 6), each bounded by M, the sum of the magnitudes of the terms of its equation
+      (ERRATA.md), taken at its largest over the reference run; an error of u_k reaches w_k
+      (alpha b_hat u_k) and an error of w_k reaches zhat_r,k+1 (Ts w_k) in the same step, so
+      those M include the other's M.
+    - y_k and r_k are rounded once each, entering the law as its inputs.
+    - The errors travel through the law's own linear dynamics (A, B, C, D of law_linearization:
+      the observer, both delay lines; y is shared, so the plant is not in this loop). The TDC law
+      has a pole at 1 (its integral action), so errors do not die out: sigma grows with the run.
+    The tolerance is CONFIDENCE (6) standard deviations at the last sample. It is a model, not a
+    worst case: the worst case (every rounding the same sign, forever) grows linearly with the run
+    and is far too large to detect anything. Input limits are left out of the dynamics (clipping
+    only shrinks an error where it acts).
+    """
+    r_deg, d, ds = design.relative_degree, design.tdc_delay_samples, design.tdo_delay_samples
+    estimates = result.derivative_estimates
+    e = np.abs(estimates[:, 0] - result.y_measured)        # e_k = zhat_1 - y: one subtraction of the two
+    zhat, w = np.abs(estimates[:, :r_deg]), np.abs(estimates[:, r_deg])
+    u, r = np.abs(result.u), np.abs(result.r)
+    ts, b_hat, alpha, k = design.sample_time, abs(design.b_hat), abs(design.alpha), np.abs(design.tdo_gains)
+    m_u = float(np.max(_delayed(u, d) + (_delayed(w, d) + zhat @ np.abs(design.reference_coefficients)
+                                         + abs(design.reference_gain) * r) / b_hat))
+    m_w = float(np.max(alpha * (_delayed(w, ds) + b_hat * (u + _delayed(u, ds))) + k[-1] * e)) + alpha * b_hat * m_u
+    m_zhat = [float(np.max(zhat[:, i] + ts * (zhat[:, i + 1] + k[i] * e))) for i in range(r_deg - 1)]
+    m_zhat.append(float(np.max(zhat[:, -1])) + ts * m_w)
+
+    a, b, c, d_matrix = law_linearization(design)
+    layout = law_state_layout(design)
+    computed = np.zeros((layout.size, 2 + r_deg))       # where each computed value enters the state
+    computed[layout.u_history.start, 0] = computed[layout.last_input, 0] = 1.0
+    computed[layout.w_history.start, 1] = 1.0
+    for i in range(r_deg):
+        computed[layout.zhat.start + i, 2 + i] = 1.0
+    direct = np.concatenate(([1.0], np.zeros(1 + r_deg), d_matrix.ravel()))   # u_k's own rounding is in u_k
+    to_u = noise_gains(a, np.hstack((computed, b)), c, direct, result.samples)
+
+    roundings = r_deg + 7
+    names = ["u", "w", *(f"zhat_{i + 1}" for i in range(r_deg)), "y", "r"]
+    magnitudes = np.array([m_u, m_w, *m_zhat, float(np.max(np.abs(result.y_measured))), float(np.max(r))])
+    weights = np.concatenate((np.full(2 + r_deg, float(roundings)), [1.0, 1.0]))
+    sigma = FLOAT_UNIT_ROUNDOFF / math.sqrt(3.0) * math.sqrt(float(np.sum(weights * (to_u * magnitudes) ** 2)))
+    return FloatBound(tolerance=CONFIDENCE * sigma, sigma=sigma, roundings=roundings,
+                      magnitudes=dict(zip(names, map(float, magnitudes))),
+                      noise_gains=dict(zip(names, map(float, to_u))))
+
+
+# ---------------------------------------------------------------- verification
+
+@dataclass(frozen=True)
+class Verification:
+    """The generated C and Python against the reference law over one closed-loop run."""
+    name: str
+    plant_file: str
+    generated: str                  # "fresh" or the folder that was verified
+    precision: str
+    samples: int
+    diverged: bool                  # the reference loop itself blew up (compared up to there)
+    max_abs_u: float                # largest |u_ref|
+    max_abs_u_error_c: float        # inf where the C could not be run
+    max_abs_u_error_python: float
+    tolerance_c: float
+    tolerance_python: float
+    float_bound: FloatBound | None  # the model behind tolerance_c for a float design
+    checks_passed: bool
+    check_failures: tuple[str, ...]
+    errors: tuple[str, ...]         # what could not be compiled, loaded or run
+
+    @property
+    def passed(self) -> bool:
+        return (not self.errors and self.max_abs_u_error_c <= self.tolerance_c
+                and self.max_abs_u_error_python <= self.tolerance_python)
+
+
+def _max_error(u: np.ndarray | None, reference: np.ndarray) -> float:
+    if u is None:
+        return math.inf
+    error = np.abs(u - reference)
+    return float(np.max(error)) if np.all(np.isfinite(error)) else math.inf
+
+
+def verify(plant: PlantSpec, analysis: Analysis, generated: Path | None = None,
+           compiler: str | None = None) -> Verification:
+    """Run the generated code of `plant` (fresh, or the files in `generated`) against the reference.
+
+    The design comes from the plant file, also when its checks fail (they are reported). Raises
+    PlantError for what the user must fix (no simulation block, a missing file, no compiler);
+    code that does not compile, load or run is a failed verification, not an exception.
+    """
+    design = design_for(plant, analysis, force=True)
+    if plant.simulation is None:
+        raise plant.error("simulation", "verify runs the closed loop of the simulation block; the file has none")
+    name = plant.name
+    if generated is not None:
+        for suffix in (".h", ".c", ".py"):
+            if not (Path(generated) / f"{name}{suffix}").is_file():
+                raise PlantError(f"{Path(generated) / (name + suffix)} does not exist (the folder should hold "
+                                 f"what `iol-gen generate {plant.file} -o DIR` writes)", plant.file, "--generated")
+    compiler = compiler or c_compiler()
+    result = simulate(plant, design, "tdo")
+    reference = result.u
+    errors: list[str] = []
+    u_c = u_python = None
+    with tempfile.TemporaryDirectory(prefix="iol-gen-verify-") as scratch:
+        source_dir = Path(generated) if generated is not None else Path(scratch) / "generated"
+        if generated is None:
+            write_fresh(plant, analysis, source_dir)
+        try:
+            c_step = compile_controller(source_dir, name, design.precision, Path(scratch) / "build", compiler).step
+            u_c = run_controller(c_step, result.y_measured, result.r)
+        except GeneratedCodeError as exc:
+            errors.append(f"C: {exc}")
+        try:
+            python_step = load_python_controller(source_dir / f"{name}.py").step
+            u_python = run_controller(python_step, result.y_measured, result.r)
+        except GeneratedCodeError as exc:
+            errors.append(f"Python: {exc}")
+
+    scale = float(np.max(np.abs(reference)))
+    tolerance_double = DOUBLE_RELATIVE_TOLERANCE * scale
+    bound = float_tolerance(design, result) if design.precision == "float" else None
+    return Verification(
+        name=name, plant_file=plant.file, generated="fresh" if generated is None else Path(generated).as_posix(),
+        precision=design.precision, samples=result.samples, diverged=result.diverged, max_abs_u=scale,
+        max_abs_u_error_c=_max_error(u_c, reference), max_abs_u_error_python=_max_error(u_python, reference),
+        tolerance_c=bound.tolerance if bound else tolerance_double, tolerance_python=tolerance_double,
+        float_bound=bound, checks_passed=design.checks.passed, check_failures=design.checks.failures,
+        errors=tuple(errors))
+
+
+def verification_json(verification: Verification) -> dict:
+    """The contract's keys (passed, max_abs_u_error_c, max_abs_u_error_python, samples) and more;
+    non-finite numbers (code that could not run) as null."""
+    def number(value: float) -> float | None:
+        return float(value) if math.isfinite(value) else None
+    v = verification
+    out = {
+        "passed": v.passed,
+        "max_abs_u_error_c": number(v.max_abs_u_error_c),
+        "max_abs_u_error_python": number(v.max_abs_u_error_python),
+        "samples": v.samples,
+        "name": v.name,
+        "generated": v.generated,
+        "precision": v.precision,
+        "max_abs_u": number(v.max_abs_u),
+        "tolerance_c": number(v.tolerance_c),
+        "tolerance_python": number(v.tolerance_python),
+        "diverged": v.diverged,
+        "checks_passed": v.checks_passed,
+        "errors": list(v.errors),
+    }
+    if v.float_bound is not None:
+        out["float_model"] = {"sigma": v.float_bound.sigma, "confidence": CONFIDENCE,
+                              "roundings_per_value": v.float_bound.roundings,
+                              "magnitudes": v.float_bound.magnitudes, "noise_gains": v.float_bound.noise_gains}
+    return out
+
+
+def verification_text(verification: Verification) -> str:
+    """A few lines for people."""
+    v = verification
+    source = "freshly generated code" if v.generated == "fresh" else f"the code in {v.generated}/"
+    c_rule = (f"float rounding model, {CONFIDENCE:g} sigma" if v.float_bound is not None
+              else f"{DOUBLE_RELATIVE_TOLERANCE:g} max|u|")
+
+    def line(label: str, error: float, tolerance: float, rule: str) -> str:
+        verdict = "ok" if error <= tolerance else "FAILED"
+        shown = f"{error:.3g}" if math.isfinite(error) else "not run"
+        return f"  {label:<7} max |u - u_ref| = {shown:<9}  tolerance {tolerance:.3g} ({rule})  {verdict}"
+
+    lines = [f"verify {v.name} ({v.plant_file}): {source}, C in {v.precision}, against the CasADi reference law",
+             f"  closed loop through the reference law: {v.samples} samples"
+             + (" (the loop diverged; compared up to there)" if v.diverged else "")
+             + f", largest |u_ref| = {v.max_abs_u:.4g}",
+             line("C:", v.max_abs_u_error_c, v.tolerance_c, c_rule),
+             line("Python:", v.max_abs_u_error_python, v.tolerance_python, f"{DOUBLE_RELATIVE_TOLERANCE:g} max|u|")]
+    lines += [f"  error: {error}" for error in v.errors]
+    if not v.checks_passed:
+        lines.append("  note: the design fails its checks (verified anyway):")
+        lines += [f"    - {failure}" for failure in v.check_failures]
+    if not v.passed and v.generated != "fresh":
+        lines.append(f"  (if {v.plant_file} changed since {v.generated}/ was generated, regenerate it: "
+                     f"iol-gen generate {v.plant_file} -o {v.generated} --force)")
+    lines.append("PASSED" if v.passed else "FAILED")
+    return "\n".join(lines) + "\n"
