@@ -10,7 +10,9 @@ description: >
   of u, choked or subsonic flow, valve saturation, end stops and encoder quantisation. Assumed values
   (engineering guesses, from pneumatic.md): dead volume V0 = 1e-5 m^3 per side, CfAv = 1.17e-5 m^2 (700 l/min
   at the assumed rating point), friction Fc = 15 N, vs = 0.01 m/s, cv = 40 N s/m, initial chamber pressures
-  3.5e5 Pa. Relative degree 3, b = (A/M) R sqrt(T) CfAv C1 (a_in Ps/Va + a_out pb/Vb) > 0.
+  3.5e5 Pa. Output: the position counted from the power-up position `home` (an incremental encoder
+  reads 0 there, and the generated controller starts its observer at 0), so the paper's 300 mm step is
+  r = 0.3 from y = 0.15 m. Relative degree 3, b = (A/M) R sqrt(T) CfAv C1 (a_in Ps/Va + a_out pb/Vb) > 0.
 states: [y, v, pa, pb]
 inputs: [u]
 outputs: [position]
@@ -30,6 +32,7 @@ parameters:
   Fc: 15            # Coulomb friction [N] (assumed)
   vs: 0.01          # friction smoothing velocity [m/s] (assumed)
   cv: 40            # viscous friction [N s/m] (assumed)
+  home: 0.15        # encoder zero: piston position at power-up [m] (incremental encoder)
 f:
   - v
   - (A*(pa - pb) - Fc*tanh(v/vs) - cv*v)/M
@@ -40,27 +43,35 @@ g:
   - 0
   - R*T/(V0 + A*y)*a_in*CfAv*C1*Ps/sqrt(T)
   - -R*T/(V0 + A*(S - y))*a_out*CfAv*C1*pb/sqrt(T)
-h: [y]
+h: [y - home]
 operating_point: {y: 0.3, v: 0, pa: 3.5e5, pb: 3.5e5}
 design:
+  # Chosen by `search_tdo_designs` in toolchain/experiment.py (python -m toolchain.experiment results/ writes
+  # the table): a grid over d, ds, a triple observer pole and alpha; the exact discrete loop check must hold
+  # over the check region at 0.5 kg and 1.0 kg (b/b_hat in [0.079, 0.889] for this b_hat) with a margin of
+  # 1.4 either way, the encoder's quantisation noise at the valve must stay below a std of 0.15; of those,
+  # the best simulated tracking on the true plant at both masses. b_hat is the geometric centre of the
+  # design's stable b/b_hat interval for that range.
   sample_time: 0.0005
   reference_model:
     coefficients: [-10000, -3500, -120]
     gain: 10000
   tdc:
-    b_hat: 8.0e4
-    delay: 0.0005
+    b_hat: 81500
+    delay: 0.0005           # d = 1 sample
   tdo:
-    poles: [-150, -150, -150]
-    alpha: 0.8
-    delay: 0.0005
+    poles: [-800, -800, -800]
+    alpha: 0.2
+    delay: 0.004            # ds = 8 samples
   input_limits: [-1, 1]
   precision: float
   check_region: {y: [0.05, 0.55], pa: [1.5e5, 6.0e5], pb: [1.5e5, 6.0e5]}
+  numdiff: {cutoff: 80}     # the paper's filter for the comparison with numerical differentiation
+  pid: {kp: 32, ki: 0, kd: 0.2, cutoff: 80}   # tuned by `tune_pid` (ITAE at 0.5 kg), kept for 1.0 kg
 simulation:
-  duration: 2.0
-  initial_state: {y: 0.15, v: 0, pa: 3.5e5, pb: 3.5e5}
-  reference: {kind: step, value: 0.45}
+  duration: 3.0
+  initial_state: {y: 0.15, v: 0, pa: 3.5e5, pb: 3.5e5}   # y = home: the position output starts at 0
+  reference: {kind: step, value: 0.3}
   integrator: rk4
   substeps: 20
   plant:

@@ -6,16 +6,16 @@
 #include "pneumatic_servo.h"
 
 /* Coefficients, folded at generation time, in float. */
-#define PNEUMATIC_SERVO_INV_B_HAT 1.25e-05f  /* 1 / b_hat */
+#define PNEUMATIC_SERVO_INV_B_HAT 1.2269938e-05f  /* 1 / b_hat */
 #define PNEUMATIC_SERVO_A_M1 (-10000.0f)  /* a_m1 */
 #define PNEUMATIC_SERVO_A_M2 (-3500.0f)  /* a_m2 */
 #define PNEUMATIC_SERVO_A_M3 (-120.0f)  /* a_m3 */
 #define PNEUMATIC_SERVO_B_M 10000.0f  /* b_m */
-#define PNEUMATIC_SERVO_ALPHA 0.8f  /* alpha */
-#define PNEUMATIC_SERVO_ALPHA_B_HAT 64000.0f  /* alpha * b_hat */
-#define PNEUMATIC_SERVO_K_1 (-450.0f)  /* K_1 */
-#define PNEUMATIC_SERVO_K_2 (-67500.0f)  /* K_2 */
-#define PNEUMATIC_SERVO_K_3 (-3375000.0f)  /* K_3 */
+#define PNEUMATIC_SERVO_ALPHA 0.2f  /* alpha */
+#define PNEUMATIC_SERVO_ALPHA_B_HAT 16300.0f  /* alpha * b_hat */
+#define PNEUMATIC_SERVO_K_1 (-2400.0f)  /* K_1 */
+#define PNEUMATIC_SERVO_K_2 (-1920000.0f)  /* K_2 */
+#define PNEUMATIC_SERVO_K_3 (-512000000.0f)  /* K_3 */
 #define PNEUMATIC_SERVO_U_MIN (-1.0f)  /* lower input limit */
 #define PNEUMATIC_SERVO_U_MAX 1.0f  /* upper input limit */
 
@@ -49,7 +49,7 @@ void pneumatic_servo_init(pneumatic_servo_state_t *s)
 pneumatic_servo_real_t pneumatic_servo_step(pneumatic_servo_state_t *s, pneumatic_servo_real_t y, pneumatic_servo_real_t r)
 {
     /* ring slot of u_{k-d} and w_{k-d} */
-    const uint32_t slot_d = s->head;
+    const uint32_t slot_d = (s->head >= PNEUMATIC_SERVO_TDC_DELAY) ? s->head - PNEUMATIC_SERVO_TDC_DELAY : s->head + (PNEUMATIC_SERVO_HISTORY_LENGTH - PNEUMATIC_SERVO_TDC_DELAY);
     /* ring slot of u_{k-ds} and w_{k-ds} */
     const uint32_t slot_ds = s->head;
     /* e_k = zhat_1,k - y_k */

@@ -6,8 +6,8 @@
  * Design:
  *   relative degree r = 3, sample time Ts = 0.0005 s
  *   reference model a_m = [-10000.0, -3500.0, -120.0], b_m = 10000.0
- *   TDC: b_hat = 80000.0, L = d Ts, d = 1
- *   TDO: K = [-450.0, -67500.0, -3375000.0], alpha = 0.8, L* = ds Ts, ds = 1
+ *   TDC: b_hat = 81500.0, L = d Ts, d = 1
+ *   TDO: K = [-2400.0, -1920000.0, -512000000.0], alpha = 0.2, L* = ds Ts, ds = 8
  *   input limits: [-1.0, 1.0] (the clipped input is stored)
  *   precision: float
  *
@@ -21,7 +21,7 @@
  * that was applied. w_k is the observer's estimate of y^(r). pneumatic_servo_step returns u_k.
  *
  * Delay lines: u and w are each needed d and ds samples back, so each is one ring buffer of
- * PNEUMATIC_SERVO_HISTORY_LENGTH = max(d, ds) = 1 entries (L/Ts when L >= L*), indexed by one
+ * PNEUMATIC_SERVO_HISTORY_LENGTH = max(d, ds) = 8 entries (L/Ts when L >= L*), indexed by one
  * moving slot; nothing is shifted.
  *
  * Non-finite values: when y or r is NaN or infinite, or any new value (u_k before clipping,
@@ -36,7 +36,7 @@
  * Cost of one pneumatic_servo_step: 14 additions, 13 multiplications, 0 divisions, 2 comparisons
  * (observer: 9 additions, 8 multiplications; the paper counts 11 and 9),
  * plus 5 finiteness checks and the ring index arithmetic.
- * State: sizeof(pneumatic_servo_state_t) = 24 bytes where float and uint32_t are aligned to their size.
+ * State: sizeof(pneumatic_servo_state_t) = 80 bytes where float and uint32_t are aligned to their size.
  *
  * C99 (and C++), no dynamic memory, no globals, no I/O, no library calls.
  */
@@ -51,8 +51,8 @@ extern "C" {
 
 #define PNEUMATIC_SERVO_RELATIVE_DEGREE 3u  /* r: observer states zhat_1 ... zhat_r */
 #define PNEUMATIC_SERVO_TDC_DELAY 1u  /* d = L / Ts: delay of the control law [samples] */
-#define PNEUMATIC_SERVO_TDO_DELAY 1u  /* ds = L* / Ts: delay of the observer [samples] */
-#define PNEUMATIC_SERVO_HISTORY_LENGTH 1u  /* max(d, ds): entries of each ring buffer */
+#define PNEUMATIC_SERVO_TDO_DELAY 8u  /* ds = L* / Ts: delay of the observer [samples] */
+#define PNEUMATIC_SERVO_HISTORY_LENGTH 8u  /* max(d, ds): entries of each ring buffer */
 #define PNEUMATIC_SERVO_SAMPLE_TIME 0.0005f  /* Ts [s] */
 
 typedef float pneumatic_servo_real_t;

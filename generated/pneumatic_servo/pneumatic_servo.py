@@ -6,8 +6,8 @@ Do not edit: regenerate.
 Design:
     relative degree r = 3, sample time Ts = 0.0005 s
     reference model a_m = [-10000.0, -3500.0, -120.0], b_m = 10000.0
-    TDC: b_hat = 80000.0, L = d Ts, d = 1
-    TDO: K = [-450.0, -67500.0, -3375000.0], alpha = 0.8, L* = ds Ts, ds = 1
+    TDC: b_hat = 81500.0, L = d Ts, d = 1
+    TDO: K = [-2400.0, -1920000.0, -512000000.0], alpha = 0.2, L* = ds Ts, ds = 8
     input limits: [-1.0, 1.0] (the clipped input is stored)
     precision: float
 
@@ -21,19 +21,19 @@ from math import isfinite
 
 RELATIVE_DEGREE = 3  # r: observer states zhat_1 ... zhat_r
 TDC_DELAY = 1  # d = L / Ts: delay of the control law [samples]
-TDO_DELAY = 1  # ds = L* / Ts: delay of the observer [samples]
-HISTORY_LENGTH = 1  # max(d, ds): entries of each ring buffer
+TDO_DELAY = 8  # ds = L* / Ts: delay of the observer [samples]
+HISTORY_LENGTH = 8  # max(d, ds): entries of each ring buffer
 SAMPLE_TIME = 0.0005  # Ts [s]
-INV_B_HAT = 1.25e-05  # 1 / b_hat
+INV_B_HAT = 1.2269938650306748e-05  # 1 / b_hat
 A_M1 = -10000.0  # a_m1
 A_M2 = -3500.0  # a_m2
 A_M3 = -120.0  # a_m3
 B_M = 10000.0  # b_m
-ALPHA = 0.8  # alpha
-ALPHA_B_HAT = 64000.0  # alpha * b_hat
-K_1 = -450.0  # K_1
-K_2 = -67500.0  # K_2
-K_3 = -3375000.0  # K_3
+ALPHA = 0.2  # alpha
+ALPHA_B_HAT = 16300.0  # alpha * b_hat
+K_1 = -2400.0  # K_1
+K_2 = -1920000.0  # K_2
+K_3 = -512000000.0  # K_3
 U_MIN = -1.0  # lower input limit
 U_MAX = 1.0  # upper input limit
 
