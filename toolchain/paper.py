@@ -19,13 +19,14 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import casadi as ca
 import numpy as np
 
 from .analysis import Analysis
 from .design import Design, closed_loop_matrix
+from .experiment import write_experiment
 from .pipeline import design_for, generate, load_and_analyze
 from .reference import make_integrator, output_function, plant_function
 from .report import analysis_json
@@ -419,8 +420,12 @@ def stability_figure(study: Study, path: Path) -> None:
 
 # ---------------------------------------------------------------- writing results/
 
-def write_results(study: Study, target: Path) -> None:
-    """Build the folder beside `target`, then swap it in by renames (whole or not at all)."""
+def write_results(study: Study, target: Path,
+                  more: Callable[[Path], list[str]] = lambda folder: []) -> None:
+    """Build the folder beside `target`, then swap it in by renames (whole or not at all).
+
+    `more(folder)` writes further figures into the folder and returns README lines to append
+    (the pneumatic experiment of Sec. 5)."""
     target = Path(target).resolve()
     target.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{target.name}.new-", dir=target.parent))
@@ -428,7 +433,9 @@ def write_results(study: Study, target: Path) -> None:
         plot_result(list(study.figure_1), staging / "fig1_no_noise.png")
         plot_result(list(study.figure_2), staging / "fig2_noise.png")
         stability_figure(study, staging / f"fig3_stability_{LONG_RUN:g}s.png")
-        (staging / "README.md").write_text(readme(study), encoding="utf-8")
+        extra = more(staging)
+        (staging / "README.md").write_text(readme(study) + ("\n" + "\n".join(extra) + "\n" if extra else ""),
+                                           encoding="utf-8")
         os.chmod(staging, 0o755)
         old = target.parent / f".{target.name}.old-{os.getpid()}"
         if target.exists():
@@ -451,8 +458,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     start = time.monotonic()
     plant, analysis = load_and_analyze(PLANT)
-    study = run_study(plant, analysis, log=lambda text: print(f"paper: {text}", file=sys.stderr, flush=True))
-    write_results(study, args.output)
+    log = lambda text: print(f"paper: {text}", file=sys.stderr, flush=True)  # noqa: E731
+    study = run_study(plant, analysis, log=log)
+    write_results(study, args.output, more=lambda folder: write_experiment(folder, log=log))
     print(f"wrote {args.output}/ in {time.monotonic() - start:.0f} s")
     return 0
 
