@@ -49,5 +49,9 @@ FIRMWARE_FLAGS ?= --force
 firmware: $(STAMP)
 	$(BIN)/python -m toolchain.firmware firmware $(FIRMWARE_FLAGS)
 
+# the property-based tests with about 25 times more examples (tests/conftest.py, profile "fuzz")
+fuzz: $(STAMP)
+	IOL_GEN_FUZZ=1 $(BIN)/pytest -q tests/test_fuzz_reader.py tests/test_fuzz_analysis.py
+
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis build
