@@ -158,6 +158,24 @@ def _analyze(plant: PlantSpec, graph: Graph) -> Analysis:
                     internal, source, jacobian_det, zero_dynamics, tuple(warnings))
 
 
+# ------------------------------------------------------------------ bounded symbolic work
+
+def swells(expr: sp.Expr) -> bool:
+    """Whether expand/simplify could blow up: large, or with powers of sums like (x1 + x2)**64."""
+    if sp.count_ops(expr) > 400:
+        return True
+    return any(p.exp.is_Integer and abs(p.exp) > 8 and p.base.is_Add for p in expr.atoms(sp.Pow))
+
+
+def expand_if_cheap(expr: sp.Expr) -> sp.Expr:
+    return expr if swells(expr) else sp.expand(expr)
+
+
+def tidy(expr: sp.Expr) -> sp.Expr:
+    """SymPy's simplify where it is cheap, the expression as it is elsewhere."""
+    return expr if swells(expr) else sp.simplify(expr)
+
+
 # ------------------------------------------------------------------ exact zero test
 
 def _sample_points(plant: PlantSpec, rng: np.random.Generator) -> list[dict]:
@@ -174,7 +192,7 @@ def identically_zero(graph: Graph, node: int, samples: Sequence[dict]) -> str:
     """'zero' only when proven, 'nonzero' when shown, 'unproven' when it looks zero but is not proven.
 
     Structure first (the DAG folds exact zeros), numbers next (a value far above its rounding bound proves
-    nonzero), symbolic last (SymPy simplification on a small tree, else 60-digit evaluation).
+    nonzero), symbolic last (SymPy simplification where it cannot swell, else 60-digit evaluation).
     """
     if node == graph.zero:
         return "zero"
@@ -188,9 +206,8 @@ def identically_zero(graph: Graph, node: int, samples: Sequence[dict]) -> str:
         return "nonzero"
     if graph.tree_size(node) <= SYMBOLIC_ZERO_TREE_SIZE:
         expr = graph.to_sympy(node)
-        if sp.expand(expr) == 0 or sp.simplify(expr) == 0:
-            return "zero"
-        return "unproven"
+        if not swells(expr):
+            return "zero" if sp.expand(expr) == 0 or sp.simplify(expr) == 0 else "unproven"
     for point in samples[:3]:
         precise = graph.evaluate_precise(node, point)
         scale = max(1.0, float(np.max(magnitude[finite]))) if np.any(finite) else 1.0
@@ -209,7 +226,8 @@ def _value_at_operating_point(graph: Graph, node: int, plant: PlantSpec) -> floa
         return value
     if graph.tree_size(node) <= SYMBOLIC_ZERO_TREE_SIZE:
         exact = graph.to_sympy(node).subs({s: sp.Rational(v) for s, v in point.items()})
-        return 0.0 if sp.simplify(exact) == 0 else float(exact)
+        if not swells(exact):
+            return 0.0 if sp.simplify(exact) == 0 else float(exact)
     precise = graph.evaluate_precise(node, point)
     return 0.0 if abs(precise) < 1e-45 * max(1.0, magnitude) else float(precise)
 
@@ -255,7 +273,7 @@ def _internal_coordinates(plant, graph, output_derivatives, g_field, samples):
             lg = graph.lie(graph.from_sympy(e), g_field)
             if identically_zero(graph, lg, samples) != "zero":
                 raise plant.error(f"internal_coordinates[{j}]",
-                                  f"L_g eta{j + 1} = {sp.simplify(graph.to_sympy(lg))} is not identically zero: "
+                                  f"L_g eta{j + 1} = {tidy(graph.to_sympy(lg))} is not identically zero: "
                                   f"eta{j + 1} = {e} is not an internal coordinate (its derivative contains u)")
         if z is not None and not _nonsingular(plant, [*z, *eta]):
             raise plant.error("internal_coordinates", f"the Jacobian of (z, eta) is singular at the operating "
@@ -302,12 +320,13 @@ def _normal_form(plant, graph, output_derivatives, internal):
         return None, None
     z = [graph.to_sympy(node) for node in output_derivatives]
     coordinates = sp.Matrix([*z, *internal])
-    jacobian_det = sp.factor(sp.expand(coordinates.jacobian(plant.states).det()))
+    jacobian_det = coordinates.jacobian(plant.states).det()
+    jacobian_det = jacobian_det if swells(jacobian_det) else sp.factor(sp.expand(jacobian_det))
     eta_symbols = sp.symbols(f"eta1:{len(internal) + 1}", real=True)
-    eta_dot = [sp.expand(sum(sp.diff(e, x) * fx for x, fx in zip(plant.states, plant.f))) for e in internal]
+    eta_dot = [expand_if_cheap(sum(sp.diff(e, x) * fx for x, fx in zip(plant.states, plant.f))) for e in internal]
     equations = [*(zk for zk in z), *(e - s for e, s in zip(internal, eta_symbols))]
     solved = _eliminate(eta_dot, equations, list(plant.states))
-    return jacobian_det, (tuple(sp.simplify(e) for e in solved) if solved is not None else None)
+    return jacobian_det, (tuple(tidy(e) for e in solved) if solved is not None else None)
 
 
 def _eliminate(targets, equations, unknowns, depth=0):
@@ -317,7 +336,7 @@ def _eliminate(targets, equations, unknowns, depth=0):
     if depth > 8 or not equations:
         return None
     for i, eq in enumerate(equations):
-        expanded = sp.expand(eq)
+        expanded = expand_if_cheap(eq)
         for x in unknowns:
             if not expanded.has(x) or not expanded.is_polynomial(x) or sp.degree(expanded, x) != 1:
                 continue
@@ -325,8 +344,8 @@ def _eliminate(targets, equations, unknowns, depth=0):
             if coefficient == 0 or coefficient.has(*unknowns):
                 continue
             value = -(expanded - coefficient * x) / coefficient
-            rest = [sp.expand(e.subs(x, value)) for j, e in enumerate(equations) if j != i]
-            found = _eliminate([sp.expand(t.subs(x, value)) for t in targets], rest,
+            rest = [expand_if_cheap(e.subs(x, value)) for j, e in enumerate(equations) if j != i]
+            found = _eliminate([expand_if_cheap(t.subs(x, value)) for t in targets], rest,
                                [u for u in unknowns if u != x], depth + 1)
             if found is not None:
                 return found

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import sympy as sp
 
-from .analysis import READABLE_TREE_SIZE, Analysis
+from .analysis import READABLE_TREE_SIZE, Analysis, expand_if_cheap
 from .dag import shared_form
 
 
@@ -20,8 +20,8 @@ class PrintedExpressions:
 
 
 def readable(expr: sp.Expr) -> sp.Expr:
-    """The expanded form when it is no longer than the given one."""
-    expanded = sp.expand(expr)
+    """The expanded form when it is no longer than the given one (and cheap to find)."""
+    expanded = expand_if_cheap(expr)
     return expanded if sp.count_ops(expanded) <= sp.count_ops(expr) else expr
 
 
