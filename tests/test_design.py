@@ -391,3 +391,15 @@ def test_non_minimum_phase_is_rejected():
 @pytest.mark.parametrize("zero_dynamics", ["minimum_phase", "inconclusive", "none"])
 def test_other_zero_dynamics_pass(zero_dynamics):
     assert make_design(plant_with(), 2, paper_b, zero_dynamics).checks.passed
+
+
+def test_delay_beyond_the_bound_is_an_error():
+    with pytest.raises(PlantError, match="more than the 250") as info:
+        make_design(plant_with(tdc__delay=10.0), 2, paper_b, "minimum_phase", force=True)
+    assert info.value.key == "design.tdc.delay"
+
+
+def test_overflowing_design_numbers_fail_the_check_instead_of_crashing():
+    plant = plant_with(tdc__b_hat=1e-300, tdo__gains=[-1.0, -179769314.0])
+    design = make_design(plant, 2, paper_b, "minimum_phase", force=True)
+    assert not design.checks.passed

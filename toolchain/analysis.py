@@ -220,8 +220,12 @@ def _value_at_operating_point(graph: Graph, node: int, plant: PlantSpec) -> floa
     point = {**plant.operating_point, **plant.parameters}
     (value,), (magnitude,) = graph.evaluate([node], {s: np.array([v]) for s, v in point.items()})
     value, magnitude = float(np.ravel(value)[0]), float(np.ravel(magnitude)[0])
-    if not np.isfinite(value):
-        return None
+    if not np.isfinite(value):           # e.g. x**(-1/2) * x**(1/2) at x = 0: ask the exact expression
+        if graph.tree_size(node) > SYMBOLIC_ZERO_TREE_SIZE:
+            return None
+        expr = graph.to_sympy(node)
+        exact = complex(sp.N(tidy(expr).subs({s: sp.Rational(v) for s, v in point.items()})))
+        return exact.real if np.isfinite(exact) and exact.imag == 0 else None
     if abs(value) > 1e-9 * magnitude:
         return value
     if graph.tree_size(node) <= SYMBOLIC_ZERO_TREE_SIZE:

@@ -15,6 +15,7 @@ import numpy as np
 
 from .spec import PlantSpec
 
+MAX_DELAY_SAMPLES = 250           # the loop check costs about (2 d)^3 per scan point: 250 takes ~30 s
 DELAY_TOLERANCE = 1e-9            # relative tolerance for "a whole multiple of sample_time"
 POLE_TOLERANCE = 1e-9             # relative: a pole this close to real is real; conjugates match
 DEFAULT_REGION_HALF_WIDTH = 1.0   # default check region: operating point +/- this in every state
@@ -191,6 +192,10 @@ def _delay_samples(plant: PlantSpec, key: str, delay: float, sample_time: float)
                            for n in (math.floor(samples), math.ceil(samples)))
         raise plant.error(key, f"{delay:g} s is {samples:.6g} sample times (sample_time = {sample_time:g} s); "
                                f"it must be a whole multiple: the nearest are {near}")
+    if nearest > MAX_DELAY_SAMPLES:
+        raise plant.error(key, f"{delay:g} s is {nearest} samples, more than the {MAX_DELAY_SAMPLES} the design "
+                               f"checks and the ring buffers are bounded to; use a longer sample_time or a "
+                               f"shorter delay")
     return int(nearest)
 
 
@@ -415,7 +420,14 @@ def spectral_radius(design: Design, ratio: float) -> float:
 def _spectral_radius_function(design: Design) -> Callable[[float], float]:
     """b/b_hat -> spectral radius of the exact discrete loop (computed on the minimal state)."""
     n0, n1 = _minimal_loop_matrices(design)
-    return lambda ratio: float(np.max(np.abs(np.linalg.eigvals(n0 + ratio * design.b_hat * n1))))
+
+    def radius(ratio: float) -> float:
+        with np.errstate(all="ignore"):
+            matrix = n0 + ratio * design.b_hat * n1
+        if not np.all(np.isfinite(matrix)):       # numbers so extreme that the loop overflows
+            return math.inf
+        return float(np.max(np.abs(np.linalg.eigvals(matrix))))
+    return radius
 
 
 def _scan_ratios() -> np.ndarray:
