@@ -78,6 +78,7 @@ BAD = [
     (MINIMAL.replace("f: [x2, -x1]", "f: [x2, " + "'" + "+".join(["x1"] * 3000) + "']"), "f[1]", 5, "limit"),
     (MINIMAL.replace("f: [x2, -x1]", "f: [x2, " + "'" + "-(" * 120 + "x1" + ")" * 120 + "']"), "f[1]", 5, "nested"),
     (MINIMAL.replace("f: [x2, -x1]", "f: [x2, 'sqrt(-1)*x1']"), "f[1]", 5, "not real"),
+    (MINIMAL.replace("f: [x2, -x1]", "f: [x2, '7e14**(-1/" + "9" * 400 + ")']"), "f[1]", 5, "digits"),
     (MINIMAL.replace("f: [x2, -x1]", "f: [x2, null]"), "f[1]", 5, "expected an expression"),
     (MINIMAL.replace("f: [x2, -x1]", "f: [x2, true]"), "f[1]", 5, "expected an expression"),
     (MINIMAL.replace("states: [x1, x2]", "states: [x1, lambda]").replace("x2", "lambda"), "states[1]", 2, "keyword"),

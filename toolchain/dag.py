@@ -57,7 +57,7 @@ class Graph:
         return node
 
     def const(self, value: sp.Expr) -> int:
-        return self._node("const", (sp.nsimplify(value) if isinstance(value, sp.Float) else value,))
+        return self._node("const", (value,))
 
     def value_of(self, node: int) -> sp.Expr | None:
         return self.args[node][0] if self.kind[node] == "const" else None

@@ -24,6 +24,7 @@ FUNCTIONS: Mapping[str, tuple[int, object]] = {
 }
 CONSTANTS: Mapping[str, sp.Expr] = {"pi": sp.pi}
 RESERVED = frozenset(FUNCTIONS) | frozenset(CONSTANTS)
+MAX_INTEGER_DIGITS = 30
 _TOKEN = re.compile(r"[A-Za-z_]\w*|\d[\d_]*\.?[\d_]*(?:[eE][-+]?\d+)?|\.\d+|\*\*|[-+*/%@&|^~<>=!]=?")
 
 
@@ -107,6 +108,9 @@ class _Builder:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise PlantError(f"{value!r} is not a number")
         if isinstance(value, int):
+            if abs(value) >= 10 ** MAX_INTEGER_DIGITS:
+                raise PlantError(f"integer literal with more than {MAX_INTEGER_DIGITS} digits; "
+                                 f"write it in floating-point notation (1e40)")
             return sp.Integer(value)
         literal = (ast.get_source_segment(self.source, node) or repr(value)).replace("_", "")
         if value != value or value in (float("inf"), float("-inf")):
@@ -163,6 +167,14 @@ class _Builder:
                              f"the limit {self.limits.max_exponent} (raise it with --max-exponent)")
         if left == 0 and right.is_number and right.is_negative:
             raise PlantError(f"division by zero in {ast.get_source_segment(self.source, node)!r}")
+        if left.is_number and right.is_number and not right.is_Integer and not (
+                right.is_Rational and max(abs(right.p), right.q) <= self.limits.max_exponent):
+            # a number to a power with a large numerator or denominator: SymPy would search for exact
+            # roots of big numbers; a 30-digit value is exact enough for a constant
+            value = sp.Float(left, 30) ** sp.Float(right, 30)
+            if not value.is_real:
+                raise PlantError(f"{ast.get_source_segment(self.source, node)} is not real")
+            return value
         return left ** right
 
     def _Call(self, node: ast.Call, depth: int) -> sp.Expr:
