@@ -193,3 +193,13 @@ def test_analysis_time_is_bounded():
             f"f: [{', '.join(f)}]\ng: [{', '.join(['0'] * (n - 1) + ['1'])}]\nh: [x1]\n")
     with pytest.raises(PlantError, match="--max-seconds|--max-nodes"):
         analyze(parse_plant(text, "big.yaml"), AnalysisLimits(max_seconds=0.5))
+
+
+def test_zero_test_with_a_high_power_is_not_fooled_by_its_magnitude():
+    # found by fuzzing: L_g h = -1000 (x1**4096 - 1/sinh(3)) / (1e6 + (x1 + x2)**2) overflows at some
+    # sample points and is ~1e-4 at others; it was called zero (the rounding bound of x**c was too loose)
+    x1, x2 = sp.symbols("x1 x2", real=True)
+    graph = Graph()
+    expr = -1000 * (x1 ** 4096 - 1 / sp.sinh(3)) / (10 ** 6 + (x1 + x2) ** 2)
+    samples = [{x1: v, x2: 0.0} for v in (0.15, 0.38, 1.02, -0.48, 1.12, 1.07)]
+    assert identically_zero(graph, graph.from_sympy(expr), samples) == "nonzero"

@@ -75,6 +75,7 @@ BAD = [
     (MINIMAL.replace("f: [x2, -x1]", "f: [x2, '1/0']"), "f[1]", 5, "division by zero"),
     (MINIMAL.replace("f: [x2, -x1]", "f: [x2, 'x1**100000']"), "f[1]", 5, "exponent"),
     (MINIMAL.replace("f: [x2, -x1]", "f: [x2, '2**2**2**2**2']"), "f[1]", 5, "exponent"),
+    (MINIMAL.replace("f: [x2, -x1]", "f: [x2, '(x1**64)**64']"), "f[1]", 5, "beyond the limit"),
     (MINIMAL.replace("f: [x2, -x1]", "f: [x2, " + "'" + "+".join(["x1"] * 3000) + "']"), "f[1]", 5, "limit"),
     (MINIMAL.replace("f: [x2, -x1]", "f: [x2, " + "'" + "-(" * 120 + "x1" + ")" * 120 + "']"), "f[1]", 5, "nested"),
     (MINIMAL.replace("f: [x2, -x1]", "f: [x2, 'sqrt(-1)*x1']"), "f[1]", 5, "not real"),

@@ -22,6 +22,7 @@ from .spec import PlantSpec
 
 READABLE_TREE_SIZE = 4_000     # larger expressions are printed with shared subexpressions
 SYMBOLIC_ZERO_TREE_SIZE = 2_000
+SIMPLIFY_OPS = 60
 SAMPLE_POINTS = 6
 
 
@@ -164,7 +165,8 @@ def swells(expr: sp.Expr) -> bool:
     """Whether expand/simplify could blow up: large, or with powers of sums like (x1 + x2)**64."""
     if sp.count_ops(expr) > 400:
         return True
-    return any(p.exp.is_Integer and abs(p.exp) > 8 and p.base.is_Add for p in expr.atoms(sp.Pow))
+    return any(p.exp.is_Integer and (abs(p.exp) > 64 or abs(p.exp) > 8 and p.base.is_Add)
+               for p in expr.atoms(sp.Pow))
 
 
 def expand_if_cheap(expr: sp.Expr) -> sp.Expr:
@@ -206,12 +208,14 @@ def identically_zero(graph: Graph, node: int, samples: Sequence[dict]) -> str:
         return "nonzero"
     if graph.tree_size(node) <= SYMBOLIC_ZERO_TREE_SIZE:
         expr = graph.to_sympy(node)
-        if not swells(expr):
-            return "zero" if sp.expand(expr) == 0 or sp.simplify(expr) == 0 else "unproven"
-    for point in samples[:3]:
-        precise = graph.evaluate_precise(node, point)
-        scale = max(1.0, float(np.max(magnitude[finite]))) if np.any(finite) else 1.0
-        if not (abs(precise) < 1e-45 * scale):
+        if not swells(expr):      # simplify (trigsimp above all) is slow on all but small expressions
+            small = sp.count_ops(expr) <= SIMPLIFY_OPS
+            return "zero" if sp.expand(expr) == 0 or small and sp.simplify(expr) == 0 else "unproven"
+    # 60 digits: at a point where the double magnitude bound is M, a true zero evaluates below ~1e-58 M
+    for i in [i for i in range(len(samples)) if finite[i]][:3] or range(min(3, len(samples))):
+        precise = graph.evaluate_precise(node, samples[i])
+        scale = float(magnitude[i]) if finite[i] else 1.0
+        if not (abs(precise) < 1e-45 * max(scale, 1e-300)):
             return "nonzero"
     return "zero"
 

@@ -283,6 +283,11 @@ class Graph:
                 elif kind == "mul":
                     val[n] = val[args[0]] * val[args[1]]
                     mag[n] = mag[args[0]] * mag[args[1]]
+                elif kind == "pow" and self.value_of(args[1]) is not None:
+                    # a^c with a known to within eps*mag(a): relative error |c| mag(a)/|a| (first order)
+                    base, exponent = val[args[0]], abs(float(self.value_of(args[1])))
+                    val[n] = _numpy_function(kind, [base, val[args[1]]])
+                    mag[n] = np.abs(val[n]) * (1.0 + exponent * mag[args[0]] / np.abs(base))
                 else:
                     val[n] = _numpy_function(kind, [val[a] for a in args])
                     mag[n] = np.abs(val[n]) + sum(mag[a] for a in args) * (kind == "pow")

@@ -175,7 +175,11 @@ class _Builder:
             if not value.is_real:
                 raise PlantError(f"{ast.get_source_segment(self.source, node)} is not real")
             return value
-        return left ** right
+        result = left ** right
+        if result.is_Pow and result.exp.is_number and not abs(result.exp) <= self.limits.max_exponent:
+            raise PlantError(f"{ast.get_source_segment(self.source, node)!r} is a power {result.exp}, beyond the "
+                             f"limit {self.limits.max_exponent} (raise it with --max-exponent)")
+        return result
 
     def _Call(self, node: ast.Call, depth: int) -> sp.Expr:
         if not isinstance(node.func, ast.Name) or node.func.id not in FUNCTIONS:
