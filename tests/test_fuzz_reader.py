@@ -1,74 +1,444 @@
-"""Property-based: no plant text and no expression crashes the reader or the analysis with anything but
-the tool's own located error."""
+"""Property-based and adversarial tests of the plant reader: no plant text crashes it, hangs it or exhausts
+memory; the only failure allowed is the tool's own PlantError, naming the file and, where the key stands in
+the file, that key and its line. Budgets: tests/conftest.py (IOL_GEN_FUZZ=1 for many more examples)."""
 from __future__ import annotations
 
+import json
+import re
+import signal
+from contextlib import contextmanager
+from typing import Iterator
+
+import pytest
 import yaml
-from hypothesis import HealthCheck, given, settings, strategies as st
+from numpy.linalg import LinAlgError
+from hypothesis import given, settings, strategies as st
 
 from toolchain.analysis import analyze
 from toolchain.errors import PlantError
-from toolchain.spec import parse_plant
+from toolchain.expr import Limits
+from toolchain.spec import MAX_FILE_BYTES, load_plant, parse_plant
 
-from conftest import MINIMAL
+from conftest import MINIMAL, PLANTS
 
-NAMES = st.sampled_from(["x1", "x2", "u", "y", "m", "I", "lambda", "sin", "pi", "q", "_x", "1x", "E"])
-ATOMS = st.one_of(NAMES, st.integers(-10**6, 10**6).map(str), st.floats(allow_nan=True, allow_infinity=True).map(repr),
-                  st.sampled_from(["0", "0.0", "1e308", "1e-320", "pi"]))
+FILE = "fuzz.yaml"
+BUDGET = settings().max_examples          # from the loaded profile: 200 in make test, 5000 in make fuzz
+READ_SECONDS = 2.0                        # CPU seconds one plant text may take to read
+
+
+# ----------------------------------------------------------------------------- the checks
+
+class _Hang(BaseException):
+    """Raised by the watchdog inside the code under test (a BaseException: no `except Exception` eats it)."""
+
+
+@contextmanager
+def cpu_time_bound(seconds: float, on_expiry: Exception | None = None) -> Iterator[None]:
+    """Fail when the body uses more than `seconds` of CPU time: a hang (or raise `on_expiry` instead).
+    The timer is ITIMER_VIRTUAL (SIGVTALRM), so it does not disturb the analysis's own SIGALRM limit. It
+    fires again every 0.1 s and a flag remembers that it fired: SymPy has bare `except:` clauses that
+    swallow one exception, and a body that ends late still fails."""
+    expired = []
+
+    def expire(signum, frame):
+        expired.append(True)
+        raise _Hang()
+
+    previous = signal.signal(signal.SIGVTALRM, expire)
+    signal.setitimer(signal.ITIMER_VIRTUAL, seconds, 0.1)
+    try:
+        yield
+    except _Hang:
+        pass
+    finally:
+        signal.setitimer(signal.ITIMER_VIRTUAL, 0)
+        signal.signal(signal.SIGVTALRM, previous)
+    if expired:
+        if on_expiry is not None:
+            raise on_expiry
+        raise AssertionError(f"still running after {seconds} s of CPU time: a hang")
+
+
+def yaml_lines(text: str) -> dict[str, set[int]] | None:
+    """Key path ('design.tdc.delay', 'f[1]') -> the lines where the key or its value stands, read with
+    PyYAML's composer on its own (not through the reader). None when the text is not YAML."""
+    try:
+        root = yaml.compose(text, Loader=yaml.SafeLoader)
+    except (yaml.YAMLError, RecursionError):
+        return None
+    lines: dict[str, set[int]] = {}
+    constructor = yaml.SafeLoader("")     # key spelling as YAML reads it: `null:` is None, `yes:` True
+    if root is None:
+        return lines
+    stack = [("", root)]
+    budget = 200_000                      # aliases are followed: an alias bomb stops here
+    while stack and budget > 0:
+        budget -= 1
+        path, node = stack.pop()
+        lines.setdefault(path, set()).add(node.start_mark.line + 1)
+        if isinstance(node, yaml.MappingNode):
+            for key, value in node.value:
+                name = str(constructor.construct_object(key)) if isinstance(key, yaml.ScalarNode) else "?"
+                sub = f"{path}.{name}" if path else name
+                lines.setdefault(sub, set()).update({key.start_mark.line + 1, value.start_mark.line + 1})
+                stack.append((sub, value))
+        elif isinstance(node, yaml.SequenceNode):
+            stack.extend((f"{path}[{i}]", item) for i, item in enumerate(node.value))
+    return lines
+
+
+def assert_located(err: PlantError, text: str) -> None:
+    """The error names the file; a key that stands in the file comes with one of its lines."""
+    assert err.file == FILE and str(err).startswith(FILE), str(err)
+    assert err.message.strip(), "an empty message"
+    lines = yaml_lines(text)
+    if lines is None or not err.key:
+        return                            # the YAML itself, or the file as a whole
+    if "alias bomb" in err.message:
+        return                            # the key is a path through expanded aliases
+    if KNOWN_LOCATION_BUG.match(err.key) and err.line in lines.get("parameters", ()):
+        return                            # see test_parameter_name_error_names_the_parameter
+    assert err.key in lines, f"error names a key that is not in the file: {err}"
+    assert err.line in lines[err.key], f"line {err.line} is not where {err.key} stands ({lines[err.key]}): {err}"
+
+
+# Crashes these tests found that are not fixed yet: (exception type, fragment of its message) -> the
+# xfail test that reproduces it. The fuzz tests let exactly these through, so that the suite stays green
+# while they are open; remove an entry together with the xfail mark of its test.
+KNOWN_BUGS = {
+    (OverflowError, "int too large to convert to float"): "test_integer_beyond_double_range_is_rejected",
+    (ValueError, "Exceeds the limit (4300 digits)"): "test_fuzz_analysis.py::test_constant_with_many_digits",
+    (OverflowError, "too many digits in integer"): "test_fuzz_analysis.py::test_tower_of_exponentials",
+    (TypeError, "Invalid NaN comparison"): "test_fuzz_analysis.py::test_undefined_value_at_the_operating_point",
+    (TypeError, "Cannot convert"): "test_fuzz_analysis.py::test_undefined_value_at_the_operating_point",
+    (LinAlgError, "infs or NaNs"): "test_fuzz_analysis.py::test_linearization_not_finite_at_the_operating_point",
+    (LinAlgError, "Singular matrix"): "test_fuzz_analysis.py::test_linearization_not_finite_at_the_operating_point",
+    (LinAlgError, "SVD did not converge"): "test_fuzz_analysis.py::test_linearization_not_finite_at_the_operating_point",
+    (ValueError, "unsupported expression"): "test_fuzz_analysis.py::test_atan2_with_zero_first_argument",
+    (ValueError, "in a float"): "test_fuzz_analysis.py::test_float_design_constant_out_of_range",
+}
+
+
+# Found and not fixed: an unusable parameter name is reported at `parameters[i]` (the mapping read as a
+# list) on the line of `parameters:`, not at `parameters.NAME` on its own line.
+KNOWN_LOCATION_BUG = re.compile(r"parameters\[\d+\]\Z")
+
+
+def known_bug(exc: BaseException) -> bool:
+    return any(isinstance(exc, kind) and fragment in str(exc) for kind, fragment in KNOWN_BUGS)
+
+
+def check(text: str, analyse: bool = False) -> None:
+    """Read (and analyse) `text`: success, or a located PlantError, within the time bound."""
+    try:
+        with cpu_time_bound(READ_SECONDS * (5 if analyse else 1)):
+            plant = parse_plant(text, FILE)
+            if analyse:
+                analyze(plant)
+    except PlantError as err:
+        assert_located(err, text)
+    except Exception as exc:
+        if not known_bug(exc):
+            raise
+
+
+def flow(value: object) -> str:
+    """One YAML value in flow style, on one line; a string double-quoted (JSON's quoting is YAML's), so that
+    it stays one value inside a flow list even with a comma in it."""
+    if isinstance(value, str):
+        return json.dumps(value)
+    return yaml.safe_dump(value, default_flow_style=True, width=10**9).strip().removesuffix("...").strip()
+
+
+# ----------------------------------------------------------------------------- strategies
+
+NAMES = st.one_of(
+    st.sampled_from(["x1", "x2", "u", "y", "m", "I", "E", "S", "N", "Q", "beta", "gamma", "lambda", "sin",
+                     "pi", "oo", "zoo", "nan", "q", "_x", "x_", "1x", "E1", "if", "match", "None", "True",
+                     "__import__", "ö", "x\u00b2", "ｘ", "a" * 200, ""]),
+    st.from_regex(r"[A-Za-z_][A-Za-z0-9_]{0,8}", fullmatch=True),
+    st.text(max_size=6))
+NUMBER_TEXT = st.one_of(
+    st.integers(-10**6, 10**6).map(str),
+    st.floats(allow_nan=True, allow_infinity=True).map(repr),
+    st.sampled_from(["0", "0.0", "-0.0", "1e308", "1.8e308", "1e-320", "4.9e-324", "1e-400", "1_000", "0x1f",
+                     "0o17", "0b101", "1j", "2.5e+3", ".5", "5.", "1" + "0" * 300, "9" * 4000]))
+ATOMS = st.one_of(NAMES, NUMBER_TEXT, st.just("pi"))
 
 
 @st.composite
 def expressions(draw, depth=0):
+    """Text that is, or is close to, a plant expression: any operator, any name, any call."""
     if depth > 3 or draw(st.booleans()):
         return draw(ATOMS)
-    kind = draw(st.sampled_from(["bin", "call", "unary", "junk"]))
+    kind = draw(st.sampled_from(["bin", "bin", "call", "unary", "junk", "power"]))
     if kind == "bin":
-        op = draw(st.sampled_from(["+", "-", "*", "/", "**", "//", "%", "@", "<", "and", "."]))
+        op = draw(st.sampled_from(["+", "-", "*", "/", "**", "//", "%", "@", "<", "and", ".", "if 1 else"]))
         return f"({draw(expressions(depth + 1))}){op}({draw(expressions(depth + 1))})"
+    if kind == "power":
+        exponent = draw(st.sampled_from(["2", "64", "65", "-64", "-65", "0.5", "1/3", "-1", "0", "x1",
+                                         "10**10", "1e300", "2**6"]))
+        return f"({draw(expressions(depth + 1))})**{exponent}"
     if kind == "call":
-        fn = draw(st.sampled_from(["sin", "cos", "atan2", "sqrt", "log", "abs", "sign", "exp", "eval", "open", "x1"]))
+        fn = draw(st.sampled_from(["sin", "cos", "atan2", "sqrt", "log", "abs", "sign", "exp", "tanh", "eval",
+                                   "open", "x1", "sin.__class__", "(lambda: 1)"]))
         args = draw(st.lists(expressions(depth + 1), max_size=3))
-        return f"{fn}({', '.join(args)})"
+        keyword = draw(st.sampled_from(["", "", "", "x=1", "*x1", "**x1"]))
+        return f"{fn}({', '.join([*args, keyword] if keyword else args)})"
     if kind == "unary":
-        return f"-{draw(expressions(depth + 1))}"
+        return f"{draw(st.sampled_from(['-', '+', '~', 'not ']))}{draw(expressions(depth + 1))}"
     return draw(st.text(max_size=12))
 
 
 YAML_VALUES = st.recursive(
-    st.one_of(st.none(), st.booleans(), st.integers(), st.floats(), st.text(max_size=8)),
+    st.one_of(st.none(), st.booleans(), st.integers(), st.floats(), st.text(max_size=8), NUMBER_TEXT,
+              st.integers(-10**400, 10**400)),
     lambda children: st.one_of(st.lists(children, max_size=4), st.dictionaries(st.text(max_size=6), children, max_size=4)),
     max_leaves=12)
 
 KEYS = ["name", "states", "inputs", "outputs", "parameters", "f", "g", "h", "operating_point",
         "internal_coordinates", "design", "simulation", "extra"]
 
-
-def check(text: str, analyse: bool = False) -> None:
-    try:
-        plant = parse_plant(text, "fuzz.yaml")
-        if analyse:
-            analyze(plant)
-    except PlantError as err:
-        assert err.file == "fuzz.yaml"
-        assert str(err).startswith("fuzz.yaml")
+FULL_PLANT = (PLANTS / "third_order.yaml").read_text() + """\
+parameters: {m: 0.5, I: 2}
+operating_point: {x1: 0, x2: 0}
+"""
 
 
-@settings(max_examples=600, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+def _paths(value: object, prefix: tuple = ()) -> list[tuple]:
+    """Every key path of a nested YAML value (dict keys and list indices)."""
+    out = [prefix] if prefix else []
+    if isinstance(value, dict):
+        for k, v in value.items():
+            out += _paths(v, (*prefix, k))
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            out += _paths(v, (*prefix, i))
+    return out
+
+
+@st.composite
+def mutated_plants(draw):
+    """A full, valid plant file with one to three values replaced, keys deleted or unknown keys added,
+    written block-style so that every key has a line of its own."""
+    data = yaml.safe_load(FULL_PLANT)
+    for _ in range(draw(st.integers(1, 3))):
+        paths = _paths(data)
+        path = draw(st.sampled_from(paths))
+        parent = data
+        for step in path[:-1]:
+            parent = parent[step]
+        action = draw(st.sampled_from(["replace", "replace", "expression", "delete", "add"]))
+        if action == "replace":
+            parent[path[-1]] = draw(YAML_VALUES)
+        elif action == "expression":
+            parent[path[-1]] = draw(expressions())
+        elif action == "delete":
+            if isinstance(parent, dict):
+                del parent[path[-1]]
+            else:
+                parent.pop(path[-1])
+        elif isinstance(parent, dict):
+            parent[draw(st.sampled_from(["colour", "sample_tiem", "gains", "delay", "x1", "kind"]))] = draw(YAML_VALUES)
+    return yaml.safe_dump(data, sort_keys=False, width=10**9)
+
+
+# ----------------------------------------------------------------------------- fuzzing
+
+@settings(max_examples=3 * BUDGET)
 @given(st.dictionaries(st.sampled_from(KEYS), YAML_VALUES, max_size=8))
 def test_yaml_shapes(data):
     check(yaml.safe_dump(data))
 
 
-@settings(max_examples=600, deadline=None)
+@settings(max_examples=2 * BUDGET)
 @given(st.text(max_size=200))
 def test_arbitrary_text(text):
     check(text)
 
 
-@settings(max_examples=800, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=3 * BUDGET)
+@given(mutated_plants())
+def test_mutated_plant_files(text):
+    check(text)
+
+
+@settings(max_examples=2 * BUDGET)
+@given(st.lists(NAMES, min_size=1, max_size=4), st.lists(NAMES, max_size=2), st.lists(NAMES, max_size=3))
+def test_names(states, inputs, parameters):
+    text = (f"name: demo\nstates: {flow(states)}\ninputs: {flow(inputs)}\noutputs: [y]\n"
+            f"parameters: {flow({p: 1 for p in parameters})}\n"
+            f"f: {flow(states)}\ng: {flow([1] * len(states))}\nh: {flow(states[:1])}\n")
+    check(text)
+
+
+@settings(max_examples=2 * BUDGET)
+@given(st.one_of(NUMBER_TEXT, st.integers(-10**400, 10**400), st.floats(), YAML_VALUES), st.sampled_from(
+    ["parameters.m", "operating_point.x1", "design.sample_time", "design.tdc.b_hat", "design.tdc.delay",
+     "design.tdo.alpha", "design.tdo.gains", "design.input_limits", "design.reference_model.coefficients",
+     "simulation.duration", "simulation.noise.seed", "simulation.substeps", "f[0]", "g[1]"]))
+def test_numbers(value, where):
+    data = yaml.safe_load(FULL_PLANT)
+    *parents, last = where.replace("[", ".").replace("]", "").split(".")
+    node = data
+    for step in parents:
+        node = node[step]
+    node[int(last) if last.isdigit() else last] = value
+    check(yaml.safe_dump(data, sort_keys=False, width=10**9))
+
+
+@settings(max_examples=3 * BUDGET)
 @given(expressions(), expressions(), expressions())
 def test_expressions_through_analysis(f2, g2, h):
-    text = (MINIMAL.replace("f: [x2, -x1]", f"f: [x2, {yaml.safe_dump(f2).strip().removesuffix('...').strip()}]")
-            .replace("g: [0, 1]", f"g: [0, {yaml.safe_dump(g2).strip().removesuffix('...').strip()}]")
-            .replace("h: [x1]", f"h: [{yaml.safe_dump(h).strip().removesuffix('...').strip()}]")
+    text = (MINIMAL.replace("f: [x2, -x1]", f"f: [x2, {flow(f2)}]")
+            .replace("g: [0, 1]", f"g: [0, {flow(g2)}]")
+            .replace("h: [x1]", f"h: [{flow(h)}]")
             + "parameters: {m: 2.0, I: 1, E: 3}\n")
     check(text, analyse=True)
+
+
+@settings(max_examples=BUDGET)
+@given(st.integers(1, 400), st.sampled_from(["[", "{a: ", "- "]))
+def test_nesting(depth, opener):
+    closer = {"[": "]", "{a: ": "}", "- ": ""}[opener]
+    if opener == "- ":
+        text = MINIMAL + "design:\n" + "".join("  " * i + "-\n" for i in range(1, depth + 1)) + "  " * (depth + 1) + "1\n"
+    else:
+        text = MINIMAL + "design: " + opener * depth + "1" + closer * depth + "\n"
+    check(text)
+
+
+# ----------------------------------------------------------------------------- the bounds on the work
+
+def error_of(text: str, limits: Limits = Limits()) -> PlantError:
+    with cpu_time_bound(READ_SECONDS), pytest.raises(PlantError) as info:
+        parse_plant(text, FILE, limits)
+    assert_located(info.value, text)
+    return info.value
+
+
+def with_h(expression: str) -> str:
+    return MINIMAL.replace("h: [x1]", f"h: [{flow(expression)}]")
+
+
+@pytest.mark.parametrize("exponent", ["65", "-65", "10**10", "2**64", "1e300", "64.5", "(2**3)**3"])
+def test_exponent_beyond_the_limit(exponent):
+    err = error_of(with_h(f"x1**{exponent}"))
+    assert err.key == "h[0]" and err.line == 7 and "--max-exponent" in err.message
+
+
+def test_exponent_limit_can_be_raised():
+    plant = parse_plant(with_h("x1**65"), FILE, Limits(max_exponent=65))
+    assert plant.h[0] == plant.states[0] ** 65
+
+
+@pytest.mark.parametrize("expression, option", [
+    ("+".join(["x1"] * 2501), "--max-expression-nodes"),
+    ("*".join(["x1"] * 2501), "--max-expression-nodes"),
+    ("x1 + " * 4000 + "x1", "--max-expression-chars"),
+    (" " * 20_000 + "x1", "--max-expression-chars"),
+], ids=["sum", "product", "characters", "spaces"])
+def test_long_expressions_beyond_the_limits(expression, option):
+    err = error_of(with_h(expression))
+    assert err.key == "h[0]" and err.line == 7 and option in err.message
+
+
+def test_long_sum_within_raised_limits_reads_quickly():
+    text = with_h("+".join(f"x1**{i % 60}*x2" for i in range(2000)))
+    with cpu_time_bound(READ_SECONDS):
+        plant = parse_plant(text, FILE, Limits(max_nodes=50_000))
+    assert len(plant.h[0].args) == 60     # 2000 terms collect into x2*x1**k, k = 0 ... 59
+
+
+@pytest.mark.parametrize("depth, accepted", [(99, True), (101, False), (1000, False)])
+def test_nested_calls(depth, accepted):
+    text = with_h("sin(" * depth + "x1" + ")" * depth)
+    if accepted:
+        with cpu_time_bound(READ_SECONDS):
+            parse_plant(text, FILE)
+    else:
+        err = error_of(text)
+        assert err.key == "h[0]" and "nested" in err.message
+
+
+@pytest.mark.parametrize("expression", ["-" * 3000 + "x1", "(" * 3000 + "x1" + ")" * 3000, "x1**" * 3000 + "1"],
+                         ids=["minus", "parentheses", "powers"])
+def test_deep_syntax(expression):
+    err = error_of(with_h(expression))
+    assert err.key == "h[0]" and err.line == 7
+
+
+def test_alias_bomb():
+    bomb = "a: &a [x1, x1, x1, x1, x1, x1, x1, x1, x1, x1]\n" + "".join(
+        f"{c}: &{c} [{', '.join([f'*{p}'] * 10)}]\n" for p, c in zip("abcdefgh", "bcdefghi"))
+    err = error_of(MINIMAL + bomb)
+    assert "alias" in err.message and err.line is not None
+
+
+def test_file_size(tmp_path):
+    path = tmp_path / FILE
+    path.write_text(MINIMAL + "description: '" + "a" * (MAX_FILE_BYTES - len(MINIMAL) - 16) + "'\n")
+    assert path.stat().st_size == MAX_FILE_BYTES
+    with cpu_time_bound(READ_SECONDS):
+        assert load_plant(path).name == "demo"
+    path.write_text(MINIMAL + "# " + "a" * MAX_FILE_BYTES + "\n")
+    with cpu_time_bound(READ_SECONDS), pytest.raises(PlantError, match="bytes, more than"):
+        load_plant(path)
+
+
+# ----------------------------------------------------------------------------- found by these tests
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="the reader folds numeric powers without bounding their size: "
+                                       "(((((2**64)**64)**64)**64)**64) is 2**(2**30), 134 MB, 4.6 s; one level "
+                                       "more runs out of memory; no limit and no time bound cover the reader")
+def test_tower_of_powers_is_bounded():
+    check(MINIMAL.replace("f: [x2, -x1]", f"f: [x2, {flow('(((((2**64)**64)**64)**64)**64)*x1')}]"))
+
+
+@pytest.mark.xfail(strict=True, reason="sqrt of a 4097-digit integer takes SymPy 3.7 s in the reader "
+                                       "(perfect-power search); sqrt(((10**64)**64)**2 + 1), 27 characters, takes 74 s")
+def test_root_of_a_huge_integer_is_bounded():
+    check(MINIMAL.replace("g: [0, 1]", f"g: [0, {flow('sqrt((10**64)**64 + 1)')}]"))
+
+
+@pytest.mark.xfail(strict=True, reason="the reader is quadratic in the number of declared names "
+                                       "(a list membership test per name): 20,000 parameters take 3.8 s, "
+                                       "68,000 (a 1 MB file) 39 s, outside every time bound")
+def test_many_names_read_in_linear_time():
+    check(MINIMAL + "parameters: {" + ", ".join(f"p{i}: {i}" for i in range(20_000)) + "}\n")
+
+
+@pytest.mark.xfail(strict=True, reason="a whole number beyond the double range (1e400 written out) in a "
+                                       "number field: float() raises OverflowError in _Reader.number")
+@pytest.mark.parametrize("where", ["design.sample_time", "parameters.m", "operating_point.x1"])
+def test_integer_beyond_double_range_is_rejected(where):
+    data = yaml.safe_load(FULL_PLANT)
+    section, key = where.split(".")
+    data[section][key] = 10**400
+    text = yaml.safe_dump(data, sort_keys=False, width=10**9)
+    err = error_of(text)
+    assert err.key == where
+
+
+@pytest.mark.xfail(strict=True, reason="a parameter name that cannot be used is reported at parameters[0] "
+                                       "(the mapping read as a list) on the line of `parameters:`")
+def test_parameter_name_error_names_the_parameter():
+    err = error_of(MINIMAL + "parameters:\n  m: 1\n  x1: 2\n")
+    assert err.key == "parameters.x1" and err.line == 10
+
+
+@pytest.mark.xfail(strict=True, reason="complex constants are accepted as real: (-8)**(1/3) is 2*(-1)**(1/3) and "
+                                       "acos(1e3) is i*acosh(1000); the reader only rejects expressions containing I")
+@pytest.mark.parametrize("expression", ["(-8)**(1/3)*x1", "acos(1e3)*x1", "x1*asin(2)"], ids=["cube_root", "acos", "asin"])
+def test_complex_constant_is_rejected(expression):
+    err = error_of(with_h(expression))
+    assert err.key == "h[0]"
+
+
+@pytest.mark.xfail(strict=True, reason="atan2 of a complex constant: SymPy's atan2 and tan evaluate it through "
+                                       "evalf for 44 s (atan2(acos(1e3), 0), read as pi/2) or 48 s "
+                                       "(tan(atan2(acos(2), 0))), in the reader, outside every time bound")
+@pytest.mark.parametrize("expression", ["atan2(acos(1e3), 0)*x1", "tan(atan2(acos(2), 0))*x1"], ids=["atan2", "tan"])
+def test_atan2_of_a_complex_constant_is_quick(expression):
+    check(with_h(expression))

@@ -1,0 +1,530 @@
+"""Property-based and adversarial tests of the analysis (and the design and generation behind it): random
+valid plants finish within a time bound with a result or a located PlantError, and the result agrees with
+Lie derivatives computed here independently by plain SymPy differentiation. Budgets: tests/conftest.py."""
+from __future__ import annotations
+
+import json
+import math
+import random
+import re
+import time
+
+import numpy as np
+import pytest
+import sympy as sp
+import yaml
+from hypothesis import given, settings, strategies as st
+
+from toolchain.analysis import AnalysisLimits, analyze
+from toolchain.errors import PlantError
+from toolchain.pipeline import generate
+from toolchain.report import analysis_json, analysis_text
+from toolchain.spec import parse_plant
+
+from conftest import MINIMAL, PLANTS
+from test_fuzz_reader import BUDGET, FILE, assert_located, cpu_time_bound, flow, known_bug
+
+ANALYSIS_SECONDS = 10.0          # CPU seconds for reading, analysing and reporting one small random plant
+ORACLE_OPS = 1500                # the independent SymPy derivatives stop where they grow past this many operations
+ORACLE_SECONDS = 5.0             # CPU seconds for the oracle of one example; beyond, the example is not checked
+POINTS = 4                       # random points for the numeric comparisons
+
+
+# ----------------------------------------------------------------------------- random valid plants
+
+def valid_expressions(names: list[str], depth: int = 3):
+    """Plant expressions that parse: declared names, numbers (many zeros and ones, so that structural
+    zeros and relative degrees above 1 occur), + - * /, small and large powers, every function."""
+    atoms = st.one_of(st.sampled_from(names), st.sampled_from(["0", "0", "1", "1", "2", "-3", "0.5", "2.5e-3", "pi", "1e3"]))
+    if depth == 0:
+        return atoms
+    sub = valid_expressions(names, depth - 1)
+    return st.one_of(
+        atoms, atoms,
+        st.tuples(sub, st.sampled_from(["+", "-", "*", "/"]), sub).map(lambda t: f"({t[0]}) {t[1]} ({t[2]})"),
+        st.tuples(sub, st.sampled_from(["2", "3", "-1", "(1/2)", "64", "-2"])).map(lambda t: f"({t[0]})**{t[1]}"),
+        st.tuples(st.sampled_from(["sin", "cos", "tan", "atan", "sinh", "cosh", "tanh", "exp",
+                                   "log", "sqrt", "abs", "sign"]), sub).map(lambda t: f"{t[0]}({t[1]})"),
+        # Open: asin/acos of a constant outside [-1, 1] is complex but accepted, and atan2 of it takes SymPy
+        # 45 s in the reader (test_fuzz_reader.py::test_complex_constant_is_rejected and
+        # ::test_atan2_of_a_complex_constant_is_quick); until then their arguments name a symbol.
+        st.tuples(st.sampled_from(["asin", "acos"]), sub.filter(lambda t: any(n in t for n in names)))
+        .map(lambda t: f"{t[0]}({t[1]})"),
+        st.tuples(sub, sub).map(lambda t: f"atan2({t[0]}, {t[1]})"),
+    )
+
+
+@st.composite
+def plants(draw) -> str:
+    """A plant file with one to three states, up to two parameters and random f, g, h and operating point."""
+    n = draw(st.integers(1, 3))
+    states = [f"x{i}" for i in range(1, n + 1)]
+    parameters = draw(st.lists(st.sampled_from(["m", "I", "gamma", "k"]), unique=True, max_size=2))
+    values = {p: draw(st.sampled_from([0.5, 1, 2, -3, 1e-3, 25])) for p in parameters}
+    names = states + parameters
+    small = valid_expressions(names, 2)
+    f = []
+    for i in range(n):                    # half the time a chain x_i' = x_{i+1} + ..., for higher degrees
+        chained = i + 1 < n and draw(st.booleans())
+        f.append(f"x{i + 2} + {draw(small)}" if chained else draw(valid_expressions(names)))
+    g = [draw(st.one_of(st.just("0"), st.just("1"), small)) for _ in range(n)]
+    h = draw(st.one_of(st.just("x1"), valid_expressions(names)))
+    operating_point = {x: draw(st.sampled_from([0.5, -1, 2, 0.25])) for x in states if draw(st.booleans())}
+    text = (f"name: fuzz\nstates: {flow(states)}\ninputs: [u]\noutputs: [y]\n"
+            f"f: {flow(f)}\ng: {flow(g)}\nh: {flow([h])}\n")
+    if values:
+        text += f"parameters: {flow(values)}\n"
+    if operating_point:
+        text += f"operating_point: {flow(operating_point)}\n"
+    return text
+
+
+# ----------------------------------------------------------------------------- the independent oracle
+
+class TooLarge(Exception):
+    """The plain SymPy derivatives swelled past ORACLE_OPS: this order is not checked."""
+
+
+def lie_derivatives(plant, orders: int) -> tuple[list[sp.Expr], list[sp.Expr]]:
+    """L_f^k h and L_g L_f^k h for k = 0 ... orders-1 (and L_f^orders h), by sympy.diff, unsimplified."""
+    lf, lglf = [plant.h[0]], []
+    for _ in range(orders):
+        current = lf[-1]
+        lglf.append(sum((sp.diff(current, x) * gx for x, gx in zip(plant.states, plant.g)), sp.Integer(0)))
+        lf.append(sum((sp.diff(current, x) * fx for x, fx in zip(plant.states, plant.f)), sp.Integer(0)))
+        if sp.count_ops(lf[-1]) > ORACLE_OPS or sp.count_ops(lglf[-1]) > ORACLE_OPS:
+            lglf.pop()
+            lf.pop()
+            raise TooLarge((lf, lglf))
+    return lf, lglf
+
+
+def random_points(plant, seed: int) -> list[dict]:
+    """States near the operating point, parameters perturbed around their nominal values; exact rationals."""
+    rng = random.Random(seed)
+    points = []
+    for _ in range(POINTS):
+        point = {x: sp.Rational(round((v + rng.uniform(-1, 1)) * 2**20), 2**20) for x, v in plant.operating_point.items()}
+        point.update({p: sp.Rational(round(v * rng.uniform(0.5, 1.5) * 2**20), 2**20) or sp.Rational(1, 2**20)
+                      for p, v in plant.parameters.items()})
+        points.append(point)
+    return points
+
+
+def stable_value(expr: sp.Expr, point: dict) -> complex | None:
+    """The value at `point` when it is a finite real number that 30- and 60-digit evaluation agree on
+    (so it is the value, not rounding noise); None otherwise (undefined there, or cancelling to noise)."""
+    try:
+        low, high = complex(expr.evalf(30, subs=point)), complex(expr.evalf(60, subs=point))
+    except (TypeError, ValueError, ZeroDivisionError, OverflowError):
+        return None
+    if not all(map(_finite, (low, high))) or abs(high.imag) > 1e-12 * max(1.0, abs(high)):
+        return None
+    if high == 0 or abs(low - high) > 1e-10 * abs(high):
+        return None
+    return high.real
+
+
+def _finite(v: complex) -> bool:
+    return v == v and abs(v) != float("inf")
+
+
+def clearly_nonzero(expr: sp.Expr, points: list[dict]) -> bool:
+    return expr != 0 and any(stable_value(expr, p) is not None for p in points)
+
+
+def read_back(report: dict, plant) -> dict[str, sp.Expr]:
+    """The report's expressions read back with sympify, as the contract says programs read them."""
+    names = {str(s): s for s in (*plant.states, *plant.parameters)}
+    for name, text in report.get("subexpressions", []):
+        names[name] = sp.sympify(text, locals=names)
+    out = {}
+    for key in ("a", "b"):
+        if report[key] is not None:
+            out[key] = sp.sympify(report[key], locals=names)
+    out["z"] = [sp.sympify(text, locals=names) for text in report["output_derivatives"]]
+    return out
+
+
+def assert_same_values(ours: sp.Expr, theirs: sp.Expr, points: list[dict], what: str) -> None:
+    for point in points:
+        mine, reported = stable_value(ours, point), stable_value(theirs, point)
+        if mine is not None and reported is not None:
+            assert abs(mine - reported) <= 1e-9 * max(abs(mine), 1e-300), f"{what}: {mine} != {reported} at {point}"
+
+
+def below_double_resolution(expr: sp.Expr, point: dict) -> bool:
+    """Nonzero, but 0 or not finite when evaluated in double (acos(tanh(25)) = 2.8e-11, tanh(25) = 1.0 in
+    double): the open bug test_nonzero_below_double_resolution, let through until it is fixed."""
+    try:
+        with np.errstate(all="ignore"):
+            value = complex(sp.lambdify(list(point), expr, "numpy")(*[float(v) for v in point.values()]))
+    except (TypeError, ValueError, ZeroDivisionError, OverflowError, NameError):
+        return False
+    return value == 0 or not _finite(value)
+
+
+def simplifies_to_zero(expr: sp.Expr) -> bool:
+    """SymPy proves expr == 0 (False where SymPy itself fails, e.g. comparing a NaN inside atan2)."""
+    try:
+        return sp.simplify(expr) == 0
+    except (TypeError, ValueError):
+        return False
+
+
+def fractional_power_of_zero(expr: sp.Expr, point: dict) -> bool:
+    """Whether `expr` has base**p, p not whole, with base = 0 at `point` (test_fractional_power_at_zero)."""
+    return any(not p.exp.is_integer and p.base.subs(point) == 0 for p in expr.atoms(sp.Pow))
+
+
+def check_against_oracle(plant, analysis, report: dict) -> None:
+    """The relative degree, z, a and b against plain SymPy derivatives, where those stay small."""
+    n, r = len(plant.states), analysis.relative_degree
+    points = random_points(plant, seed=len(report["warnings"]) + n)
+    try:
+        lf, lglf = lie_derivatives(plant, n if r is None else r)
+        complete = True
+    except TooLarge as partial:
+        lf, lglf = partial.args[0]
+        complete = False
+    zero_orders = len(lglf) if r is None else min(len(lglf), r - 1)
+    for k in range(zero_orders):          # the tool proved these zero: a nonzero value is the worst bug
+        nonzero = [p for p in points if stable_value(lglf[k], p) is not None and lglf[k] != 0]
+        assert all(below_double_resolution(lglf[k], p) for p in nonzero), \
+            f"L_g L_f^{k} h = {lglf[k]} is not zero, but r = {r}"
+    if r is None or not complete:
+        return
+    b_ours = lglf[r - 1]
+    unproven = any("could not be proven zero" in w for w in report["warnings"])
+    if sp.count_ops(b_ours) <= 200 and not unproven:
+        assert not simplifies_to_zero(b_ours), f"b = {b_ours} is identically zero, but r = {r}"
+    at_operating_point = {s: sp.Rational(v) for s, v in {**plant.operating_point, **plant.parameters}.items()}
+    b0 = stable_value(b_ours, at_operating_point)
+    if (b0 is not None and 1e-100 < abs(b0) < 1e100 and not fractional_power_of_zero(b_ours, at_operating_point)
+            and not below_double_resolution(b_ours, at_operating_point)):
+        assert analysis.well_defined, f"b = {b_ours} is {b0} at x0"   # the exceptions: open bugs (see below)
+    elif sp.count_ops(b_ours) <= 200 and simplifies_to_zero(b_ours.subs(at_operating_point)):
+        assert not analysis.well_defined, f"b = {b_ours} vanishes at x0"
+    reported = read_back(report, plant)
+    assert_same_values(b_ours, reported["b"], points, "b")
+    assert_same_values(lf[r], reported["a"], points, "a")
+    for k, z in enumerate(reported["z"]):
+        assert_same_values(lf[k], z, points, f"z{k + 1}")
+
+
+# ----------------------------------------------------------------------------- fuzzing
+
+def analyse(text: str):
+    """Read, analyse and report within the time bound: (plant, analysis, report) or None after a PlantError."""
+    try:
+        with cpu_time_bound(ANALYSIS_SECONDS):
+            plant = parse_plant(text, FILE)
+            analysis = analyze(plant)
+            report = analysis_json(analysis)
+            analysis_text(analysis)
+    except PlantError as err:
+        assert_located(err, text)
+        return None
+    except Exception as exc:
+        if known_bug(exc):
+            return None
+        raise
+    json.dumps(report, allow_nan=False)   # the contract's JSON: no NaN or Infinity
+    return plant, analysis, report
+
+
+@settings(max_examples=2 * BUDGET)
+@given(plants())
+def test_random_plants_agree_with_sympy(text):
+    result = analyse(text)
+    if result is None:
+        return
+    plant, analysis, report = result
+    r = analysis.relative_degree
+    assert r is None or 1 <= r <= len(plant.states)
+    try:
+        with cpu_time_bound(ORACLE_SECONDS, on_expiry=TooLarge()):
+            check_against_oracle(plant, analysis, report)
+    except TooLarge:
+        pass                              # the test's own SymPy is too slow here: not a finding
+
+
+NUMBER = re.compile(r"(?<![\w.])(?:\d+\.\d*|\.\d+|\d+)(?:[eE][-+]?\d+)?")
+DESIGN = yaml.safe_load((PLANTS / "third_order.yaml").read_text())["design"]
+
+
+@settings(max_examples=BUDGET)
+@given(st.fixed_dictionaries({
+    "sample_time": st.sampled_from([1e-3, 1e-4, 0.01, 3e-3, 1e-9, 10.0]),
+    "tdc_samples": st.one_of(st.integers(1, 30), st.sampled_from([0.5, 10.5, 1e-9, 0.0, -1.0])),
+    "tdo_samples": st.one_of(st.integers(1, 30), st.sampled_from([1.5, 1e-9, 0.0])),
+    "coefficients": st.one_of(st.lists(st.floats(-1e6, 1e6), min_size=1, max_size=3),
+                              st.just([-4, -2])),
+    "gains": st.one_of(st.lists(st.floats(-1e9, 1e9), min_size=1, max_size=3), st.just([-100, -1000])),
+    "alpha": st.sampled_from([0.8, 1.0, 0.0, 1.5, -0.2, 1e-9]),
+    "b_hat": st.sampled_from([4, -4, 0, 1e-300, 1e300, 3.9]),
+    "limits": st.one_of(st.none(), st.lists(st.floats(-1e308, 1e308), min_size=2, max_size=2)),
+    "precision": st.sampled_from(["double", "float"]),
+    "force": st.booleans(),
+}))
+def test_random_designs_through_generation(d):
+    """Delays of at most 30 samples (the checks' cost grows fast with the delay: test_long_delays_are_refused)."""
+    design = {**DESIGN, "sample_time": d["sample_time"],
+              "reference_model": {"coefficients": d["coefficients"]},
+              "tdc": {"b_hat": d["b_hat"], "delay": d["tdc_samples"] * d["sample_time"]},
+              "tdo": {"gains": d["gains"], "alpha": d["alpha"], "delay": d["tdo_samples"] * d["sample_time"]},
+              "precision": d["precision"]}
+    if d["limits"] is not None:
+        design["input_limits"] = d["limits"]
+    data = {**yaml.safe_load((PLANTS / "third_order.yaml").read_text()), "design": design}
+    text = yaml.safe_dump(data, sort_keys=False, width=10**9)
+    try:
+        with cpu_time_bound(ANALYSIS_SECONDS):
+            plant = parse_plant(text, FILE)
+            generation = generate(plant, analyze(plant), force=d["force"])
+    except PlantError as err:
+        assert_located(err, text)
+        return
+    except Exception as exc:
+        if known_bug(exc):
+            return
+        raise
+    for name in ("third_order.c", "third_order.h", "third_order.py"):
+        for literal in NUMBER.findall(generation.files[name]):
+            assert math.isfinite(float(literal)), f"{literal} in {name}"
+        assert not re.search(r"\b(NAN|INFINITY|HUGE_VAL|nan|inf)\b", generation.files[name]), name
+
+
+# ----------------------------------------------------------------------------- the bounds on the work
+
+def chain(n: int, f_last: str = "-x1", h: str = "x1", extra: str = "") -> str:
+    """x_i' = x_{i+1}, x_n' = f_last + u: relative degree n."""
+    states = [f"x{i}" for i in range(1, n + 1)]
+    f = [f"x{i + 1}" for i in range(1, n)] + [f_last]
+    return (f"name: chain\nstates: {flow(states)}\ninputs: [u]\noutputs: [y]\n"
+            f"f: {flow(f)}\ng: {flow(['0'] * (n - 1) + ['1'])}\nh: {flow([h])}\n{extra}")
+
+
+def timed_analysis(text: str, limits: AnalysisLimits = AnalysisLimits(), seconds: float = ANALYSIS_SECONDS):
+    """(analysis or PlantError, wall seconds), within the CPU-time bound."""
+    start = time.perf_counter()
+    with cpu_time_bound(seconds):
+        try:
+            plant = parse_plant(text, FILE)
+            analysis = analyze(plant, limits)
+            analysis_json(analysis)
+            result = analysis
+        except PlantError as err:
+            assert_located(err, text)
+            result = err
+    return result, time.perf_counter() - start
+
+
+@pytest.mark.parametrize("n", [10, 60, 150])
+def test_many_states(n):
+    analysis, _ = timed_analysis(chain(n))
+    assert analysis.relative_degree == n and analysis.well_defined
+
+
+def test_analysis_time_limit_stops_a_large_chain():
+    result, seconds = timed_analysis(chain(2000), AnalysisLimits(max_seconds=1.0))
+    assert isinstance(result, PlantError) and "--max-seconds" in result.message and result.key == "f"
+    assert seconds < 5.0                  # 1 s of analysis plus reading 2000 states
+
+
+def test_node_limit_stops_the_derivatives():
+    text = chain(12, f_last="sin(x1*x12)*exp(x2*x11) + x3**5*x10**7", h="x1*x2")
+    result, _ = timed_analysis(text, AnalysisLimits(max_nodes=100))
+    assert isinstance(result, PlantError) and "--max-nodes" in result.message and result.key == "f"
+
+
+@pytest.mark.parametrize("h", [
+    "(x1 + x2 + 1)**64",
+    "((x1 + 1)**64 + x2)**64 * 1e-300",
+    "sin(" * 99 + "x1*x2" + ")" * 99,
+    "(x1**64 + x2**64 + x3**64)**(1/2)",
+], ids=["power64", "power64_nested", "sin_nested", "sqrt_of_powers"])
+def test_expression_pressure_is_bounded(h):
+    text = chain(3, f_last="-x1 + x2**64*x3**63", h=h, extra="operating_point: {x1: 0.5, x2: 0.25, x3: 0.125}\n")
+    result, _ = timed_analysis(text)
+    assert isinstance(result, PlantError) or result.relative_degree is not None
+
+
+# ----------------------------------------------------------------------------- found by these tests
+
+def with_g(expression: str, extra: str = "") -> str:
+    return MINIMAL.replace("g: [0, 1]", f"g: [0, {flow(expression)}]") + extra
+
+
+@pytest.mark.xfail(strict=True, reason="a constant with more than 4300 digits: str() of the SymPy Integer "
+                                       "raises ValueError (Python's int-to-text limit) while the analysis "
+                                       "formats a message or the report prints it; iol-gen analyze exits 3")
+@pytest.mark.parametrize("expression", ["((10**64)**64)**2", "x1*((10**64)**64)**2"])
+def test_constant_with_many_digits(expression):
+    text = with_g(expression)
+    with cpu_time_bound(ANALYSIS_SECONDS):
+        try:
+            plant = parse_plant(text, FILE)
+            analysis = analyze(plant)
+            analysis_text(analysis)
+            json.dumps(analysis_json(analysis))
+        except PlantError as err:
+            assert_located(err, text)
+
+
+BEYOND_DOUBLE = pytest.mark.xfail(strict=True, reason="b = 1e-600 exactly: float(1e-600) is 0, so b(x0) "
+                                  "'vanishes' and well_defined is False")
+
+
+@pytest.mark.parametrize("b", [pytest.param("1e-300*1e-300", marks=BEYOND_DOUBLE), "1e308*1e308",
+                               "log((2**64)**64)"], ids=["tiny", "huge", "log"])
+def test_constant_b_beyond_double_range(b):
+    try:
+        analysis = analyze(parse_plant(with_g(b), FILE))
+    except PlantError as err:               # rejecting the constant is a fix too
+        assert err.key == "g[1]"
+        return
+    assert analysis.relative_degree == 2 and analysis.well_defined
+
+
+@pytest.mark.parametrize("b", ["1 + sqrt(x2)", "1 + x2**(3/2)"], ids=["sqrt", "three_halves"])
+def test_fractional_power_at_zero(b):
+    """Found by the oracle (fixed): base**p with base = 0, p not whole, was NaN, so b(x0) 'vanished'."""
+    analysis = analyze(parse_plant(with_g(b), FILE))
+    assert analysis.relative_degree == 2 and analysis.well_defined and analysis.b_at_operating_point == 1.0
+
+
+@pytest.mark.xfail(strict=True, reason="L_g h = acos(tanh(25)) = 2.8e-11 is called zero (r = 2 reported, no "
+                                       "warning): it is 0 in double at every sample point, and sympy.simplify() "
+                                       "returns 0 for it (it evaluates numerically and chops). The README promises "
+                                       "the zero test never calls a nonzero expression zero")
+def test_nonzero_below_double_resolution():
+    analysis = analyze(parse_plant(MINIMAL.replace("g: [0, 1]", "g: [acos(tanh(25)), 1]"), FILE))
+    assert analysis.relative_degree == 1
+
+
+@pytest.mark.xfail(strict=True, reason="b(x0) below double resolution (acos(tanh(m)) at m = 25, log(1 + 1e-20)): "
+                                       "b_at_operating_point is 0.0 (sympy.simplify chops to 0; float() of the "
+                                       "exact value rounds tanh(25) to 1) and well_defined is False")
+@pytest.mark.parametrize("g", ["acos(tanh(m))", "log(1 + 1e-20)"], ids=["acos_tanh", "log"])
+def test_tiny_b_at_the_operating_point(g):
+    analysis = analyze(parse_plant(MINIMAL.replace("g: [0, 1]", f"g: [{flow(g)}, 1]") + "parameters: {m: 25}\n", FILE))
+    assert analysis.relative_degree == 1 and analysis.well_defined and analysis.b_at_operating_point > 0
+
+
+@pytest.mark.xfail(strict=True, reason="a constant g[0] that is 0 in double (1 - tanh(25), cos(1e-9) - 1): the "
+                                       "zero-dynamics linearization divides by it and np.linalg.eigvals raises "
+                                       "LinAlgError (infs or NaNs)")
+@pytest.mark.parametrize("g", ["1 - tanh(25)", "cos(1e-9) - 1"], ids=["tanh", "cos"])
+def test_constant_g_below_double_resolution(g):
+    result, _ = timed_analysis(MINIMAL.replace("g: [0, 1]", f"g: [{flow(g)}, 1]"))
+    assert isinstance(result, PlantError) or result.relative_degree == 1
+
+
+@pytest.mark.xfail(strict=True, reason="SymPy rewrites atan2(0, x) into pi*Heaviside(-x) where it knows x is "
+                                       "real and nonzero (atan2(0, 1/2 + sign(x1)) is pi*Heaviside(-sign(x1) - 1/2)); "
+                                       "the DAG has no Heaviside and dag.from_sympy raises ValueError")
+@pytest.mark.parametrize("f", ["atan2(0, 0.5 + sign(x1))"])
+def test_atan2_with_zero_first_argument(f):
+    result, _ = timed_analysis(MINIMAL.replace("f: [x2, -x1]", f"f: [x2, {flow(f)}]"))
+    assert isinstance(result, PlantError) or result.relative_degree == 2
+
+
+@pytest.mark.xfail(strict=True, reason="exp(exp(exp(exp(exp(exp(x1)))))) at x1 = 0.5: sympy.N in "
+                                       "_at_operating_point raises OverflowError (too many digits in integer)")
+def test_tower_of_exponentials():
+    result, _ = timed_analysis(chain(3, h="exp(" * 6 + "x1" + ")" * 6, extra="operating_point: {x1: 0.5}\n"))
+    assert isinstance(result, PlantError) and result.key == "h[0]"
+
+
+@pytest.mark.xfail(strict=True, reason="_at_operating_point calls complex(sympy.N(expr.subs(x0))): "
+                                       "atan2(0, atan2(0, 0)) = atan2(0, nan) raises TypeError (Invalid NaN "
+                                       "comparison); atan(1/0) is AccumBounds(-pi/2, pi/2) and atan2(sign(1/0), 0) "
+                                       "is not a number either: complex() of them raises TypeError (Cannot convert "
+                                       "expression / complex to float)")
+@pytest.mark.parametrize("g", ["atan2(x1, atan2(x1, x1))", "atan(1/x1)", "atan2(sign(1/x1), x1)"],
+                         ids=["atan2_nan", "atan_zoo", "sign_zoo"])
+def test_undefined_value_at_the_operating_point(g):
+    result, _ = timed_analysis(with_g(g))
+    assert isinstance(result, PlantError) and result.key == "g[1]"
+
+
+LINEARIZATION = pytest.mark.xfail(strict=True, reason="the linearization at the operating point is not finite: "
+                                  "f defined there but not its Jacobian (sqrt(x3), x1/x3 at x3 = 0), or h complex "
+                                  "there (acos(1/x3) at x3 = 1/2): np.linalg raises LinAlgError (infs or NaNs; "
+                                  "SVD did not converge) in _zero_dynamics_eigenvalues")
+
+
+@pytest.mark.parametrize("f3, h", [pytest.param("sqrt(x3)", "x1", marks=LINEARIZATION),
+                                   pytest.param("x1/x3", "x1", marks=LINEARIZATION),
+                                   pytest.param("x1", "acos(1/x3)**2", marks=LINEARIZATION),
+                                   pytest.param("x1", "cos(atan2((1e3)**64, x3))", marks=pytest.mark.xfail(
+                                       strict=True, reason="h = cos(atan2(1e192, x3)): dh/dx3 = 1e-192 evaluated "
+                                       "through 1e384 = inf is 0, and np.linalg.inv raises LinAlgError (singular "
+                                       "matrix) in _zero_dynamics_eigenvalues"))],
+                         ids=["sqrt", "quotient", "complex", "overflow"])
+def test_linearization_not_finite_at_the_operating_point(f3, h):
+    g = "[0, 1, 0]" if h == "x1" else "[0, 0, 1]"
+    text = (f"name: fuzz\nstates: [x1, x2, x3]\ninputs: [u]\noutputs: [y]\nf: [x2, x1, {flow(f3)}]\n"
+            f"g: {g}\nh: [{flow(h)}]\noperating_point: {{x3: {0.5 if 'acos' in h else 0}}}\n")
+    result, _ = timed_analysis(text)
+    assert isinstance(result, PlantError) or result.zero_dynamics.classification == "inconclusive"
+
+
+@pytest.mark.xfail(strict=True, reason="exp(...(exp(x1/1000))...), 20 levels: sympy.N in _at_operating_point "
+                                       "computes ln 2 to millions of digits; only the 120 s --max-seconds stops it")
+def test_nested_exponentials_are_quick():
+    timed_analysis(chain(3, h="exp(" * 20 + "x1/1000" + ")" * 20, extra="operating_point: {x1: 0.5}\n"),
+                   seconds=ANALYSIS_SECONDS / 2)
+
+
+def test_printing_is_bounded():
+    """Found here (fixed): printing expanded every expression under 4000 tree nodes, 16 s for this one."""
+    text = chain(3, f_last="-x1 + x2**64*x3**63", h="(x1 + x2 + 1)**64",
+                 extra="operating_point: {x1: 0.5, x2: 0.25, x3: 0.125}\n")
+    analysis = analyze(parse_plant(text, FILE))
+    with cpu_time_bound(ANALYSIS_SECONDS / 2):
+        analysis_json(analysis)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="h = (x1 + x2 + 1)**64 on a 3-chain: analyze() takes about 110 s "
+                                       "(normal form by expansion), just inside the 120 s --max-seconds")
+def test_normal_form_of_a_64th_power_is_quick():
+    timed_analysis(chain(3, h="(x1 + x2 + 1)**64", extra="operating_point: {x1: 0.5}\n"), seconds=ANALYSIS_SECONDS / 2)
+
+
+def third_order_with(**design) -> str:
+    data = yaml.safe_load((PLANTS / "third_order.yaml").read_text())
+    for key, value in design.items():
+        section, name = key.split("__") if "__" in key else (None, key)
+        (data["design"][section] if section else data["design"])[name] = value
+    return yaml.safe_dump(data, sort_keys=False, width=10**9)
+
+
+@pytest.mark.parametrize("design, key", [
+    (dict(tdc__delay=0.251), "design.tdc.delay"),
+    (dict(tdo__delay=0.3), "design.tdo.delay"),
+    (dict(sample_time=1e-9, tdo__delay=1e-9, tdc__delay=1e-3), "design.tdc.delay"),
+], ids=["251_samples", "observer_300_samples", "1e6_samples"])
+def test_long_delays_are_refused(design, key):
+    """Found here (fixed): the design checks' dense closed-loop matrix grew with the delay (200 samples took
+    70 s; 10^6 samples asked numpy for 7.3 TiB). Now delays are bounded to 250 samples."""
+    text = third_order_with(**design)
+    with cpu_time_bound(ANALYSIS_SECONDS), pytest.raises(PlantError) as info:
+        plant = parse_plant(text, FILE)
+        generate(plant, analyze(plant), force=True)
+    assert_located(info.value, text)
+    assert info.value.key == key and "samples" in info.value.message
+
+
+@pytest.mark.xfail(strict=True, reason="b_hat = 1e300 or 1e-300 with precision float: lower() raises ValueError "
+                                       "(does not fit in a float / is 0 in a float) instead of a PlantError at "
+                                       "design.tdc.b_hat")
+@pytest.mark.parametrize("b_hat", [1e300, 1e-300])
+def test_float_design_constant_out_of_range(b_hat):
+    text = third_order_with(precision="float", tdc__b_hat=b_hat)
+    with pytest.raises(PlantError) as info:
+        plant = parse_plant(text, FILE)
+        generate(plant, analyze(plant), force=True)
+    assert info.value.key == "design.tdc.b_hat"
