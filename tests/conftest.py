@@ -6,6 +6,8 @@ from pathlib import Path
 
 import pytest
 
+from toolchain.design import Design, DesignChecks
+
 ROOT = Path(__file__).resolve().parent.parent
 PLANTS = ROOT / "plants"
 
@@ -18,6 +20,19 @@ f: [x2, -x1]
 g: [0, 1]
 h: [x1]
 """
+
+
+def paper_design(**changes) -> Design:
+    """The design of Lee and Chang, Sec. 4, built directly (ERRATA.md: b_m = -a_m1 = 4): r = 2,
+    Ts = 1 ms, a_m = (-4, -2), b_hat = 4, L = 10 ms, K = (-100, -1000), alpha = 0.8, L* = 1 ms."""
+    checks = DesignChecks(region={}, b_ratio_min=0.25, b_ratio_max=1.0, stable_ratio_interval=None,
+                          spectral_radius_max=0.0, zero_dynamics="minimum_phase", failures=())
+    values = dict(name="third_order", plant_file="plants/third_order.yaml", relative_degree=2, sample_time=0.001,
+                  reference_coefficients=(-4.0, -2.0), reference_gain=4.0, b_hat=4.0, tdc_delay_samples=10,
+                  tdo_gains=(-100.0, -1000.0), alpha=0.8, tdo_delay_samples=1, input_limits=None,
+                  precision="double", checks=checks)
+    values.update(changes)
+    return Design(**values)
 
 
 @pytest.fixture

@@ -8,27 +8,18 @@ import numpy as np
 import pytest
 import sympy as sp
 
-from toolchain.design import Design, DesignChecks
+from toolchain.design import Design
 from toolchain.errors import PlantError
 from toolchain.expr import FUNCTIONS, parse_expression
 from toolchain.reference import (law_state_layout, make_integrator, output_function, plant_function,
                                  reference_law, reference_model_response, sympy_to_casadi)
 from toolchain.spec import load_plant, parse_plant
+from conftest import paper_design
 
 PAPER_PLANT = "plants/third_order.yaml"
 RNG = np.random.default_rng(20240611)
 
 
-def make_design(**changes) -> Design:
-    """The paper's Sec. 4 design (ERRATA.md: b_m = -a_m1 = 4)."""
-    checks = DesignChecks(region={}, b_ratio_min=0.25, b_ratio_max=1.0, stable_ratio_interval=None,
-                          spectral_radius_max=0.0, zero_dynamics="minimum_phase", failures=())
-    values = dict(name="third_order", plant_file=PAPER_PLANT, relative_degree=2, sample_time=0.001,
-                  reference_coefficients=(-4.0, -2.0), reference_gain=4.0, b_hat=4.0, tdc_delay_samples=10,
-                  tdo_gains=(-100.0, -1000.0), alpha=0.8, tdo_delay_samples=1, input_limits=None,
-                  precision="double", checks=checks)
-    values.update(changes)
-    return Design(**values)
 
 
 # ---------------------------------------------------------------- sympy_to_casadi
@@ -229,12 +220,12 @@ class ErrataLaw:
 
 
 LAW_DESIGNS = {
-    "paper": make_design(),
-    "r3_ds_longer_than_d_clipped": make_design(
+    "paper": paper_design(),
+    "r3_ds_longer_than_d_clipped": paper_design(
         relative_degree=3, reference_coefficients=(-6.0, -11.0, -6.0), reference_gain=6.0, b_hat=2.5,
         tdc_delay_samples=3, tdo_gains=(-30.0, -300.0, -1000.0), alpha=0.7, tdo_delay_samples=5,
         input_limits=(-0.4, 0.6), sample_time=0.002),
-    "r1_equal_delays": make_design(
+    "r1_equal_delays": paper_design(
         relative_degree=1, reference_coefficients=(-3.0,), reference_gain=3.0, tdc_delay_samples=2,
         tdo_gains=(-50.0,), tdo_delay_samples=2, input_limits=(-1.0, 1.0)),
 }
@@ -271,7 +262,7 @@ def test_reference_law_matches_an_independent_errata_implementation(name):
 
 
 def test_reference_law_state_is_unchanged_by_a_non_finite_sample():
-    design = make_design()
+    design = paper_design()
     law = reference_law(design)
     state = np.zeros(law_state_layout(design).size)
     for y in (0.1, 0.2, 0.3):
@@ -287,7 +278,7 @@ def test_reference_law_state_is_unchanged_by_a_non_finite_sample():
 @pytest.mark.parametrize("sample_time", [0.001, 0.5])
 def test_reference_model_second_order_closed_form(sample_time):
     """y'' = -4 y - 2 y' + 4 r: wn = 2, zeta = 1/2; r steps 1 -> -0.5 at t = 1 (superposition)."""
-    design = make_design(sample_time=sample_time)
+    design = paper_design(sample_time=sample_time)
     t = np.arange(int(round(4.0 / sample_time))) * sample_time
     r = np.where(t < 1.0 - 1e-9, 1.0, -0.5)
     y0 = 0.3
@@ -304,7 +295,7 @@ def test_reference_model_second_order_closed_form(sample_time):
 
 
 def test_reference_model_first_order_closed_form():
-    design = make_design(relative_degree=1, reference_coefficients=(-5.0,), reference_gain=10.0, tdo_gains=(-50.0,))
+    design = paper_design(relative_degree=1, reference_coefficients=(-5.0,), reference_gain=10.0, tdo_gains=(-50.0,))
     t = np.arange(3000) * design.sample_time
     expected = 2.0 + (-1.0 - 2.0) * np.exp(-5.0 * t)
     np.testing.assert_allclose(reference_model_response(design, np.ones(3000), -1.0), expected, rtol=0, atol=1e-12)

@@ -10,27 +10,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from toolchain.design import Design, DesignChecks
+from toolchain.design import Design
 from toolchain.errors import PlantError
 from toolchain.reference import law_state_layout, reference_law
 from toolchain.simulate import (CONTRACT_KEYS, _NumericalDifferentiation, initial_state, plot_result,
                                 result_json, simulate, write_csv)
 from toolchain.spec import load_plant, parse_plant
+from conftest import paper_design
 
 PAPER_PLANT = "plants/third_order.yaml"
 
 
-def paper_design(**changes) -> Design:
-    """Lee and Chang, Sec. 4: r = 2, Ts = 1 ms, a_m = (-4, -2), b_m = 4, b_hat = 4, L = 10 ms,
-    K = (-100, -1000), alpha = 0.8, L* = 1 ms."""
-    checks = DesignChecks(region={}, b_ratio_min=0.25, b_ratio_max=1.0, stable_ratio_interval=None,
-                          spectral_radius_max=0.0, zero_dynamics="minimum_phase", failures=())
-    values = dict(name="third_order", plant_file=PAPER_PLANT, relative_degree=2, sample_time=0.001,
-                  reference_coefficients=(-4.0, -2.0), reference_gain=4.0, b_hat=4.0, tdc_delay_samples=10,
-                  tdo_gains=(-100.0, -1000.0), alpha=0.8, tdo_delay_samples=1, input_limits=None,
-                  precision="double", checks=checks)
-    values.update(changes)
-    return Design(**values)
 
 
 def shortened(plant, duration: float):
