@@ -394,27 +394,17 @@ def test_fractional_power_at_zero(b):
     assert analysis.relative_degree == 2 and analysis.well_defined and analysis.b_at_operating_point == 1.0
 
 
-@pytest.mark.xfail(strict=True, reason="L_g h = acos(tanh(25)) = 2.8e-11 is called zero (r = 2 reported, no "
-                                       "warning): it is 0 in double at every sample point, and sympy.simplify() "
-                                       "returns 0 for it (it evaluates numerically and chops). The README promises "
-                                       "the zero test never calls a nonzero expression zero")
 def test_nonzero_below_double_resolution():
     analysis = analyze(parse_plant(MINIMAL.replace("g: [0, 1]", "g: [acos(tanh(25)), 1]"), FILE))
     assert analysis.relative_degree == 1
 
 
-@pytest.mark.xfail(strict=True, reason="b(x0) below double resolution (acos(tanh(m)) at m = 25, log(1 + 1e-20)): "
-                                       "b_at_operating_point is 0.0 (sympy.simplify chops to 0; float() of the "
-                                       "exact value rounds tanh(25) to 1) and well_defined is False")
 @pytest.mark.parametrize("g", ["acos(tanh(m))", "log(1 + 1e-20)"], ids=["acos_tanh", "log"])
 def test_tiny_b_at_the_operating_point(g):
     analysis = analyze(parse_plant(MINIMAL.replace("g: [0, 1]", f"g: [{flow(g)}, 1]") + "parameters: {m: 25}\n", FILE))
     assert analysis.relative_degree == 1 and analysis.well_defined and analysis.b_at_operating_point > 0
 
 
-@pytest.mark.xfail(strict=True, reason="a constant g[0] that is 0 in double (1 - tanh(25), cos(1e-9) - 1): the "
-                                       "zero-dynamics linearization divides by it and np.linalg.eigvals raises "
-                                       "LinAlgError (infs or NaNs)")
 @pytest.mark.parametrize("g", ["1 - tanh(25)", "cos(1e-9) - 1"], ids=["tanh", "cos"])
 def test_constant_g_below_double_resolution(g):
     result, _ = timed_analysis(MINIMAL.replace("g: [0, 1]", f"g: [{flow(g)}, 1]"))
@@ -449,19 +439,10 @@ def test_undefined_value_at_the_operating_point(g):
     assert isinstance(result, PlantError) and result.key == "g[1]"
 
 
-LINEARIZATION = pytest.mark.xfail(strict=True, reason="the linearization at the operating point is not finite: "
-                                  "f defined there but not its Jacobian (sqrt(x3), x1/x3 at x3 = 0), or h complex "
-                                  "there (acos(1/x3) at x3 = 1/2): np.linalg raises LinAlgError (infs or NaNs; "
-                                  "SVD did not converge) in _zero_dynamics_eigenvalues")
 
 
-@pytest.mark.parametrize("f3, h", [pytest.param("sqrt(x3)", "x1", marks=LINEARIZATION),
-                                   pytest.param("x1/x3", "x1", marks=LINEARIZATION),
-                                   pytest.param("x1", "acos(1/x3)**2", marks=LINEARIZATION),
-                                   pytest.param("x1", "cos(atan2((1e3)**64, x3))", marks=pytest.mark.xfail(
-                                       strict=True, reason="h = cos(atan2(1e192, x3)): dh/dx3 = 1e-192 evaluated "
-                                       "through 1e384 = inf is 0, and np.linalg.inv raises LinAlgError (singular "
-                                       "matrix) in _zero_dynamics_eigenvalues"))],
+@pytest.mark.parametrize("f3, h", [("sqrt(x3)", "x1"), ("x1/x3", "x1"), ("x1", "acos(1/x3)**2"),
+                                   ("x1", "cos(atan2((1e3)**64, x3))")],
                          ids=["sqrt", "quotient", "complex", "overflow"])
 def test_linearization_not_finite_at_the_operating_point(f3, h):
     g = "[0, 1, 0]" if h == "x1" else "[0, 0, 1]"

@@ -13,6 +13,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Callable, Iterator, Sequence
 
+import mpmath
 import numpy as np
 import sympy as sp
 
@@ -149,11 +150,16 @@ def _analyze(plant: PlantSpec, graph: Graph) -> Analysis:
         internal, source = _internal_coordinates(plant, graph, output_derivatives, g_field, samples)
         if internal is not None:
             jacobian_det, equations = _normal_form(plant, graph, output_derivatives, internal)
-        if well_defined:
-            eigenvalues = _zero_dynamics_eigenvalues(plant, graph, output_derivatives, f_nodes, g_nodes, a, b)
-            classification = classify(eigenvalues)
-        else:
+        found = (_zero_dynamics_eigenvalues(plant, graph, output_derivatives, f_nodes, g_nodes, a, b)
+                 if well_defined else None)
+        if found is None:
             classification = "inconclusive"
+            if well_defined:
+                warnings.append("the linearization at the operating point is not finite in double precision "
+                                "(b(x0) is tiny or a derivative is undefined there): the zero dynamics are "
+                                "not classified")
+        else:
+            eigenvalues, classification = found, classify(found)
     zero_dynamics = ZeroDynamics(equations, eigenvalues, classification)
     return Analysis(plant, graph, relative_degree, well_defined, output_derivatives, a, b, b0,
                     internal, source, jacobian_det, zero_dynamics, tuple(warnings))
@@ -210,14 +216,26 @@ def identically_zero(graph: Graph, node: int, samples: Sequence[dict]) -> str:
         expr = graph.to_sympy(node)
         if not swells(expr):      # simplify (trigsimp above all) is slow on all but small expressions
             small = sp.count_ops(expr) <= SIMPLIFY_OPS
-            return "zero" if sp.expand(expr) == 0 or small and sp.simplify(expr) == 0 else "unproven"
+            if not (sp.expand(expr) == 0 or small and sp.simplify(expr) == 0):
+                return "unproven"
+            # simplify can chop tiny constants to 0 (acos(tanh(25)) = 2.8e-11): the numbers must agree
+            return "nonzero" if _precisely_nonzero(graph, node, samples, magnitude, finite) else "zero"
+    return "nonzero" if _precisely_nonzero(graph, node, samples, magnitude, finite) else "zero"
+
+
+def _precisely_nonzero(graph: Graph, node: int, samples: Sequence[dict], magnitude: np.ndarray,
+                       finite: np.ndarray) -> bool:
+    """Whether 60-digit evaluation shows the value clearly above its rounding at up to three points."""
     # 60 digits: at a point where the double magnitude bound is M, a true zero evaluates below ~1e-58 M
     for i in [i for i in range(len(samples)) if finite[i]][:3] or range(min(3, len(samples))):
-        precise = graph.evaluate_precise(node, samples[i])
+        try:
+            precise = graph.evaluate_precise(node, samples[i])
+        except (ZeroDivisionError, ValueError, OverflowError):
+            continue                              # a pole or domain edge at this point: no evidence
         scale = float(magnitude[i]) if finite[i] else 1.0
         if not (abs(precise) < 1e-45 * max(scale, 1e-300)):
-            return "nonzero"
-    return "zero"
+            return True
+    return False
 
 
 def _value_at_operating_point(graph: Graph, node: int, plant: PlantSpec) -> float | None:
@@ -232,12 +250,14 @@ def _value_at_operating_point(graph: Graph, node: int, plant: PlantSpec) -> floa
         return exact.real if np.isfinite(exact) and exact.imag == 0 else None
     if abs(value) > 1e-9 * magnitude:
         return value
-    if graph.tree_size(node) <= SYMBOLIC_ZERO_TREE_SIZE:
-        exact = graph.to_sympy(node).subs({s: sp.Rational(v) for s, v in point.items()})
-        if not swells(exact):
-            return 0.0 if sp.simplify(exact) == 0 else float(exact)
-    precise = graph.evaluate_precise(node, point)
-    return 0.0 if abs(precise) < 1e-45 * max(1.0, magnitude) else float(precise)
+    # 60 digits decide what double cannot resolve (log(1 + 1e-20) is 0 in double, 1e-20 here)
+    try:
+        precise = graph.evaluate_precise(node, point)
+    except (ZeroDivisionError, ValueError, OverflowError):
+        return None
+    if not isinstance(precise, mpmath.mpf):        # complex there: not a real operating point value
+        return None
+    return 0.0 if abs(precise) < 1e-45 * max(magnitude, 1e-300) else float(precise)
 
 
 def _at_operating_point(plant: PlantSpec) -> dict[str, np.ndarray]:
@@ -362,9 +382,10 @@ def _eliminate(targets, equations, unknowns, depth=0):
 
 # ------------------------------------------------------------------ zero dynamics
 
-def _zero_dynamics_eigenvalues(plant, graph, output_derivatives, f_nodes, g_nodes, a, b) -> tuple[complex, ...]:
+def _zero_dynamics_eigenvalues(plant, graph, output_derivatives, f_nodes, g_nodes, a, b) -> tuple[complex, ...] | None:
     """Eigenvalues of the linearized zero dynamics: the eta-block of the closed loop f + g u*, u* = -a/b,
-    in coordinates (z, N^T x) with N the null space of dz/dx at the operating point."""
+    in coordinates (z, N^T x) with N the null space of dz/dx at the operating point; None where that
+    linearization is not finite in double precision."""
     states = plant.states
     n, r = len(states), len(output_derivatives)
     unit_fields = [graph.field(states, [graph.one if i == j else graph.zero for i in range(n)]) for j in range(n)]
@@ -376,6 +397,8 @@ def _zero_dynamics_eigenvalues(plant, graph, output_derivatives, f_nodes, g_node
     roots += [graph.lie(zk, e) for zk in output_derivatives for e in unit_fields]
     results, _ = graph.evaluate(roots, values)
     numbers = np.array([float(np.ravel(v)[0]) for v in results])
+    if not np.all(np.isfinite(numbers)):
+        return None
     jac_f = numbers[: n * n].reshape(n, n)
     jac_z = numbers[n * n:].reshape(r, n)
     _, _, vt = np.linalg.svd(jac_z)
