@@ -9,7 +9,6 @@ import random
 import re
 import time
 
-import numpy as np
 import pytest
 import sympy as sp
 import yaml
@@ -153,28 +152,12 @@ def assert_same_values(ours: sp.Expr, theirs: sp.Expr, points: list[dict], what:
             assert abs(mine - reported) <= 1e-9 * max(abs(mine), 1e-300), f"{what}: {mine} != {reported} at {point}"
 
 
-def below_double_resolution(expr: sp.Expr, point: dict) -> bool:
-    """Nonzero, but 0 or not finite when evaluated in double (acos(tanh(25)) = 2.8e-11, tanh(25) = 1.0 in
-    double): the open bug test_nonzero_below_double_resolution, let through until it is fixed."""
-    try:
-        with np.errstate(all="ignore"):
-            value = complex(sp.lambdify(list(point), expr, "numpy")(*[float(v) for v in point.values()]))
-    except (TypeError, ValueError, ZeroDivisionError, OverflowError, NameError):
-        return False
-    return value == 0 or not _finite(value)
-
-
 def simplifies_to_zero(expr: sp.Expr) -> bool:
     """SymPy proves expr == 0 (False where SymPy itself fails, e.g. comparing a NaN inside atan2)."""
     try:
         return sp.simplify(expr) == 0
     except (TypeError, ValueError):
         return False
-
-
-def fractional_power_of_zero(expr: sp.Expr, point: dict) -> bool:
-    """Whether `expr` has base**p, p not whole, with base = 0 at `point` (test_fractional_power_at_zero)."""
-    return any(not p.exp.is_integer and p.base.subs(point) == 0 for p in expr.atoms(sp.Pow))
 
 
 def check_against_oracle(plant, analysis, report: dict) -> None:
@@ -189,9 +172,7 @@ def check_against_oracle(plant, analysis, report: dict) -> None:
         complete = False
     zero_orders = len(lglf) if r is None else min(len(lglf), r - 1)
     for k in range(zero_orders):          # the tool proved these zero: a nonzero value is the worst bug
-        nonzero = [p for p in points if stable_value(lglf[k], p) is not None and lglf[k] != 0]
-        assert all(below_double_resolution(lglf[k], p) for p in nonzero), \
-            f"L_g L_f^{k} h = {lglf[k]} is not zero, but r = {r}"
+        assert not clearly_nonzero(lglf[k], points), f"L_g L_f^{k} h = {lglf[k]} is not zero, but r = {r}"
     if r is None or not complete:
         return
     b_ours = lglf[r - 1]
@@ -200,11 +181,11 @@ def check_against_oracle(plant, analysis, report: dict) -> None:
         assert not simplifies_to_zero(b_ours), f"b = {b_ours} is identically zero, but r = {r}"
     at_operating_point = {s: sp.Rational(v) for s, v in {**plant.operating_point, **plant.parameters}.items()}
     b0 = stable_value(b_ours, at_operating_point)
-    if (b0 is not None and 1e-100 < abs(b0) < 1e100 and not fractional_power_of_zero(b_ours, at_operating_point)
-            and not below_double_resolution(b_ours, at_operating_point)):
-        assert analysis.well_defined, f"b = {b_ours} is {b0} at x0"   # the exceptions: open bugs (see below)
+    if b0 is not None and 1e-100 < abs(b0) < 1e100:      # beyond: test_constant_b_beyond_double_range
+        assert analysis.well_defined, f"b = {b_ours} is {b0} at x0"
     elif sp.count_ops(b_ours) <= 200 and simplifies_to_zero(b_ours.subs(at_operating_point)):
-        assert not analysis.well_defined, f"b = {b_ours} vanishes at x0"
+        rounding_level = abs(analysis.b_at_operating_point or 0.0) < 1e-15   # open: test_b_vanishing_at_x0
+        assert not analysis.well_defined or rounding_level, f"b = {b_ours} vanishes at x0"
     reported = read_back(report, plant)
     assert_same_values(b_ours, reported["b"], points, "b")
     assert_same_values(lf[r], reported["a"], points, "a")
@@ -409,6 +390,24 @@ def test_tiny_b_at_the_operating_point(g):
 def test_constant_g_below_double_resolution(g):
     result, _ = timed_analysis(MINIMAL.replace("g: [0, 1]", f"g: [{flow(g)}, 1]"))
     assert isinstance(result, PlantError) or result.relative_degree == 1
+
+
+@pytest.mark.xfail(strict=True, reason="L_g h = cos(asin(x1) + acos(x1)) is 0 on [-1, 1], its whole real domain, but "
+                                       "evaluates to 6e-17 in double; the rounding bound of a function value is "
+                                       "taken as |value| (dag.evaluate), so 6e-17 'proves' nonzero and r = 1 is "
+                                       "reported without a warning")
+def test_function_near_its_zero_is_no_proof_of_nonzero():
+    analysis = analyze(parse_plant(MINIMAL.replace("g: [0, 1]", "g: ['cos(asin(x1) + acos(x1))', 1]"), FILE))
+    assert analysis.relative_degree == 2 or any("could not be proven" in w for w in analysis.warnings)
+
+
+@pytest.mark.xfail(strict=True, reason="b = cos(pi*m) with m = 1/2 is 0 at the operating point, but cos(pi/2) is "
+                                       "6e-17 in double and above its rounding bound (|value|): well_defined True, "
+                                       "b_at_operating_point 6.1e-17 (found by the oracle)")
+def test_b_vanishing_at_x0():
+    text = "name: fuzz\nstates: [x1]\ninputs: [u]\noutputs: [y]\nf: [x1]\ng: [1]\nh: ['x1*cos(m*pi)']\nparameters: {m: 0.5}\n"
+    analysis = analyze(parse_plant(text, FILE))
+    assert analysis.relative_degree == 1 and not analysis.well_defined
 
 
 @pytest.mark.xfail(strict=True, reason="SymPy rewrites atan2(0, x) into pi*Heaviside(-x) where it knows x is "

@@ -11,7 +11,6 @@ from typing import Iterator
 
 import pytest
 import yaml
-from numpy.linalg import LinAlgError
 from hypothesis import given, settings, strategies as st
 
 from toolchain.analysis import analyze
@@ -111,9 +110,6 @@ KNOWN_BUGS = {
     (OverflowError, "too many digits in integer"): "test_fuzz_analysis.py::test_tower_of_exponentials",
     (TypeError, "Invalid NaN comparison"): "test_fuzz_analysis.py::test_undefined_value_at_the_operating_point",
     (TypeError, "Cannot convert"): "test_fuzz_analysis.py::test_undefined_value_at_the_operating_point",
-    (LinAlgError, "infs or NaNs"): "test_fuzz_analysis.py::test_linearization_not_finite_at_the_operating_point",
-    (LinAlgError, "Singular matrix"): "test_fuzz_analysis.py::test_linearization_not_finite_at_the_operating_point",
-    (LinAlgError, "SVD did not converge"): "test_fuzz_analysis.py::test_linearization_not_finite_at_the_operating_point",
     (ValueError, "unsupported expression"): "test_fuzz_analysis.py::test_atan2_with_zero_first_argument",
     (ValueError, "in a float"): "test_fuzz_analysis.py::test_float_design_constant_out_of_range",
 }
