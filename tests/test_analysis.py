@@ -195,6 +195,34 @@ def test_analysis_time_is_bounded():
         analyze(parse_plant(text, "big.yaml"), AnalysisLimits(max_seconds=0.5))
 
 
+def test_time_limit_survives_a_swallowed_alarm(monkeypatch):
+    """A library's bare `except:` may eat the first alarm (mpmath has some): the alarm repeats until the
+    analysis stops, and afterwards the timer is off and the previous SIGALRM handler is back."""
+    import signal
+    import time
+    from toolchain import analysis as stage
+    swallowed = []
+
+    def stubborn(plant, graph):
+        start = time.perf_counter()
+        try:
+            while time.perf_counter() < start + 5.0:
+                pass
+        except BaseException:     # noqa: B036 (what a bare except does)
+            swallowed.append(True)
+        while time.perf_counter() < start + 5.0:
+            pass
+        return "finished"
+
+    monkeypatch.setattr(stage, "_analyze", stubborn)
+    handler = signal.getsignal(signal.SIGALRM)
+    start = time.perf_counter()
+    with pytest.raises(PlantError, match="--max-seconds"):
+        stage.analyze(parse_plant(MINIMAL, "demo.yaml"), stage.AnalysisLimits(max_seconds=0.2))
+    assert swallowed and time.perf_counter() - start < 1.0
+    assert signal.getitimer(signal.ITIMER_REAL) == (0.0, 0.0) and signal.getsignal(signal.SIGALRM) is handler
+
+
 def test_zero_test_with_a_high_power_is_not_fooled_by_its_magnitude():
     # found by fuzzing: L_g h = -1000 (x1**4096 - 1/sinh(3)) / (1e6 + (x1 + x2)**2) overflows at some
     # sample points and is ~1e-4 at others; it was called zero (the rounding bound of x**c was too loose)

@@ -14,7 +14,7 @@ import sympy as sp
 import yaml
 from hypothesis import given, settings, strategies as st
 
-from toolchain.analysis import AnalysisLimits, analyze
+from toolchain.analysis import DOUBLE_MAX, DOUBLE_MIN, AnalysisLimits, analyze
 from toolchain.errors import PlantError
 from toolchain.pipeline import generate
 from toolchain.report import analysis_json, analysis_text
@@ -181,11 +181,10 @@ def check_against_oracle(plant, analysis, report: dict) -> None:
         assert not simplifies_to_zero(b_ours), f"b = {b_ours} is identically zero, but r = {r}"
     at_operating_point = {s: sp.Rational(v) for s, v in {**plant.operating_point, **plant.parameters}.items()}
     b0 = stable_value(b_ours, at_operating_point)
-    if b0 is not None and 1e-100 < abs(b0) < 1e100:      # beyond: test_constant_b_beyond_double_range
+    if b0 is not None and DOUBLE_MIN <= abs(b0) <= DOUBLE_MAX:      # the tool works in double
         assert analysis.well_defined, f"b = {b_ours} is {b0} at x0"
     elif sp.count_ops(b_ours) <= 200 and simplifies_to_zero(b_ours.subs(at_operating_point)):
-        rounding_level = abs(analysis.b_at_operating_point or 0.0) < 1e-15   # open: test_b_vanishing_at_x0
-        assert not analysis.well_defined or rounding_level, f"b = {b_ours} vanishes at x0"
+        assert not analysis.well_defined, f"b = {b_ours} vanishes at x0"
     reported = read_back(report, plant)
     assert_same_values(b_ours, reported["b"], points, "b")
     assert_same_values(lf[r], reported["a"], points, "a")
@@ -308,9 +307,10 @@ def test_many_states(n):
 
 
 def test_analysis_time_limit_stops_a_large_chain():
-    result, seconds = timed_analysis(chain(2000), AnalysisLimits(max_seconds=1.0))
+    text = chain(160, f_last="-sin(x1)*cos(x2)*exp(x3)", h="sin(x1)*x2")     # about 10 s without the limit
+    result, seconds = timed_analysis(text, AnalysisLimits(max_seconds=1.0, max_nodes=10**8))
     assert isinstance(result, PlantError) and "--max-seconds" in result.message and result.key == "f"
-    assert seconds < 5.0                  # 1 s of analysis plus reading 2000 states
+    assert seconds < 5.0                  # 1 s of analysis plus reading 160 states
 
 
 def test_node_limit_stops_the_derivatives():
@@ -392,22 +392,20 @@ def test_constant_g_below_double_resolution(g):
     assert isinstance(result, PlantError) or result.relative_degree == 1
 
 
-@pytest.mark.xfail(strict=True, reason="L_g h = cos(asin(x1) + acos(x1)) is 0 on [-1, 1], its whole real domain, but "
-                                       "evaluates to 6e-17 in double; the rounding bound of a function value is "
-                                       "taken as |value| (dag.evaluate), so 6e-17 'proves' nonzero and r = 1 is "
-                                       "reported without a warning")
 def test_function_near_its_zero_is_no_proof_of_nonzero():
+    """Found here (fixed): the rounding bound of a function value was |value|, so cos(asin(x1) + acos(x1)),
+    0 on its whole real domain but 6e-17 in double, 'proved' L_g h nonzero without a warning. SymPy cannot
+    prove it zero either, so r = 1 stands, with the warning, and b(x0) is 0 in 60 digits."""
     analysis = analyze(parse_plant(MINIMAL.replace("g: [0, 1]", "g: ['cos(asin(x1) + acos(x1))', 1]"), FILE))
-    assert analysis.relative_degree == 2 or any("could not be proven" in w for w in analysis.warnings)
+    assert analysis.relative_degree == 1 and any("could not be proven zero" in w for w in analysis.warnings)
+    assert not analysis.well_defined and analysis.b_at_operating_point == 0.0
 
 
-@pytest.mark.xfail(strict=True, reason="b = cos(pi*m) with m = 1/2 is 0 at the operating point, but cos(pi/2) is "
-                                       "6e-17 in double and above its rounding bound (|value|): well_defined True, "
-                                       "b_at_operating_point 6.1e-17 (found by the oracle)")
 def test_b_vanishing_at_x0():
+    """Found by the oracle (fixed): cos(pi/2) = 6e-17 in double was taken for a nonzero b(x0)."""
     text = "name: fuzz\nstates: [x1]\ninputs: [u]\noutputs: [y]\nf: [x1]\ng: [1]\nh: ['x1*cos(m*pi)']\nparameters: {m: 0.5}\n"
     analysis = analyze(parse_plant(text, FILE))
-    assert analysis.relative_degree == 1 and not analysis.well_defined
+    assert analysis.relative_degree == 1 and not analysis.well_defined and analysis.b_at_operating_point == 0.0
 
 
 @pytest.mark.xfail(strict=True, reason="SymPy rewrites atan2(0, x) into pi*Heaviside(-x) where it knows x is "
@@ -419,21 +417,17 @@ def test_atan2_with_zero_first_argument(f):
     assert isinstance(result, PlantError) or result.relative_degree == 2
 
 
-@pytest.mark.xfail(strict=True, reason="exp(exp(exp(exp(exp(exp(x1)))))) at x1 = 0.5: sympy.N in "
-                                       "_at_operating_point raises OverflowError (too many digits in integer)")
 def test_tower_of_exponentials():
+    """Found here (fixed): sympy.N overflowed on the operating-point value of an exp tower."""
     result, _ = timed_analysis(chain(3, h="exp(" * 6 + "x1" + ")" * 6, extra="operating_point: {x1: 0.5}\n"))
     assert isinstance(result, PlantError) and result.key == "h[0]"
 
 
-@pytest.mark.xfail(strict=True, reason="_at_operating_point calls complex(sympy.N(expr.subs(x0))): "
-                                       "atan2(0, atan2(0, 0)) = atan2(0, nan) raises TypeError (Invalid NaN "
-                                       "comparison); atan(1/0) is AccumBounds(-pi/2, pi/2) and atan2(sign(1/0), 0) "
-                                       "is not a number either: complex() of them raises TypeError (Cannot convert "
-                                       "expression / complex to float)")
 @pytest.mark.parametrize("g", ["atan2(x1, atan2(x1, x1))", "atan(1/x1)", "atan2(sign(1/x1), x1)"],
                          ids=["atan2_nan", "atan_zoo", "sign_zoo"])
 def test_undefined_value_at_the_operating_point(g):
+    """Found here (fixed): SymPy's nan and AccumBounds at x0 crashed complex(); 1/0 must not hide in
+    atan(1/0) = pi/2, nor atan2(0, 0) (undefined; 0 in C) in a finite value."""
     result, _ = timed_analysis(with_g(g))
     assert isinstance(result, PlantError) and result.key == "g[1]"
 
@@ -451,11 +445,12 @@ def test_linearization_not_finite_at_the_operating_point(f3, h):
     assert isinstance(result, PlantError) or result.zero_dynamics.classification == "inconclusive"
 
 
-@pytest.mark.xfail(strict=True, reason="exp(...(exp(x1/1000))...), 20 levels: sympy.N in _at_operating_point "
-                                       "computes ln 2 to millions of digits; only the 120 s --max-seconds stops it")
 def test_nested_exponentials_are_quick():
-    timed_analysis(chain(3, h="exp(" * 20 + "x1/1000" + ")" * 20, extra="operating_point: {x1: 0.5}\n"),
-                   seconds=ANALYSIS_SECONDS / 2)
+    """Found here (fixed): sympy.N computed ln 2 to millions of digits for the operating-point value; h(x0)
+    is about exp(4e6), beyond double and beyond the 60-digit evaluation's bound: h[0] is not finite there."""
+    result, _ = timed_analysis(chain(3, h="exp(" * 20 + "x1/1000" + ")" * 20, extra="operating_point: {x1: 0.5}\n"),
+                               seconds=ANALYSIS_SECONDS / 2)
+    assert isinstance(result, PlantError) and result.key == "h[0]" and "not finite" in result.message
 
 
 def test_printing_is_bounded():
@@ -468,10 +463,11 @@ def test_printing_is_bounded():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="h = (x1 + x2 + 1)**64 on a 3-chain: analyze() takes about 110 s "
-                                       "(normal form by expansion), just inside the 120 s --max-seconds")
 def test_normal_form_of_a_64th_power_is_quick():
-    timed_analysis(chain(3, h="(x1 + x2 + 1)**64", extra="operating_point: {x1: 0.5}\n"), seconds=ANALYSIS_SECONDS / 2)
+    """Found here (fixed): the elimination wrote out (x1 + x2 + 1)**64 to test linearity (110 s; now about 2 s)."""
+    result, _ = timed_analysis(chain(3, h="(x1 + x2 + 1)**64", extra="operating_point: {x1: 0.5}\n"),
+                               seconds=ANALYSIS_SECONDS / 2)
+    assert result.relative_degree == 2 and result.well_defined
 
 
 def third_order_with(**design) -> str:
@@ -498,13 +494,17 @@ def test_long_delays_are_refused(design, key):
     assert info.value.key == key and "samples" in info.value.message
 
 
-@pytest.mark.xfail(strict=True, reason="b_hat = 1e300 or 1e-300 with precision float: lower() raises ValueError "
-                                       "(does not fit in a float / is 0 in a float) instead of a PlantError at "
-                                       "design.tdc.b_hat")
-@pytest.mark.parametrize("b_hat", [1e300, 1e-300])
-def test_float_design_constant_out_of_range(b_hat):
-    text = third_order_with(precision="float", tdc__b_hat=b_hat)
+@pytest.mark.parametrize("precision, change, key", [
+    ("float", dict(tdc__b_hat=1e300), "design.tdc.b_hat"), ("float", dict(tdc__b_hat=1e-300), "design.tdc.b_hat"),
+    ("float", dict(input_limits=[-1e39, 1e39]), "design.input_limits"), ("float", dict(sample_time=1e-40, tdc__delay=1e-40,
+     tdo__delay=1e-40), "design.sample_time"), ("double", dict(tdc__b_hat=1e-310), "design.tdc.b_hat"),
+], ids=["float_b_hat_huge", "float_b_hat_tiny", "float_limits", "float_sample_time", "double_inverse"])
+def test_design_constant_out_of_range(precision, change, key):
+    """Found here (fixed): lower() raised ValueError for a constant a float cannot hold (b_hat = 1e300 gives
+    alpha * b_hat = 2e299); now the design refuses it at the key it comes from."""
+    text = third_order_with(precision=precision, **change)
     with pytest.raises(PlantError) as info:
         plant = parse_plant(text, FILE)
         generate(plant, analyze(plant), force=True)
-    assert info.value.key == "design.tdc.b_hat"
+    assert_located(info.value, text)
+    assert info.value.key == key and f"which a {precision} cannot hold" in info.value.message

@@ -17,7 +17,7 @@ import mpmath
 import numpy as np
 import sympy as sp
 
-from .dag import Graph, GraphTooLarge
+from .dag import RESOLUTION, Graph, GraphTooLarge
 from .errors import PlantError
 from .spec import PlantSpec
 
@@ -25,6 +25,7 @@ READABLE_TREE_SIZE = 4_000     # larger expressions are printed with shared sube
 SYMBOLIC_ZERO_TREE_SIZE = 2_000
 SIMPLIFY_OPS = 60
 SAMPLE_POINTS = 6
+DOUBLE_MIN, DOUBLE_MAX = 2.2250738585072014e-308, 1.7976931348623157e308   # normal doubles
 
 
 @dataclass(frozen=True)
@@ -63,27 +64,38 @@ class AnalysisLimits:
     max_seconds: float = 120.0
 
 
-class _TimeUp(Exception):
-    pass
+class _TimeUp(BaseException):
+    """The analysis ran out of time (a BaseException, so that `except Exception` in a library cannot keep it)."""
+
+
+RETRY_SECONDS = 0.25       # after the time is up, the alarm repeats until the analysis has stopped
 
 
 @contextmanager
 def _time_limit(seconds: float) -> Iterator[None]:
-    """Raise _TimeUp after `seconds` (a SIGALRM timer; only in the main thread, elsewhere unbounded)."""
+    """Raise _TimeUp after `seconds`, and again every RETRY_SECONDS until it gets through: a library's bare
+    `except:` may swallow one (mpmath has some). SIGALRM: only in the main thread, elsewhere unbounded."""
     if seconds <= 0 or threading.current_thread() is not threading.main_thread():
         yield
         return
+    armed = [True]
 
     def expire(signum, frame):
-        raise _TimeUp()
+        if armed[0]:
+            raise _TimeUp()
 
     previous = signal.signal(signal.SIGALRM, expire)
-    signal.setitimer(signal.ITIMER_REAL, seconds)
+    signal.setitimer(signal.ITIMER_REAL, seconds, RETRY_SECONDS)
     try:
         yield
     finally:
-        signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGALRM, previous)
+        while armed[0]:            # an alarm landing here is retried until the timer is off
+            try:
+                armed[0] = False
+                signal.setitimer(signal.ITIMER_REAL, 0)
+                signal.signal(signal.SIGALRM, previous)
+            except _TimeUp:
+                armed[0] = True
 
 
 def analyze(plant: PlantSpec, limits: AnalysisLimits = AnalysisLimits()) -> Analysis:
@@ -111,9 +123,8 @@ def _analyze(plant: PlantSpec, graph: Graph) -> Analysis:
     rng = np.random.default_rng(20261212)
     samples = _sample_points(plant, rng)
     warnings: list[str] = []
-    at_x0 = _at_operating_point(plant)
-
     derivatives = [graph.from_sympy(plant.h[0], cache)]
+    at_x0 = _at_operating_point(plant, graph, {"f": f_nodes, "g": g_nodes, "h": derivatives[:1]})
     relative_degree = None
     b = None
     for k in range(n):
@@ -136,7 +147,8 @@ def _analyze(plant: PlantSpec, graph: Graph) -> Analysis:
     b0 = _value_at_operating_point(graph, b, plant)
     well_defined = b0 is not None and b0 != 0.0
     if not well_defined:
-        warnings.append(f"b = L_g L_f^{relative_degree - 1} h vanishes at the operating point: the relative "
+        how = "vanishes" if b0 == 0.0 else "is undefined, or outside the double range,"
+        warnings.append(f"b = L_g L_f^{relative_degree - 1} h {how} at the operating point: the relative "
                         f"degree {relative_degree} is the generic one, not well defined there")
 
     if not _is_equilibrium(at_x0["f"], at_x0["g"]):
@@ -210,69 +222,88 @@ def identically_zero(graph: Graph, node: int, samples: Sequence[dict]) -> str:
     (value,), (magnitude,) = graph.evaluate([node], values)
     value, magnitude = np.broadcast_to(value, (len(samples),)), np.broadcast_to(magnitude, (len(samples),))
     finite = np.isfinite(value) & np.isfinite(magnitude)
-    if np.any(finite & (np.abs(value) > 1e-8 * magnitude)):
+    if np.any(finite & (np.abs(value) > RESOLUTION * magnitude)):
+        return "nonzero"
+    precise = _precisely_nonzero(graph, node, samples, magnitude, finite)
+    if precise:
         return "nonzero"
     if graph.tree_size(node) <= SYMBOLIC_ZERO_TREE_SIZE:
         expr = graph.to_sympy(node)
         if not swells(expr):      # simplify (trigsimp above all) is slow on all but small expressions
             small = sp.count_ops(expr) <= SIMPLIFY_OPS
-            if not (sp.expand(expr) == 0 or small and sp.simplify(expr) == 0):
-                return "unproven"
-            # simplify can chop tiny constants to 0 (acos(tanh(25)) = 2.8e-11): the numbers must agree
-            return "nonzero" if _precisely_nonzero(graph, node, samples, magnitude, finite) else "zero"
-    return "nonzero" if _precisely_nonzero(graph, node, samples, magnitude, finite) else "zero"
+            # simplify can chop tiny constants to 0 (acos(tanh(25)) = 2.8e-11): the numbers above must agree
+            return "zero" if sp.expand(expr) == 0 or small and sp.simplify(expr) == 0 else "unproven"
+    return "zero" if precise is False else "unproven"
 
 
 def _precisely_nonzero(graph: Graph, node: int, samples: Sequence[dict], magnitude: np.ndarray,
-                       finite: np.ndarray) -> bool:
-    """Whether 60-digit evaluation shows the value clearly above its rounding at up to three points."""
+                       finite: np.ndarray) -> bool | None:
+    """Whether 60-digit evaluation shows the value clearly above its rounding at one of up to three points
+    (False: below it at all of them; None: no point could be evaluated, e.g. poles, a value past 2**4000)."""
     # 60 digits: at a point where the double magnitude bound is M, a true zero evaluates below ~1e-58 M
+    evaluated = False
     for i in [i for i in range(len(samples)) if finite[i]][:3] or range(min(3, len(samples))):
         try:
             precise = graph.evaluate_precise(node, samples[i])
         except (ZeroDivisionError, ValueError, OverflowError):
             continue                              # a pole or domain edge at this point: no evidence
+        evaluated = True
         scale = float(magnitude[i]) if finite[i] else 1.0
         if not (abs(precise) < 1e-45 * max(scale, 1e-300)):
             return True
-    return False
+    return False if evaluated else None
 
 
 def _value_at_operating_point(graph: Graph, node: int, plant: PlantSpec) -> float | None:
+    """b(x0): the double value where it is resolved, else decided in 60 digits; None where undefined."""
     point = {**plant.operating_point, **plant.parameters}
     (value,), (magnitude,) = graph.evaluate([node], {s: np.array([v]) for s, v in point.items()})
     value, magnitude = float(np.ravel(value)[0]), float(np.ravel(magnitude)[0])
-    if not np.isfinite(value):           # e.g. x**(-1/2) * x**(1/2) at x = 0: ask the exact expression
-        if graph.tree_size(node) > SYMBOLIC_ZERO_TREE_SIZE:
-            return None
-        expr = graph.to_sympy(node)
-        exact = complex(sp.N(tidy(expr).subs({s: sp.Rational(v) for s, v in point.items()})))
-        return exact.real if np.isfinite(exact) and exact.imag == 0 else None
-    if abs(value) > 1e-9 * magnitude:
+    if np.isfinite(value) and np.isfinite(magnitude) and abs(value) > RESOLUTION * magnitude:
         return value
+    scale = magnitude if np.isfinite(magnitude) else max(abs(value), 1.0) if np.isfinite(value) else 1.0
+    precise = _precise_value(graph, node, point)
+    if precise is None and not np.isfinite(value) and graph.tree_size(node) <= SYMBOLIC_ZERO_TREE_SIZE:
+        # e.g. x**(-1/2) * x**(1/2) at x = 0: a simplified form may be defined there
+        try:
+            precise = _precise_value(graph, graph.from_sympy(tidy(graph.to_sympy(node))), point)
+        except ValueError:                                    # simplify wrote something the DAG lacks
+            precise = None
+    if precise is None:
+        return None
     # 60 digits decide what double cannot resolve (log(1 + 1e-20) is 0 in double, 1e-20 here)
+    return 0.0 if abs(precise) < 1e-45 * max(scale, 1e-300) else float(precise)
+
+
+def _precise_value(graph: Graph, node: int, point: dict) -> mpmath.mpf | None:
+    """The 60-digit value at `point`, or None where it is undefined, not real or outside the normal doubles."""
     try:
         precise = graph.evaluate_precise(node, point)
     except (ZeroDivisionError, ValueError, OverflowError):
         return None
-    if not isinstance(precise, mpmath.mpf):        # complex there: not a real operating point value
+    if not isinstance(precise, mpmath.mpf) or not (precise == 0 or DOUBLE_MIN <= abs(precise) <= DOUBLE_MAX):
         return None
-    return 0.0 if abs(precise) < 1e-45 * max(magnitude, 1e-300) else float(precise)
+    return precise
 
 
-def _at_operating_point(plant: PlantSpec) -> dict[str, np.ndarray]:
+def _at_operating_point(plant: PlantSpec, graph: Graph, nodes: dict[str, list[int]]) -> dict[str, np.ndarray]:
     """f, g and h at the operating point with nominal parameters; an error where one is undefined."""
     point = {**plant.operating_point, **plant.parameters}
     values = {}
-    for key in ("f", "g", "h"):
+    for key, roots in nodes.items():
+        doubles, _ = graph.evaluate(roots, {s: np.array([v]) for s, v in point.items()})
         numbers = []
-        for i, expr in enumerate(getattr(plant, key)):
-            value = complex(sp.N(expr.subs(point)))
-            if not (np.isfinite(value) and value.imag == 0):
-                where = ", ".join(f"{x} = {v:g}" for x, v in plant.operating_point.items())
-                raise plant.error(f"{key}[{i}]", f"{expr} is not defined (or not real) at the operating point "
-                                                 f"({where}); set operating_point to a point where it is")
-            numbers.append(value.real)
+        for i, (node, value) in enumerate(zip(roots, doubles)):
+            value = float(np.ravel(value)[0])
+            if not np.isfinite(value):           # exp(800) / exp(799) is finite, but not in double
+                precise = _precise_value(graph, node, point)
+                value = float(precise) if precise is not None else value
+            if not np.isfinite(value):
+                where = ", ".join(f"{x} = {v:g}" for x, v in plant.operating_point.items()) or "all states 0"
+                raise plant.error(f"{key}[{i}]", f"{getattr(plant, key)[i]} is not defined, not real or not finite "
+                                                 f"in double at the operating point ({where}); set "
+                                                 f"operating_point to a point where it is")
+            numbers.append(value)
         values[key] = np.array(numbers)
     return values
 
@@ -358,20 +389,22 @@ def _normal_form(plant, graph, output_derivatives, internal):
 
 
 def _eliminate(targets, equations, unknowns, depth=0):
-    """Rewrite `targets` free of `unknowns` using `equations` (= 0), solving linear ones one at a time."""
+    """Rewrite `targets` free of `unknowns` using `equations` (= 0), solving linear ones one at a time.
+
+    An equation is linear in x where its derivative in x is free of x (no expansion: (x1 + x2 + 1)**64
+    is seen to be nonlinear from 64*(x1 + x2 + 1)**63 without writing out its 2145 terms)."""
     if not any(t.has(*unknowns) for t in targets):
         return targets
     if depth > 8 or not equations:
         return None
     for i, eq in enumerate(equations):
-        expanded = expand_if_cheap(eq)
         for x in unknowns:
-            if not expanded.has(x) or not expanded.is_polynomial(x) or sp.degree(expanded, x) != 1:
+            if not eq.has(x):
                 continue
-            coefficient = expanded.coeff(x, 1)
-            if coefficient == 0 or coefficient.has(*unknowns):
+            coefficient = sp.diff(eq, x)
+            if coefficient.has(*unknowns) or expand_if_cheap(coefficient) == 0:
                 continue
-            value = -(expanded - coefficient * x) / coefficient
+            value = -eq.subs(x, 0) / coefficient
             rest = [expand_if_cheap(e.subs(x, value)) for j, e in enumerate(equations) if j != i]
             found = _eliminate([expand_if_cheap(t.subs(x, value)) for t in targets], rest,
                                [u for u in unknowns if u != x], depth + 1)

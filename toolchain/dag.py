@@ -18,6 +18,8 @@ _SYMPY_FUNCTION = {"sin": sp.sin, "cos": sp.cos, "tan": sp.tan, "asin": sp.asin,
                    "atan": sp.atan, "sinh": sp.sinh, "cosh": sp.cosh, "tanh": sp.tanh, "exp": sp.exp,
                    "log": sp.log, "abs": sp.Abs, "sign": sp.sign, "atan2": sp.atan2}
 _FROM_SYMPY = {v: k for k, v in _SYMPY_FUNCTION.items()}
+RESOLUTION = 1e-8            # a double value above RESOLUTION * its rounding magnitude is resolved (not rounding)
+PRECISE_MAX_BITS = 4_000     # 60-digit evaluation stops (OverflowError) at values beyond 2**4000, about 1e1204
 
 
 class GraphTooLarge(Exception):
@@ -265,7 +267,13 @@ class Graph:
 
     # -- numbers ------------------------------------------------------------------
     def evaluate(self, roots: Sequence[int], values: Mapping[sp.Symbol, np.ndarray]) -> tuple[list, list]:
-        """Values of `roots` at sample points (arrays), and magnitudes bounding their rounding error."""
+        """Values of `roots` at sample points (arrays), and magnitudes bounding their rounding error.
+
+        A value is known to within a small multiple of eps * magnitude (first-order running error: sums add
+        magnitudes, products multiply them, a function f(u) adds |f'(u)| mag(u) to |f(u)|). A value that is
+        not finite anywhere below a node (0**-1, exp(800), atan2(0, 0)) is NaN, so it cannot hide behind a
+        finite result such as atan(1/0) = pi/2.
+        """
         with np.errstate(all="ignore"):
             val: dict[int, np.ndarray] = {}
             mag: dict[int, np.ndarray] = {}
@@ -283,18 +291,21 @@ class Graph:
                 elif kind == "mul":
                     val[n] = val[args[0]] * val[args[1]]
                     mag[n] = mag[args[0]] * mag[args[1]]
-                elif kind == "pow" and self.value_of(args[1]) is not None:
-                    # a^c with a known to within eps*mag(a): relative error |c| mag(a)/|a| (first order)
-                    base, exponent = val[args[0]], abs(float(self.value_of(args[1])))
-                    val[n] = _numpy_function(kind, [base, val[args[1]]])
-                    mag[n] = np.abs(val[n]) * (1.0 + exponent * mag[args[0]] / np.abs(base))
                 else:
-                    val[n] = _numpy_function(kind, [val[a] for a in args])
-                    mag[n] = np.abs(val[n]) + sum(mag[a] for a in args) * (kind == "pow")
+                    inputs, mags = [val[a] for a in args], [mag[a] for a in args]
+                    if kind == "pow" and self.value_of(args[1]) is not None:
+                        mags[1] = np.zeros_like(mags[1])       # an exact exponent: x**2 at x = 0 is exactly 0
+                    val[n] = _numpy_function(kind, inputs)
+                    mag[n] = np.abs(val[n]) + _propagated(kind, inputs, val[n], mags)
+                val[n] = np.where(np.isfinite(val[n]), val[n], np.nan)
         return [val[r] for r in roots], [mag[r] for r in roots]
 
     def evaluate_precise(self, root: int, values: Mapping[sp.Symbol, float], digits: int = 60) -> mpmath.mpf:
-        """The value at one point in `digits`-digit arithmetic (for deciding near-zero results)."""
+        """The value at one point in `digits`-digit arithmetic (for deciding near-zero results).
+
+        Raises ZeroDivisionError or ValueError where the expression is undefined (1/0, atan2(0, 0)) and
+        OverflowError where a value passes 2**PRECISE_MAX_BITS (an exp(exp(...)) tower), so the work stays small.
+        """
         with mpmath.workdps(digits):
             val: dict[int, object] = {}
             for n in self.reachable([root]):
@@ -309,6 +320,8 @@ class Graph:
                     val[n] = val[args[0]] * val[args[1]]
                 else:
                     val[n] = _mpmath_function(kind, [val[a] for a in args])
+                if val[n] != 0 and mpmath.mag(val[n]) > PRECISE_MAX_BITS:
+                    raise OverflowError(f"a value beyond 2**{PRECISE_MAX_BITS}")
             return val[root]
 
     def numeric_function(self, roots: Sequence[int], symbols: Sequence[sp.Symbol],
@@ -329,17 +342,58 @@ def _numpy_function(kind: str, args: list[np.ndarray]) -> np.ndarray:
         return np.power(base, exponent) if np.all(base > 0) or np.all(exponent == np.round(exponent)) \
             else np.where(base > 0, np.power(np.abs(base), exponent), np.nan)
     if kind == "atan2":
-        return np.arctan2(args[0], args[1])
+        return np.where((args[0] == 0) & (args[1] == 0), np.nan, np.arctan2(args[0], args[1]))
     table = {"sin": np.sin, "cos": np.cos, "tan": np.tan, "asin": np.arcsin, "acos": np.arccos,
              "atan": np.arctan, "sinh": np.sinh, "cosh": np.cosh, "tanh": np.tanh, "exp": np.exp,
              "log": np.log, "abs": np.abs, "sign": np.sign}
     return table[kind](args[0])
 
 
-def _mpmath_function(kind: str, args: list):
+def _propagated(kind: str, args: list[np.ndarray], value: np.ndarray, mags: list[np.ndarray]) -> np.ndarray:
+    """The rounding of a function's arguments carried to its value: sum of |d value / d arg| * mag(arg).
+
+    An argument known exactly (magnitude 0) contributes nothing, even where the derivative is infinite;
+    sign() of an argument that rounding cannot tell from 0 is unknown (infinite magnitude).
+    """
+    u = args[0]
     if kind == "pow":
-        return mpmath.power(args[0], args[1])
+        base, exponent = args
+        relative = np.abs(exponent) * _times(mags[0], 1.0 / np.abs(base)) + _times(mags[1], np.abs(np.log(np.abs(base))))
+        return np.abs(value) * relative
     if kind == "atan2":
+        a, b = args
+        return (_times(mags[0], np.abs(b)) + _times(mags[1], np.abs(a))) / (a * a + b * b)
+    if kind == "sign":
+        return np.where(np.abs(u) > RESOLUTION * mags[0], 0.0, np.inf)
+    slope = {"sin": lambda: np.abs(np.cos(u)), "cos": lambda: np.abs(np.sin(u)), "tan": lambda: 1.0 + value * value,
+             "asin": lambda: 1.0 / np.sqrt(1.0 - u * u), "acos": lambda: 1.0 / np.sqrt(1.0 - u * u),
+             "atan": lambda: 1.0 / (1.0 + u * u), "sinh": lambda: np.cosh(u), "cosh": lambda: np.abs(np.sinh(u)),
+             "tanh": lambda: 1.0 - value * value, "exp": lambda: np.abs(value), "log": lambda: 1.0 / np.abs(u),
+             "abs": lambda: np.ones_like(u)}[kind]
+    return _times(mags[0], slope())
+
+
+def _times(magnitude: np.ndarray, factor: np.ndarray) -> np.ndarray:
+    """magnitude * factor, 0 where the magnitude is 0 (an exact argument) whatever the factor."""
+    return np.where(magnitude == 0, 0.0, magnitude * factor)
+
+
+def _mpmath_function(kind: str, args: list):
+    """One node in mpmath; refuses (OverflowError) the growth functions whose result would pass the bound."""
+    if kind in ("exp", "sinh", "cosh") and abs(args[0]) > PRECISE_MAX_BITS:
+        raise OverflowError(f"{kind} of {mpmath.nstr(args[0], 5)}")
+    if kind == "pow":
+        base, exponent = args
+        if base == 0 and mpmath.re(exponent) < 0:
+            raise ZeroDivisionError("0 to a negative power")
+        if base != 0 and abs(exponent) * abs(mpmath.log(abs(base), 2)) > PRECISE_MAX_BITS:
+            raise OverflowError("a power beyond the bound")
+        return mpmath.power(base, exponent)
+    if kind in ("atan2", "sign") and any(isinstance(a, mpmath.mpc) for a in args):
+        raise ValueError(f"{kind} of a complex value")
+    if kind == "atan2":
+        if args[0] == 0 and args[1] == 0:
+            raise ValueError("atan2(0, 0)")
         return mpmath.atan2(args[0], args[1])
     if kind == "abs":
         return abs(args[0])

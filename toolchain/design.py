@@ -28,6 +28,8 @@ RATIO_EDGE_TOLERANCE = 1e-9       # relative: bisection stops when an edge is kn
 REGION_RATIO_SAMPLES = 101        # ratios sampled over [b_ratio_min, b_ratio_max]
 ZERO_DYNAMICS = ("minimum_phase", "non_minimum_phase", "inconclusive", "none")
 PRECISIONS = ("double", "float")
+NORMAL_RANGE = {"double": (2.2250738585072014e-308, 1.7976931348623157e308),   # nonzero magnitudes the
+                "float": (1.1754943508222875e-38, 3.4028234663852886e38)}       # generated code can hold
 
 BFunction = Callable[[np.ndarray], np.ndarray]
 
@@ -134,6 +136,7 @@ def make_design(plant: PlantSpec, relative_degree: int, b_function: BFunction, z
                             spectral_radius_max=math.nan, zero_dynamics=zero_dynamics,
                             failures=("not checked yet",)),
     )
+    _check_representable(plant, unchecked)
     design = replace(unchecked, checks=check_design(plant, unchecked, b_function, zero_dynamics))
     if design.checks.failures and not force:
         raise plant.error("design", "the design fails its checks:\n  - "
@@ -178,6 +181,32 @@ def _check_hurwitz(plant: PlantSpec, key: str, what: str, roots: np.ndarray) -> 
     if bad:
         raise plant.error(key, f"the {what} is not stable: its poles {', '.join(_complex_text(p) for p in bad)} "
                                f"have real part >= 0 (all poles: {', '.join(_complex_text(p) for p in roots)})")
+
+
+def code_constants(design: Design) -> tuple[tuple[str, str, float, str], ...]:
+    """The numbers the generated code holds: (name, meaning, value, the plant-file key they come from)."""
+    tdo_key = "design.tdo.gains" if design.tdo_gains else "design.tdo"
+    constants = [("SAMPLE_TIME", "Ts [s]", design.sample_time, "design.sample_time"),
+                 ("INV_B_HAT", "1 / b_hat", 1.0 / design.b_hat, "design.tdc.b_hat")]
+    constants += [(f"A_M{i}", f"a_m{i}", a, "design.reference_model")
+                  for i, a in enumerate(design.reference_coefficients, 1)]
+    constants += [("B_M", "b_m", design.reference_gain, "design.reference_model"),
+                  ("ALPHA", "alpha", design.alpha, "design.tdo.alpha"),
+                  ("ALPHA_B_HAT", "alpha * b_hat", design.alpha * design.b_hat, "design.tdc.b_hat")]
+    constants += [(f"K_{i}", f"K_{i}", k, tdo_key) for i, k in enumerate(design.tdo_gains, 1)]
+    if design.input_limits is not None:
+        constants += [("U_MIN", "lower input limit", design.input_limits[0], "design.input_limits"),
+                      ("U_MAX", "upper input limit", design.input_limits[1], "design.input_limits")]
+    return tuple(constants)
+
+
+def _check_representable(plant: PlantSpec, design: Design) -> None:
+    """Every constant of the generated code is finite and, unless 0, a normal number of its precision."""
+    low, high = NORMAL_RANGE[design.precision]
+    for _, meaning, value, key in code_constants(design):
+        if not (value == 0 or low <= abs(value) <= high):
+            raise plant.error(key, f"gives {meaning} = {value:.6g}, which a {design.precision} cannot hold "
+                                   f"(nonzero magnitudes {low:.4g} to {high:.4g}); rescale the design")
 
 
 def _delay_samples(plant: PlantSpec, key: str, delay: float, sample_time: float) -> int:

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from fractions import Fraction
 from typing import Callable
 
-from .design import Design
+from .design import Design, code_constants
 
 PRECISIONS = {"double": 8, "float": 4}       # sizeof(NAME_real_t) [bytes]
 INDEX_BYTES = 4                              # sizeof(uint32_t), the ring index
@@ -113,24 +113,16 @@ def lower(design: Design) -> CodegenSpec:
     def c_real(value: float) -> str:
         return _c_literal(value, design.precision)
 
+    (_, ts_meaning, ts, _), *folded = code_constants(design)       # SAMPLE_TIME first, then the folded numbers
     public = (
         Constant("RELATIVE_DEGREE", "r: observer states zhat_1 ... zhat_r", f"{r}u", str(r)),
         Constant("TDC_DELAY", "d = L / Ts: delay of the control law [samples]", f"{d}u", str(d)),
         Constant("TDO_DELAY", "ds = L* / Ts: delay of the observer [samples]", f"{ds}u", str(ds)),
         Constant("HISTORY_LENGTH", "max(d, ds): entries of each ring buffer", f"{n}u", str(n)),
-        Constant("SAMPLE_TIME", "Ts [s]", c_real(design.sample_time), repr(float(design.sample_time))),
+        Constant("SAMPLE_TIME", ts_meaning, c_real(ts), repr(float(ts))),
     )
-    folded = [("INV_B_HAT", "1 / b_hat", 1.0 / design.b_hat)]
-    folded += [(f"A_M{i}", f"a_m{i}", a) for i, a in enumerate(design.reference_coefficients, 1)]
-    folded += [("B_M", "b_m", design.reference_gain),
-               ("ALPHA", "alpha", design.alpha),
-               ("ALPHA_B_HAT", "alpha * b_hat", design.alpha * design.b_hat)]
-    folded += [(f"K_{i}", f"K_{i}", k) for i, k in enumerate(design.tdo_gains, 1)]
-    if design.input_limits is not None:
-        folded += [("U_MIN", "lower input limit", design.input_limits[0]),
-                   ("U_MAX", "upper input limit", design.input_limits[1])]
     constants = tuple(Constant(name, meaning, c_real(value), repr(float(value)))
-                      for name, meaning, value in folded)
+                      for name, meaning, value, _ in folded)
 
     c = _Spelling(real=f"const {real} ", end=";",
                   constant=lambda name: f"{macro}_{name}",
