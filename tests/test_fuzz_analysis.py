@@ -21,7 +21,7 @@ from toolchain.report import analysis_json, analysis_text
 from toolchain.spec import parse_plant
 
 from conftest import MINIMAL, PLANTS
-from test_fuzz_reader import BUDGET, FILE, assert_located, cpu_time_bound, flow, known_bug
+from test_fuzz_reader import BUDGET, FILE, assert_located, cpu_time_bound, flow
 
 ANALYSIS_SECONDS = 10.0          # CPU seconds for reading, analysing and reporting one small random plant
 ORACLE_OPS = 1500                # the independent SymPy derivatives stop where they grow past this many operations
@@ -44,11 +44,7 @@ def valid_expressions(names: list[str], depth: int = 3):
         st.tuples(sub, st.sampled_from(["2", "3", "-1", "(1/2)", "64", "-2"])).map(lambda t: f"({t[0]})**{t[1]}"),
         st.tuples(st.sampled_from(["sin", "cos", "tan", "atan", "sinh", "cosh", "tanh", "exp",
                                    "log", "sqrt", "abs", "sign"]), sub).map(lambda t: f"{t[0]}({t[1]})"),
-        # Open: asin/acos of a constant outside [-1, 1] is complex but accepted, and atan2 of it takes SymPy
-        # 45 s in the reader (test_fuzz_reader.py::test_complex_constant_is_rejected and
-        # ::test_atan2_of_a_complex_constant_is_quick); until then their arguments name a symbol.
-        st.tuples(st.sampled_from(["asin", "acos"]), sub.filter(lambda t: any(n in t for n in names)))
-        .map(lambda t: f"{t[0]}({t[1]})"),
+        st.tuples(st.sampled_from(["asin", "acos"]), sub).map(lambda t: f"{t[0]}({t[1]})"),
         st.tuples(sub, sub).map(lambda t: f"atan2({t[0]}, {t[1]})"),
     )
 
@@ -205,10 +201,6 @@ def analyse(text: str):
     except PlantError as err:
         assert_located(err, text)
         return None
-    except Exception as exc:
-        if known_bug(exc):
-            return None
-        raise
     json.dumps(report, allow_nan=False)   # the contract's JSON: no NaN or Infinity
     return plant, analysis, report
 
@@ -265,10 +257,6 @@ def test_random_designs_through_generation(d):
     except PlantError as err:
         assert_located(err, text)
         return
-    except Exception as exc:
-        if known_bug(exc):
-            return
-        raise
     for name in ("third_order.c", "third_order.h", "third_order.py"):
         for literal in NUMBER.findall(generation.files[name]):
             assert math.isfinite(float(literal)), f"{literal} in {name}"
@@ -337,35 +325,17 @@ def with_g(expression: str, extra: str = "") -> str:
     return MINIMAL.replace("g: [0, 1]", f"g: [0, {flow(expression)}]") + extra
 
 
-@pytest.mark.xfail(strict=True, reason="a constant with more than 4300 digits: str() of the SymPy Integer "
-                                       "raises ValueError (Python's int-to-text limit) while the analysis "
-                                       "formats a message or the report prints it; iol-gen analyze exits 3")
-@pytest.mark.parametrize("expression", ["((10**64)**64)**2", "x1*((10**64)**64)**2"])
-def test_constant_with_many_digits(expression):
-    text = with_g(expression)
-    with cpu_time_bound(ANALYSIS_SECONDS):
-        try:
-            plant = parse_plant(text, FILE)
-            analysis = analyze(plant)
-            analysis_text(analysis)
-            json.dumps(analysis_json(analysis))
-        except PlantError as err:
-            assert_located(err, text)
-
-
-BEYOND_DOUBLE = pytest.mark.xfail(strict=True, reason="b = 1e-600 exactly: float(1e-600) is 0, so b(x0) "
-                                  "'vanishes' and well_defined is False")
-
-
-@pytest.mark.parametrize("b", [pytest.param("1e-300*1e-300", marks=BEYOND_DOUBLE), "1e308*1e308",
-                               "log((2**64)**64)"], ids=["tiny", "huge", "log"])
-def test_constant_b_beyond_double_range(b):
-    try:
-        analysis = analyze(parse_plant(with_g(b), FILE))
-    except PlantError as err:               # rejecting the constant is a fix too
-        assert err.key == "g[1]"
-        return
-    assert analysis.relative_degree == 2 and analysis.well_defined
+@pytest.mark.parametrize("g", ["((10**64)**64)**2", "x1*((10**64)**64)**2", "1e-300*1e-300", "1e308*1e308",
+                               "log((2**64)**64)"], ids=["8193_digits", "times_x1", "tiny", "huge", "log"])
+def test_constant_beyond_double_range(g):
+    """Found here (fixed): str() of a 8193-digit constant raised ValueError (Python's int-to-text limit) in
+    the report, and b = 1e-600 read as 0 gave well_defined False. The reader now refuses every constant
+    outside the double range, at its key and line."""
+    text = with_g(g)
+    with cpu_time_bound(ANALYSIS_SECONDS), pytest.raises(PlantError) as info:
+        parse_plant(text, FILE)
+    assert_located(info.value, text)
+    assert info.value.key == "g[1]" and "outside the range of a double" in info.value.message
 
 
 @pytest.mark.parametrize("b", ["1 + sqrt(x2)", "1 + x2**(3/2)"], ids=["sqrt", "three_halves"])
@@ -408,11 +378,10 @@ def test_b_vanishing_at_x0():
     assert analysis.relative_degree == 1 and not analysis.well_defined and analysis.b_at_operating_point == 0.0
 
 
-@pytest.mark.xfail(strict=True, reason="SymPy rewrites atan2(0, x) into pi*Heaviside(-x) where it knows x is "
-                                       "real and nonzero (atan2(0, 1/2 + sign(x1)) is pi*Heaviside(-sign(x1) - 1/2)); "
-                                       "the DAG has no Heaviside and dag.from_sympy raises ValueError")
 @pytest.mark.parametrize("f", ["atan2(0, 0.5 + sign(x1))"])
 def test_atan2_with_zero_first_argument(f):
+    """Found here (fixed): SymPy writes atan2(0, x) as pi*Heaviside(-x), which the DAG lacks; the reader
+    now writes Heaviside(a) as (1 + sign(a))/2."""
     result, _ = timed_analysis(MINIMAL.replace("f: [x2, -x1]", f"f: [x2, {flow(f)}]"))
     assert isinstance(result, PlantError) or result.relative_degree == 2
 

@@ -4,7 +4,6 @@ the file, that key and its line. Budgets: tests/conftest.py (IOL_GEN_FUZZ=1 for 
 from __future__ import annotations
 
 import json
-import re
 import signal
 from contextlib import contextmanager
 from typing import Iterator
@@ -95,33 +94,8 @@ def assert_located(err: PlantError, text: str) -> None:
         return                            # the YAML itself, or the file as a whole
     if "alias bomb" in err.message:
         return                            # the key is a path through expanded aliases
-    if KNOWN_LOCATION_BUG.match(err.key) and err.line in lines.get("parameters", ()):
-        return                            # see test_parameter_name_error_names_the_parameter
     assert err.key in lines, f"error names a key that is not in the file: {err}"
     assert err.line in lines[err.key], f"line {err.line} is not where {err.key} stands ({lines[err.key]}): {err}"
-
-
-# Crashes these tests found that are not fixed yet: (exception type, fragment of its message) -> the
-# xfail test that reproduces it. The fuzz tests let exactly these through, so that the suite stays green
-# while they are open; remove an entry together with the xfail mark of its test.
-KNOWN_BUGS = {
-    (OverflowError, "int too large to convert to float"): "test_integer_beyond_double_range_is_rejected",
-    (ValueError, "Exceeds the limit (4300 digits)"): "test_fuzz_analysis.py::test_constant_with_many_digits",
-    (OverflowError, "too many digits in integer"): "test_fuzz_analysis.py::test_tower_of_exponentials",
-    (TypeError, "Invalid NaN comparison"): "test_fuzz_analysis.py::test_undefined_value_at_the_operating_point",
-    (TypeError, "Cannot convert"): "test_fuzz_analysis.py::test_undefined_value_at_the_operating_point",
-    (ValueError, "unsupported expression"): "test_fuzz_analysis.py::test_atan2_with_zero_first_argument",
-    (ValueError, "in a float"): "test_fuzz_analysis.py::test_float_design_constant_out_of_range",
-}
-
-
-# Found and not fixed: an unusable parameter name is reported at `parameters[i]` (the mapping read as a
-# list) on the line of `parameters:`, not at `parameters.NAME` on its own line.
-KNOWN_LOCATION_BUG = re.compile(r"parameters\[\d+\]\Z")
-
-
-def known_bug(exc: BaseException) -> bool:
-    return any(isinstance(exc, kind) and fragment in str(exc) for kind, fragment in KNOWN_BUGS)
 
 
 def check(text: str, analyse: bool = False) -> None:
@@ -133,9 +107,6 @@ def check(text: str, analyse: bool = False) -> None:
                 analyze(plant)
     except PlantError as err:
         assert_located(err, text)
-    except Exception as exc:
-        if not known_bug(exc):
-            raise
 
 
 def flow(value: object) -> str:
@@ -384,57 +355,80 @@ def test_file_size(tmp_path):
 
 # ----------------------------------------------------------------------------- found by these tests
 
-@pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="the reader folds numeric powers without bounding their size: "
-                                       "(((((2**64)**64)**64)**64)**64) is 2**(2**30), 134 MB, 4.6 s; one level "
-                                       "more runs out of memory; no limit and no time bound cover the reader")
+OUTSIDE = "outside the range of a double (about 2.2e-308 to 1.8e308)"
+
+
 def test_tower_of_powers_is_bounded():
-    check(MINIMAL.replace("f: [x2, -x1]", f"f: [x2, {flow('(((((2**64)**64)**64)**64)**64)*x1')}]"))
+    """Found here (fixed): (((((2**64)**64)**64)**64)**64) was folded into 2**(2**30), 134 MB, in 4.6 s."""
+    err = error_of(MINIMAL.replace("f: [x2, -x1]", f"f: [x2, {flow('(((((2**64)**64)**64)**64)**64)*x1')}]"))
+    assert err.key == "f[1]" and err.line == 5 and err.message == f"(2**64)**64 is {OUTSIDE}"
 
 
-@pytest.mark.xfail(strict=True, reason="sqrt of a 4097-digit integer takes SymPy 3.7 s in the reader "
-                                       "(perfect-power search); sqrt(((10**64)**64)**2 + 1), 27 characters, takes 74 s")
-def test_root_of_a_huge_integer_is_bounded():
-    check(MINIMAL.replace("g: [0, 1]", f"g: [0, {flow('sqrt((10**64)**64 + 1)')}]"))
+@pytest.mark.parametrize("expression", ["sqrt((10**64)**64 + 1)", "sqrt(((10**64)**64)**2+1)"], ids=["4097", "8193"])
+def test_root_of_a_huge_integer_is_bounded(expression):
+    """Found here (fixed): SymPy's perfect-power search in the square root of a 4097-digit integer took
+    3.7 s, of an 8193-digit one 74 s; the power under the root is beyond a double and refused first."""
+    err = error_of(MINIMAL.replace("g: [0, 1]", f"g: [0, {flow(expression)}]"))
+    assert err.key == "g[1]" and err.line == 6 and err.message == f"(10**64)**64 is {OUTSIDE}"
 
 
-@pytest.mark.xfail(strict=True, reason="the reader is quadratic in the number of declared names "
-                                       "(a list membership test per name): 20,000 parameters take 3.8 s, "
-                                       "68,000 (a 1 MB file) 39 s, outside every time bound")
 def test_many_names_read_in_linear_time():
-    check(MINIMAL + "parameters: {" + ", ".join(f"p{i}: {i}" for i in range(20_000)) + "}\n")
+    """Found here (fixed): a list membership test per declared name; 20,000 parameters took 3.8 s."""
+    with cpu_time_bound(READ_SECONDS):
+        plant = parse_plant(MINIMAL + "parameters: {" + ", ".join(f"p{i}: {i}" for i in range(20_000)) + "}\n", FILE)
+    assert len(plant.parameters) == 20_000
 
 
-@pytest.mark.xfail(strict=True, reason="a whole number beyond the double range (1e400 written out) in a "
-                                       "number field: float() raises OverflowError in _Reader.number")
 @pytest.mark.parametrize("where", ["design.sample_time", "parameters.m", "operating_point.x1"])
 def test_integer_beyond_double_range_is_rejected(where):
+    """Found here (fixed): 10**400 written out in a number field raised OverflowError in float()."""
     data = yaml.safe_load(FULL_PLANT)
     section, key = where.split(".")
     data[section][key] = 10**400
     text = yaml.safe_dump(data, sort_keys=False, width=10**9)
     err = error_of(text)
-    assert err.key == where
+    assert err.key == where and "about 1e400 is beyond the range of a double" in err.message
 
 
-@pytest.mark.xfail(strict=True, reason="a parameter name that cannot be used is reported at parameters[0] "
-                                       "(the mapping read as a list) on the line of `parameters:`")
 def test_parameter_name_error_names_the_parameter():
+    """Found here (fixed): reported at parameters[1] (the mapping read as a list) on the line of `parameters:`."""
     err = error_of(MINIMAL + "parameters:\n  m: 1\n  x1: 2\n")
-    assert err.key == "parameters.x1" and err.line == 10
+    assert err.key == "parameters.x1" and err.line == 10 and "duplicate name 'x1'" in err.message
 
 
-@pytest.mark.xfail(strict=True, reason="complex constants are accepted as real: (-8)**(1/3) is 2*(-1)**(1/3) and "
-                                       "acos(1e3) is i*acosh(1000); the reader only rejects expressions containing I")
-@pytest.mark.parametrize("expression", ["(-8)**(1/3)*x1", "acos(1e3)*x1", "x1*asin(2)"], ids=["cube_root", "acos", "asin"])
-def test_complex_constant_is_rejected(expression):
+@pytest.mark.parametrize("expression, message", [
+    ("(-8)**(1/3)*x1", "(-8)**(1/3) is not real: the principal root of a negative number is complex; "
+                       "for the real root write -(8**(1/3))"),
+    ("acos(1e3)*x1", "acos(1e3) is not real"),
+    ("x1*asin(2)", "asin(2) is not real"),
+], ids=["cube_root", "acos", "asin"])
+def test_complex_constant_is_rejected(expression, message):
+    """Found here (fixed): accepted as real, since (-8)**(1/3) is 2*(-1)**(1/3) and acos(1e3) is i*acosh(1000)."""
     err = error_of(with_h(expression))
-    assert err.key == "h[0]"
+    assert err.key == "h[0]" and err.line == 7 and err.message == message
 
 
-@pytest.mark.xfail(strict=True, reason="atan2 of a complex constant: SymPy's atan2 and tan evaluate it through "
-                                       "evalf for 44 s (atan2(acos(1e3), 0), read as pi/2) or 48 s "
-                                       "(tan(atan2(acos(2), 0))), in the reader, outside every time bound")
-@pytest.mark.parametrize("expression", ["atan2(acos(1e3), 0)*x1", "tan(atan2(acos(2), 0))*x1"], ids=["atan2", "tan"])
-def test_atan2_of_a_complex_constant_is_quick(expression):
-    check(with_h(expression))
+@pytest.mark.parametrize("expression, message", [
+    ("atan2(acos(1e3), 0)*x1", "acos(1e3) is not real"), ("tan(atan2(acos(2), 0))*x1", "acos(2) is not real"),
+], ids=["atan2", "tan"])
+def test_atan2_of_a_complex_constant_is_quick(expression, message):
+    """Found here (fixed): SymPy's atan2 and tan took 44 s and 48 s in evalf of the complex argument."""
+    err = error_of(with_h(expression))
+    assert err.key == "h[0]" and err.message == message
+
+
+@pytest.mark.parametrize("text, key", [
+    ("description: 0x" + "f" * 5000, "description"), ("description: " + "9" * 5000, "description"),
+    ("description: 2001-13-01", "description"),
+], ids=["hex", "decimal", "date"])
+def test_values_python_cannot_convert(text, key):
+    """Found while fixing the above: a whole number too long to print, or a date that does not exist."""
+    err = error_of(MINIMAL + text + "\n")
+    assert err.key == key and err.line == 8 and err.message.startswith("bad value: ")
+
+
+def test_pole_beyond_double_range_is_rejected():
+    data = yaml.safe_load(FULL_PLANT)
+    data["design"]["reference_model"] = {"poles": [-1, -(10**400)]}
+    err = error_of(yaml.safe_dump(data, sort_keys=False, width=10**9))
+    assert err.key == "design.reference_model.poles[1]" and "beyond the range of a double" in err.message

@@ -2,15 +2,23 @@
 
 Nothing the user wrote is evaluated: no `eval`, `sympify` or `parse_expr` on user text.
 Decimal literals become exact rationals (`0.1` is 1/10), so the analysis stays exact.
+
+Constants (subexpressions without a declared name) must be real numbers in the normal range of a
+double. The builder carries the value of every constant to 50 digits (mpmath, node by node from the
+values of its operands) and checks it before SymPy sees it, so SymPy never folds a complex or an
+astronomically large constant. The numbers SymPy folds into symbolic results obey the same range,
+and an exact fraction of more than MAX_EXACT_DIGITS digits becomes a 30-digit Float.
 """
 from __future__ import annotations
 
 import ast
 import keyword
 import re
+import sys
 from dataclasses import dataclass
-from typing import Mapping
+from typing import Iterator, Mapping
 
+import mpmath
 import sympy as sp
 
 from .errors import PlantError
@@ -25,7 +33,23 @@ FUNCTIONS: Mapping[str, tuple[int, object]] = {
 CONSTANTS: Mapping[str, sp.Expr] = {"pi": sp.pi}
 RESERVED = frozenset(FUNCTIONS) | frozenset(CONSTANTS)
 MAX_INTEGER_DIGITS = 30
+MAX_EXACT_DIGITS = 300            # an exact fraction with a longer numerator or denominator is rounded
 _TOKEN = re.compile(r"[A-Za-z_]\w*|\d[\d_]*\.?[\d_]*(?:[eE][-+]?\d+)?|\.\d+|\*\*|[-+*/%@&|^~<>=!]=?")
+
+# The values of constants, for the checks only: a context of our own, so SymPy's mpmath.mp is untouched.
+_MP = mpmath.MPContext()
+_MP.dps = 50
+VALUES: Mapping[str, object] = {
+    "sin": _MP.sin, "cos": _MP.cos, "tan": _MP.tan, "asin": _MP.asin, "acos": _MP.acos,
+    "atan": _MP.atan, "atan2": _MP.atan2, "sinh": _MP.sinh, "cosh": _MP.cosh, "tanh": _MP.tanh,
+    "exp": _MP.exp, "log": _MP.log, "sqrt": _MP.sqrt, "abs": _MP.fabs, "sign": _MP.sign,
+}
+CONSTANT_VALUES: Mapping[str, object] = {"pi": _MP.pi}
+DOUBLE_MIN = _MP.mpf(sys.float_info.min)      # 2.2250738585072014e-308, the smallest normal double
+DOUBLE_MAX = _MP.mpf(sys.float_info.max)      # 1.7976931348623157e308
+DOUBLE_RANGE = "outside the range of a double (about 2.2e-308 to 1.8e308)"
+FAR_LOG = 1000        # |ln x| beyond this (ln 1.8e308 is 709.8): far outside the range, not even computed
+_LONG = 10 ** MAX_EXACT_DIGITS
 
 
 @dataclass(frozen=True)
@@ -78,16 +102,27 @@ def parse_expression(text: object, symbols: Mapping[str, sp.Symbol], limits: Lim
         raise PlantError(f"expression has {count} syntax nodes, more than the limit {limits.max_nodes} "
                          f"(raise it with --max-expression-nodes)")
     source = text.strip()
-    return _Builder(symbols, limits, source).build(tree.body, 0)
+    builder = _Builder(symbols, limits, source)
+    result, _ = builder.build(tree.body, 0)
+    result = builder.rounded(result, result.atoms(sp.Number))
+    if result.has(sp.Heaviside):
+        # SymPy writes atan2(0, x) as pi*Heaviside(-x) where it knows x is real and nonzero; the analysis
+        # has no step function, but has sign: H(a) = (1 + sign(a))/2, with SymPy's H(0) = 1/2
+        result = result.replace(sp.Heaviside, lambda argument, *_: (1 + sp.sign(argument)) / 2)
+    return result
 
 
 class _Builder:
+    """SymPy from the syntax tree. Each node gives (expression, value): the value of a constant (an
+    mpmath number, checked real and within the range of a double) or None where a name occurs."""
+
     def __init__(self, symbols: Mapping[str, sp.Symbol], limits: Limits, source: str):
         self.symbols = symbols
         self.limits = limits
         self.source = source
+        self.lines = source.encode().splitlines(keepends=True)
 
-    def build(self, node: ast.AST, depth: int) -> sp.Expr:
+    def build(self, node: ast.AST, depth: int) -> tuple[sp.Expr, object]:
         if depth > self.limits.max_depth:
             raise PlantError(f"expression nested more than {self.limits.max_depth} levels deep")
         method = getattr(self, "_" + type(node).__name__, None)
@@ -95,15 +130,58 @@ class _Builder:
             raise PlantError(f"{_describe(node)} is not allowed in a plant expression "
                              f"(allowed: numbers, declared names, + - * / **, pi and "
                              f"{', '.join(sorted(FUNCTIONS))})")
-        result = method(node, depth + 1)
+        result, value = method(node, depth + 1)
         if result.has(sp.I):
-            raise PlantError(f"{ast.get_source_segment(self.source, node) or 'expression'} is not real")
+            raise PlantError(f"{self._text(node)} is not real")
         if result.has(sp.nan, sp.zoo, sp.oo, -sp.oo):
-            raise PlantError(f"{ast.get_source_segment(self.source, node) or 'expression'} is undefined "
-                             f"(division by zero or an infinite value)")
-        return result
+            raise PlantError(f"{self._text(node)} is undefined (division by zero or an infinite value)")
+        result = self.rounded(result, _top_numbers(result), node)
+        if result.is_Rational:
+            value = _MP.mpf(result.p) / result.q      # SymPy folded it exactly: carry no rounding on
+        return result, value
 
-    def _Constant(self, node: ast.Constant, depth: int) -> sp.Expr:
+    def _text(self, node: ast.AST | None = None) -> str:
+        """The source text of `node`, or the whole expression (ast.get_source_segment without splitting
+        the source into lines on every call)."""
+        if node is None:
+            return self.source
+        first, last = node.lineno - 1, node.end_lineno - 1
+        if first == last:
+            return self.lines[first][node.col_offset:node.end_col_offset].decode()
+        return (self.lines[first][node.col_offset:] + b"".join(self.lines[first + 1:last])
+                + self.lines[last][:node.end_col_offset]).decode()
+
+    def rounded(self, expr: sp.Expr, numbers, node: ast.AST | None = None) -> sp.Expr:
+        """`expr` (built from `node`), its `numbers` checked to lie within the range of a double, and
+        exact fractions of more than MAX_EXACT_DIGITS digits replaced by 30-digit Floats of the same value."""
+        long = {}
+        for number in numbers:
+            value = _MP.mpf(number.p) / number.q if number.is_Rational else _MP.mpf(number)
+            if value and not DOUBLE_MIN <= abs(value) <= DOUBLE_MAX:
+                raise PlantError(f"{self._text(node)} contains the number {_MP.nstr(value, 5)}, {DOUBLE_RANGE}")
+            if number.is_Rational and max(abs(number.p), number.q) >= _LONG:
+                long[number] = sp.Float(number, 30)
+        return expr.xreplace(long) if long else expr
+
+    def _checked(self, node: ast.AST, value: object) -> object:
+        """The value of a constant, made sure to be real and within the range of a double (None passes)."""
+        if value is None:
+            return None
+        if isinstance(value, _MP.mpc):
+            if value.imag:
+                raise PlantError(f"{self._text(node)} is not real")
+            value = value.real
+        if not _MP.isfinite(value):
+            raise PlantError(f"{self._text(node)} is undefined (division by zero or an infinite value)")
+        if value and not DOUBLE_MIN <= abs(value) <= DOUBLE_MAX:
+            raise self._outside(node, value)
+        return value
+
+    def _outside(self, node: ast.AST, value: object = None) -> PlantError:
+        shown = "" if value is None else f" = {_MP.nstr(value, 5)}"
+        return PlantError(f"{self._text(node)}{shown} is {DOUBLE_RANGE}")
+
+    def _Constant(self, node: ast.Constant, depth: int) -> tuple[sp.Expr, object]:
         value = node.value
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise PlantError(f"{value!r} is not a number")
@@ -111,87 +189,131 @@ class _Builder:
             if abs(value) >= 10 ** MAX_INTEGER_DIGITS:
                 raise PlantError(f"integer literal with more than {MAX_INTEGER_DIGITS} digits; "
                                  f"write it in floating-point notation (1e40)")
-            return sp.Integer(value)
-        literal = (ast.get_source_segment(self.source, node) or repr(value)).replace("_", "")
-        if value != value or value in (float("inf"), float("-inf")):
-            raise PlantError(f"{literal} is not a finite number")
-        return sp.Rational(literal)
+            number = sp.Integer(value)
+        else:
+            literal = self._text(node).replace("_", "")
+            if value != value or value in (float("inf"), float("-inf")):
+                raise PlantError(f"{literal} is not a finite number")
+            number = sp.Rational(literal)
+        return number, self._checked(node, _MP.mpf(number.p) / number.q)
 
-    def _Name(self, node: ast.Name, depth: int) -> sp.Expr:
+    def _Name(self, node: ast.Name, depth: int) -> tuple[sp.Expr, object]:
         if node.id in self.symbols:
-            return self.symbols[node.id]
+            return self.symbols[node.id], None
         if node.id in CONSTANTS:
-            return CONSTANTS[node.id]
+            return CONSTANTS[node.id], CONSTANT_VALUES[node.id]
         if node.id in FUNCTIONS:
             raise PlantError(f"{node.id!r} is a function: call it, as in {node.id}(x)")
         raise PlantError(f"unknown name {node.id!r} (declare it in states or parameters)")
 
-    def _UnaryOp(self, node: ast.UnaryOp, depth: int) -> sp.Expr:
-        operand = self.build(node.operand, depth)
+    def _UnaryOp(self, node: ast.UnaryOp, depth: int) -> tuple[sp.Expr, object]:
+        operand, value = self.build(node.operand, depth)
         if isinstance(node.op, ast.USub):
-            return -operand
+            return -operand, None if value is None else -value
         if isinstance(node.op, ast.UAdd):
-            return operand
+            return operand, value
         raise PlantError(f"operator {_describe(node.op)} is not allowed (allowed: + - * / **)")
 
-    def _BinOp(self, node: ast.BinOp, depth: int) -> sp.Expr:
+    def _BinOp(self, node: ast.BinOp, depth: int) -> tuple[sp.Expr, object]:
         op = type(node.op)
         if op not in (ast.Add, ast.Sub, ast.Mult, ast.Div, ast.Pow):
             raise PlantError(f"operator {_describe(node.op)} is not allowed (allowed: + - * / **)")
         if op is ast.Pow:
             return self._power(node, depth)
-        # a + b - c + ... is a left-deep chain: walk it without recursion, so long sums are not "deep"
+        # a + b - c + ... is a left-deep chain: walk it without recursion, so long sums are not "deep";
+        # SymPy combines the terms once, and the value of each constant partial sum is checked on the way
         family = (ast.Add, ast.Sub) if op in (ast.Add, ast.Sub) else (ast.Mult, ast.Div)
-        chain: list[tuple[type, ast.AST]] = []
+        chain: list[ast.BinOp] = []
         head: ast.AST = node
         while isinstance(head, ast.BinOp) and type(head.op) in family:
-            chain.append((type(head.op), head.right))
+            chain.append(head)
             head = head.left
-        terms = [self.build(head, depth)]
-        for kind, operand in reversed(chain):
-            value = self.build(operand, depth)
+        first, value = self.build(head, depth)
+        terms = [first]
+        for partial in reversed(chain):
+            term, term_value = self.build(partial.right, depth)
+            kind = type(partial.op)
             if kind is ast.Sub:
-                value = -value
+                term, term_value = -term, None if term_value is None else -term_value
             elif kind is ast.Div:
-                if value == 0:
-                    raise PlantError(f"division by zero in {ast.get_source_segment(self.source, node)!r}")
-                value = 1 / value
-            terms.append(value)
-        return sp.Add(*terms) if family[0] is ast.Add else sp.Mul(*terms)
+                if term == 0 or term_value == 0:
+                    raise PlantError(f"division by zero in {self._text(partial)!r}")
+                term, term_value = 1 / term, None if term_value is None else 1 / term_value
+            terms.append(term)
+            if value is not None and term_value is not None:
+                value = self._checked(partial, value + term_value if family[0] is ast.Add else value * term_value)
+            else:
+                value = None
+        return (sp.Add(*terms) if family[0] is ast.Add else sp.Mul(*terms)), value
 
-    def _power(self, node: ast.BinOp, depth: int) -> sp.Expr:
-        left = self.build(node.left, depth)
-        right = self.build(node.right, depth)
-        if right.is_number and not (abs(right) <= self.limits.max_exponent):
-            raise PlantError(f"exponent {right} in {ast.get_source_segment(self.source, node)!r} exceeds "
+    def _power(self, node: ast.BinOp, depth: int) -> tuple[sp.Expr, object]:
+        left, base = self.build(node.left, depth)
+        right, exponent = self.build(node.right, depth)
+        if exponent is not None and not abs(exponent) <= self.limits.max_exponent:
+            raise PlantError(f"exponent {right} in {self._text(node)!r} exceeds "
                              f"the limit {self.limits.max_exponent} (raise it with --max-exponent)")
-        if left == 0 and right.is_number and right.is_negative:
-            raise PlantError(f"division by zero in {ast.get_source_segment(self.source, node)!r}")
-        if left.is_number and right.is_number and not right.is_Integer and not (
-                right.is_Rational and max(abs(right.p), right.q) <= self.limits.max_exponent):
-            # a number to a power with a large numerator or denominator: SymPy would search for exact
-            # roots of big numbers; a 30-digit value is exact enough for a constant
-            value = sp.Float(left, 30) ** sp.Float(right, 30)
-            if not value.is_real:
-                raise PlantError(f"{ast.get_source_segment(self.source, node)} is not real")
-            return value
+        if base == 0 and exponent is not None and exponent < 0:
+            raise PlantError(f"division by zero in {self._text(node)!r}")
+        value = None
+        if base is not None and exponent is not None:
+            value = self._checked(node, self._power_value(node, base, exponent, left, right))
+            awkward = not right.is_Integer and not (
+                right.is_Rational and max(abs(right.p), right.q) <= self.limits.max_exponent)
+            long = left.is_Rational and right.is_Integer and \
+                max(abs(left.p), left.q).bit_length() * abs(right) > _LONG.bit_length()
+            if awkward or long or left.is_Float:
+                # SymPy would search for exact roots of big numbers (awkward exponent), write out an exact
+                # fraction of thousands of digits, or multiply the rounding error of a Float by the exponent:
+                # the 30-digit rounding of the tracked value is exact enough for a constant
+                return sp.Float(value, 30), value
         result = left ** right
         if result.is_Pow and result.exp.is_number and not abs(result.exp) <= self.limits.max_exponent:
-            raise PlantError(f"{ast.get_source_segment(self.source, node)!r} is a power {result.exp}, beyond the "
+            raise PlantError(f"{self._text(node)!r} is a power {result.exp}, beyond the "
                              f"limit {self.limits.max_exponent} (raise it with --max-exponent)")
-        return result
+        return result, value
 
-    def _Call(self, node: ast.Call, depth: int) -> sp.Expr:
+    def _power_value(self, node: ast.BinOp, base, exponent, left: sp.Expr, right: sp.Expr) -> object:
+        """base**exponent; a power far beyond the double's range is refused before it is computed."""
+        if base == 0:
+            return _MP.mpf(0) if exponent > 0 else _MP.mpf(1)
+        if abs(exponent * _MP.log(abs(base))) > FAR_LOG:
+            raise self._outside(node)
+        value = base ** exponent
+        if isinstance(value, _MP.mpc) and right.is_Rational and right.q % 2:
+            root = f"{-left if (-left).is_Integer else f'({-left})'}**({right})"
+            raise PlantError(f"{self._text(node)} is not real: the principal root of a negative number is "
+                             f"complex; for the real root write {f'-({root})' if right.p % 2 else root}")
+        return value
+
+    def _Call(self, node: ast.Call, depth: int) -> tuple[sp.Expr, object]:
         if not isinstance(node.func, ast.Name) or node.func.id not in FUNCTIONS:
             name = node.func.id if isinstance(node.func, ast.Name) else _describe(node.func)
             raise PlantError(f"call of {name!r} is not allowed (functions: {', '.join(sorted(FUNCTIONS))})")
         if node.keywords:
             raise PlantError(f"{node.func.id}() takes no keyword arguments")
-        arity, function = FUNCTIONS[node.func.id]
+        name = node.func.id
+        arity, function = FUNCTIONS[name]
         if len(node.args) != arity or any(isinstance(a, ast.Starred) for a in node.args):
-            raise PlantError(f"{node.func.id}() takes {arity} argument{'s' if arity > 1 else ''}, "
+            raise PlantError(f"{name}() takes {arity} argument{'s' if arity > 1 else ''}, "
                              f"got {len(node.args)}")
-        return function(*(self.build(arg, depth) for arg in node.args))
+        built = [self.build(arg, depth) for arg in node.args]
+        values = [value for _, value in built]
+        value = None
+        if all(v is not None for v in values):
+            if name in ("exp", "sinh", "cosh") and abs(values[0]) > FAR_LOG:
+                raise self._outside(node)
+            value = self._checked(node, VALUES[name](*values))
+        return function(*(expr for expr, _ in built)), value
+
+
+def _top_numbers(expr: sp.Expr) -> Iterator[sp.Number]:
+    """The numbers SymPy folds into the top of `expr`: the coefficient of a product, of each term of a
+    sum, and numeric bases of powers (O(number of arguments), no walk of the tree)."""
+    for term in expr.args if expr.is_Add else (expr,):
+        for factor in term.args if term.is_Mul else (term,):
+            base = factor.base if factor.is_Pow else factor
+            if base.is_Number:
+                yield base
 
 
 def _describe(node: ast.AST) -> str:

@@ -8,6 +8,7 @@ from __future__ import annotations
 import difflib
 import math
 import re
+import sys
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Mapping
@@ -22,6 +23,8 @@ NAME_PATTERN = re.compile(r"[a-z][a-z0-9_]*\Z")
 DECIMAL = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?\Z")
 MAX_YAML_NODES = 100_000
 MAX_FILE_BYTES = 1_000_000
+MAX_YAML_INTEGER_DIGITS = 4000   # Python cannot print a whole number of more than 4300 digits
+_HUGE_INTEGER = 10 ** MAX_YAML_INTEGER_DIGITS
 TOP_KEYS = ("name", "description", "states", "inputs", "outputs", "parameters", "f", "g", "h",
             "operating_point", "internal_coordinates", "design", "simulation")
 REQUIRED_KEYS = ("name", "states", "inputs", "outputs", "f", "g", "h")
@@ -192,9 +195,13 @@ def _value(node, path, lines, budget, constructor, file, depth):
         return [_value(item, f"{path}[{i}]", lines, budget, constructor, file, depth + 1)
                 for i, item in enumerate(node.value)]
     try:
-        return constructor.construct_object(node)
-    except yaml.YAMLError as exc:
-        raise PlantError(f"bad value: {exc}", file, path, node.start_mark.line + 1) from None
+        value = constructor.construct_object(node)
+    except (yaml.YAMLError, ValueError) as exc:   # ValueError: a date like 2001-13-01, a 5000-digit integer
+        raise PlantError(f"bad value: {str(exc).split(';')[0]}", file, path, node.start_mark.line + 1) from None
+    if isinstance(value, int) and abs(value) >= _HUGE_INTEGER:     # possible in hex: 0xffff...
+        raise PlantError(f"bad value: a whole number of more than {MAX_YAML_INTEGER_DIGITS} digits", file, path,
+                         node.start_mark.line + 1)
+    return value
 
 
 # ---------------------------------------------------------------- validation helpers
@@ -212,8 +219,9 @@ class _Reader:
     def mapping(self, value: Any, key: str, allowed: tuple[str, ...], required: tuple[str, ...] = ()) -> dict:
         if not isinstance(value, dict):
             raise self.error(key, f"must be a mapping with keys {', '.join(allowed)}; got {_kind(value)}")
+        known = set(allowed)
         for k in value:
-            if k not in allowed:
+            if k not in known:
                 near = difflib.get_close_matches(str(k), allowed, n=1)
                 hint = f" (did you mean {near[0]!r}?)" if near else f" (allowed: {', '.join(allowed)})"
                 raise self.error(f"{key}.{k}" if key else str(k), f"unknown key {k!r}{hint}")
@@ -224,9 +232,14 @@ class _Reader:
 
     def number(self, value: Any, key: str, positive: bool = False) -> float:
         if isinstance(value, str) and DECIMAL.match(value.strip()):
-            value = float(value)        # YAML 1.1 reads 1e5 and 6.013e5 as text; YAML 1.2 as numbers
+            text, value = value.strip(), float(value)   # YAML 1.1 reads 1e5 and 6.013e5 as text; 1.2 as numbers
+            if math.isinf(value):
+                raise self.error(key, f"{text} is beyond the range of a double (about 1.8e308)")
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise self.error(key, f"must be a number, got {_kind(value)}")
+        if isinstance(value, int) and abs(value) > sys.float_info.max:
+            raise self.error(key, f"a whole number of about 1e{round(math.log10(abs(value)))} is beyond "
+                                  f"the range of a double (about 1.8e308)")
         number = float(value)
         if not math.isfinite(number):
             raise self.error(key, f"must be a finite number, got {value}")
@@ -252,7 +265,7 @@ class _Reader:
             if isinstance(v, bool):
                 raise self.error(f"{key}[{i}]", f"must be a number, got {v!r}")
             if isinstance(v, (int, float)):
-                out.append(complex(v))
+                out.append(complex(self.number(v, f"{key}[{i}]")))
                 continue
             try:
                 out.append(complex(str(v).replace(" ", "")))
@@ -263,11 +276,15 @@ class _Reader:
         return tuple(out)
 
     def names(self, value: Any, key: str, taken: Mapping[str, str]) -> tuple[str, ...]:
+        """A list of names (`states`, `inputs`, `outputs`); an error names the entry, `states[1]`."""
         if not isinstance(value, list) or not value:
             raise self.error(key, f"must be a non-empty list of names, got {_kind(value)}")
-        out = []
-        for i, name in enumerate(value):
-            sub = f"{key}[{i}]"
+        return self.declared(((f"{key}[{i}]", name) for i, name in enumerate(value)), key, taken)
+
+    def declared(self, entries, key: str, taken: Mapping[str, str]) -> tuple[str, ...]:
+        """The names of (key, name) `entries`, each usable and new: not in `taken`, nor twice in `key`."""
+        out: dict[str, None] = {}       # ordered, and a name is looked up in constant time
+        for sub, name in entries:
             if not isinstance(name, str):
                 raise self.error(sub, f"must be a name, got {_kind(name)}")
             why = check_name(name)
@@ -276,7 +293,7 @@ class _Reader:
             if name in taken or name in out:
                 where = taken.get(name, key)
                 raise self.error(sub, f"duplicate name {name!r} (already declared in {where})")
-            out.append(name)
+            out[name] = None
         return tuple(out)
 
 
@@ -336,7 +353,7 @@ def parse_plant(text: str, file: str = "<plant>", limits: Limits = Limits()) -> 
     raw_parameters = data.get("parameters") or {}
     if not isinstance(raw_parameters, dict):
         raise rd.error("parameters", f"must be a mapping name: nominal value, got {_kind(raw_parameters)}")
-    parameter_names = rd.names(list(raw_parameters), "parameters", taken) if raw_parameters else ()
+    parameter_names = rd.declared(((f"parameters.{p}", p) for p in raw_parameters), "parameters", taken)
     parameter_values = {p: rd.number(raw_parameters[p], f"parameters.{p}") for p in parameter_names}
 
     symbol = {n: sp.Symbol(n, real=True) for n in (*states, *parameter_names)}
@@ -394,9 +411,8 @@ def parse_plant(text: str, file: str = "<plant>", limits: Limits = Limits()) -> 
 
 def _expression(rd: _Reader, key: str, value: Any, symbol: Mapping[str, sp.Symbol],
                 inputs: tuple[str, ...], limits: Limits) -> sp.Expr:
-    local = dict(symbol)
     try:
-        return parse_expression(value, local, limits)
+        return parse_expression(value, symbol, limits)
     except PlantError as exc:
         bad = next((u for u in inputs if isinstance(value, str) and re.search(rf"\b{re.escape(u)}\b", value)), None)
         if bad and "unknown name" in exc.message:
@@ -544,11 +560,12 @@ def _true_plant(rd: _Reader, raw: Any, states: tuple[str, ...], inputs: tuple[st
             raise rd.error(f"{key}.input_limits", f"must be [low, high] with low < high, got {list(pair)}")
         input_limits = (pair[0], pair[1])
     stops = []
+    state_names = set(states)
     for i, stop in enumerate(raw.get("end_stops") or []):
         sub = f"{key}.end_stops[{i}]"
         rd.mapping(stop, sub, ("state", "rate", "limits"), ("state", "limits"))
         for part in ("state", "rate"):
-            if part in stop and stop[part] not in states:
+            if part in stop and not (isinstance(stop[part], str) and stop[part] in state_names):
                 raise rd.error(f"{sub}.{part}", f"must be one of the states {', '.join(states)}, got {stop[part]!r}")
         pair = rd.numbers(stop["limits"], f"{sub}.limits")
         if len(pair) != 2 or not pair[0] < pair[1]:
