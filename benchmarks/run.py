@@ -10,6 +10,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from analysis_chain import iol_gen_seconds, plain_sympy_with_timeout  # noqa: E402
+from bounded_work import bounded_work_section  # noqa: E402
 from step_bench import (firmware_size_rows, operation_count_rows, relative_degree_rows,  # noqa: E402
                         step_cost_rows)
 
@@ -60,6 +61,7 @@ def main() -> int:
          + relative_degree_rows(ROOT / "benchmarks" / "step_cost.png")),
         ("simulation rate", lambda: _simulate_section()),
         ("symbolic analysis", lambda: analysis_section(range(2, 13), args.plain_timeout)),
+        ("bounded work", bounded_work_section),
     ]
     for title, section in sections:
         print(f"== {title}", flush=True)

@@ -299,10 +299,10 @@ def _at_operating_point(plant: PlantSpec, graph: Graph, nodes: dict[str, list[in
                 precise = _precise_value(graph, node, point)
                 value = float(precise) if precise is not None else value
             if not np.isfinite(value):
-                where = ", ".join(f"{x} = {v:g}" for x, v in plant.operating_point.items()) or "all states 0"
+                where = ", ".join(f"{x} = {v:g}" for x, v in point.items())
                 raise plant.error(f"{key}[{i}]", f"{getattr(plant, key)[i]} is not defined, not real or not finite "
-                                                 f"in double at the operating point ({where}); set "
-                                                 f"operating_point to a point where it is")
+                                                 f"in double at the operating point ({where}); choose an "
+                                                 f"operating_point (or parameters) where it is")
             numbers.append(value)
         values[key] = np.array(numbers)
     return values
