@@ -52,7 +52,7 @@ def _timed(job) -> tuple[float, str]:
     return time.perf_counter() - start, outcome
 
 
-def reader_rows() -> list[str]:
+def input_rows() -> list[str]:
     rows = ["## Bounded work: inputs fuzzing found slow", "",
             "`benchmarks/bounded_work.py`: each input read (and analysed, or designed) once; wall time now, "
             "and before the fix where fuzzing found it.", "",
@@ -91,7 +91,7 @@ def design_rows() -> list[str]:
 
 
 def bounded_work_section() -> list[str]:
-    return reader_rows() + design_rows()
+    return input_rows() + design_rows()
 
 
 if __name__ == "__main__":

@@ -223,6 +223,22 @@ def test_time_limit_survives_a_swallowed_alarm(monkeypatch):
     assert signal.getitimer(signal.ITIMER_REAL) == (0.0, 0.0) and signal.getsignal(signal.SIGALRM) is handler
 
 
+def test_time_limit_leaves_no_alarm_behind():
+    """Found by review (fixed): with --max-seconds 1e-6 the first alarm came before the try block, so the
+    repeating timer stayed armed and raised later, outside the analysis."""
+    import signal
+    import time
+    from toolchain.analysis import AnalysisLimits
+    handler = signal.getsignal(signal.SIGALRM)
+    for _ in range(20):
+        try:
+            analyze(parse_plant(MINIMAL, "demo.yaml"), AnalysisLimits(max_seconds=1e-6))
+        except PlantError as err:
+            assert "--max-seconds" in err.message
+        assert signal.getitimer(signal.ITIMER_REAL) == (0.0, 0.0) and signal.getsignal(signal.SIGALRM) is handler
+    time.sleep(0.3)           # a stray alarm would raise here
+
+
 def test_zero_test_with_a_high_power_is_not_fooled_by_its_magnitude():
     # found by fuzzing: L_g h = -1000 (x1**4096 - 1/sinh(3)) / (1e6 + (x1 + x2)**2) overflows at some
     # sample points and is ~1e-4 at others; it was called zero (the rounding bound of x**c was too loose)

@@ -14,7 +14,8 @@ import sympy as sp
 import yaml
 from hypothesis import given, settings, strategies as st
 
-from toolchain.analysis import DOUBLE_MAX, DOUBLE_MIN, AnalysisLimits, analyze
+from toolchain.analysis import AnalysisLimits, analyze
+from toolchain.dag import DOUBLE_MAX, DOUBLE_MIN
 from toolchain.errors import PlantError
 from toolchain.pipeline import generate
 from toolchain.report import analysis_json, analysis_text
@@ -383,7 +384,7 @@ def test_atan2_with_zero_first_argument(f):
     """Found here (fixed): SymPy writes atan2(0, x) as pi*Heaviside(-x), which the DAG lacks; the reader
     now writes Heaviside(a) as (1 + sign(a))/2."""
     result, _ = timed_analysis(MINIMAL.replace("f: [x2, -x1]", f"f: [x2, {flow(f)}]"))
-    assert isinstance(result, PlantError) or result.relative_degree == 2
+    assert result.relative_degree == 2 and result.well_defined
 
 
 def test_tower_of_exponentials():
@@ -466,8 +467,8 @@ def test_long_delays_are_refused(design, key):
 @pytest.mark.parametrize("precision, change, key", [
     ("float", dict(tdc__b_hat=1e300), "design.tdc.b_hat"), ("float", dict(tdc__b_hat=1e-300), "design.tdc.b_hat"),
     ("float", dict(input_limits=[-1e39, 1e39]), "design.input_limits"), ("float", dict(sample_time=1e-40, tdc__delay=1e-40,
-     tdo__delay=1e-40), "design.sample_time"), ("double", dict(tdc__b_hat=1e-310), "design.tdc.b_hat"),
-], ids=["float_b_hat_huge", "float_b_hat_tiny", "float_limits", "float_sample_time", "double_inverse"])
+     tdo__delay=1e-40), "design.sample_time"), ("double", dict(tdc__b_hat=1e-300, tdo__alpha=1e-10), "design.tdc.b_hat"),
+], ids=["float_b_hat_huge", "float_b_hat_tiny", "float_limits", "float_sample_time", "double_alpha_b_hat"])
 def test_design_constant_out_of_range(precision, change, key):
     """Found here (fixed): lower() raised ValueError for a constant a float cannot hold (b_hat = 1e300 gives
     alpha * b_hat = 2e299); now the design refuses it at the key it comes from."""
@@ -477,3 +478,37 @@ def test_design_constant_out_of_range(precision, change, key):
         generate(plant, analyze(plant), force=True)
     assert_located(info.value, text)
     assert info.value.key == key and f"which a {precision} cannot hold" in info.value.message
+
+
+# ----------------------------------------------------------------------------- found by review
+
+def test_tiny_scale_does_not_hide_a_zero():
+    """Found by review (fixed): the 60-digit threshold 1e-45 * magnitude was computed in double and was 0
+    for magnitudes below 5e-279, so this identically zero L_g L_f h (the 1e-200 factors make the magnitude
+    1e-400) was called nonzero: r = 2. The magnitude is now carried in mpmath too."""
+    tiny = ("name: z\nstates: [x1, x2]\ninputs: [u]\noutputs: [y]\n"
+            "f: ['1e-200*x2*(sin(x1)**2 + cos(x1)**2 - 1)', '1']\ng: [0, 1e-200]\nh: [x1]\n")
+    analysis = analyze(parse_plant(tiny, FILE))
+    assert analysis.relative_degree is None and not analysis.warnings
+
+
+@pytest.mark.parametrize("key, text", [
+    ("g[1]", with_g("2 + abs(sqrt(x1))", "operating_point: {x1: -4}\n")),
+    ("f[1]", MINIMAL.replace("f: [x2, -x1]", "f: [x2, 'abs(log(x1))']") + "operating_point: {x1: -1}\n"),
+    ("f[0]", MINIMAL.replace("f: [x2, -x1]", "f: ['cos(x1)**(1/x1)', 0]")),
+], ids=["abs_of_complex", "abs_of_complex_log", "one_to_the_nan"])
+def test_complex_or_undefined_inside_a_real_value(key, text):
+    """Found by review (fixed): abs() made a complex 60-digit intermediate real (b(x0) = 4 for
+    2 + abs(sqrt(-4))), and numpy's 1**nan = 1 let cos(x1)**(1/x1) at 0 through. Any complex or undefined
+    value below a node now makes the node undefined."""
+    with pytest.raises(PlantError) as info:
+        analyze(parse_plant(text, FILE))
+    assert info.value.key == key and "is not defined, not real or not finite" in info.value.message
+
+
+def test_subnormal_b_at_the_operating_point():
+    """Found by review (fixed): a b(x0) of 1e-310 (a subnormal double) was accepted when resolved in double
+    and refused when decided in 60 digits; now it is outside the double range either way."""
+    analysis = analyze(parse_plant(with_g("1e-300*x1", "operating_point: {x1: 1e-10}\n"), FILE))
+    assert analysis.relative_degree == 2 and not analysis.well_defined and analysis.b_at_operating_point is None
+    assert any("outside the double range" in w for w in analysis.warnings)

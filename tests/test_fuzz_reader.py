@@ -4,7 +4,9 @@ the file, that key and its line. Budgets: tests/conftest.py (IOL_GEN_FUZZ=1 for 
 from __future__ import annotations
 
 import json
+import math
 import signal
+import time
 from contextlib import contextmanager
 from typing import Iterator
 
@@ -65,7 +67,6 @@ def yaml_lines(text: str) -> dict[str, set[int]] | None:
     except (yaml.YAMLError, RecursionError):
         return None
     lines: dict[str, set[int]] = {}
-    constructor = yaml.SafeLoader("")     # key spelling as YAML reads it: `null:` is None, `yes:` True
     if root is None:
         return lines
     stack = [("", root)]
@@ -76,7 +77,7 @@ def yaml_lines(text: str) -> dict[str, set[int]] | None:
         lines.setdefault(path, set()).add(node.start_mark.line + 1)
         if isinstance(node, yaml.MappingNode):
             for key, value in node.value:
-                name = str(constructor.construct_object(key)) if isinstance(key, yaml.ScalarNode) else "?"
+                name = key.value if isinstance(key, yaml.ScalarNode) else "?"     # keys as written
                 sub = f"{path}.{name}" if path else name
                 lines.setdefault(sub, set()).update({key.start_mark.line + 1, value.start_mark.line + 1})
                 stack.append((sub, value))
@@ -373,10 +374,18 @@ def test_root_of_a_huge_integer_is_bounded(expression):
 
 
 def test_many_names_read_in_linear_time():
-    """Found here (fixed): a list membership test per declared name; 20,000 parameters took 3.8 s."""
-    with cpu_time_bound(READ_SECONDS):
-        plant = parse_plant(MINIMAL + "parameters: {" + ", ".join(f"p{i}: {i}" for i in range(20_000)) + "}\n", FILE)
-    assert len(plant.parameters) == 20_000
+    """Found here (fixed): a list membership test per declared name; 20,000 parameters took 3.8 s. Four
+    times the names must cost well under the 16 times of quadratic work (best of three CPU times)."""
+    def seconds(count: int) -> float:
+        text = MINIMAL + "parameters: {" + ", ".join(f"p{i}: {i}" for i in range(count)) + "}\n"
+        best = math.inf
+        for _ in range(3):
+            start = time.process_time()
+            with cpu_time_bound(READ_SECONDS):
+                assert len(parse_plant(text, FILE).parameters) == count
+            best = min(best, time.process_time() - start)
+        return best
+    assert seconds(20_000) < 8 * seconds(5_000)
 
 
 @pytest.mark.parametrize("where", ["design.sample_time", "parameters.m", "operating_point.x1"])
@@ -425,6 +434,31 @@ def test_values_python_cannot_convert(text, key):
     """Found while fixing the above: a whole number too long to print, or a date that does not exist."""
     err = error_of(MINIMAL + text + "\n")
     assert err.key == key and err.line == 8 and err.message.startswith("bad value: ")
+
+
+@pytest.mark.parametrize("text, key, line, message", [
+    ("2001-13-01: 1", "2001-13-01", 8, "unknown key '2001-13-01'"),
+    ("parameters: {2001-13-01: 1}", "parameters.2001-13-01", 8, "is not an identifier"),
+    ("? 0x" + "f" * 5000 + "\n: 1", "", 8, "a key of 5002 characters"),
+    ("parameters:\n  ? " + "9" * 5000 + "\n  : 1", "parameters", 9, "a key of 5000 characters"),
+], ids=["date", "date_parameter", "hex", "decimal"])
+def test_keys_are_read_as_written(text, key, line, message):
+    """Found by review (fixed): keys were constructed as YAML values, so a date key that does not exist or
+    a 5000-digit key raised ValueError; keys are now taken as written (names), at most 200 characters."""
+    err = error_of(MINIMAL + text + "\n")
+    assert err.key == key and err.line == line and message in err.message, err
+
+
+@pytest.mark.parametrize("value, message", [
+    ("1e-400", "1e-400 is below the range of a double (about 2.2e-308) and would read as 0"),
+    ("1.5e-400", "bad value: 1.5e-400 is below the range of a double (about 2.2e-308) and would read as 0"),
+    ("1e-310", "1e-310 is below the range of a double (about 2.2e-308): a subnormal number"),
+], ids=["yaml11_text", "float", "subnormal"])
+def test_number_below_double_range_is_rejected(value, message):
+    """Found by review (fixed): 1e-400 read silently as 0 and 1e-310 as a subnormal; number fields now
+    hold normal doubles, as expression constants do."""
+    err = error_of(MINIMAL + f"parameters: {{m: {value}}}\n")
+    assert err.key == "parameters.m" and err.line == 8 and err.message == message
 
 
 def test_pole_beyond_double_range_is_rejected():

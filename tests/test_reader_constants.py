@@ -75,7 +75,7 @@ def test_constants_beyond_a_double_are_refused(text, message):
     ("log(-1)*x1", "log(-1) is not real"),
     ("sqrt(cos(pi) - 1)*x1", "sqrt(cos(pi) - 1) is not real"),
     ("log(0)*x1", "log(0) is undefined (division by zero or an infinite value)"),
-    ("atan2(0, 0)*x1", "atan2(0, 0) is undefined (division by zero or an infinite value)"),
+    ("atan2(0, 0)*x1", "atan2(0, 0) is undefined (the point (0, 0) has no angle)"),
     ("x1/(1 - cos(0))", "division by zero in 'x1/(1 - cos(0))'"),
 ], ids=["two_thirds", "decimal_base", "square_root", "log", "sqrt", "log_zero", "atan2_zero", "division"])
 def test_constants_that_are_not_real_numbers(text, message):
@@ -97,3 +97,28 @@ def test_atan2_with_zero_first_argument_has_no_step_function():
     expr = read("atan2(0, 0.5 + sign(x1))")
     assert not expr.has(sp.Heaviside)
     assert [expr.subs(x1, v) for v in (-1, 0, 1)] == [sp.pi, 0, 0]
+
+
+@pytest.mark.parametrize("text, cancelling", [
+    ("x1/(cos(6)**2 + sin(6)**2 - 1)", "cos(6)**2 + sin(6)**2 - 1"),      # exactly 0, about 1e-50 in 50 digits
+    ("sqrt(cos(6)**2 + sin(6)**2 - 1)*x1", "cos(6)**2 + sin(6)**2 - 1"),
+    ("x1/(tanh(60) - 1)", "tanh(60) - 1"),                                # -1.5e-52: beyond 50 digits
+    ("x1*(cosh(100) - sinh(100))**(1/2)", "cosh(100) - sinh(100)"),
+    ("sign(cos(6)**2 + sin(6)**2 - 1)*x1", "cos(6)**2 + sin(6)**2 - 1"),
+], ids=["divisor", "sqrt", "tanh", "fractional_power", "sign"])
+def test_a_constant_that_cancels_below_its_rounding_is_not_decided(text, cancelling):
+    """Found by review (fixed): the reader decided zero and sign from the raw 50-digit value, so a divisor
+    that is exactly 0 (cos(6)**2 + sin(6)**2 - 1, about 1e-50 in 50 digits) was accepted (b(x0) = 1.5e61)
+    and 1/(tanh(60) - 1) = -6.5e51 was refused as a division by zero. A constant whose value is below 1e-40
+    of its rounding magnitude is now refused where its zero or its sign decides the result."""
+    assert refused(text) == f"{cancelling} cannot be told from 0 in 50-digit arithmetic (its terms cancel); " \
+                            f"write its value, or 0"
+
+
+@pytest.mark.parametrize("text, expected", [
+    ("x1*(cos(6)**2 + sin(6)**2 - 1)", x1 * (sp.cos(6)**2 + sp.sin(6)**2 - 1)),   # a factor: the analysis decides
+    ("x1/(1 - tanh(25))", x1 / (1 - sp.tanh(25))),                                # 3.9e-22: resolved in 50 digits
+    ("x1/(cos(1e-9) - 1)", x1 / (sp.cos(sp.Rational(1, 10**9)) - 1)),
+], ids=["factor", "tanh", "cos"])
+def test_small_resolved_constants_are_kept(text, expected):
+    assert read(text) == expected

@@ -17,15 +17,13 @@ import mpmath
 import numpy as np
 import sympy as sp
 
-from .dag import RESOLUTION, Graph, GraphTooLarge
-from .errors import PlantError
+from .dag import DOUBLE_MAX, DOUBLE_MIN, PRECISE_RESOLUTION, RESOLUTION, Graph, GraphTooLarge
 from .spec import PlantSpec
 
 READABLE_TREE_SIZE = 4_000     # larger expressions are printed with shared subexpressions
 SYMBOLIC_ZERO_TREE_SIZE = 2_000
 SIMPLIFY_OPS = 60
 SAMPLE_POINTS = 6
-DOUBLE_MIN, DOUBLE_MAX = 2.2250738585072014e-308, 1.7976931348623157e308   # normal doubles
 
 
 @dataclass(frozen=True)
@@ -85,17 +83,13 @@ def _time_limit(seconds: float) -> Iterator[None]:
             raise _TimeUp()
 
     previous = signal.signal(signal.SIGALRM, expire)
-    signal.setitimer(signal.ITIMER_REAL, seconds, RETRY_SECONDS)
     try:
+        signal.setitimer(signal.ITIMER_REAL, seconds, RETRY_SECONDS)
         yield
     finally:
-        while armed[0]:            # an alarm landing here is retried until the timer is off
-            try:
-                armed[0] = False
-                signal.setitimer(signal.ITIMER_REAL, 0)
-                signal.signal(signal.SIGALRM, previous)
-            except _TimeUp:
-                armed[0] = True
+        armed[0] = False           # first: from here on an alarm does nothing
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
 
 
 def analyze(plant: PlantSpec, limits: AnalysisLimits = AnalysisLimits()) -> Analysis:
@@ -147,7 +141,7 @@ def _analyze(plant: PlantSpec, graph: Graph) -> Analysis:
     b0 = _value_at_operating_point(graph, b, plant)
     well_defined = b0 is not None and b0 != 0.0
     if not well_defined:
-        how = "vanishes" if b0 == 0.0 else "is undefined, or outside the double range,"
+        how = "vanishes" if b0 == 0.0 else "is undefined, not resolved in 60 digits, or outside the double range"
         warnings.append(f"b = L_g L_f^{relative_degree - 1} h {how} at the operating point: the relative "
                         f"degree {relative_degree} is the generic one, not well defined there")
 
@@ -209,10 +203,13 @@ def _sample_points(plant: PlantSpec, rng: np.random.Generator) -> list[dict]:
 
 
 def identically_zero(graph: Graph, node: int, samples: Sequence[dict]) -> str:
-    """'zero' only when proven, 'nonzero' when shown, 'unproven' when it looks zero but is not proven.
+    """'zero' when shown zero, 'nonzero' when shown nonzero, 'unproven' when it looks zero but is not shown.
 
-    Structure first (the DAG folds exact zeros), numbers next (a value far above its rounding bound proves
-    nonzero), symbolic last (SymPy simplification where it cannot swell, else 60-digit evaluation).
+    Structure first (the DAG folds exact zeros); then double values at the sample points (a value above
+    RESOLUTION of its rounding magnitude shows nonzero); then 60-digit values at up to three points (the
+    same with PRECISE_RESOLUTION); then SymPy simplification where it cannot swell, which must agree with
+    the 60-digit values. Where SymPy is not asked (large or swelling expressions), "zero" rests on the
+    60-digit values alone: numerical evidence, not a proof.
     """
     if node == graph.zero:
         return "zero"
@@ -224,7 +221,7 @@ def identically_zero(graph: Graph, node: int, samples: Sequence[dict]) -> str:
     finite = np.isfinite(value) & np.isfinite(magnitude)
     if np.any(finite & (np.abs(value) > RESOLUTION * magnitude)):
         return "nonzero"
-    precise = _precisely_nonzero(graph, node, samples, magnitude, finite)
+    precise = _precisely_nonzero(graph, node, [samples[i] for i in np.argsort(~finite, kind="stable")[:3]])
     if precise:
         return "nonzero"
     if graph.tree_size(node) <= SYMBOLIC_ZERO_TREE_SIZE:
@@ -236,54 +233,51 @@ def identically_zero(graph: Graph, node: int, samples: Sequence[dict]) -> str:
     return "zero" if precise is False else "unproven"
 
 
-def _precisely_nonzero(graph: Graph, node: int, samples: Sequence[dict], magnitude: np.ndarray,
-                       finite: np.ndarray) -> bool | None:
-    """Whether 60-digit evaluation shows the value clearly above its rounding at one of up to three points
-    (False: below it at all of them; None: no point could be evaluated, e.g. poles, a value past 2**4000)."""
-    # 60 digits: at a point where the double magnitude bound is M, a true zero evaluates below ~1e-58 M
+def _precisely_nonzero(graph: Graph, node: int, points: Sequence[dict]) -> bool | None:
+    """Whether a 60-digit value is above PRECISE_RESOLUTION of its rounding magnitude at one of `points`
+    (False: below it at every point evaluated; None: none could be, e.g. poles, a value past 2**4000)."""
     evaluated = False
-    for i in [i for i in range(len(samples)) if finite[i]][:3] or range(min(3, len(samples))):
-        try:
-            precise = graph.evaluate_precise(node, samples[i])
-        except (ZeroDivisionError, ValueError, OverflowError):
-            continue                              # a pole or domain edge at this point: no evidence
-        evaluated = True
-        scale = float(magnitude[i]) if finite[i] else 1.0
-        if not (abs(precise) < 1e-45 * max(scale, 1e-300)):
+    for point in points:
+        precise = _precise(graph, node, point)
+        if precise is None or not mpmath.isfinite(precise[1]):
+            continue                              # a pole, a domain edge or an infinite slope: no evidence
+        value, magnitude = precise
+        if abs(value) > PRECISE_RESOLUTION * magnitude:
             return True
+        evaluated = True
     return False if evaluated else None
 
 
 def _value_at_operating_point(graph: Graph, node: int, plant: PlantSpec) -> float | None:
-    """b(x0): the double value where it is resolved, else decided in 60 digits; None where undefined."""
+    """b(x0): the double value where it is resolved, else decided in 60 digits; 0.0 where it is zero, None
+    where it is undefined, cannot be resolved, or is not a normal double."""
     point = {**plant.operating_point, **plant.parameters}
     (value,), (magnitude,) = graph.evaluate([node], {s: np.array([v]) for s, v in point.items()})
     value, magnitude = float(np.ravel(value)[0]), float(np.ravel(magnitude)[0])
     if np.isfinite(value) and np.isfinite(magnitude) and abs(value) > RESOLUTION * magnitude:
-        return value
-    scale = magnitude if np.isfinite(magnitude) else max(abs(value), 1.0) if np.isfinite(value) else 1.0
-    precise = _precise_value(graph, node, point)
+        return value if abs(value) >= DOUBLE_MIN else None
+    precise = _precise(graph, node, point)
     if precise is None and not np.isfinite(value) and graph.tree_size(node) <= SYMBOLIC_ZERO_TREE_SIZE:
         # e.g. x**(-1/2) * x**(1/2) at x = 0: a simplified form may be defined there
         try:
-            precise = _precise_value(graph, graph.from_sympy(tidy(graph.to_sympy(node))), point)
+            precise = _precise(graph, graph.from_sympy(tidy(graph.to_sympy(node))), point)
         except ValueError:                                    # simplify wrote something the DAG lacks
             precise = None
-    if precise is None:
+    if precise is None or not mpmath.isfinite(precise[1]):
         return None
+    value, magnitude = precise
     # 60 digits decide what double cannot resolve (log(1 + 1e-20) is 0 in double, 1e-20 here)
-    return 0.0 if abs(precise) < 1e-45 * max(scale, 1e-300) else float(precise)
+    if abs(value) <= PRECISE_RESOLUTION * magnitude:
+        return 0.0
+    return float(value) if DOUBLE_MIN <= abs(value) <= DOUBLE_MAX else None
 
 
-def _precise_value(graph: Graph, node: int, point: dict) -> mpmath.mpf | None:
-    """The 60-digit value at `point`, or None where it is undefined, not real or outside the normal doubles."""
+def _precise(graph: Graph, node: int, point: dict) -> tuple[mpmath.mpf, mpmath.mpf] | None:
+    """(60-digit value, its rounding magnitude) at `point`, or None where it is undefined or not real."""
     try:
-        precise = graph.evaluate_precise(node, point)
+        return graph.evaluate_precise(node, point)
     except (ZeroDivisionError, ValueError, OverflowError):
         return None
-    if not isinstance(precise, mpmath.mpf) or not (precise == 0 or DOUBLE_MIN <= abs(precise) <= DOUBLE_MAX):
-        return None
-    return precise
 
 
 def _at_operating_point(plant: PlantSpec, graph: Graph, nodes: dict[str, list[int]]) -> dict[str, np.ndarray]:
@@ -296,8 +290,9 @@ def _at_operating_point(plant: PlantSpec, graph: Graph, nodes: dict[str, list[in
         for i, (node, value) in enumerate(zip(roots, doubles)):
             value = float(np.ravel(value)[0])
             if not np.isfinite(value):           # exp(800) / exp(799) is finite, but not in double
-                precise = _precise_value(graph, node, point)
-                value = float(precise) if precise is not None else value
+                precise = _precise(graph, node, point)
+                if precise is not None and abs(precise[0]) <= DOUBLE_MAX:
+                    value = float(precise[0])
             if not np.isfinite(value):
                 where = ", ".join(f"{x} = {v:g}" for x, v in point.items())
                 raise plant.error(f"{key}[{i}]", f"{getattr(plant, key)[i]} is not defined, not real or not finite "

@@ -7,6 +7,8 @@ Nodes are small integers; children always have smaller ids, so id order is a top
 from __future__ import annotations
 
 import math
+import sys
+from types import SimpleNamespace
 from typing import Callable, Iterable, Mapping, Sequence
 
 import mpmath
@@ -19,7 +21,10 @@ _SYMPY_FUNCTION = {"sin": sp.sin, "cos": sp.cos, "tan": sp.tan, "asin": sp.asin,
                    "log": sp.log, "abs": sp.Abs, "sign": sp.sign, "atan2": sp.atan2}
 _FROM_SYMPY = {v: k for k, v in _SYMPY_FUNCTION.items()}
 RESOLUTION = 1e-8            # a double value above RESOLUTION * its rounding magnitude is resolved (not rounding)
+PRECISE_RESOLUTION = mpmath.mpf("1e-45")   # the same for a 60-digit value
 PRECISE_MAX_BITS = 4_000     # 60-digit evaluation stops (OverflowError) at values beyond 2**4000, about 1e1204
+DOUBLE_MIN, DOUBLE_MAX = sys.float_info.min, sys.float_info.max     # the normal doubles: 2.2e-308 ... 1.8e308
+DOUBLE_RANGE = "outside the range of a double (about 2.2e-308 to 1.8e308)"
 
 
 class GraphTooLarge(Exception):
@@ -292,37 +297,43 @@ class Graph:
                     val[n] = val[args[0]] * val[args[1]]
                     mag[n] = mag[args[0]] * mag[args[1]]
                 else:
-                    inputs, mags = [val[a] for a in args], [mag[a] for a in args]
-                    if kind == "pow" and self.value_of(args[1]) is not None:
-                        mags[1] = np.zeros_like(mags[1])       # an exact exponent: x**2 at x = 0 is exactly 0
-                    val[n] = _numpy_function(kind, inputs)
-                    mag[n] = np.abs(val[n]) + _propagated(kind, inputs, val[n], mags)
+                    inputs = [val[a] for a in args]
+                    defined = np.isfinite(inputs[0]) & np.isfinite(inputs[-1])    # 1**nan is 1 in numpy
+                    val[n] = np.where(defined, _numpy_function(kind, inputs), np.nan)
+                    mag[n] = np.abs(val[n]) + propagated(kind, inputs, val[n], [mag[a] for a in args],
+                                                          _NUMPY, RESOLUTION)
                 val[n] = np.where(np.isfinite(val[n]), val[n], np.nan)
         return [val[r] for r in roots], [mag[r] for r in roots]
 
-    def evaluate_precise(self, root: int, values: Mapping[sp.Symbol, float], digits: int = 60) -> mpmath.mpf:
-        """The value at one point in `digits`-digit arithmetic (for deciding near-zero results).
+    def evaluate_precise(self, root: int, values: Mapping[sp.Symbol, float],
+                         digits: int = 60) -> tuple[mpmath.mpf, mpmath.mpf]:
+        """The value at one point in `digits`-digit arithmetic, and its rounding magnitude (as `evaluate`, in
+        mpmath: no underflow), for deciding near-zero results.
 
-        Raises ZeroDivisionError or ValueError where the expression is undefined (1/0, atan2(0, 0)) and
-        OverflowError where a value passes 2**PRECISE_MAX_BITS (an exp(exp(...)) tower), so the work stays small.
+        Raises ZeroDivisionError or ValueError where the expression is undefined or not real anywhere below
+        the root (1/0, atan2(0, 0), sqrt(-1)) and OverflowError where a value passes 2**PRECISE_MAX_BITS (an
+        exp(exp(...)) tower), so the work stays small.
         """
         with mpmath.workdps(digits):
-            val: dict[int, object] = {}
+            val: dict[int, mpmath.mpf] = {}
+            mag: dict[int, mpmath.mpf] = {}
             for n in self.reachable([root]):
                 kind, args = self.kind[n], self.args[n]
                 if kind == "sym":
                     val[n] = mpmath.mpf(values[args[0]])
+                    mag[n] = abs(val[n])
                 elif kind == "const":
                     val[n] = mpmath.mpmathify(sp.N(args[0], digits + 10))
+                    mag[n] = abs(val[n])
                 elif kind == "add":
                     val[n] = val[args[0]] + val[args[1]]
+                    mag[n] = mag[args[0]] + mag[args[1]]
                 elif kind == "mul":
                     val[n] = val[args[0]] * val[args[1]]
+                    mag[n] = mag[args[0]] * mag[args[1]]
                 else:
-                    val[n] = _mpmath_function(kind, [val[a] for a in args])
-                if val[n] != 0 and mpmath.mag(val[n]) > PRECISE_MAX_BITS:
-                    raise OverflowError(f"a value beyond 2**{PRECISE_MAX_BITS}")
-            return val[root]
+                    val[n], mag[n] = precise_function(kind, [val[a] for a in args], [mag[a] for a in args])
+            return val[root], mag[root]
 
     def numeric_function(self, roots: Sequence[int], symbols: Sequence[sp.Symbol],
                          fixed: Mapping[sp.Symbol, float]) -> Callable[[np.ndarray], np.ndarray]:
@@ -349,48 +360,79 @@ def _numpy_function(kind: str, args: list[np.ndarray]) -> np.ndarray:
     return table[kind](args[0])
 
 
-def _propagated(kind: str, args: list[np.ndarray], value: np.ndarray, mags: list[np.ndarray]) -> np.ndarray:
+def propagated(kind: str, args: list, value, mags: list, m, resolution: float):
     """The rounding of a function's arguments carried to its value: sum of |d value / d arg| * mag(arg).
 
-    An argument known exactly (magnitude 0) contributes nothing, even where the derivative is infinite;
-    sign() of an argument that rounding cannot tell from 0 is unknown (infinite magnitude).
+    The same rules for numpy arrays (m = _NUMPY) and mpmath numbers (m = mp_namespace(context)). An argument known
+    exactly (magnitude 0) contributes nothing, even where the derivative is infinite (m.times); sign() of
+    an argument that rounding cannot tell from 0 is unknown (infinite magnitude).
     """
     u = args[0]
     if kind == "pow":
         base, exponent = args
-        relative = np.abs(exponent) * _times(mags[0], 1.0 / np.abs(base)) + _times(mags[1], np.abs(np.log(np.abs(base))))
-        return np.abs(value) * relative
+        # d/d exponent is value * log|base|; at base 0 the value is 0 and so is the term (log 1 stands in)
+        return (m.times(mags[0], lambda: abs(exponent) * abs(base) ** (exponent - 1))
+                + m.times(mags[1], lambda: abs(value) * abs(m.log(abs(base) + (base == 0)))))
     if kind == "atan2":
         a, b = args
-        return (_times(mags[0], np.abs(b)) + _times(mags[1], np.abs(a))) / (a * a + b * b)
+        return (m.times(mags[0], lambda: abs(b)) + m.times(mags[1], lambda: abs(a))) / (a * a + b * b)
     if kind == "sign":
-        return np.where(np.abs(u) > RESOLUTION * mags[0], 0.0, np.inf)
-    slope = {"sin": lambda: np.abs(np.cos(u)), "cos": lambda: np.abs(np.sin(u)), "tan": lambda: 1.0 + value * value,
-             "asin": lambda: 1.0 / np.sqrt(1.0 - u * u), "acos": lambda: 1.0 / np.sqrt(1.0 - u * u),
-             "atan": lambda: 1.0 / (1.0 + u * u), "sinh": lambda: np.cosh(u), "cosh": lambda: np.abs(np.sinh(u)),
-             "tanh": lambda: 1.0 - value * value, "exp": lambda: np.abs(value), "log": lambda: 1.0 / np.abs(u),
-             "abs": lambda: np.ones_like(u)}[kind]
-    return _times(mags[0], slope())
+        return m.times(mags[0], lambda: m.where(abs(u) > resolution * mags[0], 0 * u, m.inf))
+    slope = {"sin": lambda: abs(m.cos(u)), "cos": lambda: abs(m.sin(u)), "tan": lambda: 1 + value * value,
+             "asin": lambda: 1 / m.sqrt(1 - u * u), "acos": lambda: 1 / m.sqrt(1 - u * u),
+             "atan": lambda: 1 / (1 + u * u), "sinh": lambda: m.cosh(u), "cosh": lambda: abs(m.sinh(u)),
+             "tanh": lambda: 1 - value * value, "exp": lambda: abs(value), "log": lambda: 1 / abs(u),
+             "abs": lambda: 1 + 0 * u}[kind]
+    return m.times(mags[0], slope)
 
 
-def _times(magnitude: np.ndarray, factor: np.ndarray) -> np.ndarray:
-    """magnitude * factor, 0 where the magnitude is 0 (an exact argument) whatever the factor."""
-    return np.where(magnitude == 0, 0.0, magnitude * factor)
+def _array_times(magnitude: np.ndarray, factor: Callable[[], np.ndarray]) -> np.ndarray:
+    return np.where(magnitude == 0, 0.0, magnitude * factor())
+
+
+def _precise_times(magnitude, factor: Callable):
+    if magnitude == 0:
+        return 0 * magnitude
+    try:
+        return magnitude * factor()
+    except ZeroDivisionError:               # an infinite slope: sqrt at 0, asin at 1
+        return magnitude * mpmath.inf
+
+
+def mp_namespace(context) -> SimpleNamespace:
+    """What `propagated` needs of an mpmath context (mpmath.mp, or a private mpmath.MPContext())."""
+    return SimpleNamespace(cos=context.cos, sin=context.sin, sqrt=context.sqrt, cosh=context.cosh,
+                           sinh=context.sinh, log=context.log, inf=context.inf,
+                           where=lambda c, a, b: a if c else b, times=_precise_times)
+
+
+_NUMPY = SimpleNamespace(cos=np.cos, sin=np.sin, sqrt=np.sqrt, cosh=np.cosh, sinh=np.sinh, log=np.log,
+                         inf=np.inf, where=np.where, times=_array_times)
+_MPMATH = mp_namespace(mpmath.mp)
+
+
+def precise_function(kind: str, args: list, mags: list) -> tuple[mpmath.mpf, mpmath.mpf]:
+    """(value, rounding magnitude) of one function node in mpmath, at the working precision. Raises
+    ValueError or ZeroDivisionError where it is not a finite real number, OverflowError past the bound."""
+    value = _mpmath_function(kind, args)
+    if isinstance(value, mpmath.mpc) or not mpmath.isfinite(value):
+        raise ValueError(f"{kind}: not a finite real value")
+    if value != 0 and mpmath.mag(value) > PRECISE_MAX_BITS:
+        raise OverflowError(f"a value beyond 2**{PRECISE_MAX_BITS}")
+    return value, abs(value) + propagated(kind, args, value, mags, _MPMATH, PRECISE_RESOLUTION)
 
 
 def _mpmath_function(kind: str, args: list):
     """One node in mpmath; refuses (OverflowError) the growth functions whose result would pass the bound."""
-    if kind in ("exp", "sinh", "cosh") and abs(args[0]) > PRECISE_MAX_BITS:
+    if kind in ("exp", "sinh", "cosh") and abs(args[0]) > PRECISE_MAX_BITS * math.log(2):
         raise OverflowError(f"{kind} of {mpmath.nstr(args[0], 5)}")
     if kind == "pow":
         base, exponent = args
-        if base == 0 and mpmath.re(exponent) < 0:
+        if base == 0 and exponent < 0:
             raise ZeroDivisionError("0 to a negative power")
         if base != 0 and abs(exponent) * abs(mpmath.log(abs(base), 2)) > PRECISE_MAX_BITS:
             raise OverflowError("a power beyond the bound")
         return mpmath.power(base, exponent)
-    if kind in ("atan2", "sign") and any(isinstance(a, mpmath.mpc) for a in args):
-        raise ValueError(f"{kind} of a complex value")
     if kind == "atan2":
         if args[0] == 0 and args[1] == 0:
             raise ValueError("atan2(0, 0)")

@@ -13,6 +13,7 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
+from .dag import DOUBLE_MAX, DOUBLE_MIN
 from .spec import PlantSpec
 
 MAX_DELAY_SAMPLES = 250           # the loop check costs about (2 d)^3 per scan point: 250 takes ~30 s
@@ -28,8 +29,8 @@ RATIO_EDGE_TOLERANCE = 1e-9       # relative: bisection stops when an edge is kn
 REGION_RATIO_SAMPLES = 101        # ratios sampled over [b_ratio_min, b_ratio_max]
 ZERO_DYNAMICS = ("minimum_phase", "non_minimum_phase", "inconclusive", "none")
 PRECISIONS = ("double", "float")
-NORMAL_RANGE = {"double": (2.2250738585072014e-308, 1.7976931348623157e308),   # nonzero magnitudes the
-                "float": (1.1754943508222875e-38, 3.4028234663852886e38)}       # generated code can hold
+NORMAL_RANGE = {"double": (DOUBLE_MIN, DOUBLE_MAX),                              # nonzero magnitudes the
+                "float": (float(np.finfo(np.float32).tiny), float(np.finfo(np.float32).max))}   # code can hold
 
 BFunction = Callable[[np.ndarray], np.ndarray]
 
@@ -423,9 +424,11 @@ def _minimal_loop_matrices(design: Design) -> tuple[np.ndarray, np.ndarray]:
     unit = np.eye(size)
 
     e = unit[observer[0]] - unit[plant[0]]
-    u = unit[v_past[d - 1]] + sum(a * unit[observer[i]] for i, a in enumerate(design.reference_coefficients)) / b_hat
-    w = alpha * b_hat * (u - unit[v_past[ds - 1]]) + design.tdo_gains[-1] * e
-    v = (1 - alpha) * u + alpha * unit[v_past[ds - 1]] - design.tdo_gains[-1] * e / b_hat
+    with np.errstate(over="ignore", invalid="ignore"):    # extreme numbers: non-finite entries, radius inf
+        u = unit[v_past[d - 1]] + sum(a * unit[observer[i]]
+                                      for i, a in enumerate(design.reference_coefficients)) / b_hat
+        w = alpha * b_hat * (u - unit[v_past[ds - 1]]) + design.tdo_gains[-1] * e
+        v = (1 - alpha) * u + alpha * unit[v_past[ds - 1]] - design.tdo_gains[-1] * e / b_hat
 
     ad, bd = zoh_integrator_chain(r, ts)
     n0 = np.zeros((size, size))

@@ -14,13 +14,13 @@ from __future__ import annotations
 import ast
 import keyword
 import re
-import sys
 from dataclasses import dataclass
-from typing import Iterator, Mapping
+from typing import Iterable, Iterator, Mapping
 
 import mpmath
 import sympy as sp
 
+from .dag import DOUBLE_MAX, DOUBLE_MIN, DOUBLE_RANGE, mp_namespace, propagated
 from .errors import PlantError
 
 FUNCTIONS: Mapping[str, tuple[int, object]] = {
@@ -39,17 +39,34 @@ _TOKEN = re.compile(r"[A-Za-z_]\w*|\d[\d_]*\.?[\d_]*(?:[eE][-+]?\d+)?|\.\d+|\*\*
 # The values of constants, for the checks only: a context of our own, so SymPy's mpmath.mp is untouched.
 _MP = mpmath.MPContext()
 _MP.dps = 50
-VALUES: Mapping[str, object] = {
+_MP_NAMESPACE = mp_namespace(_MP)
+_MP_FUNCTIONS: Mapping[str, object] = {
     "sin": _MP.sin, "cos": _MP.cos, "tan": _MP.tan, "asin": _MP.asin, "acos": _MP.acos,
     "atan": _MP.atan, "atan2": _MP.atan2, "sinh": _MP.sinh, "cosh": _MP.cosh, "tanh": _MP.tanh,
     "exp": _MP.exp, "log": _MP.log, "sqrt": _MP.sqrt, "abs": _MP.fabs, "sign": _MP.sign,
 }
-CONSTANT_VALUES: Mapping[str, object] = {"pi": _MP.pi}
-DOUBLE_MIN = _MP.mpf(sys.float_info.min)      # 2.2250738585072014e-308, the smallest normal double
-DOUBLE_MAX = _MP.mpf(sys.float_info.max)      # 1.7976931348623157e308
-DOUBLE_RANGE = "outside the range of a double (about 2.2e-308 to 1.8e308)"
+_SIGN_MATTERS = ("asin", "acos", "log", "sqrt", "sign", "atan2")   # an argument near 0 (or 1) decides them
+RESOLVED = _MP.mpf("1e-40")   # a 50-digit value above this times its rounding magnitude is known, not noise
 FAR_LOG = 1000        # |ln x| beyond this (ln 1.8e308 is 709.8): far outside the range, not even computed
 _LONG = 10 ** MAX_EXACT_DIGITS
+
+
+@dataclass(frozen=True)
+class _Known:
+    """A constant's value to 50 digits and the magnitude bounding its rounding (the rules of toolchain.dag:
+    the value is known to within about 1e-50 of the magnitude)."""
+    value: object
+    magnitude: object
+
+    @property
+    def resolved(self) -> bool:
+        """Exactly 0, or clearly apart from 0: a sum that cancels below its rounding is neither."""
+        return self.magnitude == 0 or abs(self.value) > RESOLVED * self.magnitude
+
+
+def _exact(number: sp.Rational) -> _Known:
+    value = _MP.mpf(number.p) / number.q
+    return _Known(value, abs(value))
 
 
 @dataclass(frozen=True)
@@ -104,7 +121,7 @@ def parse_expression(text: object, symbols: Mapping[str, sp.Symbol], limits: Lim
     source = text.strip()
     builder = _Builder(symbols, limits, source)
     result, _ = builder.build(tree.body, 0)
-    result = builder.rounded(result, result.atoms(sp.Number))
+    result = builder.checked_numbers(result, result.atoms(sp.Number))
     if result.has(sp.Heaviside):
         # SymPy writes atan2(0, x) as pi*Heaviside(-x) where it knows x is real and nonzero; the analysis
         # has no step function, but has sign: H(a) = (1 + sign(a))/2, with SymPy's H(0) = 1/2
@@ -113,8 +130,8 @@ def parse_expression(text: object, symbols: Mapping[str, sp.Symbol], limits: Lim
 
 
 class _Builder:
-    """SymPy from the syntax tree. Each node gives (expression, value): the value of a constant (an
-    mpmath number, checked real and within the range of a double) or None where a name occurs."""
+    """SymPy from the syntax tree. Each node gives (expression, known): for a constant, its _Known value
+    (checked real and within the range of a double), None where a name occurs."""
 
     def __init__(self, symbols: Mapping[str, sp.Symbol], limits: Limits, source: str):
         self.symbols = symbols
@@ -122,7 +139,7 @@ class _Builder:
         self.source = source
         self.lines = source.encode().splitlines(keepends=True)
 
-    def build(self, node: ast.AST, depth: int) -> tuple[sp.Expr, object]:
+    def build(self, node: ast.AST, depth: int) -> tuple[sp.Expr, _Known | None]:
         if depth > self.limits.max_depth:
             raise PlantError(f"expression nested more than {self.limits.max_depth} levels deep")
         method = getattr(self, "_" + type(node).__name__, None)
@@ -130,15 +147,15 @@ class _Builder:
             raise PlantError(f"{_describe(node)} is not allowed in a plant expression "
                              f"(allowed: numbers, declared names, + - * / **, pi and "
                              f"{', '.join(sorted(FUNCTIONS))})")
-        result, value = method(node, depth + 1)
+        result, known = method(node, depth + 1)
         if result.has(sp.I):
             raise PlantError(f"{self._text(node)} is not real")
         if result.has(sp.nan, sp.zoo, sp.oo, -sp.oo):
             raise PlantError(f"{self._text(node)} is undefined (division by zero or an infinite value)")
-        result = self.rounded(result, _top_numbers(result), node)
+        result = self.checked_numbers(result, _top_numbers(result), node)
         if result.is_Rational:
-            value = _MP.mpf(result.p) / result.q      # SymPy folded it exactly: carry no rounding on
-        return result, value
+            known = _exact(result)      # SymPy folded it exactly: carry no rounding on
+        return result, known
 
     def _text(self, node: ast.AST | None = None) -> str:
         """The source text of `node`, or the whole expression (ast.get_source_segment without splitting
@@ -151,8 +168,8 @@ class _Builder:
         return (self.lines[first][node.col_offset:] + b"".join(self.lines[first + 1:last])
                 + self.lines[last][:node.end_col_offset]).decode()
 
-    def rounded(self, expr: sp.Expr, numbers, node: ast.AST | None = None) -> sp.Expr:
-        """`expr` (built from `node`), its `numbers` checked to lie within the range of a double, and
+    def checked_numbers(self, expr: sp.Expr, numbers: Iterable[sp.Number], node: ast.AST | None = None) -> sp.Expr:
+        """`expr` (built from `node`) with its `numbers` checked to lie within the range of a double, and
         exact fractions of more than MAX_EXACT_DIGITS digits replaced by 30-digit Floats of the same value."""
         long = {}
         for number in numbers:
@@ -163,25 +180,28 @@ class _Builder:
                 long[number] = sp.Float(number, 30)
         return expr.xreplace(long) if long else expr
 
-    def _checked(self, node: ast.AST, value: object) -> object:
-        """The value of a constant, made sure to be real and within the range of a double (None passes)."""
-        if value is None:
-            return None
+    def _checked(self, node: ast.AST, value, magnitude) -> _Known:
+        """The known value of a constant, made sure to be real, finite and within the range of a double."""
         if isinstance(value, _MP.mpc):
             if value.imag:
                 raise PlantError(f"{self._text(node)} is not real")
             value = value.real
         if not _MP.isfinite(value):
             raise PlantError(f"{self._text(node)} is undefined (division by zero or an infinite value)")
+        known = _Known(value, magnitude)
         if value and not DOUBLE_MIN <= abs(value) <= DOUBLE_MAX:
-            raise self._outside(node, value)
-        return value
+            raise self._unresolved(node) if not known.resolved else self._outside(node, value)
+        return known
 
     def _outside(self, node: ast.AST, value: object = None) -> PlantError:
         shown = "" if value is None else f" = {_MP.nstr(value, 5)}"
         return PlantError(f"{self._text(node)}{shown} is {DOUBLE_RANGE}")
 
-    def _Constant(self, node: ast.Constant, depth: int) -> tuple[sp.Expr, object]:
+    def _unresolved(self, node: ast.AST) -> PlantError:
+        return PlantError(f"{self._text(node)} cannot be told from 0 in 50-digit arithmetic (its terms cancel); "
+                          f"write its value, or 0")
+
+    def _Constant(self, node: ast.Constant, depth: int) -> tuple[sp.Expr, _Known]:
         value = node.value
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise PlantError(f"{value!r} is not a number")
@@ -195,26 +215,27 @@ class _Builder:
             if value != value or value in (float("inf"), float("-inf")):
                 raise PlantError(f"{literal} is not a finite number")
             number = sp.Rational(literal)
-        return number, self._checked(node, _MP.mpf(number.p) / number.q)
+        known = _exact(number)
+        return number, self._checked(node, known.value, known.magnitude)
 
-    def _Name(self, node: ast.Name, depth: int) -> tuple[sp.Expr, object]:
+    def _Name(self, node: ast.Name, depth: int) -> tuple[sp.Expr, _Known | None]:
         if node.id in self.symbols:
             return self.symbols[node.id], None
         if node.id in CONSTANTS:
-            return CONSTANTS[node.id], CONSTANT_VALUES[node.id]
+            return CONSTANTS[node.id], _Known(_MP.pi, _MP.pi)
         if node.id in FUNCTIONS:
             raise PlantError(f"{node.id!r} is a function: call it, as in {node.id}(x)")
         raise PlantError(f"unknown name {node.id!r} (declare it in states or parameters)")
 
-    def _UnaryOp(self, node: ast.UnaryOp, depth: int) -> tuple[sp.Expr, object]:
-        operand, value = self.build(node.operand, depth)
+    def _UnaryOp(self, node: ast.UnaryOp, depth: int) -> tuple[sp.Expr, _Known | None]:
+        operand, known = self.build(node.operand, depth)
         if isinstance(node.op, ast.USub):
-            return -operand, None if value is None else -value
+            return -operand, None if known is None else _Known(-known.value, known.magnitude)
         if isinstance(node.op, ast.UAdd):
-            return operand, value
+            return operand, known
         raise PlantError(f"operator {_describe(node.op)} is not allowed (allowed: + - * / **)")
 
-    def _BinOp(self, node: ast.BinOp, depth: int) -> tuple[sp.Expr, object]:
+    def _BinOp(self, node: ast.BinOp, depth: int) -> tuple[sp.Expr, _Known | None]:
         op = type(node.op)
         if op not in (ast.Add, ast.Sub, ast.Mult, ast.Div, ast.Pow):
             raise PlantError(f"operator {_describe(node.op)} is not allowed (allowed: + - * / **)")
@@ -228,35 +249,49 @@ class _Builder:
         while isinstance(head, ast.BinOp) and type(head.op) in family:
             chain.append(head)
             head = head.left
-        first, value = self.build(head, depth)
+        first, known = self.build(head, depth)
         terms = [first]
         for partial in reversed(chain):
-            term, term_value = self.build(partial.right, depth)
+            term, term_known = self.build(partial.right, depth)
             kind = type(partial.op)
             if kind is ast.Sub:
-                term, term_value = -term, None if term_value is None else -term_value
+                term, term_known = -term, None if term_known is None else _Known(-term_known.value,
+                                                                                 term_known.magnitude)
             elif kind is ast.Div:
-                if term == 0 or term_value == 0:
+                if term == 0 or term_known is not None and term_known.value == 0 and term_known.resolved:
                     raise PlantError(f"division by zero in {self._text(partial)!r}")
-                term, term_value = 1 / term, None if term_value is None else 1 / term_value
+                if term_known is not None and not term_known.resolved:
+                    raise self._unresolved(partial.right)
+                term = 1 / term
+                if term_known is not None:    # 1/t keeps the relative rounding of t
+                    v, m = term_known.value, term_known.magnitude
+                    term_known = _Known(1 / v, m / (v * v))
             terms.append(term)
-            if value is not None and term_value is not None:
-                value = self._checked(partial, value + term_value if family[0] is ast.Add else value * term_value)
+            if known is not None and term_known is not None:
+                if family[0] is ast.Add:
+                    value, magnitude = known.value + term_known.value, known.magnitude + term_known.magnitude
+                else:
+                    value, magnitude = known.value * term_known.value, known.magnitude * term_known.magnitude
+                known = self._checked(partial, value, magnitude)
             else:
-                value = None
-        return (sp.Add(*terms) if family[0] is ast.Add else sp.Mul(*terms)), value
+                known = None
+        return (sp.Add(*terms) if family[0] is ast.Add else sp.Mul(*terms)), known
 
-    def _power(self, node: ast.BinOp, depth: int) -> tuple[sp.Expr, object]:
+    def _power(self, node: ast.BinOp, depth: int) -> tuple[sp.Expr, _Known | None]:
         left, base = self.build(node.left, depth)
         right, exponent = self.build(node.right, depth)
-        if exponent is not None and not abs(exponent) <= self.limits.max_exponent:
+        if exponent is not None and not abs(exponent.value) <= self.limits.max_exponent:
             raise PlantError(f"exponent {right} in {self._text(node)!r} exceeds "
                              f"the limit {self.limits.max_exponent} (raise it with --max-exponent)")
-        if base == 0 and exponent is not None and exponent < 0:
+        if base is not None and not base.resolved and not (right.is_Integer and right > 0):
+            raise self._unresolved(node.left)       # its sign or its zero decides the power
+        if base is not None and base.value == 0 and exponent is not None and exponent.value < 0:
             raise PlantError(f"division by zero in {self._text(node)!r}")
-        value = None
+        known = None
         if base is not None and exponent is not None:
-            value = self._checked(node, self._power_value(node, base, exponent, left, right))
+            value = self._power_value(node, base.value, exponent.value, left, right)
+            known = self._checked(node, value, abs(value) + propagated(
+                "pow", [base.value, exponent.value], value, [base.magnitude, exponent.magnitude], _MP_NAMESPACE, RESOLVED))
             awkward = not right.is_Integer and not (
                 right.is_Rational and max(abs(right.p), right.q) <= self.limits.max_exponent)
             long = left.is_Rational and right.is_Integer and \
@@ -265,12 +300,12 @@ class _Builder:
                 # SymPy would search for exact roots of big numbers (awkward exponent), write out an exact
                 # fraction of thousands of digits, or multiply the rounding error of a Float by the exponent:
                 # the 30-digit rounding of the tracked value is exact enough for a constant
-                return sp.Float(value, 30), value
+                return sp.Float(known.value, 30), known
         result = left ** right
         if result.is_Pow and result.exp.is_number and not abs(result.exp) <= self.limits.max_exponent:
             raise PlantError(f"{self._text(node)!r} is a power {result.exp}, beyond the "
                              f"limit {self.limits.max_exponent} (raise it with --max-exponent)")
-        return result, value
+        return result, known
 
     def _power_value(self, node: ast.BinOp, base, exponent, left: sp.Expr, right: sp.Expr) -> object:
         """base**exponent; a power far beyond the double's range is refused before it is computed."""
@@ -285,7 +320,7 @@ class _Builder:
                              f"complex; for the real root write {f'-({root})' if right.p % 2 else root}")
         return value
 
-    def _Call(self, node: ast.Call, depth: int) -> tuple[sp.Expr, object]:
+    def _Call(self, node: ast.Call, depth: int) -> tuple[sp.Expr, _Known | None]:
         if not isinstance(node.func, ast.Name) or node.func.id not in FUNCTIONS:
             name = node.func.id if isinstance(node.func, ast.Name) else _describe(node.func)
             raise PlantError(f"call of {name!r} is not allowed (functions: {', '.join(sorted(FUNCTIONS))})")
@@ -297,13 +332,26 @@ class _Builder:
             raise PlantError(f"{name}() takes {arity} argument{'s' if arity > 1 else ''}, "
                              f"got {len(node.args)}")
         built = [self.build(arg, depth) for arg in node.args]
-        values = [value for _, value in built]
-        value = None
-        if all(v is not None for v in values):
-            if name in ("exp", "sinh", "cosh") and abs(values[0]) > FAR_LOG:
+        args = [known for _, known in built]
+        known = None
+        if all(a is not None for a in args):
+            if name in _SIGN_MATTERS:
+                for argument, a in zip(node.args, args):
+                    if not a.resolved:
+                        raise self._unresolved(argument)
+            if name in ("exp", "sinh", "cosh") and abs(args[0].value) > FAR_LOG:
                 raise self._outside(node)
-            value = self._checked(node, VALUES[name](*values))
-        return function(*(expr for expr, _ in built)), value
+            if name == "atan2" and args[0].value == 0 and args[1].value == 0:
+                raise PlantError(f"{self._text(node)} is undefined (the point (0, 0) has no angle)")
+            value = _MP_FUNCTIONS[name](*(a.value for a in args))
+            kind, inputs = ("pow", [args[0].value, _MP.mpf(0.5)]) if name == "sqrt" else (name, [a.value for a in args])
+            mags = [a.magnitude for a in args] + ([0 * args[0].magnitude] if name == "sqrt" else [])
+            if isinstance(value, _MP.mpc) and value.imag:
+                raise PlantError(f"{self._text(node)} is not real")
+            value = value.real if isinstance(value, _MP.mpc) else value
+            magnitude = abs(value) + propagated(kind, inputs, value, mags, _MP_NAMESPACE, RESOLVED)
+            known = self._checked(node, value, magnitude)
+        return function(*(expr for expr, _ in built)), known
 
 
 def _top_numbers(expr: sp.Expr) -> Iterator[sp.Number]:

@@ -8,7 +8,6 @@ from __future__ import annotations
 import difflib
 import math
 import re
-import sys
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Mapping
@@ -16,12 +15,14 @@ from typing import Any, Mapping
 import sympy as sp
 import yaml
 
+from .dag import DOUBLE_MAX, DOUBLE_MIN
 from .errors import PlantError
 from .expr import Limits, check_name, parse_expression
 
 NAME_PATTERN = re.compile(r"[a-z][a-z0-9_]*\Z")
 DECIMAL = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?\Z")
 MAX_YAML_NODES = 100_000
+MAX_KEY_CHARS = 200
 MAX_FILE_BYTES = 1_000_000
 MAX_YAML_INTEGER_DIGITS = 4000   # Python cannot print a whole number of more than 4300 digits
 _HUGE_INTEGER = 10 ** MAX_YAML_INTEGER_DIGITS
@@ -184,7 +185,10 @@ def _value(node, path, lines, budget, constructor, file, depth):
         for key_node, value_node in node.value:
             if not isinstance(key_node, yaml.ScalarNode):
                 raise PlantError("mapping keys must be plain names", file, path, key_node.start_mark.line + 1)
-            key = str(constructor.construct_object(key_node))
+            key = key_node.value           # the key as written: keys are names, never constructed as values
+            if len(key) > MAX_KEY_CHARS:
+                raise PlantError(f"a key of {len(key)} characters (keys are names, at most {MAX_KEY_CHARS})",
+                                 file, path, key_node.start_mark.line + 1)
             sub = f"{path}.{key}" if path else key
             if key in out:
                 raise PlantError(f"duplicate key {key!r}", file, sub, key_node.start_mark.line + 1)
@@ -198,10 +202,18 @@ def _value(node, path, lines, budget, constructor, file, depth):
         value = constructor.construct_object(node)
     except (yaml.YAMLError, ValueError) as exc:   # ValueError: a date like 2001-13-01, a 5000-digit integer
         raise PlantError(f"bad value: {str(exc).split(';')[0]}", file, path, node.start_mark.line + 1) from None
+    if isinstance(value, float) and _underflows(node.value, value):
+        raise PlantError(f"bad value: {node.value} is below the range of a double (about 2.2e-308) and would read "
+                         f"as 0", file, path, node.start_mark.line + 1)
     if isinstance(value, int) and abs(value) >= _HUGE_INTEGER:     # possible in hex: 0xffff...
         raise PlantError(f"bad value: a whole number of more than {MAX_YAML_INTEGER_DIGITS} digits", file, path,
                          node.start_mark.line + 1)
     return value
+
+
+def _underflows(text: str, value: float) -> bool:
+    """Whether a number written nonzero (1e-400) reads as 0.0."""
+    return value == 0.0 and re.search(r"[1-9]", re.split(r"[eE]", text)[0]) is not None
 
 
 # ---------------------------------------------------------------- validation helpers
@@ -235,14 +247,18 @@ class _Reader:
             text, value = value.strip(), float(value)   # YAML 1.1 reads 1e5 and 6.013e5 as text; 1.2 as numbers
             if math.isinf(value):
                 raise self.error(key, f"{text} is beyond the range of a double (about 1.8e308)")
+            if _underflows(text, value):
+                raise self.error(key, f"{text} is below the range of a double (about 2.2e-308) and would read as 0")
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise self.error(key, f"must be a number, got {_kind(value)}")
-        if isinstance(value, int) and abs(value) > sys.float_info.max:
+        if isinstance(value, int) and abs(value) > DOUBLE_MAX:
             raise self.error(key, f"a whole number of about 1e{round(math.log10(abs(value)))} is beyond "
                                   f"the range of a double (about 1.8e308)")
         number = float(value)
         if not math.isfinite(number):
             raise self.error(key, f"must be a finite number, got {value}")
+        if number and abs(number) < DOUBLE_MIN:
+            raise self.error(key, f"{number!r} is below the range of a double (about 2.2e-308): a subnormal number")
         if positive and number <= 0:
             raise self.error(key, f"must be positive, got {value}")
         return number
