@@ -512,3 +512,12 @@ def test_subnormal_b_at_the_operating_point():
     analysis = analyze(parse_plant(with_g("1e-300*x1", "operating_point: {x1: 1e-10}\n"), FILE))
     assert analysis.relative_degree == 2 and not analysis.well_defined and analysis.b_at_operating_point is None
     assert any("outside the double range" in w for w in analysis.warnings)
+
+
+def test_infinite_slope_at_an_exact_point():
+    """Found by make fuzz (fixed): b = asin(x1) at x1 = -1 is -pi/2, but the slope of asin is infinite there,
+    so the rounding magnitude was infinite and b(x0) 'undefined'. A state or parameter is the point itself,
+    without rounding: only rounding from operations is carried through a slope."""
+    text = "name: fuzz\nstates: [x1]\ninputs: [u]\noutputs: [y]\nf: [x1]\ng: [asin(x1)]\nh: [x1]\noperating_point: {x1: -1}\n"
+    analysis = analyze(parse_plant(text, FILE))
+    assert analysis.relative_degree == 1 and analysis.well_defined and analysis.b_at_operating_point == -math.pi / 2

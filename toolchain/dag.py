@@ -300,7 +300,7 @@ class Graph:
                     inputs = [val[a] for a in args]
                     defined = np.isfinite(inputs[0]) & np.isfinite(inputs[-1])    # 1**nan is 1 in numpy
                     val[n] = np.where(defined, _numpy_function(kind, inputs), np.nan)
-                    mag[n] = np.abs(val[n]) + propagated(kind, inputs, val[n], [mag[a] for a in args],
+                    mag[n] = np.abs(val[n]) + propagated(kind, inputs, val[n], self._slope_magnitudes(args, mag),
                                                           _NUMPY, RESOLUTION)
                 val[n] = np.where(np.isfinite(val[n]), val[n], np.nan)
         return [val[r] for r in roots], [mag[r] for r in roots]
@@ -332,8 +332,13 @@ class Graph:
                     val[n] = val[args[0]] * val[args[1]]
                     mag[n] = mag[args[0]] * mag[args[1]]
                 else:
-                    val[n], mag[n] = precise_function(kind, [val[a] for a in args], [mag[a] for a in args])
+                    val[n], mag[n] = precise_function(kind, [val[a] for a in args], self._slope_magnitudes(args, mag))
             return val[root], mag[root]
+
+    def _slope_magnitudes(self, args: tuple, mag: Mapping) -> list:
+        """The magnitudes a function carries through its slope: 0 for a state or parameter, whose value is
+        the point itself and has no rounding (asin(x1) at x1 = -1 is -pi/2, though its slope is infinite)."""
+        return [0 * mag[a] if self.kind[a] == "sym" else mag[a] for a in args]
 
     def numeric_function(self, roots: Sequence[int], symbols: Sequence[sp.Symbol],
                          fixed: Mapping[sp.Symbol, float]) -> Callable[[np.ndarray], np.ndarray]:
