@@ -521,3 +521,13 @@ def test_infinite_slope_at_an_exact_point():
     text = "name: fuzz\nstates: [x1]\ninputs: [u]\noutputs: [y]\nf: [x1]\ng: [asin(x1)]\nh: [x1]\noperating_point: {x1: -1}\n"
     analysis = analyze(parse_plant(text, FILE))
     assert analysis.relative_degree == 1 and analysis.well_defined and analysis.b_at_operating_point == -math.pi / 2
+
+
+def test_constant_zero_dynamics_are_not_simplified():
+    """Found by make fuzz (fixed; a 10 s 'hang' on a cold SymPy cache): simplify spent seconds in trigsimp
+    on the constant eta2' = -2*sinh(1) + pi**64/2**64; numbers are no longer simplified."""
+    text = ("name: fuzz\nstates: [x1, x2, x3]\ninputs: [u]\noutputs: [y]\n"
+            "f: ['2', x1, '(atan2(1, x1))**64']\ng: ['1', '0', sinh(1)]\nh: [x1]\n")
+    result, _ = timed_analysis(text, seconds=ANALYSIS_SECONDS / 5)
+    assert result.relative_degree == 1
+    assert result.zero_dynamics.equations == (0, -2 * sp.sinh(1) + sp.pi**64 / 2**64)

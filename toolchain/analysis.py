@@ -186,8 +186,9 @@ def expand_if_cheap(expr: sp.Expr) -> sp.Expr:
 
 
 def tidy(expr: sp.Expr) -> sp.Expr:
-    """SymPy's simplify where it is cheap, the expression as it is elsewhere."""
-    return expr if swells(expr) else sp.simplify(expr)
+    """SymPy's simplify where it is cheap, the expression as it is elsewhere. A number stays as it is:
+    simplify spends seconds on -2*sinh(1) + pi**64/2**64 (found by make fuzz)."""
+    return expr if expr.is_number or swells(expr) else sp.simplify(expr)
 
 
 # ------------------------------------------------------------------ exact zero test
