@@ -514,13 +514,16 @@ def test_subnormal_b_at_the_operating_point():
     assert any("outside the double range" in w for w in analysis.warnings)
 
 
-def test_infinite_slope_at_an_exact_point():
-    """Found by make fuzz (fixed): b = asin(x1) at x1 = -1 is -pi/2, but the slope of asin is infinite there,
-    so the rounding magnitude was infinite and b(x0) 'undefined'. A state or parameter is the point itself,
-    without rounding: only rounding from operations is carried through a slope."""
-    text = "name: fuzz\nstates: [x1]\ninputs: [u]\noutputs: [y]\nf: [x1]\ng: [asin(x1)]\nh: [x1]\noperating_point: {x1: -1}\n"
+@pytest.mark.parametrize("g, x0, b0", [("asin(x1)", -1, -math.pi / 2), ("asin(cos(x1))", 0, math.pi / 2),
+                                       ("acos(cos(x1)) + 1", 0, 1.0), ("sqrt(1 - cos(x1)) + 1", 0, 1.0)],
+                         ids=["asin_of_a_state", "asin_of_cos", "acos_of_cos", "sqrt_of_zero"])
+def test_infinite_slope(g, x0, b0):
+    """Found by make fuzz (fixed): the slope of asin at +-1 (and of sqrt at 0) is infinite, so the rounding
+    magnitude was infinite and b(x0) 'undefined'. A state or parameter is the point itself, without rounding;
+    and asin, acos and powers 0 < c < 1 move by at most (pi/sqrt 2) sqrt(d), d**c for a change d."""
+    text = f"name: fuzz\nstates: [x1]\ninputs: [u]\noutputs: [y]\nf: [x1]\ng: ['{g}']\nh: [x1]\noperating_point: {{x1: {x0}}}\n"
     analysis = analyze(parse_plant(text, FILE))
-    assert analysis.relative_degree == 1 and analysis.well_defined and analysis.b_at_operating_point == -math.pi / 2
+    assert analysis.relative_degree == 1 and analysis.well_defined and analysis.b_at_operating_point == b0
 
 
 def test_constant_zero_dynamics_are_not_simplified():

@@ -22,6 +22,7 @@ _SYMPY_FUNCTION = {"sin": sp.sin, "cos": sp.cos, "tan": sp.tan, "asin": sp.asin,
 _FROM_SYMPY = {v: k for k, v in _SYMPY_FUNCTION.items()}
 RESOLUTION = 1e-8            # a double value above RESOLUTION * its rounding magnitude is resolved (not rounding)
 PRECISE_RESOLUTION = mpmath.mpf("1e-45")   # the same for a 60-digit value
+ARC_CONTINUITY = math.pi / math.sqrt(2)   # |asin(u + d) - asin(u)| <= ARC_CONTINUITY sqrt|d| on [-1, 1]
 PRECISE_MAX_BITS = 4_000     # 60-digit evaluation stops (OverflowError) at values beyond 2**4000, about 1e1204
 DOUBLE_MIN, DOUBLE_MAX = sys.float_info.min, sys.float_info.max     # the normal doubles: 2.2e-308 ... 1.8e308
 DOUBLE_RANGE = "outside the range of a double (about 2.2e-308 to 1.8e308)"
@@ -375,16 +376,21 @@ def propagated(kind: str, args: list, value, mags: list, m, resolution: float):
     u = args[0]
     if kind == "pow":
         base, exponent = args
-        # d/d exponent is value * log|base|; at base 0 the value is 0 and so is the term (log 1 stands in)
-        return (m.times(mags[0], lambda: abs(exponent) * abs(base) ** (exponent - 1))
+        # d/d exponent is value * log|base|; at base 0 the value is 0 and so is the term (log 1 stands in).
+        # Near base 0 a power 0 < c < 1 moves by at most d**c for a change d (up to resolution * mag).
+        linear = m.times(mags[0], lambda: abs(exponent) * abs(base) ** (exponent - 1))
+        return (m.minimum(linear, m.continuity_of_power(exponent, resolution * mags[0]) / resolution)
                 + m.times(mags[1], lambda: abs(value) * abs(m.log(abs(base) + (base == 0)))))
+    if kind in ("asin", "acos"):
+        # the slope is infinite at +-1, but asin and acos move by at most (pi/sqrt 2) sqrt(d) for a change d
+        linear = m.times(mags[0], lambda: 1 / m.sqrt(1 - u * u))
+        return m.minimum(linear, ARC_CONTINUITY * m.sqrt(resolution * mags[0]) / resolution)
     if kind == "atan2":
         a, b = args
         return (m.times(mags[0], lambda: abs(b)) + m.times(mags[1], lambda: abs(a))) / (a * a + b * b)
     if kind == "sign":
         return m.times(mags[0], lambda: m.where(abs(u) > resolution * mags[0], 0 * u, m.inf))
     slope = {"sin": lambda: abs(m.cos(u)), "cos": lambda: abs(m.sin(u)), "tan": lambda: 1 + value * value,
-             "asin": lambda: 1 / m.sqrt(1 - u * u), "acos": lambda: 1 / m.sqrt(1 - u * u),
              "atan": lambda: 1 / (1 + u * u), "sinh": lambda: m.cosh(u), "cosh": lambda: abs(m.sinh(u)),
              "tanh": lambda: 1 - value * value, "exp": lambda: abs(value), "log": lambda: 1 / abs(u),
              "abs": lambda: 1 + 0 * u}[kind]
@@ -408,11 +414,13 @@ def mp_namespace(context) -> SimpleNamespace:
     """What `propagated` needs of an mpmath context (mpmath.mp, or a private mpmath.MPContext())."""
     return SimpleNamespace(cos=context.cos, sin=context.sin, sqrt=context.sqrt, cosh=context.cosh,
                            sinh=context.sinh, log=context.log, inf=context.inf,
-                           where=lambda c, a, b: a if c else b, times=_precise_times)
+                           where=lambda c, a, b: a if c else b, times=_precise_times, minimum=min,
+                           continuity_of_power=lambda c, d: d ** c if 0 < c < 1 else context.inf)
 
 
 _NUMPY = SimpleNamespace(cos=np.cos, sin=np.sin, sqrt=np.sqrt, cosh=np.cosh, sinh=np.sinh, log=np.log,
-                         inf=np.inf, where=np.where, times=_array_times)
+                         inf=np.inf, where=np.where, times=_array_times, minimum=np.minimum,
+                         continuity_of_power=lambda c, d: np.where((c > 0) & (c < 1), d ** np.clip(c, 0, 1), np.inf))
 _MPMATH = mp_namespace(mpmath.mp)
 
 
