@@ -526,11 +526,15 @@ def test_infinite_slope(g, x0, b0):
     assert analysis.relative_degree == 1 and analysis.well_defined and analysis.b_at_operating_point == b0
 
 
-def test_constant_zero_dynamics_are_not_simplified():
-    """Found by make fuzz (fixed; a 10 s 'hang' on a cold SymPy cache): simplify spent seconds in trigsimp
-    on the constant eta2' = -2*sinh(1) + pi**64/2**64; numbers are no longer simplified."""
-    text = ("name: fuzz\nstates: [x1, x2, x3]\ninputs: [u]\noutputs: [y]\n"
-            "f: ['2', x1, '(atan2(1, x1))**64']\ng: ['1', '0', sinh(1)]\nh: [x1]\n")
+@pytest.mark.parametrize("f1, g, eta2_dot", [
+    ("2", "['1', '0', sinh(1)]", -2 * sp.sinh(1) + sp.pi**64 / 2**64),
+    ("pi", "[m, '0', log(2)]", sp.pi**64 / 2**64 - sp.pi * sp.log(2) / sp.Symbol("m", real=True)),
+], ids=["constant", "with_a_parameter"])
+def test_zero_dynamics_with_a_64th_power_are_not_simplified(f1, g, eta2_dot):
+    """Found by make fuzz (fixed; 10 s 'hangs'): simplify spent seconds in trigsimp on the constant
+    eta2' = -2*sinh(1) + pi**64/2**64, and over two minutes on pi**64/2**64 - pi*log(2)/m. Numbers are not
+    simplified, and high powers of anything but a name count as swelling."""
+    text = (f"name: fuzz\nstates: [x1, x2, x3]\ninputs: [u]\noutputs: [y]\n"
+            f"f: [{f1}, x1, '(atan2(1, x1))**64']\ng: {g}\nh: [x1]\nparameters: {{m: 0.5}}\n")
     result, _ = timed_analysis(text, seconds=ANALYSIS_SECONDS / 5)
-    assert result.relative_degree == 1
-    assert result.zero_dynamics.equations == (0, -2 * sp.sinh(1) + sp.pi**64 / 2**64)
+    assert result.relative_degree == 1 and result.zero_dynamics.equations == (0, eta2_dot)

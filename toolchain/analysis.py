@@ -174,10 +174,11 @@ def _analyze(plant: PlantSpec, graph: Graph) -> Analysis:
 # ------------------------------------------------------------------ bounded symbolic work
 
 def swells(expr: sp.Expr) -> bool:
-    """Whether expand/simplify could blow up: large, or with powers of sums like (x1 + x2)**64."""
+    """Whether expand/simplify could blow up: large, or with high powers of anything but a name, like
+    (x1 + x2)**64, atan2(1, x1)**64 or pi**64 (simplify ran over two minutes on pi**64/2**64 - pi*log(2)/m)."""
     if sp.count_ops(expr) > 400:
         return True
-    return any(p.exp.is_Integer and (abs(p.exp) > 64 or abs(p.exp) > 8 and p.base.is_Add)
+    return any(p.exp.is_Integer and (abs(p.exp) > 64 or abs(p.exp) > 8 and not p.base.is_Symbol)
                for p in expr.atoms(sp.Pow))
 
 
