@@ -180,12 +180,17 @@ class _Builder:
                 long[number] = sp.Float(number, 30)
         return expr.xreplace(long) if long else expr
 
-    def _checked(self, node: ast.AST, value, magnitude) -> _Known:
-        """The known value of a constant, made sure to be real, finite and within the range of a double."""
+    def _function(self, node: ast.AST, kind: str, args: list, value, mags: list) -> _Known:
+        """The known value of a function node (`kind` as in toolchain.dag) of value `value`, made sure to
+        be real, with the rounding of its arguments carried through its slope."""
         if isinstance(value, _MP.mpc):
             if value.imag:
                 raise PlantError(f"{self._text(node)} is not real")
             value = value.real
+        return self._checked(node, value, abs(value) + propagated(kind, args, value, mags, _MP_NAMESPACE, RESOLVED))
+
+    def _checked(self, node: ast.AST, value, magnitude) -> _Known:
+        """The known value of a real constant, made sure to be finite and within the range of a double."""
         if not _MP.isfinite(value):
             raise PlantError(f"{self._text(node)} is undefined (division by zero or an infinite value)")
         known = _Known(value, magnitude)
@@ -289,9 +294,9 @@ class _Builder:
             raise PlantError(f"division by zero in {self._text(node)!r}")
         known = None
         if base is not None and exponent is not None:
-            value = self._power_value(node, base.value, exponent.value, left, right)
-            known = self._checked(node, value, abs(value) + propagated(
-                "pow", [base.value, exponent.value], value, [base.magnitude, exponent.magnitude], _MP_NAMESPACE, RESOLVED))
+            known = self._function(node, "pow", [base.value, exponent.value],
+                                   self._power_value(node, base.value, exponent.value, left, right),
+                                   [base.magnitude, exponent.magnitude])
             awkward = not right.is_Integer and not (
                 right.is_Rational and max(abs(right.p), right.q) <= self.limits.max_exponent)
             long = left.is_Rational and right.is_Integer and \
@@ -344,13 +349,10 @@ class _Builder:
             if name == "atan2" and args[0].value == 0 and args[1].value == 0:
                 raise PlantError(f"{self._text(node)} is undefined (the point (0, 0) has no angle)")
             value = _MP_FUNCTIONS[name](*(a.value for a in args))
-            kind, inputs = ("pow", [args[0].value, _MP.mpf(0.5)]) if name == "sqrt" else (name, [a.value for a in args])
-            mags = [a.magnitude for a in args] + ([0 * args[0].magnitude] if name == "sqrt" else [])
-            if isinstance(value, _MP.mpc) and value.imag:
-                raise PlantError(f"{self._text(node)} is not real")
-            value = value.real if isinstance(value, _MP.mpc) else value
-            magnitude = abs(value) + propagated(kind, inputs, value, mags, _MP_NAMESPACE, RESOLVED)
-            known = self._checked(node, value, magnitude)
+            if name == "sqrt":           # the DAG's u**(1/2), with an exact exponent
+                known = self._function(node, "pow", [args[0].value, _MP.mpf(0.5)], value, [args[0].magnitude, 0])
+            else:
+                known = self._function(node, name, [a.value for a in args], value, [a.magnitude for a in args])
         return function(*(expr for expr, _ in built)), known
 
 

@@ -113,9 +113,8 @@ def lower(design: Design) -> CodegenSpec:
     def c_real(value: float) -> str:
         return _c_literal(value, design.precision)
 
-    numbers = [(name, meaning, value) for name, meaning, value, _ in code_constants(design)]
-    ts_meaning, ts = next((meaning, value) for name, meaning, value in numbers if name == "SAMPLE_TIME")
-    folded = [number for number in numbers if number[0] != "SAMPLE_TIME"]     # the public one is above
+    folded = {name: (meaning, value) for name, meaning, value, _ in code_constants(design)}
+    ts_meaning, ts = folded.pop("SAMPLE_TIME")          # public, below; the rest are folded coefficients
     public = (
         Constant("RELATIVE_DEGREE", "r: observer states zhat_1 ... zhat_r", f"{r}u", str(r)),
         Constant("TDC_DELAY", "d = L / Ts: delay of the control law [samples]", f"{d}u", str(d)),
@@ -124,7 +123,7 @@ def lower(design: Design) -> CodegenSpec:
         Constant("SAMPLE_TIME", ts_meaning, c_real(ts), repr(float(ts))),
     )
     constants = tuple(Constant(name, meaning, c_real(value), repr(float(value)))
-                      for name, meaning, value in folded)
+                      for name, (meaning, value) in folded.items())
 
     c = _Spelling(real=f"const {real} ", end=";",
                   constant=lambda name: f"{macro}_{name}",
