@@ -1,4 +1,9 @@
-"""The one exception type users see: it names the file, the key and the line."""
+"""The errors users see. Each names the file, the key and, where known, the line.
+
+`PlantError` is the base of every user error (the contract's name); the kinds below it say which
+stage refused: the plant file itself, a template, an output path, or the C compiler. The CLI catches
+`PlantError` once and prints one line; anything else is an internal error (a bug).
+"""
 from __future__ import annotations
 
 
@@ -13,8 +18,8 @@ class PlantError(Exception):
         self.line = line
 
     def located(self, file: str, key: str = "", line: int | None = None) -> "PlantError":
-        """A copy with the file (and, where missing, the key and line) filled in."""
-        return PlantError(self.message, self.file or file, self.key or key,
+        """A copy of the same kind with the file (and, where missing, the key and line) filled in."""
+        return type(self)(self.message, self.file or file, self.key or key,
                           self.line if self.line is not None else line)
 
     def __str__(self) -> str:
@@ -24,3 +29,15 @@ class PlantError(Exception):
         if self.key:
             where += f": {self.key}"
         return f"{where}: {self.message}"
+
+
+class TemplateError(PlantError):
+    """A template (built-in or from --templates) that cannot be read or rendered; `file` is the template."""
+
+
+class OutputError(PlantError):
+    """An output path that cannot be written, or may not be (it holds files iol-gen did not write)."""
+
+
+class CompilerError(PlantError):
+    """The C compiler ($CC) does not work on this machine: a broken toolchain, not bad generated code."""
