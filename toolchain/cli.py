@@ -25,10 +25,10 @@ PROGRESS_AFTER_SECONDS = 2.0     # a run that takes longer reports its progress 
 DESCRIPTION = """\
 iol-gen: input/output linearization by time delay control (TDC) with a time delay observer (TDO).
 
-A plant x' = f(x) + g(x) u, y = h(x) is written in a YAML file (keys: ../shared/plant-format.md,
-summarised in the README). iol-gen computes its Lie derivatives, relative degree, normal form and
-zero dynamics, designs the TDC + TDO law of Lee and Chang, checks it, and emits standalone C and
-Python controllers.
+A plant x' = f(x) + g(x) u, y = h(x) is written in a YAML file (every key: docs/plant-format.md;
+the documentation starts at docs/index.md). iol-gen computes its Lie derivatives, relative degree,
+normal form and zero dynamics, designs the TDC + TDO law of Lee and Chang, checks it, and emits
+standalone C and Python controllers.
 """
 
 EPILOG = """\
@@ -95,7 +95,7 @@ def _parser() -> argparse.ArgumentParser:
         description="Print the relative degree, the normal form z = (h, L_f h, ...), a(x), b(x), the "
                     "internal coordinates and the zero dynamics of the plant.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="The JSON object has the keys of plant-format.md; large expressions are written with "
+        epilog="The JSON object has the keys of docs/plant-format.md; large expressions are written with "
                "shared subexpressions _t1, _t2, ... listed under \"subexpressions\".")
     analyze_cmd.add_argument("plant", metavar="PLANT.yaml")
     analyze_cmd.add_argument("--json", action="store_true", help="print one JSON object instead of equations")
@@ -138,7 +138,7 @@ def _parser() -> argparse.ArgumentParser:
                     "measured y_k and command r_k to the generated C (compiled with $CC or gcc -std=c99 -O2 "
                     "-ffp-contract=off, loaded with ctypes) and to the generated Python; compare their u_k "
                     "with the reference's. Passes within 1e-9 of the largest |u| in double arithmetic; a float "
-                    "C within 6 standard deviations of a rounding-noise model of the float step (README). "
+                    "C within 6 standard deviations of a rounding-noise model of the float step (docs/verification.md). "
                     "Exit 0 when it passes, 1 when it does not.")
     ver.add_argument("plant", metavar="PLANT.yaml")
     ver.add_argument("--generated", type=Path, metavar="DIR",
