@@ -15,7 +15,7 @@ from toolchain.analysis import analyze
 from toolchain.cli import main
 from toolchain.design import closed_loop_matrix, zoh_integrator_chain
 from toolchain.loop import loop_linearization, steady_state
-from toolchain.paper import measured_growth, rise_time
+from toolchain.metrics import measured_growth, rise_time
 from toolchain.pipeline import design_for, load_and_analyze
 from toolchain.reference import law_state_layout, reference_law
 from toolchain.spec import parse_plant
