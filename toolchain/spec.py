@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import difflib
 import math
+import numbers
 import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -23,6 +24,7 @@ NAME_PATTERN = re.compile(r"[a-z][a-z0-9_]*\Z")
 DECIMAL = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?\Z")
 MAX_YAML_NODES = 100_000
 MAX_KEY_CHARS = 200
+MAX_NESTING = 50
 MAX_FILE_BYTES = 1_000_000
 MAX_YAML_INTEGER_DIGITS = 4000   # Python cannot print a whole number of more than 4300 digits
 _HUGE_INTEGER = 10 ** MAX_YAML_INTEGER_DIGITS
@@ -177,8 +179,8 @@ def _value(node, path, lines, budget, constructor, file, depth):
     if budget[0] < 0:
         raise PlantError(f"the YAML expands to more than {MAX_YAML_NODES} values (an alias bomb?)",
                          file, path, node.start_mark.line + 1)
-    if depth > 50:
-        raise PlantError("YAML nested more than 50 levels deep", file, path, node.start_mark.line + 1)
+    if depth > MAX_NESTING:
+        raise PlantError(f"YAML nested more than {MAX_NESTING} levels deep", file, path, node.start_mark.line + 1)
     lines.setdefault(path, node.start_mark.line + 1)
     if isinstance(node, yaml.MappingNode):
         out: dict = {}
@@ -214,6 +216,37 @@ def _value(node, path, lines, budget, constructor, file, depth):
 def _underflows(text: str, value: float) -> bool:
     """Whether a number written nonzero (1e-400) reads as 0.0."""
     return value == 0.0 and re.search(r"[1-9]", re.split(r"[eE]", text)[0]) is not None
+
+
+def _plain(value: Any, path: str, file: str, budget: list[int], depth: int) -> Any:
+    """A Python value (plant_from_dict) -> the plain values YAML composes to, under the same bounds:
+    mappings with text keys, lists (or tuples), text, numbers (complex ones for poles), None."""
+    budget[0] -= 1
+    if budget[0] < 0:
+        raise PlantError(f"the plant holds more than {MAX_YAML_NODES} values", file, path)
+    if depth > MAX_NESTING:
+        raise PlantError(f"nested more than {MAX_NESTING} levels deep", file, path)
+    if isinstance(value, Mapping):
+        out = {}
+        for key, item in value.items():
+            if not isinstance(key, str):
+                raise PlantError(f"mapping keys must be names (text), got a {type(key).__name__}", file, path)
+            if len(key) > MAX_KEY_CHARS:
+                raise PlantError(f"a key of {len(key)} characters (keys are names, at most {MAX_KEY_CHARS})",
+                                 file, path)
+            out[key] = _plain(item, f"{path}.{key}" if path else key, file, budget, depth + 1)
+        return out
+    if isinstance(value, (list, tuple)):
+        return [_plain(item, f"{path}[{i}]", file, budget, depth + 1) for i, item in enumerate(value)]
+    if isinstance(value, numbers.Integral) and not isinstance(value, bool):
+        if abs(int(value)) >= _HUGE_INTEGER:
+            raise PlantError(f"bad value: a whole number of more than {MAX_YAML_INTEGER_DIGITS} digits", file, path)
+        return int(value)
+    if isinstance(value, numbers.Real) and not isinstance(value, bool):
+        return float(value)
+    if value is None or isinstance(value, (str, bool, complex)):
+        return value
+    raise PlantError(f"must be text, a number, a list or a mapping, got a {type(value).__name__}", file, path)
 
 
 # ---------------------------------------------------------------- validation helpers
@@ -344,6 +377,17 @@ def load_plant(path: str | Path, limits: Limits = Limits()) -> PlantSpec:
 def parse_plant(text: str, file: str = "<plant>", limits: Limits = Limits()) -> PlantSpec:
     """Parse and validate plant-file text."""
     data, lines = _compose(text, file)
+    return _validate(data, lines, file, limits)
+
+
+def plant_from_dict(data: Mapping, file: str = "<plant>", limits: Limits = Limits()) -> PlantSpec:
+    """Validate a plant given as a mapping with the keys of a plant file, as a file is validated
+    (errors name the key; there is no line)."""
+    return _validate(_plain(data, "", file, [MAX_YAML_NODES], 0), {}, file, limits)
+
+
+def _validate(data: Any, lines: Mapping[str, int], file: str, limits: Limits) -> PlantSpec:
+    """The plain values of a plant file -> a PlantSpec; `lines` locates the keys (may be empty)."""
     rd = _Reader(file, lines)
     if not isinstance(data, dict):
         raise rd.error("", f"a plant file is a mapping with keys {', '.join(REQUIRED_KEYS)}; got {_kind(data)}")
@@ -593,3 +637,73 @@ def _true_plant(rd: _Reader, raw: Any, states: tuple[str, ...], inputs: tuple[st
         quantization = rd.number(raw["quantization"], f"{key}.quantization", positive=True)
     return TruePlantSpec(f=f, parameters=parameters, input_limits=input_limits, end_stops=tuple(stops),
                          quantization=quantization)
+
+
+# ---------------------------------------------------------------- blocks as a plant file writes them
+
+def design_block(design: DesignSpec) -> dict:
+    """The design block in the plant file's form (reading it back gives `design`)."""
+    model, tdo = design.reference_model, design.tdo
+    block = {
+        "sample_time": design.sample_time,
+        "reference_model": _given(coefficients=_listed(model.coefficients), poles=_pole_texts(model.poles),
+                                  gain=model.gain),
+        "tdc": {"b_hat": design.tdc.b_hat, "delay": design.tdc.delay},
+        "tdo": _given(gains=_listed(tdo.gains), poles=_pole_texts(tdo.poles), alpha=tdo.alpha, delay=tdo.delay),
+        "input_limits": _listed(design.input_limits),
+        "precision": design.precision,
+        "check_region": None if design.check_region is None else
+        {state: list(bounds) for state, bounds in design.check_region.items()},
+        "numdiff": {"cutoff": design.numdiff_cutoff},
+        "pid": None if design.pid is None else
+        {"kp": design.pid.kp, "ki": design.pid.ki, "kd": design.pid.kd, "cutoff": design.pid.cutoff},
+    }
+    return _given(**block)
+
+
+def simulation_block(simulation: SimulationSpec) -> dict:
+    """The simulation block in the plant file's form, without `plant` (the simulated plant's own model)."""
+    return {
+        "duration": simulation.duration,
+        "initial_state": dict(simulation.initial_state),
+        "reference": {"kind": simulation.reference_kind, "value": simulation.reference_value},
+        "noise": {"kind": simulation.noise_kind, "amplitude": simulation.noise_amplitude,
+                  "seed": simulation.noise_seed},
+        "integrator": simulation.integrator,
+        "substeps": simulation.substeps,
+    }
+
+
+def with_blocks(plant: PlantSpec, design: Mapping | None, simulation: Mapping | None,
+                changed: tuple[str, ...] = ()) -> PlantSpec:
+    """`plant` with new design and simulation blocks (plant-file mappings, None for none), validated as
+    a file's are; `simulation.plant` is kept. The keys in `changed` (`design.tdc.b_hat`) no longer come
+    from the file: their errors carry no line."""
+    def moved(key: str) -> bool:
+        return any(key == path or key.startswith((f"{path}.", f"{path}[")) for path in changed)
+    lines = {key: None if moved(key) else line for key, line in plant.lines.items()}
+    lines.update(dict.fromkeys(changed))
+    rd = _Reader(plant.file, lines)
+    names = tuple(s.name for s in plant.states)
+    budget = [MAX_YAML_NODES]
+    new_design = None if design is None else _design(rd, _plain(design, "design", plant.file, budget, 1), names)
+    new_simulation = None
+    if simulation is not None:
+        new_simulation = _simulation(rd, _plain(simulation, "simulation", plant.file, budget, 1), names)
+        new_simulation = replace(new_simulation, plant=plant.simulation.plant if plant.simulation else None)
+    return replace(plant, design=new_design, simulation=new_simulation, lines=lines)
+
+
+def _given(**values: Any) -> dict:
+    return {key: value for key, value in values.items() if value is not None}
+
+
+def _listed(values: tuple | None) -> list | None:
+    return None if values is None else list(values)
+
+
+def _pole_texts(poles: tuple[complex, ...] | None) -> list | None:
+    """Real poles as numbers, complex ones as "-1.0+2.0j" (exact: repr of each part)."""
+    if poles is None:
+        return None
+    return [p.real if p.imag == 0 else f"{p.real!r}{'+' if p.imag > 0 else '-'}{abs(p.imag)!r}j" for p in poles]
