@@ -6,9 +6,12 @@ file, the key (`f[1]`, `design.tdc.delay`) and the line.
 from __future__ import annotations
 
 import difflib
+import hashlib
+import keyword
 import math
 import numbers
 import re
+import sys
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Mapping
@@ -128,6 +131,7 @@ class PlantSpec:
     design: DesignSpec | None
     simulation: SimulationSpec | None
     lines: Mapping[str, int] = field(repr=False, compare=False)
+    sha256: str | None = field(default=None, compare=False)   # of the text read; None for a mapping
 
     def error(self, key: str, message: str) -> PlantError:
         """A PlantError at `key` of this file, with the key's line where known."""
@@ -377,7 +381,8 @@ def load_plant(path: str | Path, limits: Limits = Limits()) -> PlantSpec:
 def parse_plant(text: str, file: str = "<plant>", limits: Limits = Limits()) -> PlantSpec:
     """Parse and validate plant-file text."""
     data, lines = _compose(text, file)
-    return _validate(data, lines, file, limits)
+    digest = hashlib.sha256(text.encode("utf-8", "surrogatepass")).hexdigest()   # the file's bytes, for load_plant
+    return replace(_validate(data, lines, file, limits), sha256=digest)
 
 
 def plant_from_dict(data: Mapping, file: str = "<plant>", limits: Limits = Limits()) -> PlantSpec:
@@ -397,6 +402,10 @@ def _validate(data: Any, lines: Mapping[str, int], file: str, limits: Limits) ->
     if not isinstance(name, str) or not NAME_PATTERN.match(name) or len(name) > 40:
         raise rd.error("name", f"must match [a-z][a-z0-9_]* (at most 40 characters; it prefixes every "
                                f"generated C symbol), got {name!r}")
+    if keyword.iskeyword(name) or name in sys.stdlib_module_names:
+        kind = "a Python keyword" if keyword.iskeyword(name) else "a module of Python's standard library"
+        raise rd.error("name", f"{name!r} is {kind}: the generated {name}.py could not be imported as "
+                               f"{name}; rename the plant (e.g. {name}_plant)")
     description = data.get("description", "")
     if description is None:
         description = ""
