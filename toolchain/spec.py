@@ -687,7 +687,7 @@ def with_blocks(plant: PlantSpec, design: Mapping | None, simulation: Mapping | 
                 changed: tuple[str, ...] = ()) -> PlantSpec:
     """`plant` with new design and simulation blocks (plant-file mappings, None for none), validated as
     a file's are; `simulation.plant` is kept. The keys in `changed` (`design.tdc.b_hat`) no longer come
-    from the file: their errors carry no line."""
+    from the file: their errors carry no line, and the plant no longer has the text's sha256."""
     def moved(key: str) -> bool:
         return any(key == path or key.startswith((f"{path}.", f"{path}[")) for path in changed)
     lines = {key: None if moved(key) else line for key, line in plant.lines.items()}
@@ -700,7 +700,8 @@ def with_blocks(plant: PlantSpec, design: Mapping | None, simulation: Mapping | 
     if simulation is not None:
         new_simulation = _simulation(rd, _plain(simulation, "simulation", plant.file, budget, 1), names)
         new_simulation = replace(new_simulation, plant=plant.simulation.plant if plant.simulation else None)
-    return replace(plant, design=new_design, simulation=new_simulation, lines=lines)
+    return replace(plant, design=new_design, simulation=new_simulation, lines=lines,
+                   sha256=None if changed else plant.sha256)     # changed: no longer the text read
 
 
 def _given(**values: Any) -> dict:
