@@ -55,6 +55,11 @@ class Analysis:
         evaluate = self.graph.numeric_function([self.b], self.plant.states, self.plant.parameters)
         return lambda points: evaluate(points)[:, 0]
 
+    def to_json(self) -> dict:
+        """The `iol-gen analyze --json` object (toolchain.report.analysis_json)."""
+        from .report import analysis_json      # report reads Analysis: imported here, not at the top
+        return analysis_json(self)
+
 
 @dataclass(frozen=True)
 class AnalysisLimits:

@@ -1,12 +1,13 @@
 """The main job: plant file -> analysis -> design and its checks -> generated code, written atomically."""
 from __future__ import annotations
 
+import copy
 import json
 from dataclasses import dataclass
 from pathlib import Path
 
 from .analysis import Analysis, AnalysisLimits, analyze
-from .design import Design, checks_json, make_design
+from .design import Design, DesignChecks, checks_json, make_design
 from .expr import Limits
 from .lower import lower, operation_counts, state_bytes
 from .output import write_folder
@@ -23,6 +24,19 @@ class Generation:
     files: dict[str, str]
     summary: dict
 
+    @property
+    def checks(self) -> DesignChecks:
+        """The design checks (`.passed`, `.failures`); failed ones were generated only with force."""
+        return self.design.checks
+
+    def write(self, out_dir: str | Path) -> None:
+        """Replace the folder `out_dir` by exactly these files, atomically (as `iol-gen generate -o`)."""
+        write_folder(self.files, Path(out_dir))
+
+    def to_json(self) -> dict:
+        """The summary (summary.json, `iol-gen generate --json`)."""
+        return copy.deepcopy(self.summary)
+
 
 def load_and_analyze(path: str | Path, limits: Limits = Limits(),
                      analysis_limits: AnalysisLimits = AnalysisLimits()) -> tuple[PlantSpec, Analysis]:
@@ -34,8 +48,6 @@ def design_for(plant: PlantSpec, analysis: Analysis, force: bool = False) -> Des
     """The checked design; a plant without a well-defined relative degree gets no controller."""
     if analysis.relative_degree is None:
         raise plant.error("h", "the input never reaches the output (no relative degree): no controller can be designed")
-    if plant.design is None:
-        raise plant.error("design", "the plant file has no design block; it is needed to generate a controller")
     classification = analysis.zero_dynamics.classification if analysis.zero_dynamics else "none"
     design = make_design(plant, analysis.relative_degree, analysis.b_function(), classification, force=True)
     if design.checks.failures and not force:
@@ -46,7 +58,7 @@ def design_for(plant: PlantSpec, analysis: Analysis, force: bool = False) -> Des
 
 def generate(plant: PlantSpec, analysis: Analysis, templates_dir: Path | None = None,
              force: bool = False) -> Generation:
-    """Design, lower and render; nothing is written (see write_generation)."""
+    """Design, lower and render; nothing is written (see Generation.write)."""
     design = design_for(plant, analysis, force)
     spec = lower(design)
     files = render(spec, templates_dir)
@@ -66,4 +78,4 @@ def generate(plant: PlantSpec, analysis: Analysis, templates_dir: Path | None = 
 
 
 def write_generation(generation: Generation, out_dir: Path) -> None:
-    write_folder(generation.files, out_dir)
+    generation.write(out_dir)

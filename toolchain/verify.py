@@ -272,6 +272,10 @@ class Verification:
         return (not self.errors and self.max_abs_u_error_c <= self.tolerance_c
                 and self.max_abs_u_error_python <= self.tolerance_python)
 
+    def to_json(self) -> dict:
+        """What `iol-gen verify --json` prints (verification_json)."""
+        return verification_json(self)
+
 
 def _max_error(u: np.ndarray | None, reference: np.ndarray) -> float:
     if u is None:

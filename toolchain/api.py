@@ -1,0 +1,271 @@
+"""The Python API: what the `iol-gen` commands do, as functions on plant values.
+
+The command line is a thin layer over these functions; each result's `to_json()` is what the
+command prints with `--json`.
+
+    >>> import toolchain
+    >>> plant = toolchain.plant_from_dict(EXAMPLE_PLANT)
+    >>> toolchain.analyze(plant).relative_degree
+    2
+    >>> toolchain.generate(plant).checks.passed
+    True
+    >>> toolchain.simulate(plant, duration=0.5).diverged
+    False
+
+Design and simulation values are changed by keyword: the key's path in the plant file below
+`design:` or `simulation:`, dots written as underscores. `tdc_b_hat=8` sets `design.tdc.b_hat`,
+`tdo_alpha=0.9` sets `design.tdo.alpha`, `noise_amplitude=0.01` sets `simulation.noise.amplitude`,
+`duration=2` sets `simulation.duration` (the names are in `KEYWORDS`). A value is checked as the
+plant file's would be; None removes the key; giving poles where the file gives gains (or
+coefficients) replaces them. `with_values` returns the changed plant; `generate`, `simulate` and
+`verify` take the same keywords. An unknown keyword is a TypeError that lists the known ones.
+
+Time limit: `limits.max_seconds` bounds the symbolic analysis through SIGALRM, which Python
+delivers to the main thread only. In any other thread the analysis runs without a time limit
+(`limits.max_nodes` still bounds its size); a warning says so.
+"""
+from __future__ import annotations
+
+import difflib
+import tempfile
+import threading
+import warnings
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+from .analysis import Analysis, AnalysisLimits
+from .analysis import analyze as _analyze
+from .design import Design
+from .expr import Limits
+from .pipeline import Generation, design_for
+from .pipeline import generate as _generate
+from .reference import parameter_values
+from .simulate import CONTROLLERS, SimulationResult, result_json
+from .simulate import simulate as _simulate
+from .spec import PlantSpec, design_block, simulation_block, with_blocks
+from .spec import load_plant as _load_plant
+from .spec import plant_from_dict as _plant_from_dict
+from .verify import Verification, generated_step
+from .verify import verify as _verify
+
+IMPLEMENTATIONS = ("reference", "c", "python")
+
+DESIGN_KEYS = ("sample_time", "reference_model.coefficients", "reference_model.poles", "reference_model.gain",
+               "tdc.b_hat", "tdc.delay", "tdo.gains", "tdo.poles", "tdo.alpha", "tdo.delay", "input_limits",
+               "precision", "check_region", "numdiff.cutoff", "pid.kp", "pid.ki", "pid.kd", "pid.cutoff")
+SIMULATION_KEYS = ("duration", "initial_state", "reference.kind", "reference.value", "noise.kind",
+                   "noise.amplitude", "noise.seed", "integrator", "substeps")
+# keyword -> (block, key path in the block): tdc_b_hat -> ("design", "tdc.b_hat")
+KEYWORDS = {path.replace(".", "_"): (block, path)
+            for block, paths in (("design", DESIGN_KEYS), ("simulation", SIMULATION_KEYS)) for path in paths}
+# keys of which a block holds exactly one: setting one removes the other
+ALTERNATIVES = {"reference_model.coefficients": "reference_model.poles",
+                "reference_model.poles": "reference_model.coefficients",
+                "tdo.gains": "tdo.poles", "tdo.poles": "tdo.gains"}
+
+# A mass on a spring, m p'' = -k p + u, with a design whose checks pass; for examples and first tries.
+EXAMPLE_PLANT = {
+    "name": "spring_mass",
+    "states": ["p", "v"],
+    "inputs": ["u"],
+    "outputs": ["y"],
+    "parameters": {"m": 2.0, "k": 1.0},
+    "f": ["v", "-k/m*p"],
+    "g": [0, "1/m"],
+    "h": ["p"],
+    "design": {"sample_time": 0.001,
+               "reference_model": {"poles": [-4, -5]},
+               "tdc": {"b_hat": 1.25, "delay": 0.01},
+               "tdo": {"poles": [-100, -120], "alpha": 0.8, "delay": 0.001}},
+    "simulation": {"duration": 2.0, "reference": {"kind": "step", "value": 1.0}},
+}
+
+
+# ---------------------------------------------------------------- plants
+
+def load_plant(path: str | Path, limits: Limits = Limits()) -> PlantSpec:
+    """Read and validate a plant file (YAML). Errors are PlantError with `.file`, `.key`, `.line`.
+
+    `limits` bounds the expressions (characters, syntax nodes, exponents).
+    """
+    return _load_plant(path, limits)
+
+
+def plant_from_dict(data: Mapping[str, Any], file: str = "<plant>", limits: Limits = Limits()) -> PlantSpec:
+    """Validate a plant given as a mapping with the keys of a plant file.
+
+    The checks and messages are those of a file; errors name the key, with no line.
+
+    >>> plant = plant_from_dict(EXAMPLE_PLANT)
+    >>> plant.name, [str(x) for x in plant.states]
+    ('spring_mass', ['p', 'v'])
+    >>> plant_from_dict({**EXAMPLE_PLANT, "f": ["v"]})
+    Traceback (most recent call last):
+    toolchain.errors.PlantError: <plant>: f: must have 2 entries (one per state), got 1
+    """
+    return _plant_from_dict(data, file, limits)
+
+
+def with_values(plant: PlantSpec, **values: Any) -> PlantSpec:
+    """`plant` with design and simulation values changed by keyword (see the module's help).
+
+    >>> plant = plant_from_dict(EXAMPLE_PLANT)
+    >>> changed = with_values(plant, tdc_b_hat=1.0, tdo_alpha=0.9, duration=1)
+    >>> changed.design.tdc.b_hat, changed.design.tdo.alpha, changed.simulation.duration
+    (1.0, 0.9, 1.0)
+    >>> with_values(plant, tdo_alpha="high")
+    Traceback (most recent call last):
+    toolchain.errors.PlantError: <plant>: design.tdo.alpha: must be a number, got 'high'
+    """
+    if not values:
+        return plant
+    blocks = {"design": None if plant.design is None else design_block(plant.design),
+              "simulation": None if plant.simulation is None else simulation_block(plant.simulation)}
+    changed = []
+    for keyword, value in values.items():
+        if keyword not in KEYWORDS:
+            raise TypeError(_unknown_keyword(keyword))
+        block, path = KEYWORDS[keyword]
+        if blocks[block] is None:
+            raise plant.error(block, f"the plant has no {block} block for {keyword} to change; "
+                                     f"write the block in the plant file (or the mapping of plant_from_dict)")
+        *parents, leaf = path.split(".")
+        node = blocks[block]
+        for parent in parents:
+            node = node.setdefault(parent, {})
+        if value is None:
+            node.pop(leaf, None)
+        else:
+            node[leaf] = value
+            other = ALTERNATIVES.get(path)
+            if other is not None and other.replace(".", "_") not in values:
+                node.pop(other.split(".")[-1], None)
+        changed.append(f"{block}.{path}")
+    return with_blocks(plant, blocks["design"], blocks["simulation"], tuple(changed))
+
+
+def _unknown_keyword(keyword: str) -> str:
+    near = difflib.get_close_matches(keyword, KEYWORDS, n=1)
+    hint = f" (did you mean {near[0]!r}?)" if near else ""
+    return (f"unknown keyword {keyword!r}{hint}; the design and simulation values are: "
+            f"{', '.join(KEYWORDS)}")
+
+
+# ---------------------------------------------------------------- the stages
+
+def analyze(plant: PlantSpec, limits: AnalysisLimits = AnalysisLimits()) -> Analysis:
+    """Relative degree, normal form and zero dynamics (what `iol-gen analyze` prints).
+
+    >>> analysis = analyze(plant_from_dict(EXAMPLE_PLANT))
+    >>> analysis.relative_degree, analysis.well_defined, analysis.zero_dynamics.classification
+    (2, True, 'none')
+    >>> analysis.to_json()["b"]
+    '1/m'
+    """
+    if limits.max_seconds > 0 and threading.current_thread() is not threading.main_thread():
+        warnings.warn("iol-gen: outside the main thread the analysis has no time limit (max_seconds); "
+                      "max_nodes still bounds it", RuntimeWarning, stacklevel=2)
+    return _analyze(plant, limits)
+
+
+def generate(plant: PlantSpec, *, force: bool = False, templates: str | Path | None = None,
+             analysis: Analysis | None = None, limits: AnalysisLimits = AnalysisLimits(),
+             **values: Any) -> Generation:
+    """Analysis, design, its checks and the generated code; nothing is written until `.write(dir)`.
+
+    A design whose checks fail raises PlantError unless `force` (then `.checks.failures` lists them).
+    `templates` is a folder of templates replacing built-in ones of the same name; `analysis`, when
+    given, is reused (it must be of the same plant); keywords change design values.
+
+    >>> generation = generate(plant_from_dict(EXAMPLE_PLANT), tdc_b_hat=1.0)
+    >>> generation.checks.passed, sorted(generation.files)
+    (True, ['spring_mass.c', 'spring_mass.h', 'spring_mass.py', 'summary.json'])
+    >>> generation.to_json()["relative_degree"]
+    2
+    """
+    plant = with_values(plant, **values)
+    analysis = _analysis_for(plant, analysis, limits)
+    return _generate(plant, analysis, None if templates is None else Path(templates), force)
+
+
+@dataclass(frozen=True, eq=False)
+class Simulation(SimulationResult):
+    """One closed-loop run (the trajectories and numbers of SimulationResult) and what it ran with."""
+    plant: PlantSpec                         # with the keyword changes applied
+    design: Design                           # the controller's design; its checks may have failed
+    implementation: str | None               # for tdo: reference, c or python; None for the others
+    plant_parameters: Mapping[str, float]    # changes of the simulated plant only
+
+    def to_json(self) -> dict:
+        """What `iol-gen simulate --json` prints: the contract's keys, then how the run was made."""
+        return {**result_json(self), "implementation": self.implementation,
+                "noise_amplitude": self.plant.simulation.noise_amplitude,
+                "plant_parameters": dict(self.plant_parameters), "checks_passed": self.design.checks.passed}
+
+
+def simulate(plant: PlantSpec, *, controller: str = "tdo", implementation: str = "reference",
+             plant_parameters: Mapping[str, float] | None = None, analysis: Analysis | None = None,
+             limits: AnalysisLimits = AnalysisLimits(), progress: Callable[[float], None] | None = None,
+             **values: Any) -> Simulation:
+    """The closed loop over simulation.duration (what `iol-gen simulate` runs).
+
+    `controller`: tdo (TDC + TDO), numdiff or pid. `implementation` (tdo only): the CasADi
+    reference law, or the generated `c` or `python` in the loop. `plant_parameters` (name ->
+    value) change the simulated plant only, not the design (model mismatch). A design whose
+    checks fail is simulated anyway; a loop that blows up has `.diverged` set (no exception).
+    `progress(fraction)` is called now and then. Keywords change design and simulation values.
+
+    >>> result = simulate(plant_from_dict(EXAMPLE_PLANT), duration=1.0, plant_parameters={"m": 2.4})
+    >>> result.diverged, result.samples, result.tracking_rms < 0.01
+    (False, 1000, True)
+    >>> sorted(result.to_json())[:4]
+    ['checks_passed', 'controller', 'diverged', 'final_output']
+    """
+    if controller not in CONTROLLERS:
+        raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}, got {controller!r}")
+    if implementation not in IMPLEMENTATIONS:
+        raise ValueError(f"implementation must be one of {', '.join(IMPLEMENTATIONS)}, got {implementation!r}")
+    if implementation != "reference" and controller != "tdo":
+        raise ValueError(f"implementation {implementation!r} is a tdo controller; {controller} has only its own")
+    plant = with_values(plant, **values)
+    overrides = dict(plant_parameters or {})
+    parameter_values(plant, overrides, simulated=True)            # an unknown name fails here, located
+    analysis = _analysis_for(plant, analysis, limits)
+    design = design_for(plant, analysis, force=True)
+    with tempfile.TemporaryDirectory(prefix="iol-gen-simulate-") as scratch:
+        step = None if implementation == "reference" else \
+            generated_step(plant, analysis, implementation, Path(scratch))
+        result = _simulate(plant, design, controller, None, overrides, step=step, progress=progress)
+    run = {field.name: getattr(result, field.name) for field in fields(SimulationResult)}
+    return Simulation(**run, plant=plant, design=design, plant_parameters=overrides,
+                      implementation=implementation if controller == "tdo" else None)
+
+
+def verify(plant: PlantSpec, *, generated: str | Path | None = None, compiler: str | None = None,
+           analysis: Analysis | None = None, limits: AnalysisLimits = AnalysisLimits(),
+           **values: Any) -> Verification:
+    """The generated C and Python against the CasADi reference law, sample by sample (`iol-gen verify`).
+
+    `generated`: a folder holding NAME.h, NAME.c, NAME.py to verify instead of fresh code;
+    `compiler`: the C compiler (default $CC, else gcc). Code that does not compile or run is a
+    failed verification (`.passed` false, `.errors` says why), not an exception.
+
+    >>> verification = verify(plant_from_dict(EXAMPLE_PLANT), duration=0.2)
+    >>> verification.passed, verification.samples
+    (True, 200)
+    """
+    plant = with_values(plant, **values)
+    analysis = _analysis_for(plant, analysis, limits)
+    return _verify(plant, analysis, None if generated is None else Path(generated), compiler)
+
+
+def _analysis_for(plant: PlantSpec, analysis: Analysis | None, limits: AnalysisLimits) -> Analysis:
+    """The given analysis when it is of this plant's model, else a new one."""
+    if analysis is None:
+        return analyze(plant, limits)
+    model = ("states", "inputs", "parameters", "f", "g", "h", "operating_point", "internal_coordinates")
+    if any(getattr(analysis.plant, key) != getattr(plant, key) for key in model):
+        raise ValueError(f"the analysis given is of another plant model ({analysis.plant.name}, "
+                         f"{analysis.plant.file}) than {plant.name}")
+    return analysis
