@@ -11,6 +11,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from analysis_chain import iol_gen_seconds, plain_sympy_with_timeout  # noqa: E402
 from bounded_work import bounded_work_section  # noqa: E402
+from toolchain.output import write_file  # noqa: E402
 from step_bench import (firmware_size_rows, operation_count_rows, relative_degree_rows,  # noqa: E402
                         step_cost_rows)
 
@@ -66,9 +67,7 @@ def main() -> int:
     for title, section in sections:
         print(f"== {title}", flush=True)
         lines += section() + [""]
-    temporary = args.output.with_suffix(".md.tmp")
-    temporary.write_text("\n".join(lines))
-    temporary.replace(args.output)
+    write_file("\n".join(lines), args.output)
     print(f"wrote {args.output}")
     return 0
 

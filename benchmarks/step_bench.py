@@ -16,6 +16,7 @@ from the loop.
 from __future__ import annotations
 
 import dataclasses
+import io
 import math
 import os
 import re
@@ -31,6 +32,7 @@ from toolchain.analysis import analyze
 from toolchain.design import Design
 from toolchain.firmware import CORTEX_M4F_FLAGS, STRICT_FLAGS, firmware_plants
 from toolchain.lower import lower, operation_counts
+from toolchain.output import write_file
 from toolchain.pipeline import design_for, generate, load_and_analyze
 from toolchain.render import render
 from toolchain.spec import parse_plant
@@ -325,11 +327,11 @@ def _plot(path: Path, degrees: tuple[int, ...], measured: dict[str, list[float]]
     axes.grid(True, alpha=0.3)
     axes.legend()
     figure.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.name}.tmp.png")
-    figure.savefig(temporary, dpi=120, metadata={"Software": None})
+    image = io.BytesIO()
+    figure.savefig(image, format="png", dpi=120, metadata={"Software": None})
     plt.close(figure)
-    os.replace(temporary, path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_file(image.getvalue(), path)
 
 
 def _run(command: list[str]) -> str:

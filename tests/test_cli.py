@@ -70,7 +70,7 @@ def test_bare_plant_path_runs_main_job(tmp_path):
     assert forced.returncode == 0, forced.stderr
     assert "FAILED" in forced.stdout and "generated anyway" in forced.stdout
     assert sorted(p.name for p in (tmp_path / "generated" / "third_order").iterdir()) == [
-        "summary.json", "third_order.c", "third_order.h", "third_order.py"]
+        ".iol-gen-manifest", "summary.json", "third_order.c", "third_order.h", "third_order.py"]
 
 
 def test_generate_writes_elsewhere_and_json(tmp_path):

@@ -243,7 +243,8 @@ def test_make_firmware_writes_one_folder_per_plant(firmware_folder, monkeypatch)
         generation = firmware_generation(path.relative_to(ROOT), force=True)
         name = generation.plant.name
         folder = firmware_folder / name
-        assert sorted(p.name for p in folder.iterdir()) == sorted([f"{name}.h", f"{name}.c", "main.c"])
+        assert sorted(p.name for p in folder.iterdir()) == sorted([".iol-gen-manifest", f"{name}.h", f"{name}.c",
+                                                                  "main.c"])
         # the controller files are the ones `iol-gen generate` writes
         for file_name in (f"{name}.h", f"{name}.c"):
             assert (folder / file_name).read_text() == generation.files[file_name]

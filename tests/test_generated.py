@@ -18,7 +18,8 @@ def test_checked_in_generated_code_is_current(plant_path, monkeypatch):
     plant, analysis = load_and_analyze(plant_path.relative_to(ROOT))
     fresh = generate(plant, analysis, force=True).files
     folder = ROOT / "generated" / plant.name
-    checked_in = {p.name: p.read_text() for p in folder.iterdir()} if folder.is_dir() else {}
+    checked_in = {p.name: p.read_text() for p in folder.iterdir()
+                  if p.name != ".iol-gen-manifest"} if folder.is_dir() else {}      # the list of what iol-gen wrote
     problems = []
     for name in sorted(set(fresh) | set(checked_in)):
         diff = difflib.unified_diff(checked_in.get(name, "").splitlines(keepends=True),

@@ -4,16 +4,19 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import signal
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Callable, Sequence
 
 from .analysis import AnalysisLimits
 from .design import Design, format_checks
-from .errors import PlantError
+from .errors import OutputError, PlantError
 from .expr import Limits
+from .output import check_not_input
 from .pipeline import Generation, design_for, generate, load_and_analyze, write_generation
 from .reference import parameter_values
 from .report import analysis_json, analysis_text
@@ -47,8 +50,10 @@ examples:
 exit codes: 0 success (also when the relative degree is not well defined, or a simulated loop
               diverges: those are results),
             1 verify: the generated code does not match the reference law,
-            2 a problem with the plant file or the command line (one line names file, line and key),
-            3 an internal error (a bug: please report it with the plant file)
+            2 a problem with the plant file, the command line, an output path or the C compiler
+              (one line names file, line and key),
+            3 an internal error (a bug: please report it with the plant file),
+            130, 143 interrupted (Ctrl-C, SIGTERM; temporary files are removed)
 """
 
 
@@ -219,6 +224,7 @@ def _run(args: argparse.Namespace) -> int:
         return 0
     generation = generate(plant, analysis, args.templates, args.force)
     out_dir = Path("generated") / plant.name
+    check_not_input(out_dir, [args.plant, args.templates])
     write_generation(generation, out_dir)
     print()
     print(_summary_text(generation, out_dir), end="")
@@ -226,9 +232,13 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _generate(args: argparse.Namespace) -> int:
+    check_not_input(args.output, [args.plant, args.templates], "--output")
     plant, analysis = _load(args)
     generation = generate(plant, analysis, args.templates, args.force)
-    write_generation(generation, args.output)
+    try:
+        write_generation(generation, args.output)
+    except OutputError as exc:
+        raise exc.located("", "--output") from None
     if args.json:
         print(json.dumps(generation.summary, indent=2, sort_keys=True))
     else:
@@ -263,6 +273,9 @@ def _note_failed_checks(design: Design) -> None:
 
 
 def _simulate(args: argparse.Namespace) -> int:
+    for option, path in (("--csv", args.csv), ("--plot", args.plot)):
+        if path is not None:
+            check_not_input(path, [args.plant], option)
     plant, analysis = _load(args)
     overrides = dict(args.plant_param)
     parameter_values(plant, overrides, simulated=True)            # an unknown name fails here, located
@@ -284,8 +297,8 @@ def _simulate(args: argparse.Namespace) -> int:
         if path is not None:
             try:
                 write(result, path)
-            except OSError as exc:
-                raise PlantError(f"cannot write {path}: {exc.strerror or exc}", plant.file, option) from None
+            except OutputError as exc:
+                raise exc.located("", option) from None
     noise = plant.simulation.noise_amplitude if args.noise is None else args.noise
     if args.json:
         summary = {**result_json(result), "implementation": args.implementation if args.controller == "tdo" else None,
@@ -326,6 +339,15 @@ def _verify(args: argparse.Namespace) -> int:
 HANDLERS = {"run": _run, "analyze": _analyze, "generate": _generate, "simulate": _simulate, "verify": _verify}
 
 
+class Terminated(BaseException):
+    """SIGTERM, raised where the run is, so that its temporary folders are removed on the way out."""
+
+
+def _terminate(signum, frame) -> None:
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)       # a second SIGTERM does not cut the cleanup short
+    raise Terminated()
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = _parser()
@@ -336,6 +358,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
+    in_main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _terminate) if in_main_thread else None
     try:
         return HANDLERS[args.command](args)
     except PlantError as exc:
@@ -344,12 +368,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("iol-gen: interrupted", file=sys.stderr)
         return 130
+    except Terminated:
+        print("iol-gen: terminated", file=sys.stderr)
+        return 128 + signal.SIGTERM
     except Exception as exc:  # a bug, not a user error: say so in one line unless --debug
         if args.debug:
             raise
         print(f"iol-gen: internal error: {type(exc).__name__}: {exc} (rerun with --debug for the traceback)",
               file=sys.stderr)
         return 3
+    finally:
+        if in_main_thread:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
 
 
 if __name__ == "__main__":

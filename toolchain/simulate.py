@@ -12,17 +12,17 @@ or when the integrator fails; the run then stops and the result says so (it neve
 from __future__ import annotations
 
 import csv
+import io
 import math
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Callable, Mapping, Sequence
+from typing import Callable, Mapping, Sequence
 
 import casadi as ca
 import numpy as np
 
 from .design import Design
+from .output import write_file
 from .reference import (law_state_layout, make_integrator, output_function, reference_law,
                         reference_model_response)
 from .spec import PidSpec, PlantSpec
@@ -307,12 +307,12 @@ def write_csv(result: SimulationResult, path: str | Path) -> None:
     columns = [result.t, result.r, result.y, result.y_measured, result.y_m, result.u,
                *result.x.T, *result.derivative_estimates.T]
 
-    def write(handle) -> None:
-        writer = csv.writer(handle)
-        writer.writerow(header)
-        for row in zip(*columns):
-            writer.writerow([repr(float(v)) for v in row])
-    _write_atomically(path, write, binary=False)
+    text = io.StringIO(newline="")
+    writer = csv.writer(text)
+    writer.writerow(header)
+    for row in zip(*columns):
+        writer.writerow([repr(float(v)) for v in row])
+    write_file(text.getvalue(), path)
 
 
 def plot_result(results: SimulationResult | Sequence[SimulationResult], path: str | Path) -> None:
@@ -355,23 +355,6 @@ def plot_result(results: SimulationResult | Sequence[SimulationResult], path: st
     title = ", ".join(f"{run.controller}{' (diverged)' if run.diverged else ''}" for run in runs)
     figure.suptitle(title)
     figure.tight_layout()
-    _write_atomically(path, lambda handle: figure.savefig(handle, format="png", dpi=100), binary=True)
-
-
-def _write_atomically(path: str | Path, write: Callable[[IO], None], binary: bool) -> None:
-    """Replace `path` by what `write(handle)` writes, through a temporary sibling and a rename."""
-    target = Path(path)
-    handle = tempfile.NamedTemporaryFile("wb" if binary else "w", delete=False, dir=target.parent,
-                                         prefix=f".{target.name}.", **({} if binary else {"newline": "", "encoding": "utf-8"}))
-    try:
-        with handle:
-            write(handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(handle.name, 0o666 & ~umask)          # as open() would create it, not 0600
-        os.replace(handle.name, target)
-    except BaseException:
-        Path(handle.name).unlink(missing_ok=True)
-        raise
+    image = io.BytesIO()
+    figure.savefig(image, format="png", dpi=100)
+    write_file(image.getvalue(), path)
