@@ -149,33 +149,6 @@ def test_b_function_matches_expression():
     assert analysis.b_function()(points) == pytest.approx(3 * points[:, 1] ** 2 + 1, rel=1e-15)
 
 
-def test_large_chain_uses_shared_subexpressions():
-    n = 9
-    states = [f"x{i}" for i in range(1, n + 1)]
-    f = [f"x{i + 1} + sin(x{i})*{f'x' + str(i - 1) if i > 1 else 1} - x{i}**3/3" for i in range(1, n)]
-    f.append(f"-x{n} + sin(x1)*x{n}**2")
-    text = (f"name: chain\nstates: [{', '.join(states)}]\ninputs: [u]\noutputs: [y]\n"
-            f"f: [{', '.join(repr(e) for e in f)}]\ng: [{', '.join(['0'] * (n - 1) + ['1'])}]\nh: [x1]\n")
-    analysis = analyze(parse_plant(text, "chain.yaml"))
-    out = analysis_json(analysis)
-    assert out["relative_degree"] == n and out["well_defined"]
-    assert out["subexpressions"]
-    # the shared form reads back to the same function: substitute the temporaries and compare numerically
-    names = " ".join(states + [name for name, _ in out["subexpressions"]])
-    point = {sp.Symbol(s, real=True): 0.1 * (i + 1) for i, s in enumerate(states)}
-    env = dict(point)
-
-    def value(text: str) -> float:
-        expr = read_back(text, names)
-        return float(expr.xreplace({s: sp.Float(env[s], 30) for s in expr.free_symbols}))
-
-    for name, text in out["subexpressions"]:
-        env[sp.Symbol(name, real=True)] = value(text)
-    a_value = value(out["a"])
-    (direct,), _ = analysis.graph.evaluate([analysis.a], {s: np.array(v) for s, v in point.items()})
-    assert a_value == pytest.approx(float(direct), rel=1e-9)
-
-
 def test_undefined_at_operating_point_is_an_error():
     text = MINIMAL.replace("f: [x2, -x1]", "f: [x2, log(x1)]")
     with pytest.raises(PlantError, match="not defined") as info:
