@@ -20,6 +20,7 @@ import importlib.util
 import itertools
 import math
 import os
+import shlex
 import shutil
 import subprocess
 import tempfile
@@ -32,7 +33,7 @@ import numpy as np
 
 from .analysis import Analysis
 from .design import Design
-from .errors import PlantError
+from .errors import CompilerError, PlantError
 from .pipeline import design_for, generate
 from .reference import law_state_layout, reference_law
 from .simulate import SimulationResult, simulate
@@ -47,18 +48,113 @@ _loaded = itertools.count()             # distinct names for every library and m
 
 
 class GeneratedCodeError(Exception):
-    """The generated code could not be compiled, loaded or run."""
+    """The generated code could not be compiled, loaded or run (a failed verification, exit 1)."""
+
+
+# ---------------------------------------------------------------- the C compiler
+
+C_LANGUAGE = ("-x", "c")                # before each source: C, also for a C++ driver (g++, clang++)
+PROBE_SOURCES = {                       # two files, as the real build has
+    "iolgen_probe.c": "int iolgen_probe_twice(int x);\nint iolgen_probe(int x);\n"
+                      "int iolgen_probe(int x) { return iolgen_probe_twice(x) + 1; }\n",
+    "iolgen_probe_twice.c": "int iolgen_probe_twice(int x);\nint iolgen_probe_twice(int x) { return 2 * x; }\n",
+}
+NOT_CPLUSPLUS = '#ifdef __cplusplus\n#error "the compiler compiles C as C++"\n#endif\n'
+COMPILER_SECONDS = 120                  # one compilation; beyond, the compiler is taken to hang
+_working_compilers: set[tuple] = set()  # (compiler words, filesystem of the build folder) that passed the probe
+
+
+def c_compiler() -> list[str]:
+    """$CC split as a shell splits it ("ccache gcc", "gcc -m64"), else gcc, else cc; a CompilerError
+    (key CC) when there is none."""
+    words = _split(os.environ.get("CC", ""))
+    if words:
+        return words
+    found = shutil.which("gcc") or shutil.which("cc")
+    if not found:
+        raise CompilerError("no C compiler found: install gcc or set CC", key="CC")
+    return [found]
+
+
+def compiler_words(compiler: str | Sequence[str] | None) -> list[str]:
+    """The compiler command as words: None is $CC (c_compiler), a string is split as CC is."""
+    if compiler is None:
+        return c_compiler()
+    return _split(compiler) if isinstance(compiler, str) else list(compiler)
+
+
+def _split(text: str) -> list[str]:
+    try:
+        return shlex.split(text)
+    except ValueError as exc:
+        raise CompilerError(f"CC={text!r} cannot be split into words as a shell would: {exc}", key="CC") from None
+
+
+def _compile(compiler: Sequence[str], sources: Sequence[Path], library: Path,
+             include: Path | None = None) -> subprocess.CompletedProcess:
+    """`compiler C_FLAGS [-I include] -o library -x c source ...`, run; CompilerError when the compiler
+    cannot be run at all. (The g++ driver applies -x c to the next file only: one before each.)"""
+    command = [*compiler, *C_FLAGS, *(["-I", str(include)] if include else []), "-o", str(library),
+               *(word for source in sources for word in (*C_LANGUAGE, str(source)))]
+    try:
+        return subprocess.run(command, capture_output=True, text=True, timeout=COMPILER_SECONDS)
+    except OSError as exc:
+        raise CompilerError(f"cannot run the C compiler {shlex.join(compiler)}: {exc.strerror or exc} "
+                            "(set CC to a working C compiler)", key="CC") from None
+    except subprocess.TimeoutExpired:
+        raise CompilerError(f"the C compiler {shlex.join(compiler)} did not finish within {COMPILER_SECONDS} s",
+                            key="CC") from None
+
+
+def _first_lines(text: str, count: int = 6) -> str:
+    lines = text.strip().splitlines()
+    return "\n    ".join(lines[:count] + (["..."] if len(lines) > count else []))
+
+
+def check_compiler(compiler: Sequence[str], build_dir: Path) -> None:
+    """Compile, load and call two one-line C functions with the flags of the real build, in `build_dir`.
+
+    When that fails the toolchain is broken, not the generated code: CompilerError (exit 2) with the
+    compiler's own message. A compiler that passed once on a filesystem is not probed there again."""
+    build_dir = Path(build_dir)
+    build_dir.mkdir(parents=True, exist_ok=True)
+    key = (tuple(compiler), os.stat(build_dir).st_dev)
+    if key in _working_compilers:
+        return
+    shown = shlex.join(compiler)
+    sources = [build_dir / name for name in PROBE_SOURCES]
+    for source in sources:
+        source.write_text(NOT_CPLUSPLUS + PROBE_SOURCES[source.name])
+    library = build_dir / f"libiolgen_probe_{next(_loaded)}.so"
+    built = _compile(compiler, sources, library)
+    if built.returncode != 0:
+        if "compiles C as C++" in built.stderr:
+            raise CompilerError(f"{shown} compiles C as C++ even with -x c: set CC to a C compiler (gcc, clang)",
+                                key="CC")
+        raise CompilerError(f"{shown} cannot build a C library of two lines ({' '.join([shown, *C_FLAGS])}):\n    "
+                            + _first_lines(built.stderr + built.stdout), key="CC")
+    if not library.is_file():
+        raise CompilerError(f"{shown} exited 0 but wrote no library: is CC a C compiler?", key="CC")
+    try:
+        probe = ctypes.CDLL(str(library))
+    except OSError as exc:
+        hint = ""
+        if "map segment" in str(exc) or "ermission" in str(exc):
+            hint = (f" (the temporary folder {build_dir.parent} is on a filesystem mounted noexec, probably: "
+                    "set TMPDIR to a folder where programs may run)")
+        raise CompilerError(f"the library {shown} built cannot be loaded: {exc}{hint}", key="CC") from None
+    try:
+        function = probe.iolgen_probe
+    except AttributeError:
+        raise CompilerError(f"the library {shown} built lacks the C function it was given: is CC a C compiler?",
+                            key="CC") from None
+    function.argtypes, function.restype = [ctypes.c_int], ctypes.c_int
+    if function(4) != 9:
+        raise CompilerError(f"the library {shown} built computes 2*4+1 as {function(4)}", key="CC")
+    _working_compilers.add(key)
 
 
 # ---------------------------------------------------------------- loading the generated code
-
-def c_compiler() -> str:
-    """$CC, else gcc, else cc; a PlantError (key CC) when there is none."""
-    compiler = os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
-    if not compiler:
-        raise PlantError("no C compiler found: install gcc or set CC", key="CC")
-    return compiler
-
 
 class CompiledController:
     """The generated C step in a shared library, loaded with ctypes: `step(y, r) -> u`.
@@ -68,22 +164,22 @@ class CompiledController:
     """
 
     def __init__(self, library: Path, name: str, precision: str):
-        lib = ctypes.CDLL(str(library))
+        try:
+            lib = ctypes.CDLL(str(library))
+            state_size, real_size = lib.iolgen_verify_state_size, lib.iolgen_verify_real_size
+            self._init = getattr(lib, f"{name}_init")
+            self._step = getattr(lib, f"{name}_step")
+        except (OSError, AttributeError) as exc:    # the probe's library loaded from here: the code's fault
+            raise GeneratedCodeError(f"the compiled C cannot be loaded: {exc}") from None
         real = ctypes.c_double if precision == "double" else ctypes.c_float
-        lib.iolgen_verify_state_size.restype = ctypes.c_size_t
-        lib.iolgen_verify_real_size.restype = ctypes.c_size_t
-        real_bytes = lib.iolgen_verify_real_size()
+        state_size.restype = real_size.restype = ctypes.c_size_t
+        real_bytes = real_size()
         if real_bytes != REAL_BYTES[precision]:
             raise GeneratedCodeError(f"{name}_real_t has {real_bytes} bytes, but the design says "
                                      f"precision: {precision} ({REAL_BYTES[precision]} bytes)")
-        try:
-            self._init = getattr(lib, f"{name}_init")
-            self._step = getattr(lib, f"{name}_step")
-        except AttributeError as exc:
-            raise GeneratedCodeError(f"the compiled C lacks a symbol: {exc}") from None
         self._init.argtypes, self._init.restype = [ctypes.c_void_p], None
         self._step.argtypes, self._step.restype = [ctypes.c_void_p, real, real], real
-        self._state = ctypes.create_string_buffer(lib.iolgen_verify_state_size())
+        self._state = ctypes.create_string_buffer(state_size())
         self._init(self._state)
 
     def step(self, y: float, r: float) -> float:
@@ -91,26 +187,25 @@ class CompiledController:
 
 
 def compile_controller(source_dir: Path, name: str, precision: str, build_dir: Path,
-                       compiler: str | None = None) -> CompiledController:
-    """Compile source_dir/NAME.c with `gcc -std=c99 -O2 -ffp-contract=off -fPIC -shared` and load it."""
+                       compiler: str | Sequence[str] | None = None) -> CompiledController:
+    """Compile source_dir/NAME.c with `$CC -std=c99 -O2 -ffp-contract=off -fPIC -shared` and load it.
+
+    The compiler is probed first (check_compiler): a broken toolchain is a CompilerError, code that
+    does not compile or load a GeneratedCodeError."""
     build_dir = Path(build_dir)
-    build_dir.mkdir(parents=True, exist_ok=True)
-    probe = build_dir / "iolgen_verify_probe.c"
-    probe.write_text(f'#include <stddef.h>\n#include "{name}.h"\n'
+    words = compiler_words(compiler)
+    check_compiler(words, build_dir)
+    sizes = build_dir / "iolgen_verify_sizes.c"
+    sizes.write_text(f'#include <stddef.h>\n#include "{name}.h"\n'
                      "size_t iolgen_verify_state_size(void);\n"
                      "size_t iolgen_verify_real_size(void);\n"
                      f"size_t iolgen_verify_state_size(void) {{ return sizeof({name}_state_t); }}\n"
                      f"size_t iolgen_verify_real_size(void) {{ return sizeof({name}_real_t); }}\n")
     library = build_dir / f"lib{name}_{next(_loaded)}.so"
-    command = [compiler or c_compiler(), *C_FLAGS, "-I", str(source_dir), "-o", str(library),
-               str(Path(source_dir) / f"{name}.c"), str(probe)]
-    try:
-        built = subprocess.run(command, capture_output=True, text=True, timeout=120)
-    except (OSError, subprocess.TimeoutExpired) as exc:
-        raise GeneratedCodeError(f"cannot run the C compiler {command[0]}: {exc}") from None
+    built = _compile(words, [Path(source_dir) / f"{name}.c", sizes], library, include=Path(source_dir))
     if built.returncode != 0:
-        first = "\n".join(built.stderr.strip().splitlines()[:10])
-        raise GeneratedCodeError(f"the C does not compile ({' '.join(command[:len(C_FLAGS) + 1])}):\n{first}")
+        raise GeneratedCodeError(f"the C does not compile ({' '.join([shlex.join(words), *C_FLAGS])}):\n"
+                                 + "\n".join(built.stderr.strip().splitlines()[:10]))
     return CompiledController(library, name, precision)
 
 
@@ -135,12 +230,16 @@ def write_fresh(plant: PlantSpec, analysis: Analysis, folder: Path) -> Design:
 
 
 def generated_step(plant: PlantSpec, analysis: Analysis, language: str, build_dir: Path,
-                   compiler: str | None = None) -> Callable[[float, float], float]:
+                   compiler: str | Sequence[str] | None = None) -> Callable[[float, float], float]:
     """`step(y, r) -> u` of freshly generated code: 'c' (compiled, loaded with ctypes) or 'python'."""
     source_dir = Path(build_dir) / "generated"
     design = write_fresh(plant, analysis, source_dir)
     if language == "c":
-        return compile_controller(source_dir, plant.name, design.precision, Path(build_dir) / "build", compiler).step
+        try:
+            return compile_controller(source_dir, plant.name, design.precision, Path(build_dir) / "build",
+                                      compiler).step
+        except CompilerError as exc:
+            raise exc.located(plant.file) from None
     if language == "python":
         return load_python_controller(source_dir / f"{plant.name}.py").step
     raise ValueError(f"language must be 'c' or 'python', got {language!r}")
@@ -285,12 +384,13 @@ def _max_error(u: np.ndarray | None, reference: np.ndarray) -> float:
 
 
 def verify(plant: PlantSpec, analysis: Analysis, generated: Path | None = None,
-           compiler: str | None = None) -> Verification:
+           compiler: str | Sequence[str] | None = None) -> Verification:
     """Run the generated code of `plant` (fresh, or the files in `generated`) against the reference.
 
     The design comes from the plant file, also when its checks fail (they are reported). Raises
-    PlantError for what the user must fix (no simulation block, a missing file, no compiler);
-    code that does not compile, load or run is a failed verification, not an exception.
+    PlantError for what the user must fix (no simulation block, a missing file) and CompilerError
+    when the C compiler ($CC, or `compiler`) fails the probe (check_compiler); code that does not
+    compile, load or run is a failed verification, not an exception.
     """
     design = design_for(plant, analysis, force=True)
     if plant.simulation is None:
@@ -301,12 +401,16 @@ def verify(plant: PlantSpec, analysis: Analysis, generated: Path | None = None,
             if not (Path(generated) / f"{name}{suffix}").is_file():
                 raise PlantError(f"{Path(generated) / (name + suffix)} does not exist (the folder should hold "
                                  f"what `iol-gen generate {plant.file} -o DIR` writes)", plant.file, "--generated")
-    compiler = compiler or c_compiler()
-    result = simulate(plant, design, "tdo")
-    reference = result.u
     errors: list[str] = []
     u_c = u_python = None
     with tempfile.TemporaryDirectory(prefix="iol-gen-verify-") as scratch:
+        compiler = compiler_words(compiler)
+        try:
+            check_compiler(compiler, Path(scratch) / "build")     # a broken toolchain stops here, before the run
+        except CompilerError as exc:
+            raise exc.located(plant.file) from None
+        result = simulate(plant, design, "tdo")
+        reference = result.u
         source_dir = Path(generated) if generated is not None else Path(scratch) / "generated"
         if generated is None:
             write_fresh(plant, analysis, source_dir)
