@@ -398,3 +398,76 @@ def test_write_file_replaces_atomically(tmp_path, monkeypatch):
         write_file(b"new", target)
     assert target.read_text() == "old"
     assert [p.name for p in tmp_path.iterdir()] == ["out.json"]
+
+
+# ---------------------------------------------------------------- through the command line
+
+PAPER = ROOT / "plants" / "third_order.yaml"
+
+
+def cli(*args: str, cwd: Path = ROOT, umask: int | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "toolchain.cli", *args], cwd=cwd, capture_output=True, text=True,
+                          env={**os.environ, "PYTHONPATH": str(ROOT)},
+                          preexec_fn=None if umask is None else (lambda: os.umask(umask)))
+
+
+def test_generate_into_a_project_folder_is_refused_and_loses_nothing(tmp_path):
+    project = tmp_path / "project"
+    (project / "src").mkdir(parents=True)
+    (project / "src" / "main.c").write_text("int main(void) { return 0; }\n")
+    (project / "notes.md").write_text("mine\n")
+    before = snapshot(project)
+    result = cli("generate", str(PAPER), "-o", str(project), "--force")
+    assert result.returncode == 2 and result.stdout == ""
+    assert result.stderr.splitlines() == [f"iol-gen: error: {project}: --output: is a folder iol-gen did not write "
+                                          "(it holds notes.md, src); iol-gen replaces its output folder as a whole, "
+                                          "so give a new or empty folder, or one iol-gen wrote"]
+    assert snapshot(project) == before and leftovers(tmp_path, "project") == []
+
+
+def test_generate_into_the_folder_of_the_plant_file_or_the_current_one_is_refused(tmp_path):
+    """Reported: `-o .` failed with an internal error and left a lock file."""
+    plant = tmp_path / "third_order.yaml"
+    plant.write_bytes(PAPER.read_bytes())
+    holds = cli("generate", str(plant), "-o", ".", "--force", cwd=tmp_path)
+    assert holds.returncode == 2 and f"--output: the output holds the input {plant}" in holds.stderr
+    here = tmp_path / "empty"
+    here.mkdir()
+    current = cli("generate", str(plant), "-o", ".", "--force", cwd=here)
+    assert current.returncode == 2 and "is the current folder" in current.stderr, current.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["empty", "third_order.yaml"] and not list(here.iterdir())
+    assert plant.read_bytes() == PAPER.read_bytes()
+
+
+@pytest.mark.parametrize("option", ["--csv", "--plot"])
+def test_simulate_output_onto_the_plant_file_is_refused(tmp_path, option):
+    """Reported: `simulate --csv PLANT.yaml` overwrote the plant file."""
+    plant = tmp_path / "third_order.yaml"
+    plant.write_bytes(PAPER.read_bytes())
+    result = cli("simulate", str(plant), option, str(plant), "--duration", "0.01")
+    assert result.returncode == 2 and f"{option}: the output is the input {plant}" in result.stderr
+    assert plant.read_bytes() == PAPER.read_bytes()
+
+
+def test_an_unwritable_output_is_exit_2_with_the_path_and_the_reason(tmp_path):
+    """Reported: write errors were internal errors. (Root ignores mode bits: a path under a file instead.)"""
+    (tmp_path / "file").write_text("x")
+    target = tmp_path / "file" / "gen"
+    result = cli("generate", str(PAPER), "-o", str(target), "--force")
+    assert result.returncode == 2
+    assert result.stderr.startswith(f"iol-gen: error: {target}: --output: cannot write: Not a directory")
+
+
+def test_generate_modes_follow_the_umask_and_the_main_job_keeps_the_rules(tmp_path):
+    plant = tmp_path / "third_order.yaml"
+    plant.write_bytes(PAPER.read_bytes())
+    result = cli("generate", str(plant), "-o", str(tmp_path / "out"), "--force", umask=0o027)
+    assert result.returncode == 0, result.stderr
+    assert {oct(p.stat().st_mode & 0o777) for p in (tmp_path / "out").iterdir()} == {"0o640"}
+    assert oct((tmp_path / "out").stat().st_mode & 0o777) == "0o750"
+    mine = tmp_path / "generated" / "third_order"
+    mine.mkdir(parents=True)
+    (mine / "third_order.c").write_text("/* my own */\n")
+    main_job = cli(str(plant), "--force", cwd=tmp_path)
+    assert main_job.returncode == 2 and "generated/third_order: is a folder iol-gen did not write" in main_job.stderr
+    assert (mine / "third_order.c").read_text() == "/* my own */\n"
