@@ -40,9 +40,9 @@ verify: $(STAMP)
 	    $(BIN)/iol-gen verify $$plant --generated generated/$$name || exit 1; \
 	done
 
-# the paper's simulation study (Figs. 1-2) and the pneumatic experiment (Figs. 4-6), written to results/
+# the paper's simulation study (Figs. 1-2) and the pneumatic experiment (Figs. 4-6): studies/, written to results/
 paper: $(STAMP)
-	$(BIN)/python -m toolchain.paper
+	$(BIN)/python -m studies.paper_study
 
 # per plant, a folder to copy into a firmware project: NAME.h, NAME.c and an example main.c
 FIRMWARE_FLAGS ?= --force

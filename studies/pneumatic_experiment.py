@@ -13,10 +13,12 @@ What this module does, each step a function:
 2. `tune_pid`: a grid search of kp, ki, kd minimising the ITAE of the simulated step at 0.5 kg.
 3. `tune_numdiff`: the exact discrete loop of TDC with numerical differentiation (which the
    design check does not cover), and its b_hat chosen by the simulated tracking at 0.5 kg.
-4. `run_experiment`: the three controllers at both masses; `step_metrics` for the table.
-5. `write_experiment`: the Fig. 4, 5, 6 analogs and the markdown for results/README.md.
+4. `run_experiment`: the three controllers at both masses, measured with toolchain.metrics.
+5. `experiment_files`: the Fig. 4, 5, 6 analogs and the section of results/README.md
+   (templates/pneumatic.md.jinja, fed by `report_numbers`).
 
-Standalone: python -m toolchain.experiment results/
+Standalone, from the repository: python -m studies.pneumatic_experiment FOLDER (FOLDER/README.md holds
+this section alone; `make paper` writes it into results/ with the paper study).
 """
 from __future__ import annotations
 
@@ -24,9 +26,7 @@ import argparse
 import dataclasses
 import itertools
 import math
-import os
 import sys
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,16 +36,18 @@ import casadi as ca
 import numpy as np
 import sympy as sp
 
-from .analysis import Analysis
-from .design import (Design, DesignChecks, check_design, closed_loop_matrix, stable_ratio_intervals,
-                     zoh_integrator_chain)
-from .output import write_file
-from .pipeline import design_for, load_and_analyze
-from .reference import output_function, plant_function
-from .simulate import SimulationResult, simulate
-from .spec import PidSpec, PlantSpec
+from toolchain.analysis import Analysis
+from toolchain.design import (Design, DesignChecks, check_design, closed_loop_matrix, stable_ratio_intervals,
+                              zoh_integrator_chain)
+from toolchain.metrics import FINAL_WINDOW, RISE_BAND, SETTLING_BAND, StepMetrics, itae, step_metrics
+from toolchain.pipeline import design_for, load_and_analyze
+from toolchain.reference import output_function, plant_function
+from toolchain.simulate import SimulationResult, simulate
+from toolchain.spec import PidSpec, PlantSpec
 
-PLANT = Path("plants/pneumatic_servo.yaml")
+from .report import PLANTS, figure_axes, png, relative, render, write_results
+
+PLANT = PLANTS / "pneumatic_servo.yaml"
 MASS = "M"                                   # the piston-mass parameter
 MASSES = (0.5, 1.0)                          # [kg]: Figs. 4-5, Fig. 6
 
@@ -61,21 +63,20 @@ MAX_INPUT_NOISE = 0.15    # std of u from the encoder's quantisation, linear loo
 NOISE_RATIOS = 9          # b/b_hat points over the range where that std is evaluated (the worst counts)
 SHORTLIST = 6             # accepted candidates (largest margin first) simulated on the true plant
 B_HAT_DIGITS = 3          # b_hat: the geometric centre of the stable interval, to 3 significant digits
+PAPER_DESIGN = (1, 1, 0.8)    # d, ds, alpha of the paper's own TDC + TDO (reported for comparison)
 
 # 2. PID tuning (derivative filter: the numerical-differentiation cutoff)
 PID_KP = (8.0, 16.0, 32.0, 64.0)             # [1/m]
 PID_KI = (0.0, 4.0)                          # [1/(m s)]
 PID_KD = (0.0, 0.05, 0.1, 0.2)               # [s/m]
+PID_SHOWN = 5                                # the best trials in the report
 
 # 3. numerical differentiation
 NUMDIFF_B_HAT_FACTORS = (1.0, 2.0, 4.0, 8.0, 16.0)   # times the TDO design's b_hat
 RATIO_SCAN = (1e-4, 4.0, 400)                         # b/b_hat scanned for the numdiff loop
 CUTOFF_SWEEP = (200.0, 400.0, 1000.0, 3000.0)         # [rad/s] the same loop with faster filters
 
-# 4. step metrics
-RISE_BAND = (0.1, 0.9)                       # rise time from 10 % to 90 % of the step
-SETTLING_BAND = 0.02                         # settled: within 2 % of the step for good
-FINAL_WINDOW = 0.1                           # steady state: the mean over the last 10 % of the run
+# 4. the comparison (the step metrics are toolchain.metrics')
 REST_WINDOW = 0.5                            # [s] "at rest": the last 0.5 s, for estimate noise
 LITTLE_FASTER = 1.5                          # "PID a little faster": TDO rise time / PID rise time in (1, 1.5]
 BARELY_CHANGED = 0.25                        # "barely changed": rms error (and settling time) within 25 %
@@ -268,13 +269,6 @@ class PidSearch:
         return self.trials[0].pid
 
 
-def itae(result: SimulationResult, sample_time: float) -> float:
-    """Integral of t |r - y| dt (rectangle rule); infinite for a run that diverged."""
-    if result.diverged:
-        return math.inf
-    return float(np.sum(result.t * np.abs(result.r - result.y)) * sample_time)
-
-
 def with_pid(plant: PlantSpec, pid: PidSpec) -> PlantSpec:
     return dataclasses.replace(plant, design=dataclasses.replace(plant.design, pid=pid))
 
@@ -288,7 +282,7 @@ def tune_pid(plant: PlantSpec, design: Design, log: Callable[[str], None] = lamb
     for kp, ki, kd in itertools.product(PID_KP, PID_KI, PID_KD):
         pid = PidSpec(kp=kp, ki=ki, kd=kd, cutoff=cutoff)
         run = simulate(with_pid(plant, pid), design, "pid", parameter_overrides={MASS: MASSES[0]})
-        trials.append(PidTrial(pid, itae(run, design.sample_time)))
+        trials.append(PidTrial(pid, math.inf if run.diverged else itae(run.t, run.r - run.y, design.sample_time)))
     trials.sort(key=lambda trial: trial.itae)
     return PidSearch(tuple(trials), time.monotonic() - start)
 
@@ -376,35 +370,6 @@ def tune_numdiff(plant: PlantSpec, design: Design, log: Callable[[str], None] = 
 
 # ---------------------------------------------------------------- 4. the runs and their metrics
 
-@dataclass(frozen=True)
-class StepMetrics:
-    """Step-response figures of y from y(0) towards the command (times in s, errors in the output's unit)."""
-    rise_time: float | None          # 10 % -> 90 % of the step; None if 90 % is never reached
-    overshoot: float                 # (max y - command) / step, >= 0
-    settling_time: float | None      # from which y stays within 2 % of the step; None if never
-    steady_state_error: float        # command - mean y over the last 10 % of the run
-    tracking_rms: float              # rms of y - y_m
-
-
-def step_metrics(t: np.ndarray, y: np.ndarray, command: float, y_m: np.ndarray | None = None) -> StepMetrics:
-    """The StepMetrics of y(t) from y[0] towards `command`; the rms against y_m when given (else NaN)."""
-    step = command - y[0]
-    progress = (y - y[0]) / step
-    low, high = (np.flatnonzero(progress >= level) for level in RISE_BAND)
-    rise = float(t[high[0]] - t[low[0]]) if high.size else None
-    outside = np.flatnonzero(np.abs(y - command) > SETTLING_BAND * abs(step))
-    if not outside.size:
-        settling = float(t[0])
-    elif outside[-1] + 1 < len(t):
-        settling = float(t[outside[-1] + 1])
-    else:
-        settling = None
-    tail = y[int(len(y) * (1 - FINAL_WINDOW)):]
-    rms = float(np.sqrt(np.mean((y - y_m) ** 2))) if y_m is not None else math.nan
-    return StepMetrics(rise, float(max(0.0, (np.max(progress) - 1.0))), settling,
-                       float(command - np.mean(tail)), rms)
-
-
 def true_derivatives(plant: PlantSpec, mass: float) -> ca.Function:
     """(x, u) -> (y', y'', y''') of the true plant at `mass`: Lie derivatives along f(x, 0), then f(x, u)."""
     overrides = {MASS: mass}
@@ -452,6 +417,8 @@ class Experiment:
 
 CONTROLLERS = ("tdo", "numdiff", "pid")
 ESTIMATORS = ("tdo", "numdiff")              # the loops that reconstruct the derivatives
+TDC_LOOPS = ("tdo", "numdiff")               # the loops with a time-delay controller
+DERIVATIVES = ("velocity [m/s]", "acceleration [m/s^2]", "jerk [m/s^3]")
 LABELS = {"tdo": "TDC + TDO", "numdiff": "TDC + numerical differentiation", "pid": "PID"}
 
 
@@ -508,30 +475,12 @@ def run_experiment(plant: PlantSpec, analysis: Analysis, log: Callable[[str], No
 
 # ---------------------------------------------------------------- 5. figures
 
-def _save(figure, path: Path) -> None:
-    """savefig through a temporary sibling and a rename."""
-    handle = tempfile.NamedTemporaryFile("wb", delete=False, dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with handle:
-            figure.savefig(handle, format="png", dpi=100)
-        os.chmod(handle.name, 0o644)
-        os.replace(handle.name, path)
-    except BaseException:
-        Path(handle.name).unlink(missing_ok=True)
-        raise
+FIGURES = ("fig4_pneumatic_500g.png", "fig5_pneumatic_estimates.png", "fig6_pneumatic_1000g.png")
 
 
-def _figure(rows: int, columns: int = 1, height: float = 2.6):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-    figure = Figure(figsize=(8 if columns == 1 else 11, height * rows))
-    FigureCanvasAgg(figure)
-    return figure, figure.subplots(rows, columns, sharex=True, squeeze=False)
-
-
-def step_figure(experiment: Experiment, mass: float, path: Path) -> None:
+def step_figure(experiment: Experiment, mass: float) -> bytes:
     """Figs. 4 and 6: the position of the three loops and the reference model; the valve command."""
-    figure, axes = _figure(2, height=3.2)
+    figure, axes = figure_axes(2, height=3.2)
     position, command = axes[0, 0], axes[1, 0]
     tdo = experiment.runs["tdo", mass]
     position.plot(tdo.t, tdo.y_m * 1e3, "k--", label="reference model y_m")
@@ -548,16 +497,15 @@ def step_figure(experiment: Experiment, mass: float, path: Path) -> None:
         axis.legend(loc="lower right", fontsize=8)
     figure.suptitle(f"step of {tdo.r[0] * 1e3:g} mm, piston mass {mass * 1e3:g} g (true plant, simulated)")
     figure.tight_layout()
-    _save(figure, path)
+    return png(figure)
 
 
-def estimates_figure(experiment: Experiment, path: Path) -> None:
+def estimates_figure(experiment: Experiment) -> bytes:
     """Fig. 5: velocity, acceleration and jerk reconstructed by differentiation and by the TDO at 0.5 kg."""
-    figure, axes = _figure(3, 2)
-    names = ("velocity [m/s]", "acceleration [m/s^2]", "jerk [m/s^3]")
+    figure, axes = figure_axes(3, 2)
     for column, controller in enumerate(("numdiff", "tdo")):
         run, truth = experiment.runs[controller, MASSES[0]], experiment.truth[controller, MASSES[0]]
-        for row, name in enumerate(names):
+        for row, name in enumerate(DERIVATIVES):
             axis = axes[row, column]
             axis.plot(run.t, run.derivative_estimates[:, row + 1], lw=0.6, label="estimate")
             axis.plot(run.t, truth[:, row], "k", lw=0.8, label="true plant")
@@ -569,232 +517,19 @@ def estimates_figure(experiment: Experiment, path: Path) -> None:
         axes[2, column].set_xlabel("t [s]")
     figure.suptitle(f"reconstructed derivatives, piston mass {MASSES[0] * 1e3:g} g")
     figure.tight_layout()
-    _save(figure, path)
+    return png(figure)
 
 
-FIGURES = ("fig4_pneumatic_500g.png", "fig5_pneumatic_estimates.png", "fig6_pneumatic_1000g.png")
+# ---------------------------------------------------------------- 6. the numbers of the report
+
+def _observer_pole(design: Design) -> float:
+    """The real part of the observer's poles (the roots of s^r - K_1 s^(r-1) - ... - K_r) nearest 0."""
+    return float(np.max(np.roots([1.0, *(-k for k in design.tdo_gains)]).real))
 
 
-# ---------------------------------------------------------------- 6. the report
-
-def _ms(value: float | None) -> str:
-    return "-" if value is None else f"{value * 1e3:.0f}"
-
-
-def _mm(value: float, digits: int = 2) -> str:
-    return "-" if value is None or not math.isfinite(value) else f"{value * 1e3:.{digits}f}"
-
-
-def _yes(flag: bool) -> str:
-    return "yes" if flag else "no"
-
-
-def _candidate_row(c: Candidate) -> str:
-    rms = " / ".join(_mm(v) for v in c.tracking_rms) if c.tracking_rms else "-"
-    return (f"| {c.tdc_delay_samples} | {c.tdo_delay_samples} | {c.observer_pole:g} | {c.alpha:g} | {c.b_hat:.3g} "
-            f"| ({c.interval[0]:.4f}, {c.interval[1]:.3f}) | {c.margin:.2f} | {c.input_noise:.3f} | {rms} |")
-
-
-def markdown(experiment: Experiment) -> list[str]:
-    """The section of results/README.md: searches, the table, the comparison with the paper."""
-    e, design = experiment, experiment.design
-    search, pid_search, nd = e.tdo_search, e.pid_search, e.numdiff_search
-    m0, m1 = MASSES
-    step = e.runs["tdo", m0].r[0]
-    metrics = {key: step_metrics(run.t, run.y, run.r[0], run.y_m) for key, run in e.runs.items()}
-    reference = {mass: step_metrics(e.runs["tdo", mass].t, e.runs["tdo", mass].y_m, step) for mass in MASSES}
-    b_lo, b_hi = search.b_range
-    accepted = [c for c in search.candidates if c.accepted]
-    margin_ok = [c for c in search.candidates if c.margin >= MIN_MARGIN]
-    lo, hi = design.checks.stable_ratio_interval or (math.nan, math.nan)
-    file_pid, q = e.plant.design.pid, e.plant.simulation.plant.quantization
-    widest, widest_run = search.widest, search.widest_run
-    paper = max((c for c in search.candidates if c.alpha == 0.8 and c.tdc_delay_samples == c.tdo_delay_samples == 1),
-                key=lambda c: c.margin, default=None)
-    paper_text = ("" if paper is None else
-                  f" With d = ds = 1 and the paper's alpha = 0.8 the best margin is {paper.margin:.2f} (pole "
-                  f"{paper.observer_pole:g}), with {_g3(paper.input_noise)} of noise at the valve.")
-    lines = [
-        "## The pneumatic servo (Sec. 5, Figs. 4-6), simulated",
-        "",
-        f"`{e.plant.file}`: the rodless cylinder with the standard model of Richer and Hurmuzlu (the paper's "
-        "Liu and Bobrow model is not at hand; the assumed values are listed in the file's description). The analysis, "
-        "the design checks and the generated code use its input-affine design model (the u > 0 flow paths, "
-        "choked); the simulations use `simulation.plant`: both flow paths chosen by the sign of u, choked or "
-        "subsonic, the valve saturating at +-1, end stops at the stroke, and the encoder rounding y to "
-        f"{q * 1e3:g} mm. "
-        f"The position is counted from the start (an incremental encoder), so the {step * 1e3:g} mm step starts "
-        f"from 0. Relative degree {design.relative_degree}, Ts = {design.sample_time * 1e3:g} ms, "
-        f"{e.plant.simulation.duration:g} s runs. The piston mass is {m0:g} kg, then {m1:g} kg with every controller "
-        f"unchanged. This section took {e.seconds:.0f} s.",
-        "",
-        "### The TDC + TDO design, chosen with the design checks",
-        "",
-        f"b(x) of the design model over the check region is [{e.checks[m0].b_ratio_min * design.b_hat:.4g}, "
-        f"{e.checks[m0].b_ratio_max * design.b_hat:.4g}] at {m0:g} kg and "
-        f"[{e.checks[m1].b_ratio_min * design.b_hat:.4g}, "
-        f"{e.checks[m1].b_ratio_max * design.b_hat:.4g}] at {m1:g} kg, so the loop must be stable for b over "
-        f"[{b_lo:.4g}, {b_hi:.4g}], a factor {b_hi / b_lo:.3g}. The search (`search_tdo_designs` in "
-        f"`toolchain/experiment.py`) tries d in {list(TDC_DELAYS)}, ds in {list(TDO_DELAYS)}, a triple observer "
-        "pole in "
-        f"{[int(p) for p in OBSERVER_POLES]} rad/s and alpha in {list(ALPHAS)}: {len(search.candidates)} designs. For "
-        "each, `stable_ratio_intervals` (the exact discrete loop of toolchain.design) gives the widest stable "
-        "interval of b/b_hat; b_hat goes to its geometric centre for that b range (3 significant digits); the "
-        "margin is the factor by which b could leave the range, up or down, before the loop is unstable. The "
-        "encoder noise at the valve is the standard deviation of u in the same linear loop when y carries white "
-        f"noise of variance q^2/12 (q = {q * 1e3:g} mm), the worst over the b range. Accepted: margin >= "
-        f"{MIN_MARGIN:g} (the true plant's b is smaller than the design model's near the supply pressure, below) and "
-        f"noise <= {MAX_INPUT_NOISE:g}. {sum(c.margin >= 1 for c in search.candidates)} designs pass the check over "
-        f"both masses (margin >= 1), {len(margin_ok)} with margin >= {MIN_MARGIN:g}, {len(accepted)} are accepted; "
-        f"the {len(search.shortlist)} with the largest margin are simulated on the true plant at both masses and the "
-        "smallest worst rms tracking error picks the design:",
-        "",
-        "| d | ds | observer pole | alpha | b_hat | stable b/b_hat | margin | noise std of u | rms \\|y - y_m\\| "
-        f"[mm], {m0:g} / {m1:g} kg |",
-        "|---:|---:|---:|---:|---:|---|---:|---:|---|",
-        *(_candidate_row(c) for c in search.shortlist),
-        "",
-        "Wider stable intervals need faster observers, and faster observers carry more of the encoder's rounding "
-        f"to the valve: the slowest observer pole with margin >= {MIN_MARGIN:g} is "
-        f"{max((c.observer_pole for c in margin_ok), default=math.nan):g} rad/s. The largest margin of the grid, "
-        f"{widest.margin:.2f} (d = {widest.tdc_delay_samples}, ds = {widest.tdo_delay_samples}, pole "
-        f"{widest.observer_pole:g}, alpha {widest.alpha:g}), comes with {_g3(widest.input_noise)} of noise at the "
-        f"valve; simulated at {m0:g} kg it gives rms \\|y - y_m\\| = {_mm(widest_run.tracking_rms)} mm with the valve "
-        f"at a limit in {np.mean(np.abs(widest_run.u) >= 1):.0%} of the samples.{paper_text} "
-        f"Search time {search.seconds:.0f} s.",
-        "",
-        f"The plant file's design: d = {design.tdc_delay_samples}, ds = {design.tdo_delay_samples}, "
-        f"K = ({', '.join(f'{k:.4g}' for k in design.tdo_gains)}), alpha = {design.alpha:g}, b_hat = {design.b_hat:g}; "
-        f"it is the search's pick: **{_yes(is_file_design(design, search.pick))}**. `iol-gen` generates it without "
-        f"--force: its exact discrete loop is stable for b/b_hat in ({lo:.4f}, {hi:.4f}); over the check region "
-        f"b/b_hat is [{e.checks[m0].b_ratio_min:.4f}, {e.checks[m0].b_ratio_max:.4f}] at {m0:g} kg (check "
-        f"{_passed(e.checks[m0])}) and [{e.checks[m1].b_ratio_min:.4f}, {e.checks[m1].b_ratio_max:.4f}] at {m1:g} kg "
-        f"(check {_passed(e.checks[m1])}).",
-        "",
-        "The true plant is not the design model. Its input gain d y'''/d u (for the sign of u applied) over the "
-        f"check region spans [{e.true_b_region[m0][0]:.4g}, {e.true_b_region[m0][1]:.4g}] at {m0:g} kg "
-        f"(b/b_hat [{e.true_b_region[m0][0] / design.b_hat:.4f}, {e.true_b_region[m0][1] / design.b_hat:.4f}]) and "
-        f"[{e.true_b_region[m1][0]:.4g}, {e.true_b_region[m1][1]:.4g}] at {m1:g} kg "
-        f"(b/b_hat [{e.true_b_region[m1][0] / design.b_hat:.4f}, {e.true_b_region[m1][1] / design.b_hat:.4f}]): "
-        "the supply flow turns subsonic and vanishes as a chamber pressure approaches the supply pressure, which "
-        "the choked design model does not see. Along the simulated TDO steps b/b_hat stays in "
-        f"[{e.true_b[m0][0] / design.b_hat:.4f}, {e.true_b[m0][1] / design.b_hat:.4f}] ({m0:g} kg) and "
-        f"[{e.true_b[m1][0] / design.b_hat:.4f}, {e.true_b[m1][1] / design.b_hat:.4f}] ({m1:g} kg): "
-        f"{_inside_text(e.true_b, design.b_hat, (lo, hi))}",
-        "",
-        "### The comparison controllers",
-        "",
-        f"PID (`tune_pid`): u = kp e + ki int e + kd de/dt, e = r - y, the derivative filtered at {file_pid.cutoff:g} "
-        f"rad/s (the differentiation cutoff), clipped to the valve range. Grid kp in {_list(PID_KP)}, ki in "
-        f"{_list(PID_KI)}, kd in {_list(PID_KD)}; the smallest ITAE (integral of t \\|r - y\\| dt over "
-        f"{e.plant.simulation.duration:g} s) of the simulated step on the true plant at {m0:g} kg wins; it is "
-        f"kept for {m1:g} kg. Best five:",
-        "",
-        "| kp [1/m] | ki [1/(m s)] | kd [s/m] | ITAE [m s^2] |",
-        "|---:|---:|---:|---:|",
-        *(f"| {t.pid.kp:g} | {t.pid.ki:g} | {t.pid.kd:g} | {t.itae:.4g} |" for t in pid_search.trials[:5]),
-        "",
-        f"The plant file's `design.pid` (kp {file_pid.kp:g}, ki {file_pid.ki:g}, kd {file_pid.kd:g}, cutoff "
-        f"{file_pid.cutoff:g}) is the pick: **{_yes(file_pid == pid_search.pick)}** ({pid_search.seconds:.0f} s).",
-        "",
-        *numdiff_lines(e),
-        "",
-        "### Step responses (Figs. 4 and 6)",
-        "",
-        f"{step * 1e3:g} mm step. Rise time {RISE_BAND[0]:.0%} -> {RISE_BAND[1]:.0%}; overshoot in % of the step; "
-        f"settling: into +-{SETTLING_BAND:.0%} of the step for good; steady-state error: command - mean y over the "
-        f"last {FINAL_WINDOW:.0%} of the run (one encoder count is {q * 1e3:g} mm); rms against the reference model "
-        "y_m, the TDC loops' target (the PID has none).",
-        "",
-        "| mass | controller | rise [ms] | overshoot [%] | settling [ms] | steady-state error [mm] "
-        "| rms \\|y - y_m\\| [mm] | max \\|u\\| |",
-        "|---:|---|---:|---:|---:|---:|---:|---:|",
-    ]
-    for mass in MASSES:
-        ref = reference[mass]
-        lines.append(f"| {mass * 1e3:g} g | reference model | {_ms(ref.rise_time)} | {ref.overshoot * 100:.1f} | "
-                     f"{_ms(ref.settling_time)} | {_mm(ref.steady_state_error, 3)} | - | - |")
-        for controller in CONTROLLERS:
-            m, run = metrics[controller, mass], e.runs[controller, mass]
-            label = LABELS[controller] + (" (diverged)" if run.diverged else "")
-            lines.append(f"| {mass * 1e3:g} g | {label} | {_ms(m.rise_time)} | {m.overshoot * 100:.1f} | "
-                         f"{_ms(m.settling_time)} | {_mm(m.steady_state_error, 3)} | {_mm(m.tracking_rms)} | "
-                         f"{run.max_abs_input:.2f} |")
-    qn, qt = e.quality["numdiff"], e.quality["tdo"]
-    lines += [
-        "",
-        "### Reconstructed derivatives (Fig. 5)",
-        "",
-        f"At {m0:g} kg, each loop's estimates against the true plant's derivatives along its own run; \"at rest\": "
-        f"the standard deviation over the last {REST_WINDOW:g} s, where the piston has nearly stopped.",
-        "",
-        "| derivative | rms error: differentiation | rms error: TDO | at rest: differentiation (true) "
-        "| at rest: TDO (true) |",
-        "|---|---:|---:|---:|---:|",
-        *(f"| {name} | {qn.rms_error[i]:.3g} | {qt.rms_error[i]:.3g} | "
-          f"{qn.rest_std[i]:.3g} ({qn.true_rest_std[i]:.3g}) "
-          f"| {qt.rest_std[i]:.3g} ({qt.true_rest_std[i]:.3g}) |"
-          for i, name in enumerate(("velocity [m/s]", "acceleration [m/s^2]", "jerk [m/s^3]"))),
-        "",
-        f"The TDO's observer (triple pole {_observer_pole(design):.4g} rad/s) is "
-        f"{abs(_observer_pole(design)) / nd.cutoff:.3g} times faster than the {nd.cutoff:g} rad/s differentiation "
-        "filters, because the b range of the check demands it (above); it passes the encoder's rounding on to its "
-        "acceleration and jerk estimates and, through u, to the valve, which in turn makes the true jerk of the TDO "
-        "loop noisy. The differentiation loop, with its slow filters and a b_hat "
-        f"{nd.b_hat / design.b_hat:.3g} times the TDO's, gives smooth estimates that lag the true derivatives. "
-        f"The valve command over the same last {REST_WINDOW:g} s: std "
-        + ", ".join(f"{_rest_std(e.runs[c, m], design.sample_time):.3f} ({LABELS[c]}, {m * 1e3:g} g)"
-                    for m in MASSES for c in ("tdo", "numdiff"))
-        + f"; the linear loop of the design check predicts at most {_file_design_noise(e):.3f} for the TDO: "
-        "the simulated true plant is noisier at rest (the linear model leaves out friction and the sign-dependent "
-        "flows).",
-        "",
-        *comparison(e, metrics),
-        "",
-        f"Figures: `{FIGURES[0]}` (Fig. 4: position and valve command at {m0 * 1e3:g} g), `{FIGURES[1]}` (Fig. 5: "
-        "velocity, acceleration and jerk by differentiation and by the TDO, with the true plant's), "
-        f"`{FIGURES[2]}` (Fig. 6: the same controllers at {m1 * 1e3:g} g).",
-        "",
-        "Reproduce: `make paper`, or this section alone: `python -m toolchain.experiment results/` (writes "
-        "`results/pneumatic.md` and the three figures).",
-    ]
-    return lines
-
-
-def numdiff_lines(e: Experiment) -> list[str]:
-    """The numerical-differentiation loop: its exact discrete loop, its b_hat."""
-    nd, design = e.numdiff_search, e.design
-
-    def stability(ratios: tuple[float, float, float]) -> str:
-        first, last, smallest = ratios
-        if math.isfinite(first):
-            return f"stable for b/b_hat from {first:.3g} to {last:.3g}"
-        return (f"unstable for every b/b_hat in [{RATIO_SCAN[0]:g}, {RATIO_SCAN[1]:g}] (smallest spectral radius "
-                f"{smallest:.6f})")
-    faster = "; ".join(f"{cutoff:g} rad/s: {stability(ratios)}" for cutoff, ratios in nd.sweep.items())
-    same = dict(nd.trials).get(design.b_hat)
-    same_text = ("" if same is None else
-                 f" With the TDO's b_hat it tracks with rms \\|y - y_m\\| = {_mm(same)} mm at {MASSES[0]:g} kg.")
-    lines = [
-        f"TDC with numerical differentiation (`design.numdiff.cutoff` = {nd.cutoff:g} rad/s: a Tustin low-pass after "
-        "each backward difference; the paper does not give its structure). The design check covers the TDO loop; "
-        f"the same exact discrete loop with the differentiator in place of the observer (`numdiff_loop_matrix`, "
-        f"d = {design.tdc_delay_samples}) is {stability(nd.stable_ratios)} on y''' = b u, where the reference model's "
-        f"fastest pole is {_fastest_pole(design):.3g} rad/s. With faster filters: {faster}.{same_text} A larger "
-        "b_hat slows the time-delay estimation, which then cancels less of the plant's own damping (our reading "
-        "of why it helps "
-        "on the true plant); its b_hat is chosen like the PID's gains: the "
-        f"smallest rms \\|y - y_m\\| at {MASSES[0]:g} kg over {_list(NUMDIFF_B_HAT_FACTORS)} times the TDO's b_hat "
-        f"({nd.seconds:.0f} s):",
-        "",
-        "| b_hat | rms \\|y - y_m\\| [mm] |",
-        "|---:|---:|",
-        *(f"| {b:.4g} | {_mm(rms)} |" for b, rms in nd.trials),
-        "",
-        f"The numerical-differentiation loop runs with b_hat = {nd.b_hat:.4g}, everything else as the TDO design "
-        "(an experiment-only choice: the plant file has one b_hat, the TDO's).",
-    ]
-    return lines
+def _reference_pole_magnitudes(design: Design) -> np.ndarray:
+    """|roots| of s^r - a_mr s^(r-1) - ... - a_m1."""
+    return np.abs(np.roots([1.0, *(-a for a in reversed(design.reference_coefficients))]))
 
 
 def _file_design_noise(e: Experiment) -> float:
@@ -810,94 +545,6 @@ def _rest_std(run: SimulationResult, sample_time: float) -> float:
     return float(np.std(run.u[len(run.u) - int(round(REST_WINDOW / sample_time)):]))
 
 
-def _list(values: Sequence[float]) -> str:
-    return "[" + ", ".join(f"{v:g}" for v in values) + "]"
-
-
-def _passed(checks: DesignChecks) -> str:
-    return "passed" if checks.passed else "FAILED: " + " ".join(checks.failures)
-
-
-def _observer_pole(design: Design) -> float:
-    """The real part of the observer's poles (the roots of s^r - K_1 s^(r-1) - ... - K_r) nearest 0."""
-    return float(np.max(np.roots([1.0, *(-k for k in design.tdo_gains)]).real))
-
-
-def _g3(value: float | None) -> str:
-    return "-" if value is None else f"{value:.3g}"
-
-
-def _reference_poles(design: Design) -> np.ndarray:
-    """Roots of s^r - a_mr s^(r-1) - ... - a_m1."""
-    return np.roots([1.0, *(-a for a in reversed(design.reference_coefficients))])
-
-
-def _fastest_pole(design: Design) -> float:
-    return float(np.max(np.abs(_reference_poles(design))))
-
-
-def _slowest_pole(design: Design) -> float:
-    return float(np.min(np.abs(_reference_poles(design))))
-
-
-def _inside_text(true_b: Mapping[float, tuple[float, float]], b_hat: float, interval: tuple[float, float]) -> str:
-    lo, hi = interval
-    outside = [mass for mass, (b_min, b_max) in true_b.items() if not (lo < b_min / b_hat and b_max / b_hat < hi)]
-    if not outside:
-        return "inside the design's stable interval throughout."
-    return ("outside the design's stable interval at " + ", ".join(f"{m:g} kg" for m in outside)
-            + " for part of the run.")
-
-
-def comparison(e: Experiment, metrics: Mapping[tuple[str, float], StepMetrics]) -> list[str]:
-    """The paper's statements about Figs. 4-6 against the simulation, each with its criterion."""
-    m0, m1 = MASSES
-    rise = {key: m.rise_time for key, m in metrics.items()}
-    tdc = ("tdo", "numdiff")
-    finite = all(rise[c, m0] is not None for c in CONTROLLERS)
-    faster = finite and all(rise["pid", m0] < rise[c, m0] for c in tdc)
-    ratio = max(rise[c, m0] / rise["pid", m0] for c in tdc) if finite else math.nan
-    little = faster and ratio <= LITTLE_FASTER
-    qn, qt = e.quality["numdiff"], e.quality["tdo"]
-    smoother = all(qt.rest_std[i] < qn.rest_std[i] for i in range(3))
-    pid0, pid1 = metrics["pid", m0], metrics["pid", m1]
-    oscillates = pid1.overshoot > pid0.overshoot and _later(pid1.settling_time, pid0.settling_time)
-    change = {c: metrics[c, m1].tracking_rms / metrics[c, m0].tracking_rms - 1 for c in tdc}
-    calm = {c: metrics[c, m1].overshoot <= CALM_OVERSHOOT and _settling_change(metrics[c, m0], metrics[c, m1])
-            <= BARELY_CHANGED for c in tdc}
-    steady = {c: abs(change[c]) <= BARELY_CHANGED for c in tdc}
-    return [
-        "### The paper's statements against the simulation",
-        "",
-        "| statement (Sec. 5) | simulated | holds? |",
-        "|---|---|---|",
-        f"| At 500 g the three perform alike, PID rising a little faster | rise times "
-        + ", ".join(f"{LABELS[c]} {_ms(rise[c, m0])} ms" for c in CONTROLLERS)
-        + f"; the slower TDC loop takes {ratio:.3g} times the PID's (\"a little\": at most {LITTLE_FASTER:g} times). "
-        f"The TDC loops follow the reference model, whose slowest pole ({-_slowest_pole(e.design):.3g} rad/s) sets "
-        "their pace; the ITAE-tuned "
-        f"PID drives the valve to its limit | PID faster: {_yes(faster)}; a little: {_yes(little)} |",
-        f"| The TDO reconstructs velocity, acceleration and jerk smoothly; differentiation amplifies the encoder noise "
-        "| at rest, std of the estimates (differentiation / TDO): "
-        f"velocity {qn.rest_std[0]:.3g} / {qt.rest_std[0]:.3g} "
-        f"m/s, acceleration {qn.rest_std[1]:.3g} / {qt.rest_std[1]:.3g} m/s^2, jerk {qn.rest_std[2]:.3g} / "
-        f"{qt.rest_std[2]:.3g} m/s^3 | TDO smoother on all three: {_yes(smoother)} |",
-        f"| At 1000 g the PID response becomes more oscillatory | overshoot {pid0.overshoot * 100:.1f} % -> "
-        f"{pid1.overshoot * 100:.1f} %, settling {_ms(pid0.settling_time)} -> {_ms(pid1.settling_time)} ms "
-        f"(criterion: both grow) | {_yes(oscillates)} |",
-        "| The TDC loops barely change at 1000 g, little oscillation | "
-        + "; ".join(f"{LABELS[c]}: overshoot {metrics[c, m0].overshoot * 100:.1f} -> "
-                    f"{metrics[c, m1].overshoot * 100:.1f} %, "
-                    f"settling {_ms(metrics[c, m0].settling_time)} -> {_ms(metrics[c, m1].settling_time)} ms, rms "
-                    f"\\|y - y_m\\| {_mm(metrics[c, m0].tracking_rms)} -> {_mm(metrics[c, m1].tracking_rms)} mm "
-                    f"({change[c]:+.0%})" for c in tdc)
-        + f" (criteria: little oscillation = overshoot at most {CALM_OVERSHOOT:.0%} and settling within "
-        f"{BARELY_CHANGED:.0%}; barely changed = rms within {BARELY_CHANGED:.0%}) | "
-        + "; ".join(f"{LABELS[c]}: little oscillation {_yes(calm[c])}, barely changed {_yes(steady[c])}" for c in tdc)
-        + " |",
-    ]
-
-
 def _later(a: float | None, b: float | None) -> bool:
     return (math.inf if a is None else a) > (math.inf if b is None else b)
 
@@ -908,27 +555,132 @@ def _settling_change(before: StepMetrics, after: StepMetrics) -> float:
     return abs(after.settling_time / before.settling_time - 1)
 
 
-def write_experiment(results_dir: Path, log: Callable[[str], None] = lambda text: None) -> list[str]:
-    """Run the experiment, write the Fig. 4, 5, 6 analogs into `results_dir`, return the README lines."""
-    results_dir = Path(results_dir)
-    results_dir.mkdir(parents=True, exist_ok=True)
-    plant, analysis = load_and_analyze(PLANT)
-    experiment = run_experiment(plant, analysis, log)
-    step_figure(experiment, MASSES[0], results_dir / FIGURES[0])
-    estimates_figure(experiment, results_dir / FIGURES[1])
-    step_figure(experiment, MASSES[1], results_dir / FIGURES[2])
-    return markdown(experiment)
+def setup_numbers(e: Experiment) -> dict:
+    """The plant and the runs."""
+    return {"plant_file": relative(PLANT), "quantization": e.plant.simulation.plant.quantization,
+            "step": float(e.runs["tdo", MASSES[0]].r[0]), "relative_degree": e.design.relative_degree,
+            "sample_time": e.design.sample_time, "duration": e.plant.simulation.duration, "masses": MASSES,
+            "seconds": e.seconds, "labels": LABELS, "controllers": CONTROLLERS, "figures": FIGURES}
+
+
+def search_numbers(e: Experiment) -> dict:
+    """The TDO design search: its grid, its criteria and what passed them."""
+    search, b_hat = e.tdo_search, e.design.b_hat
+    margin_ok = [c for c in search.candidates if c.margin >= MIN_MARGIN]
+    paper = [c for c in search.candidates if (c.tdc_delay_samples, c.tdo_delay_samples, c.alpha) == PAPER_DESIGN]
+    at_limit = np.abs(search.widest_run.u) >= max(np.abs(e.design.input_limits))
+    return {"model_b": [(e.checks[m].b_ratio_min * b_hat, e.checks[m].b_ratio_max * b_hat) for m in MASSES],
+            "b_range": search.b_range, "b_factor": search.b_range[1] / search.b_range[0],
+            "tdc_delays": list(TDC_DELAYS), "tdo_delays": list(TDO_DELAYS), "poles": [int(p) for p in OBSERVER_POLES],
+            "alphas": list(ALPHAS), "candidates": len(search.candidates), "b_hat_digits": B_HAT_DIGITS,
+            "min_margin": MIN_MARGIN, "max_noise": MAX_INPUT_NOISE,
+            "passing": sum(c.margin >= 1 for c in search.candidates), "margin_ok": len(margin_ok),
+            "accepted": sum(c.accepted for c in search.candidates), "shortlist": search.shortlist,
+            "slowest_pole": max((c.observer_pole for c in margin_ok), default=math.nan), "widest": search.widest,
+            "widest_rms": search.widest_run.tracking_rms, "widest_at_limit": float(np.mean(at_limit)),
+            "paper": max(paper, key=lambda c: c.margin, default=None), "seconds": search.seconds}
+
+
+def design_numbers(e: Experiment) -> dict:
+    """The plant file's design, its checks at both masses, and the true plant's input gain."""
+    design = e.design
+    lo, hi = design.checks.stable_ratio_interval or (math.nan, math.nan)
+    ratios = lambda bounds: [(b_min / design.b_hat, b_max / design.b_hat) for b_min, b_max in bounds]  # noqa: E731
+    along = ratios(e.true_b[m] for m in MASSES)
+    return {"d": design.tdc_delay_samples, "ds": design.tdo_delay_samples, "gains": design.tdo_gains,
+            "alpha": design.alpha, "b_hat": design.b_hat, "is_pick": is_file_design(design, e.tdo_search.pick),
+            "interval": (lo, hi), "checks": [e.checks[m] for m in MASSES],
+            "true_region": [e.true_b_region[m] for m in MASSES],
+            "true_region_ratio": ratios(e.true_b_region[m] for m in MASSES), "true_along_ratio": along,
+            "outside": [m for m, (q_min, q_max) in zip(MASSES, along) if not (lo < q_min and q_max < hi)]}
+
+
+def _stability(ratios: tuple[float, float, float]) -> dict:
+    first, last, smallest = ratios
+    return {"stable": math.isfinite(first), "first": first, "last": last, "smallest": smallest}
+
+
+def comparison_numbers(e: Experiment) -> dict:
+    """The PID tuning and the numerical-differentiation loop."""
+    pid, nd = e.pid_search, e.numdiff_search
+    return {"pid": {"kp": PID_KP, "ki": PID_KI, "kd": PID_KD, "best": pid.trials[:PID_SHOWN],
+                    "file": e.plant.design.pid, "is_pick": e.plant.design.pid == pid.pick, "seconds": pid.seconds},
+            "numdiff": {"cutoff": nd.cutoff, "stability": _stability(nd.stable_ratios), "ratio_scan": RATIO_SCAN[:2],
+                        "fastest_pole": float(np.max(_reference_pole_magnitudes(e.design))),
+                        "sweep": [(cutoff, _stability(ratios)) for cutoff, ratios in nd.sweep.items()],
+                        "same": dict(nd.trials).get(e.design.b_hat), "factors": NUMDIFF_B_HAT_FACTORS,
+                        "trials": nd.trials, "b_hat": nd.b_hat, "seconds": nd.seconds}}
+
+
+def step_numbers(e: Experiment, metrics: Mapping[tuple[str, float], StepMetrics]) -> dict:
+    """The step-response table: the reference model and each loop at each mass."""
+    step = e.runs["tdo", MASSES[0]].r[0]
+    rows = []
+    for mass in MASSES:
+        model = e.runs["tdo", mass]
+        rows.append({"mass": mass, "reference": step_metrics(model.t, model.y_m, step),
+                     "loops": [{"label": LABELS[c], "diverged": e.runs[c, mass].diverged, "metrics": metrics[c, mass],
+                                "max_u": e.runs[c, mass].max_abs_input} for c in CONTROLLERS]})
+    return {"rise_band": RISE_BAND, "settling_band": SETTLING_BAND, "final_window": FINAL_WINDOW, "rows": rows}
+
+
+def estimate_numbers(e: Experiment) -> dict:
+    """How well each loop reconstructs the derivatives, and the valve at rest."""
+    design, nd, ts = e.design, e.numdiff_search, e.design.sample_time
+    rest = [(LABELS[c], m, _rest_std(e.runs[c, m], ts)) for m in MASSES for c in ("tdo", "numdiff")]
+    predicted = _file_design_noise(e)
+    return {"rest_window": REST_WINDOW, "names": DERIVATIVES, "numdiff": e.quality["numdiff"],
+            "tdo": e.quality["tdo"], "observer_pole": _observer_pole(design),
+            "speedup": abs(_observer_pole(design)) / nd.cutoff, "cutoff": nd.cutoff,
+            "b_hat_ratio": nd.b_hat / design.b_hat, "valve_at_rest": rest, "predicted": predicted,
+            "noisier": max(std for label, _, std in rest if label == LABELS["tdo"]) > predicted}
+
+
+def statement_numbers(e: Experiment, metrics: Mapping[tuple[str, float], StepMetrics]) -> dict:
+    """The paper's statements about Figs. 4-6 against the simulation, each with its criterion."""
+    m0, m1 = MASSES
+    rise = {key: m.rise_time for key, m in metrics.items()}
+    finite = all(rise[c, m0] is not None for c in CONTROLLERS)
+    faster = finite and all(rise["pid", m0] < rise[c, m0] for c in TDC_LOOPS)
+    ratio = max(rise[c, m0] / rise["pid", m0] for c in TDC_LOOPS) if finite else math.nan
+    qn, qt = e.quality["numdiff"], e.quality["tdo"]
+    pid0, pid1 = metrics["pid", m0], metrics["pid", m1]
+    loops = []
+    for c in TDC_LOOPS:
+        before, after = metrics[c, m0], metrics[c, m1]
+        change = after.tracking_rms / before.tracking_rms - 1
+        loops.append({"label": LABELS[c], "before": before, "after": after, "change": change,
+                      "calm": after.overshoot <= CALM_OVERSHOOT and _settling_change(before, after) <= BARELY_CHANGED,
+                      "steady": abs(change) <= BARELY_CHANGED})
+    return {"rises": [(LABELS[c], rise[c, m0]) for c in CONTROLLERS], "ratio": ratio, "faster": faster,
+            "little": faster and ratio <= LITTLE_FASTER, "little_faster": LITTLE_FASTER,
+            "slowest_pole": -float(np.min(_reference_pole_magnitudes(e.design))),
+            "rest": list(zip(qn.rest_std, qt.rest_std)),
+            "smoother": all(t < n for n, t in zip(qn.rest_std, qt.rest_std)), "pid": (pid0, pid1),
+            "oscillates": pid1.overshoot > pid0.overshoot and _later(pid1.settling_time, pid0.settling_time),
+            "loops": loops, "calm_overshoot": CALM_OVERSHOOT, "barely_changed": BARELY_CHANGED}
+
+
+def report_numbers(e: Experiment) -> dict:
+    """Everything templates/pneumatic.md.jinja prints."""
+    metrics = {key: step_metrics(run.t, run.y, run.r[0], run.y_m) for key, run in e.runs.items()}
+    return {**setup_numbers(e), "search": search_numbers(e), "design": design_numbers(e), **comparison_numbers(e),
+            "steps": step_numbers(e, metrics), "estimates": estimate_numbers(e),
+            "statements": statement_numbers(e, metrics)}
+
+
+def experiment_files(log: Callable[[str], None] = lambda text: None) -> dict[str, bytes | str]:
+    """Run the experiment: the Fig. 4, 5, 6 analogs and README.md, its section of results/README.md."""
+    experiment = run_experiment(*load_and_analyze(PLANT), log)
+    return {FIGURES[0]: step_figure(experiment, MASSES[0]), FIGURES[1]: estimates_figure(experiment),
+            FIGURES[2]: step_figure(experiment, MASSES[1]), "README.md": render("pneumatic.md.jinja",
+                                                                               report_numbers(experiment))}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m toolchain.experiment", description=__doc__.splitlines()[0])
-    parser.add_argument("results", type=Path, nargs="?", default=Path("results"), help="folder (default %(default)s)")
-    args = parser.parse_args(argv)
-    start = time.monotonic()
-    lines = write_experiment(args.results, log=lambda text: print(f"experiment: {text}", file=sys.stderr, flush=True))
-    write_file("\n".join(lines) + "\n", args.results / "pneumatic.md")
-    print(f"wrote {args.results}/pneumatic.md and {', '.join(FIGURES)} ({time.monotonic() - start:.0f} s)")
-    return 0
+    parser = argparse.ArgumentParser(prog="python -m studies.pneumatic_experiment", description=__doc__.splitlines()[0])
+    parser.add_argument("output", type=Path, help="the folder to write (replaced whole: README.md and the figures)")
+    return write_results("experiment", experiment_files, parser.parse_args(argv).output)
 
 
 if __name__ == "__main__":

@@ -1,8 +1,8 @@
-"""The pneumatic servo of Sec. 5 (plants/pneumatic_servo.yaml) and the experiment module.
+"""The pneumatic servo of Sec. 5 (plants/pneumatic_servo.yaml) and studies/pneumatic_experiment.py.
 
 Expected values come from the model equations of ../shared/reference/pneumatic.md written out
-here by hand (Richer and Hurmuzlu's flows), from textbook step-response formulas, or from an
-independent run of the real controller law; none is copied from the code under test.
+here by hand (Richer and Hurmuzlu's flows) or from an independent run of the real controller law;
+none is copied from the code under test. (The step metrics are tested in tests/test_metrics.py.)
 """
 from __future__ import annotations
 
@@ -12,17 +12,14 @@ import math
 import numpy as np
 import pytest
 
-from conftest import PLANTS
+from studies.pneumatic_experiment import (MASSES, MAX_INPUT_NOISE, MIN_MARGIN, PLANT, b_range, checks_at_masses,
+                                          input_noise, is_file_design, numdiff_loop_matrix, search_tdo_designs,
+                                          true_input_gains, tune_pid)
 from toolchain.design import zoh_integrator_chain
-from toolchain.experiment import (MASSES, MAX_INPUT_NOISE, MIN_MARGIN, b_range, checks_at_masses,
-                                  input_noise, is_file_design, numdiff_loop_matrix, search_tdo_designs,
-                                  step_metrics, true_input_gains, tune_pid)
 from toolchain.pipeline import design_for, load_and_analyze
 from toolchain.reference import law_state_layout, reference_law
 from toolchain.simulate import simulate
 from toolchain.verify import verify
-
-PLANT = PLANTS / "pneumatic_servo.yaml"
 
 # ../shared/reference/pneumatic.md
 K, R, T = 1.4, 287.0, 293.0
@@ -188,30 +185,6 @@ simulation:
         predicted.append(state[0])
         state = matrix @ state
     np.testing.assert_allclose(run.y, predicted, rtol=1e-9, atol=1e-12)
-
-
-# ---------------------------------------------------------------- step metrics
-
-def test_step_metrics_of_a_first_order_step():
-    """y = 1 - exp(-t/tau): 10-90 % rise tau ln 9, 2 % settling tau ln 50 (textbook)."""
-    tau, dt = 0.2, 1e-4
-    t = np.arange(0, 3, dt)
-    y = 1 - np.exp(-t / tau)
-    m = step_metrics(t, y, 1.0, y)
-    assert m.rise_time == pytest.approx(tau * math.log(9), abs=2 * dt)
-    assert m.settling_time == pytest.approx(tau * math.log(50), abs=2 * dt)
-    assert m.overshoot == 0 and m.tracking_rms == 0
-    assert m.steady_state_error == pytest.approx(np.mean(np.exp(-t[-len(t) // 10:] / tau)), rel=1e-9)
-
-
-def test_step_metrics_overshoot_of_a_second_order_step():
-    """Peak overshoot exp(-pi zeta / sqrt(1 - zeta^2)) (textbook)."""
-    zeta, wn, dt = 0.3, 20.0, 1e-5
-    t = np.arange(0, 2, dt)
-    wd = wn * math.sqrt(1 - zeta ** 2)
-    y = 1 - np.exp(-zeta * wn * t) * (np.cos(wd * t) + zeta / math.sqrt(1 - zeta ** 2) * np.sin(wd * t))
-    m = step_metrics(t, 2.0 + 0.5 * y, 2.5)          # offset and scaled: the metrics are relative
-    assert m.overshoot == pytest.approx(math.exp(-math.pi * zeta / math.sqrt(1 - zeta ** 2)), rel=1e-4)
 
 
 # ---------------------------------------------------------------- the searches
