@@ -26,7 +26,19 @@ RANDOM_SEED = 0
 RATIO_SCAN = (1e-3, 4.0)          # b/b_hat range searched for stable intervals ...
 RATIO_SCAN_POINTS = 1000          # ... on this many log-spaced points (about 0.8 % apart)
 RATIO_EDGE_TOLERANCE = 1e-9       # relative: bisection stops when an edge is known to this
-REGION_RATIO_SAMPLES = 101        # ratios sampled over [b_ratio_min, b_ratio_max]
+REGION_RATIO_SAMPLES = 5          # ratios sampled over [b_ratio_min, b_ratio_max] (ends included)
+NOT_COVERED = ("input_limits (saturation)", "large signals (the linearizations hold near their points)",
+               "the simulated plant of simulation.plant")
+MARGIN_WARNING = 0.1              # warn when b may move by less than this (relative) before a loop is unstable
+STABILITY_TOLERANCE = 1e-9        # an eigenvalue this close to the unit circle is on it (fixed modes)
+EDGE_GRID_PER_STATE = 16          # edge search: points on the half circle per loop state, ...
+EDGE_NEAR_CIRCLE = 0.5            # ... more near eigenvalues of the open loop this close to the circle ...
+EDGE_PHASE_STEP = math.pi / 8     # ... and where the phase of G turns more than this between neighbours
+EDGE_REFINEMENTS = 40             # at most this many rounds of that refinement
+EDGE_BISECTIONS = 60              # halvings of each bracket of an edge in theta (to the last bit)
+EDGE_REAL_TOLERANCE = 1e-6        # |Im G| / |G| at an edge: G real there (else a pole of G)
+NOISE_DOUBLINGS = 64              # noise gains: at most 2^64 samples summed ...
+NOISE_TOLERANCE = 1e-12           # ... stopping when the sum grows by less than this, relative
 ZERO_DYNAMICS = ("minimum_phase", "non_minimum_phase", "inconclusive", "none")
 PRECISIONS = ("double", "float")
 NORMAL_RANGE = {"double": (DOUBLE_MIN, DOUBLE_MAX),                              # nonzero magnitudes the
@@ -49,10 +61,64 @@ class DesignChecks:
     stable_ratio_intervals: tuple[tuple[float, float], ...] = ()   # every b/b_hat interval in
                                                         # [0.001, 4] where the loop is stable (added: a
                                                         # working design may be unstable at 1, the paper's is)
+    b_margin: Margin | None = None                 # of the nominal loop over [b_ratio_min, b_ratio_max]
+    plant_loops: tuple[PlantLoopCheck, ...] = ()   # the loop around the plant's linearization, per point
+    plant_notes: tuple[str, ...] = ()              # points that could not be checked on the plant, and why
+    margin: float = math.nan                       # the smallest factor of b_margin and the plant loops'
+    noise_to_input: float = math.nan               # std of u per unit std of white measurement noise
+    input_noise_std: float = math.nan              # predicted std of u for simulation.noise and quantization
+    warnings: tuple[str, ...] = ()                 # passed, but close to an edge or not decided
 
     @property
     def passed(self) -> bool:
         return not self.failures
+
+
+@dataclass(frozen=True)
+class Margin:
+    """The factors by which a loop's gain (b) may fall and rise from its checked range before the loop is
+    unstable; a factor that reaches the scan's end (RATIO_SCAN) is at least that."""
+    down: float
+    up: float
+    down_to_scan_limit: bool
+    up_to_scan_limit: bool
+
+    @property
+    def smallest(self) -> float:
+        return min(self.down, self.up)
+
+
+@dataclass(frozen=True, eq=False)
+class PlantPoint:
+    """The design model linearized at one point (x*, u*) with exact Jacobians, and sampled (ZOH)."""
+    label: str                          # "operating point", "steady state of the command"
+    state: Mapping[str, float]          # x*
+    input: float                        # u*
+    sampled: SampledPlant
+
+
+@dataclass(frozen=True)
+class PlantLinearization:
+    """The points where the loop is checked around the plant itself (toolchain.loop.plant_linearization)."""
+    points: tuple[PlantPoint, ...]
+    notes: tuple[str, ...]              # points that could not be checked, and why
+
+
+@dataclass(frozen=True)
+class PlantLoopCheck:
+    """The exact sampled loop of the law around the plant's linearization at one point."""
+    label: str
+    state: Mapping[str, float]
+    input: float
+    spectral_radius: float
+    moved_radius: float                 # of the eigenvalues other than fixed_modes
+    frequency: float                    # |arg lambda| / Ts of the dominant eigenvalue [rad/s]
+    verdict: str                        # stable | marginal | unstable (LoopSpectrum.verdict)
+    fixed_modes: tuple[complex, ...]    # the plant's modes on the unit circle that no controller moves
+    stable_gain_intervals: tuple[tuple[float, float], ...]   # factors on the plant's B in RATIO_SCAN where
+                                                             # stable (the loop depends on B / b_hat only)
+    margin: Margin | None               # of the factor 1 in its stable interval; None if unstable
+    noise_to_input: float               # std of u per unit std of white measurement noise; nan if unstable
 
 
 @dataclass(frozen=True)
@@ -77,12 +143,13 @@ class Design:
 # ---------------------------------------------------------------- the design
 
 def make_design(plant: PlantSpec, relative_degree: int, b_function: BFunction, zero_dynamics: str,
-                force: bool = False) -> Design:
+                force: bool = False, linearize: Callable[[Design], PlantLinearization] | None = None) -> Design:
     """The validated, checked design of `plant`.
 
     `b_function(points)` evaluates b(x) = L_g L_f^(r-1) h (parameters at nominal values) at the
     rows of `points` (shape (m, n_states), states in `plant.states` order) and returns shape (m,).
-    `zero_dynamics` is the analysis' classification.
+    `zero_dynamics` is the analysis' classification. `linearize(design)` gives the plant's linearizations
+    for the check on the plant (toolchain.loop.plant_linearization); without it that check is not done.
 
     A design that cannot be built (wrong lengths, unstable reference model or observer, alpha
     outside (0, 1], b_hat = 0, delays that are not whole multiples of the sample time, unknown
@@ -138,7 +205,8 @@ def make_design(plant: PlantSpec, relative_degree: int, b_function: BFunction, z
                             failures=("not checked yet",)),
     )
     _check_representable(plant, unchecked)
-    design = replace(unchecked, checks=check_design(plant, unchecked, b_function, zero_dynamics))
+    linearization = linearize(unchecked) if linearize is not None else None
+    design = replace(unchecked, checks=check_design(plant, unchecked, b_function, zero_dynamics, linearization))
     if design.checks.failures and not force:
         raise plant.error("design", "the design fails its checks:\n  - "
                           + "\n  - ".join(design.checks.failures))
@@ -163,7 +231,11 @@ def _monic_from_poles(plant: PlantSpec, key: str, poles: Sequence[complex]) -> t
             raise plant.error(key, f"the complex pole {_complex_text(p)} has no conjugate "
                                    f"{_complex_text(p.conjugate())}: complex poles must come in conjugate pairs")
         unmatched.remove(mates[0])
-    polynomial = np.poly(np.array(poles, dtype=complex))
+    with np.errstate(over="ignore", invalid="ignore"):
+        polynomial = np.poly(np.array(poles, dtype=complex))
+    if not np.all(np.isfinite(polynomial)):          # poles of 1e200: their product overflows
+        raise plant.error(key, "the polynomial of these poles has a coefficient beyond the range of a double "
+                               "(about 1.8e308); use smaller poles")
     return tuple(float(c.real) for c in polynomial[1:])
 
 
@@ -237,18 +309,27 @@ def _complex_text(value: complex) -> str:
 
 # ---------------------------------------------------------------- the checks
 
-def check_design(plant: PlantSpec, design: Design, b_function: BFunction, zero_dynamics: str) -> DesignChecks:
-    """The three checks of a design; each failure is one sentence in `failures`.
+def check_design(plant: PlantSpec, design: Design, b_function: BFunction, zero_dynamics: str,
+                 linearization: PlantLinearization | None = None) -> DesignChecks:
+    """The checks of a design; each failure is one sentence in `failures`.
 
     1. b(x)/b_hat over the check region: `design.check_region` of the plant file (state: [lo, hi];
        states not named stay at the operating point), or by default the operating point +/- 1 in
        every state. Sampled on a grid (at most 4096 points, odd per axis so a symmetric box's
        centre is on it) plus 1000 uniform random points (seed 0). b(x) must be finite there.
-    2. The exact discrete closed loop (`closed_loop_matrix`): the intervals of b/b_hat where its
-       spectral radius is < 1 (`stable_ratio_intervals`), and the worst spectral radius over the
-       sampled b/b_hat range, which must lie inside one stable interval. Linear: input_limits are
-       ignored.
-    3. The zero dynamics must not be non-minimum-phase.
+    2. The nominal loop: the exact sampled loop of TDC + TDO around y^(r) = b u (`sampled_loop`,
+       ZOH). The intervals of b/b_hat where it is stable (`stable_ratio_intervals`); the sampled
+       b/b_hat range must lie inside one. The spectral radius at REGION_RATIO_SAMPLES ratios over the
+       range. Covers how b(x) varies over the region; leaves out a(x), all the plant's other dynamics.
+    3. The plant loop: the same law around the plant's own linearization at each point of
+       `linearization` (the operating point and the steady state of the command, toolchain.loop):
+       no eigenvalue on or outside the unit circle but the plant's hidden modes on it (then the
+       verdict is marginal, a warning). Exact for a linear plant. Without `linearization`: not done.
+    4. The zero dynamics must not be non-minimum-phase.
+    All are linear: input_limits, large signals and the simulated plant (simulation.plant) are not
+    covered. Also reported: the margins (how far b may move before a loop is unstable; a warning
+    within MARGIN_WARNING of an edge) and the noise gain of the loop (std of u per unit of white
+    measurement noise) with the std of u it predicts for simulation.noise and quantization.
     """
     region = _check_region(plant)
     points = _sample_region([region[str(x)] for x in plant.states])
@@ -258,36 +339,139 @@ def check_design(plant: PlantSpec, design: Design, b_function: BFunction, zero_d
     b_ratio_min = float(ratios.min()) if ratios.size else math.nan
     b_ratio_max = float(ratios.max()) if ratios.size else math.nan
     region_text = _region_text(region)
-    failures = []
+    failures, warnings = [], []
 
     if not finite.all():
         example = ", ".join(f"{x} = {v:.4g}" for x, v in zip(plant.states, points[np.argmin(finite)]))
         failures.append(f"b(x) is not finite at {np.count_nonzero(~finite)} of {len(points)} sampled points of "
                         f"the check region {region_text} (for example at {example}).")
 
-    radius = _spectral_radius_function(design)
-    intervals = stable_ratio_intervals(design)
-    spectral_radius_max = math.nan
+    nominal = sampled_loop(design, integrator_chain(design))
+    law = law_modes(nominal)
+    samples = list(np.linspace(b_ratio_min, b_ratio_max, REGION_RATIO_SAMPLES)) if ratios.size else []
+    stability = gain_stability(nominal, samples, law=law)
+    intervals = tuple((float(lo), float(hi)) for lo, hi in stability.intervals)
+    spectral_radius_max, b_margin = math.nan, None
     if ratios.size:
-        scan = _scan_ratios()
-        samples = np.concatenate((np.linspace(b_ratio_min, b_ratio_max, REGION_RATIO_SAMPLES),
-                                  scan[(scan > b_ratio_min) & (scan < b_ratio_max)]))
-        spectral_radius_max = max(radius(q) for q in samples)
-        inside = any(lo < b_ratio_min and b_ratio_max < hi for lo, hi in intervals)
-        if spectral_radius_max >= 1 or not inside:
+        spectral_radius_max = max(spectrum.spectral_radius for spectrum in stability.spectra.values())
+        around = [(lo, hi) for lo, hi in intervals if lo < b_ratio_min and b_ratio_max < hi]
+        if around and all(spectrum.stable for spectrum in stability.spectra.values()):
+            b_margin = _margin(around[0], b_ratio_min, b_ratio_max)
+            warnings += _margin_warning("the nominal loop y^(r) = b u over the check region", b_margin)
+        else:
             failures.append(f"b(x)/b_hat ranges over [{b_ratio_min:.4g}, {b_ratio_max:.4g}] in the check region "
                             f"{region_text}, but the exact discrete loop is {_stability_text(intervals)} "
                             f"(spectral radius up to {spectral_radius_max:.6g})"
                             f"{_b_hat_hint(design.b_hat, b_ratio_min, b_ratio_max, intervals)}.")
 
+    plant_loops = tuple(_plant_loop_check(design, point, law) for point in
+                        (linearization.points if linearization else ()))
+    for loop in plant_loops:
+        where = f"the {loop.label} ({_point_text(loop.state, loop.input)})"
+        if loop.verdict == "unstable":
+            failures.append(f"The sampled loop around the plant's linearization at {where} is unstable: spectral "
+                            f"radius {loop.spectral_radius:.6g} (a mode at {loop.frequency:.4g} rad/s)"
+                            f"{_plant_hint(design.b_hat, loop.stable_gain_intervals)}.")
+        if loop.verdict == "marginal":
+            modes = ", ".join(f"z = {_complex_text(mode)}" for mode in loop.fixed_modes)
+            warnings.append(f"At {where} the plant has modes on the unit circle that no controller moves ({modes}): "
+                            f"the loop is stable only in the linear sense; the check cannot decide those modes.")
+        if loop.margin is not None:
+            warnings += _margin_warning(f"the loop around the plant at {where}", loop.margin)
+
     if zero_dynamics == "non_minimum_phase":
         failures.append("The zero dynamics are non-minimum-phase (an eigenvalue of the linearized zero dynamics "
                         "has positive real part): input/output linearization would make the internal states diverge.")
 
+    margins = [b_margin, *(loop.margin for loop in plant_loops)]
+    noise = _noise_to_input(plant, design, nominal, b_function, plant_loops)
+    sigma = measurement_noise_std(plant)
     return DesignChecks(region=region, b_ratio_min=b_ratio_min, b_ratio_max=b_ratio_max,
                         stable_ratio_interval=next(((lo, hi) for lo, hi in intervals if lo <= 1 <= hi), None),
                         spectral_radius_max=float(spectral_radius_max), zero_dynamics=zero_dynamics,
-                        failures=tuple(failures), stable_ratio_intervals=intervals)
+                        failures=tuple(failures), stable_ratio_intervals=intervals, b_margin=b_margin,
+                        plant_loops=plant_loops, plant_notes=linearization.notes if linearization else
+                        ("not checked: no linearization of the plant was given",),
+                        margin=math.nan if None in margins else min(m.smallest for m in margins),
+                        noise_to_input=noise,
+                        input_noise_std=noise * sigma if sigma is not None else math.nan,
+                        warnings=tuple(warnings))
+
+
+def _plant_loop_check(design: Design, point: PlantPoint, law: np.ndarray) -> PlantLoopCheck:
+    """Check 3 at one point: the loop around point.sampled, its stable factors on B, margin and noise gain."""
+    loop = sampled_loop(design, point.sampled)
+    stability = gain_stability(loop, [1.0], law=law)
+    spectrum = stability.spectra[1.0]
+    interval = next(((lo, hi) for lo, hi in stability.intervals if lo < 1 < hi), None)
+    noise = (stationary_gain(loop.matrix(1.0), loop.noise_column, loop.input_row) if spectrum.stable
+             else math.nan)
+    finite = math.isfinite(spectrum.spectral_radius)
+    return PlantLoopCheck(
+        label=point.label, state=dict(point.state), input=float(point.input) + 0.0,      # + 0.0: no -0
+        spectral_radius=spectrum.spectral_radius, moved_radius=spectrum.moved_radius,
+        frequency=abs(float(np.angle(spectrum.dominant))) / design.sample_time if finite else math.nan,
+        verdict=spectrum.verdict, fixed_modes=spectrum.fixed_modes,
+        stable_gain_intervals=tuple((float(lo), float(hi)) for lo, hi in stability.intervals),
+        margin=_margin(interval, 1.0, 1.0) if interval and spectrum.stable else None, noise_to_input=noise)
+
+
+def _point_text(state: Mapping[str, float], u: float) -> str:
+    return ", ".join(f"{x} = {v:.4g}" for x, v in state.items()) + f"; u = {u:.4g}"
+
+
+def _plant_hint(b_hat: float, intervals: Sequence[tuple[float, float]]) -> str:
+    """Which b_hat would make a plant loop stable: scaling the plant's B by q is dividing b_hat by q."""
+    if not intervals:
+        low, high = sorted((b_hat / RATIO_SCAN[1], b_hat / RATIO_SCAN[0]))
+        return f"; it is unstable for every b_hat from {low:.4g} to {high:.4g}"
+    ranges = " or ".join("between {:.4g} and {:.4g}".format(*sorted((b_hat / hi, b_hat / lo))) for lo, hi in intervals)
+    return f"; it would be stable with b_hat {ranges} (other checks aside)"
+
+
+def _margin(interval: tuple[float, float], low: float, high: float) -> Margin:
+    """How far [low, high] may move inside the stable `interval`."""
+    lo, hi = interval
+    return Margin(float(low / lo), float(hi / high), bool(lo <= RATIO_SCAN[0]), bool(hi >= RATIO_SCAN[1]))
+
+
+def _margin_warning(what: str, margin: Margin) -> list[str]:
+    """A warning where a loop is within MARGIN_WARNING of a stability edge."""
+    close = [f"fall by a factor {margin.down:.4g}"
+             if margin.down * (1 - MARGIN_WARNING) < 1 and not margin.down_to_scan_limit else "",
+             f"rise by a factor {margin.up:.4g}" if margin.up < 1 + MARGIN_WARNING and not margin.up_to_scan_limit else ""]
+    close = [text for text in close if text]
+    if not close:
+        return []
+    return [f"{what[0].upper()}{what[1:]} is within {MARGIN_WARNING:.0%} of a stability edge: b may only "
+            f"{' and '.join(close)} before it is unstable."]
+
+
+def _noise_to_input(plant: PlantSpec, design: Design, nominal: SampledLoop, b_function: BFunction,
+                    plant_loops: Sequence[PlantLoopCheck]) -> float:
+    """The largest noise gain of the plant loops; without them, the nominal loop's at b(x0)."""
+    gains = [loop.noise_to_input for loop in plant_loops if loop.verdict != "unstable"]
+    if plant_loops:
+        return max(gains) if len(gains) == len(plant_loops) else math.nan
+    with np.errstate(all="ignore"):
+        ratio = float(np.ravel(b_function(np.array([plant.x0], dtype=float)))[0]) / design.b_hat
+    if not (math.isfinite(ratio) and loop_spectrum(nominal, ratio).stable):
+        return math.nan
+    return stationary_gain(nominal.matrix(ratio), nominal.noise_column, nominal.input_row)
+
+
+def measurement_noise_std(plant: PlantSpec) -> float | None:
+    """The std of the measurement error of `simulate`: simulation.noise (uniform of amplitude A: A / sqrt(3);
+    gaussian: A) and simulation.plant.quantization q (q / sqrt(12)), independent; None where there is none."""
+    simulation = plant.simulation
+    if simulation is None:
+        return None
+    parts = []
+    if simulation.noise_amplitude > 0:
+        parts.append(simulation.noise_amplitude / (math.sqrt(3.0) if simulation.noise_kind == "uniform" else 1.0))
+    if simulation.plant is not None and simulation.plant.quantization:
+        parts.append(simulation.plant.quantization / math.sqrt(12.0))
+    return math.sqrt(sum(part ** 2 for part in parts)) if parts else None
 
 
 def _check_region(plant: PlantSpec) -> dict[str, tuple[float, float]]:
@@ -405,80 +589,292 @@ def closed_loop_matrix(design: Design, b: float) -> np.ndarray:
     return matrix
 
 
-def _minimal_loop_matrices(design: Design) -> tuple[np.ndarray, np.ndarray]:
-    """(N0, N1), N0 + b N1: the loop of closed_loop_matrix on [plant, zhat, v_{k-1} ... v_{k-D}], v = u - w / b_hat.
+@dataclass(frozen=True, eq=False)
+class SampledPlant:
+    """x_{k+1} = ad x_k + bd u_k, y_k = c x_k: a linear plant under a zero-order hold."""
+    ad: np.ndarray      # (n, n)
+    bd: np.ndarray      # (n,)
+    c: np.ndarray       # (n,)
+
+
+def integrator_chain(design: Design) -> SampledPlant:
+    """y^(r) = b_hat u under a zero-order hold: the nominal plant of the checks at b = b_hat."""
+    ad, bd = zoh_integrator_chain(design.relative_degree, design.sample_time)
+    c = np.zeros(design.relative_degree)
+    c[0] = 1.0
+    return SampledPlant(ad, design.b_hat * bd, c)
+
+
+@dataclass(frozen=True, eq=False)
+class SampledLoop:
+    """The exact sampled loop of TDC + TDO (ERRATA.md, command 0, no input limits) around a SampledPlant
+    whose input is multiplied by `gain`: X_{k+1} = matrix(gain) X_k, X = [x, zhat, v_{k-1} ... v_{k-D}].
+
+    Around y^(r) = b_hat u the gain is b/b_hat; around a plant's linearization it scales its B.
+    """
+    base: np.ndarray            # the loop at gain 0 (the plant's input cut)
+    input_column: np.ndarray    # bd in the plant rows: where gain * u_k enters X_{k+1}
+    input_row: np.ndarray       # u_k = input_row @ X_k
+    noise_column: np.ndarray    # where a measurement error n_k (y_k + n_k is measured) enters X_{k+1}
+    core: int                   # n + r: the states before the delay line of v
+    plant_order: int            # n
+    hidden_modes: tuple[complex, ...] = ()   # the plant's modes on the unit circle no controller moves
+
+    def matrix(self, gain: float) -> np.ndarray:
+        with np.errstate(all="ignore"):          # extreme numbers give non-finite entries: unstable
+            return self.base + gain * np.outer(self.input_column, self.input_row)
+
+    def transfer(self, theta: np.ndarray) -> np.ndarray:
+        """G(z) = input_row (z I - base)^-1 input_column at z = e^(i theta), so that
+        det(z I - matrix(q)) = det(z I - base) (1 - q G(z)) (the matrix determinant lemma).
+
+        The delay line is eliminated: entry j of (z I - base)^-1 input_column is z^-j times entry 0
+        (its rows only shift), so each z costs one solve of n + r + 1 equations, not of the whole loop.
+        """
+        m = self.core
+        line = self.base[:m + 1, m:]                     # what the core and v_k read of the delay line
+        read = np.flatnonzero(np.any(line != 0, axis=0) | (self.input_row[m:] != 0))   # (entries d-1, ds-1)
+        theta = np.asarray(theta, dtype=float)
+        z = np.exp(1j * theta)
+        powers = np.exp(-1j * np.outer(theta, read))     # z^-j for the entries j read
+        systems = np.zeros((len(theta), m + 1, m + 1), dtype=complex)
+        systems[:, :m, :m] = z[:, np.newaxis, np.newaxis] * np.eye(m) - self.base[:m, :m]
+        systems[:, :m, m] = -powers @ line[:m, read].T
+        systems[:, m, :m] = -self.base[m, :m]
+        systems[:, m, m] = z - powers @ line[m, read]
+        right = np.zeros((len(theta), m + 1, 1), dtype=complex)
+        right[:, :m, 0] = self.input_column[:m]
+        with np.errstate(all="ignore"):
+            solution = _solve_each(systems, right)
+            return solution[:, :m] @ self.input_row[:m] + (powers @ self.input_row[m:][read]) * solution[:, m]
+
+
+def _solve_each(systems: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """Solutions of a stack of linear systems; NaN for one that is singular (z an eigenvalue of the loop)."""
+    try:
+        return np.linalg.solve(systems, right)[:, :, 0]
+    except np.linalg.LinAlgError:
+        solution = np.full(right.shape[:2], np.nan, dtype=complex)
+        for i, (system, column) in enumerate(zip(systems, right)):
+            try:
+                solution[i] = np.linalg.solve(system, column)[:, 0]
+            except np.linalg.LinAlgError:
+                pass
+        return solution
+
+
+def sampled_loop(design: Design, plant: SampledPlant) -> SampledLoop:
+    """The loop of closed_loop_matrix around `plant`, on [x, zhat, v_{k-1} ... v_{k-D}], v = u - w / b_hat.
 
     The TDC reads u_{k-d} - w_{k-d} / b_hat and the TDO reads -b_hat (u_{k-ds} - w_{k-ds} / b_hat),
-    so one delay line of v carries all the loop needs:
+    so one delay line of v carries all the law needs:
         u_k = v_{k-d} + (sum_i a_mi zhat_i,k) / b_hat,   v_k = (1 - alpha) u_k + alpha v_{k-ds} - K_r e_k / b_hat.
-    Its eigenvalues are those of closed_loop_matrix less D zeros (what of the u and w histories
-    v does not carry is only shifted out of the delay lines): the same spectral radius, on about
-    half the states, so the scans below cost an eighth.
+    The plant sees only u_k and the law only y_k = c x_k, so this holds for any plant. Its eigenvalues
+    are those of the full loop (u and w histories) less D zeros (what of those histories v does not
+    carry is only shifted out): the same spectral radius on about half the states.
     """
     r, d, ds = design.relative_degree, design.tdc_delay_samples, design.tdo_delay_samples
-    ts, alpha, b_hat = design.sample_time, design.alpha, design.b_hat
-    history = max(d, ds)
-    size = 2 * r + history
-    plant, observer = np.arange(r), np.arange(r, 2 * r)
-    v_past = 2 * r + np.arange(history)                  # v_past[j] holds v_{k-1-j}
-    unit = np.eye(size)
-
-    e = unit[observer[0]] - unit[plant[0]]
-    with np.errstate(over="ignore", invalid="ignore"):    # extreme numbers: non-finite entries, radius inf
+    ts, alpha, b_hat, gains = design.sample_time, design.alpha, design.b_hat, design.tdo_gains
+    n, history = len(plant.c), max(d, ds)
+    size = n + r + history
+    states, observer, v_past = np.arange(n), n + np.arange(r), n + r + np.arange(history)
+    unit = np.eye(size + 1)                             # entry `size` is the measurement error n_k
+    e = unit[observer[0]] - plant.c @ unit[states] - unit[size]
+    with np.errstate(over="ignore", invalid="ignore"):  # extreme numbers: non-finite entries, unstable
         u = unit[v_past[d - 1]] + sum(a * unit[observer[i]]
                                       for i, a in enumerate(design.reference_coefficients)) / b_hat
-        w = alpha * b_hat * (u - unit[v_past[ds - 1]]) + design.tdo_gains[-1] * e
-        v = (1 - alpha) * u + alpha * unit[v_past[ds - 1]] - design.tdo_gains[-1] * e / b_hat
-
-    ad, bd = zoh_integrator_chain(r, ts)
-    n0 = np.zeros((size, size))
-    n1 = np.zeros((size, size))
-    n0[np.ix_(plant, plant)] = ad
-    n1[plant] = np.outer(bd, u)
+        w = alpha * b_hat * (u - unit[v_past[ds - 1]]) + gains[-1] * e
+        v = (1 - alpha) * u + alpha * unit[v_past[ds - 1]] - gains[-1] * e / b_hat
+    rows = np.zeros((size, size + 1))
+    rows[np.ix_(states, states)] = plant.ad
     for i in range(r - 1):
-        n0[observer[i]] = unit[observer[i]] + ts * (unit[observer[i + 1]] + design.tdo_gains[i] * e)
-    n0[observer[r - 1]] = unit[observer[r - 1]] + ts * w
-    n0[v_past[0]] = v
+        rows[observer[i]] = unit[observer[i]] + ts * (unit[observer[i + 1]] + gains[i] * e)
+    rows[observer[r - 1]] = unit[observer[r - 1]] + ts * w
+    rows[v_past[0]] = v
     for j in range(1, history):
-        n0[v_past[j]] = unit[v_past[j - 1]]
-    return n0, n1
+        rows[v_past[j]] = unit[v_past[j - 1]]
+    column = np.zeros(size)
+    column[states] = plant.bd
+    return SampledLoop(base=rows[:, :size], input_column=column, input_row=u[:size], noise_column=rows[:, size],
+                       core=n + r, plant_order=n, hidden_modes=hidden_modes_on_circle(plant))
 
 
-def spectral_radius(design: Design, ratio: float) -> float:
-    """Spectral radius of the exact discrete loop for b = ratio * b_hat."""
-    return _spectral_radius_function(design)(ratio)
+def _eigenvalues(matrix: np.ndarray) -> np.ndarray:
+    """Every eigenvalue solve of the checks goes through here (the tests count them)."""
+    return np.linalg.eigvals(matrix)
 
 
-def _spectral_radius_function(design: Design) -> Callable[[float], float]:
-    """b/b_hat -> spectral radius of the exact discrete loop (computed on the minimal state)."""
-    n0, n1 = _minimal_loop_matrices(design)
+@dataclass(frozen=True)
+class LoopSpectrum:
+    """The eigenvalues of a sampled loop at one gain that decide its stability."""
+    spectral_radius: float             # the largest modulus of all eigenvalues
+    dominant: complex                  # an eigenvalue of that modulus
+    fixed_modes: tuple[complex, ...]   # on the unit circle and moved by no gain (see loop_spectrum)
+    moved_radius: float                # the largest modulus of the others
 
-    def radius(ratio: float) -> float:
-        with np.errstate(all="ignore"):
-            matrix = n0 + ratio * design.b_hat * n1
-        if not np.all(np.isfinite(matrix)):       # numbers so extreme that the loop overflows
-            return math.inf
-        return float(np.max(np.abs(np.linalg.eigvals(matrix))))
-    return radius
+    @property
+    def verdict(self) -> str:
+        """stable (every eigenvalue inside the unit circle), marginal (only fixed modes on it), unstable."""
+        if self.moved_radius >= 1:
+            return "unstable"
+        return "marginal" if self.fixed_modes else "stable"
+
+    @property
+    def stable(self) -> bool:
+        """Not unstable: a marginal loop is stable in the linear sense, but not asymptotically."""
+        return self.verdict != "unstable"
 
 
-def _scan_ratios() -> np.ndarray:
-    """Log-spaced b/b_hat over RATIO_SCAN (about 0.8 % apart), 1 included."""
-    scan = np.geomspace(RATIO_SCAN[0], RATIO_SCAN[1], RATIO_SCAN_POINTS)
-    return np.unique(np.concatenate((scan, [1.0])))
+def loop_spectrum(loop: SampledLoop, gain: float) -> LoopSpectrum:
+    """The spectral radius of loop.matrix(gain), and its fixed modes on the unit circle.
 
-
-def stable_ratio_intervals(design: Design) -> tuple[tuple[float, float], ...]:
-    """The intervals of b/b_hat in [0.001, 4] where the exact discrete loop is stable.
-
-    A log-spaced scan (about 0.8 % apart), each edge then bisected to 1e-9 relative; an edge at
-    0.001 or 4 is the scan limit, not a stability limit. The loop depends on b and b_hat only
-    through b/b_hat (scale u by b_hat), so the intervals hold for any b_hat.
+    A fixed mode is an eigenvalue within STABILITY_TOLERANCE of the unit circle that is a hidden mode
+    of the plant (loop.hidden_modes): the same for every gain and b_hat, like the pressure mode of the
+    pneumatic cylinder that u = 0 leaves where it is. Any other eigenvalue on or outside the circle is unstable.
     """
-    radius = _spectral_radius_function(design)
+    matrix = loop.matrix(gain)
+    if not np.all(np.isfinite(matrix)):
+        return LoopSpectrum(math.inf, complex(math.inf), (), math.inf)
+    eigenvalues = _eigenvalues(matrix)
+    moduli = np.abs(eigenvalues)
+    fixed = np.zeros(len(eigenvalues), dtype=bool)
+    for mode in loop.hidden_modes:                      # each hidden mode accounts for one eigenvalue
+        distance = np.where(fixed, math.inf, np.abs(eigenvalues - mode))
+        if distance.min() <= STABILITY_TOLERANCE:
+            fixed[np.argmin(distance)] = True
+    moved = moduli[~fixed]
+    top = int(np.argmax(moduli))
+    return LoopSpectrum(float(moduli[top]), complex(eigenvalues[top]), tuple(complex(mode) for mode in eigenvalues[fixed]),
+                        float(moved.max()) if moved.size else 0.0)
 
-    def stable(ratio: float) -> bool:
-        return radius(ratio) < 1
+
+def hidden_modes_on_circle(plant: SampledPlant) -> tuple[complex, ...]:
+    """The eigenvalues of plant.ad within STABILITY_TOLERANCE of the unit circle that its input cannot move
+    or its output does not see (the PBH test: [mu I - ad, bd] or [mu I - ad; c] loses rank, relative to
+    |ad| with bd and c scaled to it). No controller moves them: a loop around this plant has them too."""
+    eigenvalues = np.linalg.eigvals(plant.ad)
+    scale = max(1.0, float(np.linalg.norm(plant.ad, 2)))
+    unit = lambda v: v / np.linalg.norm(v) * scale if np.linalg.norm(v) > 0 else v
+    smallest = lambda m: float(np.linalg.svd(m, compute_uv=False)[-1])
+    hidden = []
+    for mode in eigenvalues[np.abs(np.abs(eigenvalues) - 1) <= STABILITY_TOLERANCE]:
+        shifted = mode * np.eye(len(plant.ad)) - plant.ad
+        if min(smallest(np.hstack((shifted, unit(plant.bd)[:, np.newaxis]))),
+               smallest(np.vstack((shifted, unit(plant.c)[np.newaxis, :])))) <= STABILITY_TOLERANCE * scale:
+            hidden.append(complex(mode))
+    return tuple(hidden)
+
+
+@dataclass(frozen=True)
+class GainStability:
+    """Where a sampled loop is stable as its gain moves over a scan, and its spectrum at requested gains."""
+    intervals: tuple[tuple[float, float], ...]   # open intervals of the gain where the loop is stable
+    spectra: Mapping[float, LoopSpectrum]        # at the gains asked for
+    eigenvalue_solves: int
+
+
+def gain_stability(loop: SampledLoop, at: Sequence[float] = (), scan: tuple[float, float] = RATIO_SCAN,
+                   law: np.ndarray | None = None) -> GainStability:
+    """The intervals of the gain q in `scan` where loop.matrix(q) is stable, found from its edges.
+
+    The loop matrix is base + q b c^T with b c^T of rank one, so det(z I - matrix(q)) =
+    det(z I - base) (1 - q G(z)): an eigenvalue is on the unit circle at z = e^(i theta) exactly where
+    q = 1 / G(e^(i theta)), a real number. The edges are found on the half circle (the loop is real):
+    G on a grid (EDGE_GRID_PER_STATE points per loop state, more near the eigenvalues of `base` close to
+    the circle, and more wherever the phase of G turns by more than EDGE_PHASE_STEP between neighbours),
+    each sign change of Im G bisected to the last bit of theta, and q = 1 / G kept where it is real,
+    positive and inside the scan; z = 1 and z = -1 give an edge where G is finite there. One eigenvalue
+    solve per sub-interval between edges (at a gain of `at` inside it where there is one) says whether
+    the loop is stable there; neighbours of the same verdict merge. An edge at a scan limit is the
+    limit, not a stability edge. `law`: the law's own eigenvalues (law_modes), the same around every
+    plant of one design, computed here where not given.
+    """
+    low, high = scan
+    wanted = sorted(set(float(q) for q in at))
+    if not np.all(np.isfinite(loop.base)):           # numbers so extreme that the loop overflows
+        return GainStability((), {q: loop_spectrum(loop, q) for q in wanted}, 0)
+    solves = int(law is None)
+    law = law_modes(loop) if law is None else law
+    open_loop = np.concatenate((np.linalg.eigvals(loop.base[:loop.plant_order, :loop.plant_order]), law))
+    edges = sorted(set(q for q in _edge_gains(loop, open_loop) if low < q < high))
+    bounds = [low, *edges, high]
+    spectra: dict[float, LoopSpectrum] = {}
+    stable_parts = []
+    for lo, hi in zip(bounds[:-1], bounds[1:]):
+        inside = [q for q in wanted if lo < q < hi]
+        sample = inside[0] if inside else math.sqrt(lo * hi)
+        spectra[sample] = loop_spectrum(loop, sample)
+        stable_parts.append(spectra[sample].stable)
+    for q in wanted:
+        if q not in spectra:
+            spectra[q] = loop_spectrum(loop, q)
+    intervals = []
+    for (lo, hi), stable in zip(zip(bounds[:-1], bounds[1:]), stable_parts):
+        if not stable:
+            continue
+        if intervals and intervals[-1][1] == lo:
+            intervals[-1] = (intervals[-1][0], hi)
+        else:
+            intervals.append((lo, hi))
+    solves += sum(math.isfinite(spectrum.spectral_radius) for spectrum in spectra.values())
+    return GainStability(tuple(intervals), {q: spectra[q] for q in wanted}, solves)
+
+
+def law_modes(loop: SampledLoop) -> np.ndarray:
+    """The eigenvalues of the law alone (observer and delay line, the plant's input cut): with those of
+    the plant they are the open loop's (the loop at gain 0 is block triangular)."""
+    block = loop.base[loop.plant_order:, loop.plant_order:]
+    return _eigenvalues(block) if np.all(np.isfinite(block)) else np.full(len(block), complex(math.nan))
+
+
+def _edge_gains(loop: SampledLoop, open_loop_modes: np.ndarray) -> list[float]:
+    """Every positive real q = 1 / G(e^(i theta)), theta in [0, pi]: the gains where an eigenvalue of the
+    loop is on the unit circle (see gain_stability)."""
+    size = len(loop.base)
+    grid = np.linspace(0.0, math.pi, EDGE_GRID_PER_STATE * size + 1)[1:-1]
+    spacing = grid[0]
+    near = open_loop_modes[np.abs(np.abs(open_loop_modes) - 1) < EDGE_NEAR_CIRCLE]
+    offsets = spacing * 2.0 ** -np.arange(1, 60)       # down to a sixteenth of each mode's distance to the circle
+    closer = offsets[np.newaxis, :] > np.abs(np.abs(near) - 1)[:, np.newaxis] / 16
+    centres = np.abs(np.angle(near))[:, np.newaxis]
+    extra = np.concatenate(((centres - offsets)[closer], (centres + offsets)[closer]))
+    ends = spacing * 2.0 ** -np.arange(1, 50)             # towards z = 1 and z = -1 (poles of G sit there)
+    theta = np.unique(np.clip(np.concatenate((grid, extra, ends, math.pi - ends)), 1e-15, math.pi - 1e-15))
+    values = loop.transfer(theta)
+    for _ in range(EDGE_REFINEMENTS):
+        turn = np.abs(np.angle(values[1:] / values[:-1]))
+        coarse = ~np.isfinite(turn) | (turn > EDGE_PHASE_STEP)
+        coarse &= np.diff(theta) > 1e-13
+        if not coarse.any():
+            break
+        middle = (theta[:-1][coarse] + theta[1:][coarse]) / 2
+        order = np.argsort(np.concatenate((theta, middle)))
+        theta = np.concatenate((theta, middle))[order]
+        values = np.concatenate((values, loop.transfer(middle)))[order]
+    finite = np.isfinite(values)
+    change = finite[:-1] & finite[1:] & (np.sign(values.imag[:-1]) != np.sign(values.imag[1:]))
+    lower, upper = theta[:-1][change], theta[1:][change]
+    sign_lower = np.sign(values.imag[:-1][change])
+    for _ in range(EDGE_BISECTIONS):
+        middle = (lower + upper) / 2
+        same = np.sign(loop.transfer(middle).imag) == sign_lower
+        lower, upper = np.where(same, middle, lower), np.where(same, upper, middle)
+    crossings = loop.transfer((lower + upper) / 2)
+    real = np.isfinite(crossings) & (np.abs(crossings.imag) <= EDGE_REAL_TOLERANCE * np.abs(crossings))
+    gains = [1.0 / g.real for g in crossings[real] if g.real > 0]
+    for theta_end in (0.0, math.pi):                    # z = 1 and z = -1, where G is real
+        end = complex(loop.transfer(np.array([theta_end]))[0])
+        if np.isfinite(end) and end.real > 0:          # (NaN: a pole of G there, q = 0)
+            gains.append(1.0 / end.real)
+    return gains
+
+
+def scan_gain_intervals(loop: SampledLoop, scan: tuple[float, float] = RATIO_SCAN) -> tuple[tuple[float, float], ...]:
+    """The stable intervals of the gain by brute force: a log-spaced scan (RATIO_SCAN_POINTS, about 0.8 %
+    apart) with every edge bisected to 1e-9 relative: one eigenvalue solve per point, some 1,300 in all.
+    What gain_stability did before it found the edges; kept to test and benchmark it against."""
+    def stable(gain: float) -> bool:
+        return loop_spectrum(loop, gain).stable
 
     def edge(good: float, bad: float) -> float:
         while abs(good - bad) > RATIO_EDGE_TOLERANCE * good:
@@ -486,16 +882,52 @@ def stable_ratio_intervals(design: Design) -> tuple[tuple[float, float], ...]:
             good, bad = (middle, bad) if stable(middle) else (good, middle)
         return good
 
-    scan = _scan_ratios()
-    flags = [stable(q) for q in scan]
+    points = np.unique(np.concatenate((np.geomspace(scan[0], scan[1], RATIO_SCAN_POINTS), [1.0])))
+    flags = [stable(q) for q in points]
     intervals = []
     for i, flag in enumerate(flags):
         if flag and (i == 0 or not flags[i - 1]):
-            start = float(scan[0]) if i == 0 else edge(float(scan[i]), float(scan[i - 1]))
+            start = float(points[0]) if i == 0 else edge(float(points[i]), float(points[i - 1]))
         if flag and (i == len(flags) - 1 or not flags[i + 1]):
-            end = float(scan[-1]) if i == len(flags) - 1 else edge(float(scan[i]), float(scan[i + 1]))
+            end = float(points[-1]) if i == len(flags) - 1 else edge(float(points[i]), float(points[i + 1]))
             intervals.append((start, end))
     return tuple(intervals)
+
+
+def spectral_radius(design: Design, ratio: float) -> float:
+    """Spectral radius of the exact discrete loop on y^(r) = b u for b = ratio * b_hat."""
+    return loop_spectrum(sampled_loop(design, integrator_chain(design)), ratio).spectral_radius
+
+
+def stable_ratio_intervals(design: Design) -> tuple[tuple[float, float], ...]:
+    """The intervals of b/b_hat in [0.001, 4] where the exact discrete loop on y^(r) = b u is stable.
+
+    Found from their edges (gain_stability), each to about 1e-12 relative; an edge at 0.001 or 4 is
+    the scan limit, not a stability limit. The loop depends on b and b_hat only through b/b_hat
+    (scale u by b_hat), so the intervals hold for any b_hat.
+    """
+    return gain_stability(sampled_loop(design, integrator_chain(design))).intervals
+
+
+def stationary_gain(matrix: np.ndarray, column: np.ndarray, row: np.ndarray) -> float:
+    """sqrt(sum_{k >= 0} (row matrix^k column)^2): the standard deviation of row @ X_k in
+    X_{k+1} = matrix X_k + column n_k for white n_k of unit variance, once settled.
+
+    Summed by doubling, P_2m = P_m + A^m P_m (A^m)^T (P_m the sum of the first m terms), until the
+    sum no longer grows: about log2 of the settling samples steps. inf where it does not settle.
+    """
+    covariance, power = np.outer(column, column), matrix.copy()
+    total = float(row @ covariance @ row)
+    for doubling in range(NOISE_DOUBLINGS):
+        with np.errstate(all="ignore"):
+            covariance = covariance + power @ covariance @ power.T
+            power = power @ power
+        if not (np.all(np.isfinite(covariance)) and np.all(np.isfinite(power))):
+            return math.inf
+        previous, total = total, float(row @ covariance @ row)
+        if 2 ** doubling > len(matrix) and total - previous <= NOISE_TOLERANCE * total:
+            return math.sqrt(total)
+    return math.inf
 
 
 # ---------------------------------------------------------------- reports
@@ -507,6 +939,10 @@ def checks_json(design: Design) -> dict:
     def number(value: float) -> float | None:
         return float(value) if math.isfinite(value) else None
 
+    def margin(m: Margin | None) -> dict | None:
+        return None if m is None else {"down": m.down, "up": m.up, "down_to_scan_limit": m.down_to_scan_limit,
+                                       "up_to_scan_limit": m.up_to_scan_limit}
+
     return {
         "passed": checks.passed,
         "region": {x: [lo, hi] for x, (lo, hi) in checks.region.items()},
@@ -516,7 +952,22 @@ def checks_json(design: Design) -> dict:
         "stable_ratio_intervals": [list(interval) for interval in checks.stable_ratio_intervals],
         "ratio_scan": list(RATIO_SCAN),
         "spectral_radius_max": number(checks.spectral_radius_max),
+        "b_margin": margin(checks.b_margin),
+        "plant_loops": [{
+            "point": loop.label, "state": dict(loop.state), "input": loop.input,
+            "spectral_radius": number(loop.spectral_radius), "moved_radius": number(loop.moved_radius),
+            "frequency": number(loop.frequency), "verdict": loop.verdict,
+            "fixed_modes": [[mode.real, mode.imag] for mode in loop.fixed_modes],
+            "stable_gain_intervals": [list(interval) for interval in loop.stable_gain_intervals],
+            "margin": margin(loop.margin), "noise_to_input": number(loop.noise_to_input),
+        } for loop in checks.plant_loops],
+        "plant_notes": list(checks.plant_notes),
+        "margin": number(checks.margin),
+        "noise_to_input": number(checks.noise_to_input),
+        "input_noise_std": number(checks.input_noise_std),
+        "not_covered": list(NOT_COVERED),
         "zero_dynamics": checks.zero_dynamics,
+        "warnings": list(checks.warnings),
         "failures": list(checks.failures),
     }
 
@@ -529,12 +980,35 @@ def format_checks(design: Design) -> str:
         f"  discrete loop: r = {design.relative_degree}, Ts = {design.sample_time:g} s, "
         f"d = {design.tdc_delay_samples}, ds = {design.tdo_delay_samples}, b_hat = {design.b_hat:g}",
         f"  b(x)/b_hat over {_region_text(checks.region)}: [{checks.b_ratio_min:.4g}, {checks.b_ratio_max:.4g}]",
-        f"  exact discrete loop: {_stability_text(checks.stable_ratio_intervals)}"
+        f"  exact discrete loop on y^(r) = b u: {_stability_text(checks.stable_ratio_intervals)}"
         + ("" if checks.stable_ratio_interval else " (unstable at b = b_hat)"),
         f"  worst spectral radius over that range: {checks.spectral_radius_max:.6g}",
-        f"  zero dynamics: {checks.zero_dynamics}",
     ]
-    if design.input_limits is not None:
-        lines.append("  (the loop check is linear: it ignores input_limits)")
+    if checks.b_margin is not None:
+        lines.append(f"  margin: b may {_margin_text(checks.b_margin)} before that loop is unstable")
+    lines.append("  exact discrete loop around the plant's linearization (design model, nominal parameters):")
+    for loop in checks.plant_loops:
+        radius = f"spectral radius {loop.spectral_radius:.6g}"
+        if loop.verdict == "marginal":
+            radius += f" (hidden modes of the plant; the others up to {loop.moved_radius:.6g})"
+        elif loop.verdict == "unstable":
+            radius += f" at {loop.frequency:.4g} rad/s"
+        text = f"    {loop.label} ({_point_text(loop.state, loop.input)}): {radius}, {loop.verdict}"
+        lines.append(text + (f"; b may {_margin_text(loop.margin)}" if loop.margin else ""))
+    lines += [f"    ({note})" for note in checks.plant_notes]
+    lines.append(f"  zero dynamics: {checks.zero_dynamics}")
+    if math.isfinite(checks.noise_to_input):
+        noise = f"  noise: std of u per unit of white measurement noise {checks.noise_to_input:.4g}"
+        if math.isfinite(checks.input_noise_std):
+            noise += f"; for simulation.noise and quantization a std of u of {checks.input_noise_std:.4g}"
+        lines.append(noise)
+    lines.append(f"  these checks are linear, around the points above; not covered: {', '.join(NOT_COVERED)}")
+    lines += [f"  WARNING: {warning}" for warning in checks.warnings]
     lines += [f"  FAILED: {failure}" for failure in checks.failures] or ["  passed"]
     return "\n".join(lines)
+
+
+def _margin_text(margin: Margin) -> str:
+    at_least = lambda limited: "at least " if limited else ""
+    return (f"fall by a factor {at_least(margin.down_to_scan_limit)}{margin.down:.4g} or rise by a factor "
+            f"{at_least(margin.up_to_scan_limit)}{margin.up:.4g}")

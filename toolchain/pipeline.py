@@ -9,6 +9,7 @@ from pathlib import Path
 from .analysis import Analysis, AnalysisLimits, analyze
 from .design import Design, DesignChecks, checks_json, make_design
 from .expr import Limits
+from .loop import plant_linearization
 from .lower import lower, operation_counts, state_bytes
 from .output import write_folder
 from .render import render
@@ -49,7 +50,8 @@ def design_for(plant: PlantSpec, analysis: Analysis, force: bool = False) -> Des
     if analysis.relative_degree is None:
         raise plant.error("h", "the input never reaches the output (no relative degree): no controller can be designed")
     classification = analysis.zero_dynamics.classification if analysis.zero_dynamics else "none"
-    design = make_design(plant, analysis.relative_degree, analysis.b_function(), classification, force=True)
+    design = make_design(plant, analysis.relative_degree, analysis.b_function(), classification, force=True,
+                         linearize=lambda unchecked: plant_linearization(plant, unchecked))
     if design.checks.failures and not force:
         raise plant.error("design", "the design fails its checks (--force generates it anyway):\n  - "
                           + "\n  - ".join(design.checks.failures))
