@@ -1,11 +1,12 @@
 """Code generation (lower + render): the generated C and Python against an independent
-implementation of the ERRATA.md equations written here, strict compiles, determinism,
-template overrides, operation counts and the size of the state."""
+implementation of the discrete law (docs/algorithm.md) written here, strict compiles, determinism,
+traceability, template overrides and the template sandbox, operation counts and the size of the state."""
 from __future__ import annotations
 
 import ast
 import ctypes
 import dataclasses
+import hashlib
 import importlib.util
 import math
 import re
@@ -17,9 +18,9 @@ import numpy as np
 import pytest
 
 from toolchain.design import Design, DesignChecks
-from toolchain.errors import PlantError
-from toolchain.lower import lower, operation_counts, state_bytes
-from toolchain.render import TEMPLATES, render
+from toolchain.errors import PlantError, TemplateError
+from toolchain.lower import TARGETS, lower, operation_counts, state_bytes
+from toolchain.render import BUILT_IN, built_in_template, render, render_template
 
 GCC = shutil.which("gcc")
 GXX = shutil.which("g++")
@@ -366,24 +367,57 @@ def test_generating_twice_is_byte_identical():
         first, second = render(lower(design)), render(lower(design))
         assert first == second
         assert sorted(first) == ["third_order.c", "third_order.h", "third_order.py"]
-        for text in first.values():
-            assert "plants/third_order.yaml" in text and "controller." in text
-            assert not re.search(r"\b(19|20)\d\d-\d\d-\d\d\b|version", text, re.I)
+
+
+def test_generated_files_name_the_plant_file_and_its_sha256_not_its_path():
+    digest = hashlib.sha256(b"plant text").hexdigest()
+    design = paper_design(plant_file="/home/someone/plants/third_order.yaml")
+    files = render(lower(design, digest))
+    for name, text in files.items():
+        assert f"plant file: third_order.yaml, SHA-256 {digest}" in text, name
+        assert "/home/someone" not in text and "plants/" not in text
+        target = "python" if name.endswith(".py") else "c"
+        assert f"template:   {target}/controller.{name.split('.')[-1]}.jinja (built in)" in text
+        # no timestamp, no tool version: the golden files stay the same on every machine and upgrade
+        assert not re.search(r"\b(19|20)\d\d-\d\d-\d\d\b|\bversion\b", text, re.I)
+    # the design numbers, and where the discrete law is written down
+    header = files["third_order.h"]
+    assert "TDC: b_hat = 4.0, L = d Ts, d = 10" in header and "alpha = 0.8" in header
+    assert "docs/algorithm.md" in header and "ERRATA" not in header and "shared" not in header
+    # a design that was not read from a file says so instead of inventing a hash
+    assert "plant file: not read from a file (no SHA-256)" in render(lower(design))["third_order.c"]
+
+
+def test_a_third_target_is_a_spelling_and_a_template_folder():
+    """Every target's templates exist in its folder, their names are unique (the flat --templates
+    folder matches by name), and every target has its printed pieces in the CodegenSpec."""
+    spec = lower(paper_design())
+    names = [name for target in TARGETS for name in target.outputs]
+    assert len(names) == len(set(names))
+    assert set(spec.code) == {t.name for t in TARGETS}
+    for target in TARGETS:
+        for file_name in target.outputs:
+            assert (BUILT_IN / target.name / file_name).is_file()
+        code = spec.code[target.name]
+        assert [s.equation for s in code.step] == [s.equation for s in spec.code["c"].step]
 
 
 def test_template_override_changes_only_that_file(tmp_path):
     spec = lower(paper_design())
     overrides = tmp_path / "ours"
     overrides.mkdir()
-    original = (TEMPLATES / "c" / "controller.c.jinja").read_text()
-    (overrides / "controller.c.jinja").write_text(
-        original.replace('#include "{{ n }}.h"', '#include "{{ n }}.h"\n/* team banner */'))
+    original = (BUILT_IN / "c" / "controller.c.jinja").read_text()
+    ours = original.replace('#include "{{ n }}.h"', '#include "{{ n }}.h"\n/* team banner */')
+    (overrides / "controller.c.jinja").write_text(ours)
     built_in, overridden = render(spec), render(spec, overrides)
     assert overridden["third_order.h"] == built_in["third_order.h"]
     assert overridden["third_order.py"] == built_in["third_order.py"]
     assert overridden["third_order.c"] != built_in["third_order.c"]
     assert "/* team banner */" in overridden["third_order.c"]
-    assert f"controller.c.jinja from {overrides.as_posix()}" in overridden["third_order.c"]
+    # the user's template is named by its file name and SHA-256, never by its folder
+    digest = hashlib.sha256(ours.encode()).hexdigest()
+    assert f"controller.c.jinja (from --templates, SHA-256 {digest})" in overridden["third_order.c"]
+    assert str(tmp_path) not in overridden["third_order.c"]
     (overrides / "controler.h.jinja").write_text("misspelt")
     with pytest.raises(PlantError, match="unknown template controler.h.jinja"):
         render(spec, overrides)
@@ -391,10 +425,53 @@ def test_template_override_changes_only_that_file(tmp_path):
         render(spec, tmp_path / "missing")
 
 
-def test_template_errors_are_plant_errors(tmp_path):
-    (tmp_path / "controller.py.jinja").write_text("{{ spec.no_such_field }}")
-    with pytest.raises(PlantError, match="controller.py.jinja"):
+TEMPLATE_FAILURES = {        # template text -> (line, what the message says)
+    "syntax": ("ok\n{% for x in %}\n", 2, "syntax error"),
+    "undefined": ("{{ spec.name }}\n\n{{ spec.no_such_field }}\n", 3, "undefined: .*no_such_field"),
+    "division by zero": ("a\nb\nc\n{{ 1 // (spec.relative_degree - 2) }}\n", 4, "ZeroDivisionError"),
+    "type": ("{% for s in code.step %}\n{{ s.text + 1 }}\n{% endfor %}", 2, "TypeError"),
+    "recursion": ("{% macro f() %}{{ f() }}{% endmacro %}\n{{ f() }}", 1, "RecursionError"),
+    "include": ("\n{% include 'controller.h.jinja' %}", 2, "may not include or import"),
+    # escapes from the sandbox: Python internals, the os module, mutating what the template is given
+    "mro": ("x\n{{ ''.__class__.__mro__[1].__subclasses__() }}", 2, "sandbox: .*__class__"),
+    "globals": ("{{ cycler.__init__.__globals__.os.system('touch pwned') }}", 1, "sandbox: .*__init__"),
+    "attr filter": ("{{ spec|attr('__class__') }}", 1, "sandbox: .*__class__"),
+    "format": ("{{ '{0.__class__}'.format(spec) }}", 1, "sandbox: .*__class__"),
+    "mutation": ("{{ spec.code.clear() }}", 1, "sandbox: .*clear"),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(TEMPLATE_FAILURES))
+def test_every_template_failure_names_the_template_and_line(tmp_path, kind):
+    text, line, message = TEMPLATE_FAILURES[kind]
+    template = tmp_path / "controller.py.jinja"
+    template.write_text(text)
+    spec = lower(paper_design())
+    with pytest.raises(TemplateError, match=message) as caught:
+        render(spec, tmp_path)
+    assert (caught.value.file, caught.value.line) == (str(template), line)
+    assert not (tmp_path / "pwned").exists() and not Path("pwned").exists()
+    assert spec.code["c"].step                        # the spec is untouched
+
+
+def test_unreadable_templates_name_the_template(tmp_path):
+    template = tmp_path / "controller.h.jinja"
+    template.write_bytes(b"fine\nfine\n\xff\xfe not UTF-8\n")
+    with pytest.raises(TemplateError, match="not UTF-8") as caught:
         render(lower(paper_design()), tmp_path)
+    assert (caught.value.file, caught.value.line) == (str(template), 3)
+    template.unlink()
+    template.mkdir()                                  # a folder where a file should be
+    with pytest.raises(TemplateError, match="is a folder") as caught:
+        render(lower(paper_design()), tmp_path)
+    assert caught.value.file == str(template)
+
+
+def test_the_built_in_templates_render_in_the_same_sandbox():
+    """A built-in template that failed would be a bug (an internal error, not the user's)."""
+    escape = dataclasses.replace(built_in_template("c", "controller.c.jinja"), text="{{ ''.__class__ }}")
+    with pytest.raises(RuntimeError, match="built-in template c/controller.c.jinja .* sandbox"):
+        render_template(escape, spec=lower(paper_design()))
 
 
 # ----------------------------------------------------------------------------------------
@@ -402,7 +479,7 @@ def test_template_errors_are_plant_errors(tmp_path):
 
 def count_c_operators(spec) -> tuple[int, int, int]:
     """(additions, multiplications, divisions) in the C text of the step statements."""
-    text = " ".join(s.c.split("=", 1)[1] for s in spec.step).replace("->", ".")
+    text = " ".join(s.text.split("=", 1)[1] for s in spec.code["c"].step).replace("->", ".")
     return text.count("+") + text.count("-"), text.count("*"), text.count("/")
 
 
@@ -444,14 +521,16 @@ def test_ring_buffers_hold_the_longer_delay():
 
 def test_literals_are_exact_in_their_precision():
     design = paper_design(precision="float", sample_time=0.001, alpha=0.7, b_hat=3.0)
-    constants = {c.name: c for c in lower(design).constants}
-    assert constants["INV_B_HAT"].python == repr(1.0 / 3.0)
+    spec = lower(design)
+    c = {k.name: k.literal for k in spec.code["c"].constants}
+    python = {k.name: k.literal for k in spec.code["python"].constants}
+    assert python["INV_B_HAT"] == repr(1.0 / 3.0)
     # the float literal names the float nearest the double constant
-    assert np.float32(constants["INV_B_HAT"].c.rstrip("f")) == np.float32(1.0 / 3.0)
-    assert np.float32(constants["ALPHA_B_HAT"].c.rstrip("f")) == np.float32(0.7 * 3.0)
-    assert constants["K_1"].c == "(-100.0f)" and constants["A_M1"].python == "-4.0"
-    double = {c.name: c for c in lower(dataclasses.replace(design, precision="double")).constants}
-    assert double["INV_B_HAT"].c == repr(1.0 / 3.0)
+    assert np.float32(c["INV_B_HAT"].rstrip("f")) == np.float32(1.0 / 3.0)
+    assert np.float32(c["ALPHA_B_HAT"].rstrip("f")) == np.float32(0.7 * 3.0)
+    assert c["K_1"] == "(-100.0f)" and python["A_M1"] == "-4.0"
+    double = lower(dataclasses.replace(design, precision="double")).code["c"].constants
+    assert {k.name: k.literal for k in double}["INV_B_HAT"] == repr(1.0 / 3.0)
 
 
 def test_lower_refuses_what_it_cannot_generate():

@@ -1,10 +1,17 @@
-"""The checked-in generated code is what a fresh generation gives (the golden files CI compares)."""
+"""The checked-in generated code is what a fresh generation gives (the golden files CI compares),
+and it traces back to its plant file by name and SHA-256 wherever the file lies."""
 from __future__ import annotations
 
 import difflib
+import hashlib
+import json
+import re
+import shutil
+from importlib.metadata import version
 
 import pytest
 
+import toolchain
 from toolchain.pipeline import generate, load_and_analyze
 
 from conftest import PLANTS, ROOT
@@ -13,13 +20,13 @@ DESIGNED = sorted(p for p in PLANTS.glob("*.yaml") if "\ndesign:" in p.read_text
 
 
 @pytest.mark.parametrize("plant_path", DESIGNED, ids=[p.stem for p in DESIGNED])
-def test_checked_in_generated_code_is_current(plant_path, monkeypatch):
-    monkeypatch.chdir(ROOT)                      # the plant path in the header is relative to the repo
-    plant, analysis = load_and_analyze(plant_path.relative_to(ROOT))
+def test_checked_in_generated_code_is_current(plant_path):
+    plant, analysis = load_and_analyze(plant_path)
     fresh = generate(plant, analysis, force=True).files
     folder = ROOT / "generated" / plant.name
+    # .iol-gen-manifest is the output folder's bookkeeping (toolchain.output), not generated code
     checked_in = {p.name: p.read_text() for p in folder.iterdir()
-                  if p.name != ".iol-gen-manifest"} if folder.is_dir() else {}      # the list of what iol-gen wrote
+                  if not p.name.startswith(".")} if folder.is_dir() else {}
     problems = []
     for name in sorted(set(fresh) | set(checked_in)):
         diff = difflib.unified_diff(checked_in.get(name, "").splitlines(keepends=True),
@@ -30,7 +37,36 @@ def test_checked_in_generated_code_is_current(plant_path, monkeypatch):
                           + "".join(problems[:200]))
 
 
-def test_generation_is_byte_identical_twice(monkeypatch):
-    monkeypatch.chdir(ROOT)
-    plant, analysis = load_and_analyze("plants/third_order.yaml")
+def test_generation_is_byte_identical_twice():
+    plant, analysis = load_and_analyze(PLANTS / "third_order.yaml")
     assert generate(plant, analysis, force=True).files == generate(plant, analysis, force=True).files
+
+
+def test_the_plant_file_is_named_by_its_name_and_sha256_wherever_it_lies(tmp_path, monkeypatch):
+    original = PLANTS / "third_order.yaml"
+    copy = tmp_path / "somewhere" / "else" / "third_order.yaml"
+    copy.parent.mkdir(parents=True)
+    shutil.copy(original, copy)
+    monkeypatch.chdir(copy.parent)
+    plant, analysis = load_and_analyze("third_order.yaml")
+    here = generate(plant, analysis, force=True).files
+    plant, analysis = load_and_analyze(original)
+    assert generate(plant, analysis, force=True).files == here      # the golden files do not move
+    digest = hashlib.sha256(original.read_bytes()).hexdigest()
+    for name in ("third_order.c", "third_order.h", "third_order.py"):
+        assert f"plant file: third_order.yaml, SHA-256 {digest}" in here[name]
+        assert str(tmp_path) not in here[name] and "plants/" not in here[name]
+        # no version in the sources: an upgrade of iol-gen changes only summary.json
+        assert not re.search(r"\bversion\b|\b(19|20)\d\d-\d\d-\d\d\b", here[name], re.I)
+    summary = json.loads(here["summary.json"])
+    assert (summary["plant_file"], summary["plant_sha256"]) == ("third_order.yaml", digest)
+    assert summary["iol_gen_version"] == toolchain.__version__ == version("iol-gen")
+
+
+def test_a_changed_plant_file_changes_the_sha256(tmp_path):
+    changed = tmp_path / "third_order.yaml"
+    changed.write_text((PLANTS / "third_order.yaml").read_text() + "# a comment changes the bytes, not the design\n")
+    plant, analysis = load_and_analyze(changed)
+    files = generate(plant, analysis, force=True).files
+    assert f"SHA-256 {hashlib.sha256(changed.read_bytes()).hexdigest()}" in files["third_order.c"]
+    assert hashlib.sha256((PLANTS / "third_order.yaml").read_bytes()).hexdigest() not in files["third_order.c"]

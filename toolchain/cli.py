@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 from typing import Callable, Sequence
 
+from . import __version__
 from .analysis import AnalysisLimits
 from .design import Design, format_checks
 from .errors import OutputError, PlantError
@@ -75,6 +76,8 @@ def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="iol-gen", description=DESCRIPTION, epilog=EPILOG,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--debug", action="store_true", help="show Python tracebacks of internal errors")
+    parser.add_argument("--version", action="version", version=f"iol-gen {__version__}",
+                        help="print the version (from the installed package's metadata) and exit")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     run = commands.add_parser(
@@ -189,7 +192,8 @@ def _number(text: str) -> float:
 def _add_generation_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--templates", metavar="DIR", type=Path,
                         help="a folder of templates (controller.h.jinja, controller.c.jinja, "
-                             "controller.py.jinja) that replace the built-in ones of the same name")
+                             "controller.py.jinja) that replace the built-in ones of the same name; "
+                             "they render in Jinja2's sandbox (what they receive and may do: docs/templates.md)")
     parser.add_argument("--force", action="store_true",
                         help="generate even when a design check fails (the failures are still printed)")
 

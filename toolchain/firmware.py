@@ -23,10 +23,10 @@ from .errors import PlantError
 from .lower import PRECISIONS, lower, operation_counts, state_bytes
 from .output import check_not_input, write_folder
 from .pipeline import Generation, generate, load_and_analyze
-from .render import TEMPLATES, _environment
+from .render import built_in_template, render_template
 from .spec import load_plant
 
-EXAMPLE_TEMPLATE = "c/example_main.c.jinja"
+EXAMPLE_TEMPLATE = ("c", "example_main.c.jinja")   # (target, file) under templates/
 EXAMPLE_SAMPLES = 1000                   # samples the example's main runs before it returns
 REQUIRED_FLAGS = ["-ffp-contract=off"]   # the generated numbers depend on it (see NAME.h)
 STRICT_FLAGS = ["-std=c99", "-pedantic", "-Wall", "-Wextra", "-Werror", "-Wconversion",
@@ -63,11 +63,11 @@ def firmware_files(generation: Generation) -> dict[str, str]:
 
 
 def render_example(generation: Generation) -> str:
-    """main.c with the integration note, rendered with the same Jinja2 settings as render.py."""
-    spec = lower(generation.design)
-    template = _environment().from_string((TEMPLATES / EXAMPLE_TEMPLATE).read_text(encoding="utf-8"))
-    return template.render(spec=spec, counts=operation_counts(spec), state_bytes=state_bytes(spec),
-                           note=_note(generation), template=f"templates/{EXAMPLE_TEMPLATE}")
+    """main.c with the integration note, rendered as render.py renders NAME.h and NAME.c."""
+    spec = lower(generation.design, generation.plant.sha256)
+    return render_template(built_in_template(*EXAMPLE_TEMPLATE), spec=spec, code=spec.code["c"],
+                           counts=operation_counts(spec), state_bytes=state_bytes(spec),
+                           note=_note(generation))
 
 
 def package(paths: Sequence[Path], out_dir: Path, precision: str | None = None,

@@ -1,11 +1,15 @@
 """Lower a Design to a CodegenSpec: dimensions, folded constants, the printed step (stage 4).
 
-Every number is decided and printed here, once for C and once for Python, from one description
-of the step, so both languages perform the same operations in the same order. Render only lays
-out the strings. No SymPy past this point.
+Every number is decided and printed here, once per target language, from one description of the
+step (`_step`), so every target performs the same operations in the same order. A target is a
+`Spelling` (how its language writes a literal, a local, a state field, the finiteness test ...)
+and a template folder (templates/NAME/) listing which templates render to which files: a new
+language is a new spelling and a new folder, not new fields here. Render only lays out the
+strings. No SymPy past this point.
 
-The step is the discrete algorithm of ERRATA.md. Constants are folded at generation time where
-that saves an operation, and nowhere else (a fold that saves nothing only moves a rounding):
+The step is the discrete algorithm of docs/algorithm.md (equation numbers are the paper's).
+Constants are folded at generation time where that saves an operation, and nowhere else (a fold
+that saves nothing only moves a rounding):
   u_k = u_{k-d} + INV_B_HAT * (A_M1 zhat_1 - w_{k-d} + ... + A_Mr zhat_r + B_M r_k)
         (30) as printed, with 1/b_hat folded; -w + x is written x - w, which rounds identically;
   w_k = ALPHA w_{k-ds} + ALPHA_B_HAT (u_k - u_{k-ds}) + K_r e_k
@@ -17,10 +21,13 @@ from __future__ import annotations
 
 import ast
 import math
+import os
 import struct
+import urllib.parse
 from dataclasses import dataclass
 from fractions import Fraction
-from typing import Callable
+from pathlib import Path
+from typing import Callable, Mapping, Protocol, Sequence
 
 from .design import Design, code_constants
 
@@ -30,11 +37,10 @@ INDEX_BYTES = 4                              # sizeof(uint32_t), the ring index
 
 @dataclass(frozen=True)
 class Constant:
-    """A named number, printed for both languages."""
+    """A named number, in one target's spelling."""
     name: str        # upper case, without the plant prefix: INV_B_HAT
     meaning: str     # what it is, for the comment next to it: "1 / b_hat"
-    c: str           # C literal in the design's precision: "0.25", "0.25f", "10u"
-    python: str      # Python literal, repr-exact: "0.25", "10"
+    literal: str     # C in the design's precision: "0.25f", "10u"; Python, repr-exact: "0.25", "10"
 
 
 @dataclass(frozen=True)
@@ -43,22 +49,39 @@ class StateField:
     name: str            # zhat, u_history, w_history, head
     kind: str            # "real" | "index"
     length: int          # number of elements; 1 for a scalar
+    length_name: str     # the constant holding the length (RELATIVE_DEGREE), "" for a scalar
     meaning: str
-    c_declaration: str   # "third_order_real_t zhat[THIRD_ORDER_RELATIVE_DEGREE];"
-    c_init: str          # the C statement that zeroes it (inside NAME_init)
-    python_init: str     # the Python initial value: "[0.0] * RELATIVE_DEGREE"
+
+
+@dataclass(frozen=True)
+class FieldCode:
+    """A state field in one target's spelling."""
+    name: str
+    meaning: str
+    declaration: str     # C: "third_order_real_t zhat[THIRD_ORDER_RELATIVE_DEGREE];"; "" where none
+    init: str            # the statement that zeroes it (C: inside NAME_init; Python: in reset)
 
 
 @dataclass(frozen=True)
 class Statement:
-    """One statement of the step, printed for both languages."""
-    c: str
-    python: str
+    """One statement of the step, in one target's spelling."""
+    text: str
     part: str            # "tdo" (observer), "tdc" (control law), "index" (ring slots), "state"
     equation: str        # what it implements, for the comment above it; "" for none
 
 
-_Line = tuple[str, str, str]     # (text, part, equation) of a statement in one language
+@dataclass(frozen=True)
+class TargetCode:
+    """Everything a target's templates lay out, printed in its language."""
+    public_constants: tuple[Constant, ...]   # dimensions, sample time (the C header's macros)
+    constants: tuple[Constant, ...]          # the step's coefficients (the .c file's macros)
+    zero: str                                # 0 in the design's precision: "0.0" | "0.0f"
+    state_fields: tuple[FieldCode, ...]
+    slots: tuple[Statement, ...]             # ring slots of the delayed samples
+    step: tuple[Statement, ...]              # the arithmetic of one sample, in order
+    finite_check: Statement                  # condition: every new value is finite
+    commit: tuple[Statement, ...]            # write the new state
+    last_input: str                          # expression: the last applied input
 
 
 @dataclass(frozen=True)
@@ -66,119 +89,205 @@ class CodegenSpec:
     """Everything the templates lay out; all of it already printed."""
     name: str                                # plant name, prefix of every C symbol
     macro_prefix: str                        # NAME in upper case, prefix of every C macro
-    plant_file: str
+    plant_file: str                          # the plant file's name (no folder), percent-encoded
+    plant_sha256: str | None                 # of the plant file's bytes; None: not read from a file
+    source: str                              # both, as the generated files print them
     precision: str                           # "double" | "float"
     relative_degree: int                     # r
     tdc_delay_samples: int                   # d = L / Ts
     tdo_delay_samples: int                   # ds = L* / Ts
     history_length: int                      # max(d, ds): entries of each ring buffer
     summary: tuple[str, ...]                 # the design's numbers, one line each, for comments
-    public_constants: tuple[Constant, ...]   # the header's macros (dimensions, sample time)
-    constants: tuple[Constant, ...]          # the step's coefficients (the .c file's macros)
-    c_zero: str                              # 0 in the design's precision: "0.0" | "0.0f"
     state_fields: tuple[StateField, ...]
-    slots: tuple[Statement, ...]             # ring slots of the delayed samples
-    step: tuple[Statement, ...]              # the arithmetic of one sample, in order
-    finite_check: Statement                  # condition: every new value is finite
-    commit: tuple[Statement, ...]            # write the new state
-    result: str                              # variable holding u_k (same name in C and Python)
-    last_input_c: str                        # expression: last applied input, C
-    last_input_python: str                   # expression: last applied input, Python
+    result: str                              # variable holding u_k (the same name in every target)
+    code: Mapping[str, TargetCode]           # target name ("c", "python") -> its printed pieces
+
+
+class Spelling(Protocol):
+    """How one target language writes the pieces of the step."""
+
+    def integer(self, value: int) -> str: ...                     # an unsigned literal
+    def real(self, value: float) -> str: ...                      # a literal in the design's precision
+    def constant(self, name: str) -> str: ...                     # a named constant, in the step
+    def field(self, name: str) -> str: ...                        # a state field, in the step
+    def let(self, name: str, value: str) -> str: ...              # a new real local
+    def assign(self, target: str, value: str) -> str: ...
+    def all_finite(self, values: Sequence[str]) -> str: ...       # condition: every value finite
+    def clip(self, value: str, low: str, high: str) -> str: ...   # expression
+    def slot(self, name: str, delay: str, full: bool) -> str: ...  # head - delay, wrapped (full: delay = N)
+    def advance(self) -> str: ...                                 # move the ring index on one slot
+    def declaration(self, field: StateField) -> str: ...
+    def init(self, field: StateField) -> str: ...
+    def last_input(self) -> str: ...                              # expression: the last applied input
+
+
+class CSpelling:
+    """C99: macros and symbols prefixed with the plant name, the state behind `s->`, literals in
+    the design's precision, the finiteness test without <math.h>."""
+
+    def __init__(self, design: Design):
+        self.prefix = design.name
+        self.macro = design.name.upper()
+        self.real_type = f"{design.name}_real_t"
+        self.precision = design.precision
+
+    def integer(self, value: int) -> str:
+        return f"{value}u"
+
+    def real(self, value: float) -> str:
+        return _c_literal(value, self.precision)
+
+    def constant(self, name: str) -> str:
+        return f"{self.macro}_{name}"
+
+    def field(self, name: str) -> str:
+        return f"s->{name}"
+
+    def let(self, name: str, value: str) -> str:
+        return f"const {self.real_type} {name} = {value};"
+
+    def assign(self, target: str, value: str) -> str:
+        return f"{target} = {value};"
+
+    def all_finite(self, values: Sequence[str]) -> str:
+        # one test of the sum of (v - v), which is NaN unless every v is finite
+        return f"{self.prefix}_is_number({' + '.join(f'({v} - {v})' for v in values)})"
+
+    def clip(self, value: str, low: str, high: str) -> str:
+        return f"({value} < {low}) ? {low} : (({value} > {high}) ? {high} : {value})"
+
+    def slot(self, name: str, delay: str, full: bool) -> str:
+        if full:
+            return f"const uint32_t {name} = s->head;"
+        length = self.constant("HISTORY_LENGTH")
+        return f"const uint32_t {name} = (s->head >= {delay}) ? s->head - {delay} : s->head + ({length} - {delay});"
+
+    def advance(self) -> str:
+        length = self.constant("HISTORY_LENGTH")
+        return f"s->head = (s->head + 1u < {length}) ? s->head + 1u : 0u;"
+
+    def declaration(self, field: StateField) -> str:
+        if field.kind == "index":
+            return f"uint32_t {field.name};"
+        return f"{self.real_type} {field.name}[{self.constant(field.length_name)}];"
+
+    def init(self, field: StateField) -> str:
+        if field.kind == "index":
+            return f"s->{field.name} = 0u;"
+        return (f"for (i = 0u; i < {self.constant(field.length_name)}; ++i) "
+                f"{{ s->{field.name}[i] = zero; }}")
+
+    def last_input(self) -> str:
+        length = self.constant("HISTORY_LENGTH")
+        return f"s->u_history[(s->head == 0u) ? {length} - 1u : s->head - 1u]"
+
+
+class PythonSpelling:
+    """Python 3, standard library only: module constants, the state in locals bound to the
+    instance's lists, double arithmetic (repr-exact literals)."""
+
+    def integer(self, value: int) -> str:
+        return str(value)
+
+    def real(self, value: float) -> str:
+        return repr(float(value))
+
+    def constant(self, name: str) -> str:
+        return name
+
+    def field(self, name: str) -> str:
+        return name
+
+    def let(self, name: str, value: str) -> str:
+        return f"{name} = {value}"
+
+    def assign(self, target: str, value: str) -> str:
+        return f"{target} = {value}"
+
+    def all_finite(self, values: Sequence[str]) -> str:
+        return " and ".join(f"isfinite({v})" for v in values)
+
+    def clip(self, value: str, low: str, high: str) -> str:
+        return f"{low} if {value} < {low} else ({high} if {value} > {high} else {value})"
+
+    def slot(self, name: str, delay: str, full: bool) -> str:
+        return f"{name} = head - {delay}"          # negative before head: the index wraps the ring
+
+    def advance(self) -> str:
+        return "self._head = head + 1 if head + 1 < HISTORY_LENGTH else 0"
+
+    def declaration(self, field: StateField) -> str:
+        return ""
+
+    def init(self, field: StateField) -> str:
+        if field.kind == "index":
+            return f"self._{field.name} = 0"
+        return f"self._{field.name} = [{self.real(0.0)}] * {field.length_name}"
+
+    def last_input(self) -> str:
+        return "u_history[head - 1]"
 
 
 @dataclass(frozen=True)
-class _Spelling:
-    """How one language spells the pieces of a statement."""
-    real: str                                # declaration of a real local ("" in Python)
-    end: str                                 # statement terminator
-    constant: Callable[[str], str]
-    field: Callable[[str], str]              # state field -> its name in the step
-    finite: Callable[[str], str]
-    conjunction: str
-    clip: Callable[[str, str, str], str]     # (value, lo, hi) -> clipped value
-    advance: str                             # move the ring index on by one slot
+class Target:
+    """One output language: its spelling, and its templates (templates/NAME/) with the file each
+    renders to (NAME in a file name is the plant name)."""
+    name: str
+    spelling: Callable[[Design], Spelling]
+    outputs: Mapping[str, str]
 
 
-def lower(design: Design) -> CodegenSpec:
-    """The CodegenSpec of a validated design."""
+TARGETS = (
+    Target("c", CSpelling, {"controller.h.jinja": "NAME.h", "controller.c.jinja": "NAME.c"}),
+    Target("python", lambda design: PythonSpelling(), {"controller.py.jinja": "NAME.py"}),
+)
+
+
+def lower(design: Design, plant_sha256: str | None = None) -> CodegenSpec:
+    """The CodegenSpec of a validated design, in every target's spelling.
+
+    `plant_sha256` is the SHA-256 of the plant file the design was read from (PlantSpec.sha256);
+    the generated files print it beside the file's name.
+    """
     _check(design)
-    prefix = design.name
-    macro = design.name.upper()
     r = design.relative_degree
-    d = design.tdc_delay_samples
-    ds = design.tdo_delay_samples
-    n = max(d, ds)
-    real = f"{prefix}_real_t"
-
-    def c_real(value: float) -> str:
-        return _c_literal(value, design.precision)
-
-    folded = {name: (meaning, value) for name, meaning, value, _ in code_constants(design)}
-    ts_meaning, ts = folded.pop("SAMPLE_TIME")          # public, below; the rest are folded coefficients
-    public = (
-        Constant("RELATIVE_DEGREE", "r: observer states zhat_1 ... zhat_r", f"{r}u", str(r)),
-        Constant("TDC_DELAY", "d = L / Ts: delay of the control law [samples]", f"{d}u", str(d)),
-        Constant("TDO_DELAY", "ds = L* / Ts: delay of the observer [samples]", f"{ds}u", str(ds)),
-        Constant("HISTORY_LENGTH", "max(d, ds): entries of each ring buffer", f"{n}u", str(n)),
-        Constant("SAMPLE_TIME", ts_meaning, c_real(ts), repr(float(ts))),
-    )
-    constants = tuple(Constant(name, meaning, c_real(value), repr(float(value)))
-                      for name, (meaning, value) in folded.items())
-
-    c = _Spelling(real=f"const {real} ", end=";",
-                  constant=lambda name: f"{macro}_{name}",
-                  field=lambda name: f"s->{name}",
-                  finite=lambda value: f"({value} - {value})",
-                  conjunction=" + ",
-                  clip=lambda v, lo, hi: f"({v} < {lo}) ? {lo} : (({v} > {hi}) ? {hi} : {v})",
-                  advance=f"s->head = (s->head + 1u < {macro}_HISTORY_LENGTH) ? s->head + 1u : 0u;")
-    python = _Spelling(real="", end="",
-                       constant=lambda name: name,
-                       field=lambda name: name,
-                       finite=lambda value: f"isfinite({value})",
-                       conjunction=" and ",
-                       clip=lambda v, lo, hi: f"{lo} if {v} < {lo} else ({hi} if {v} > {hi} else {v})",
-                       advance="self._head = head + 1 if head + 1 < HISTORY_LENGTH else 0")
-    clipped = design.input_limits is not None
-    step_c, finite_c, commit_c = _step(design, c, clipped)
-    step_py, finite_py, commit_py = _step(design, python, clipped)
-
-    def zip_statements(in_c: list[_Line], in_python: list[_Line]) -> tuple[Statement, ...]:
-        return tuple(Statement(text_c, text_python, part, equation)
-                     for (text_c, part, equation), (text_python, _, _) in zip(in_c, in_python))
-
+    n = max(design.tdc_delay_samples, design.tdo_delay_samples)
+    plant_file = printable_file_name(design.plant_file)
+    if plant_sha256 is None:
+        source = "not read from a file (no SHA-256)"
+    else:
+        source = f"{plant_file}, SHA-256 {plant_sha256}"
     return CodegenSpec(
-        name=prefix, macro_prefix=macro, plant_file=design.plant_file,
+        name=design.name, macro_prefix=design.name.upper(),
+        plant_file=plant_file, plant_sha256=plant_sha256, source=source,
         precision=design.precision, relative_degree=r,
-        tdc_delay_samples=d, tdo_delay_samples=ds, history_length=n,
-        summary=_summary(design),
-        public_constants=public, constants=constants,
-        c_zero=c_real(0.0),
-        state_fields=_state_fields(macro, real, r, n),
-        slots=_slots(macro, d, ds, n),
-        step=zip_statements(step_c, step_py),
-        finite_check=Statement(finite_c, finite_py, "state",
-                               "every new value finite, else the sample is dropped (y_k reaches w_k "
-                               "through K_r e_k, K_r != 0, and r_k reaches u_k through b_m r_k)"),
-        commit=zip_statements(commit_c, commit_py),
-        result="u",
-        last_input_c=f"s->u_history[(s->head == 0u) ? {macro}_HISTORY_LENGTH - 1u : s->head - 1u]",
-        last_input_python="u_history[head - 1]",
+        tdc_delay_samples=design.tdc_delay_samples, tdo_delay_samples=design.tdo_delay_samples,
+        history_length=n, summary=_summary(design), state_fields=_state_fields(r, n), result="u",
+        code={target.name: _target_code(design, target.spelling(design)) for target in TARGETS},
     )
+
+
+def printable_file_name(path: str) -> str:
+    """The last part of `path`, percent-encoded (RFC 3986) outside A-Z a-z 0-9 and -._~: plain
+    ASCII that no C comment, Python string or JSON text can misread (no quote, backslash,
+    star, slash, control character), and that names the original bytes exactly."""
+    return urllib.parse.quote(os.fsencode(Path(path).name), safe="")
 
 
 def operation_counts(spec: CodegenSpec) -> dict[str, int]:
-    """Floating-point operations of one step, counted in the printed (Python) statements.
+    """Floating-point operations of one step, counted in the Python target's statements (which
+    `ast` parses; every target spells the same operations).
 
     Additions count + and -, comparisons the clipping to input_limits; the finiteness guard
     (in C one subtraction per checked value, their sum and one comparison) is counted apart as
     the number of values it checks. The paper's count for the observer alone (Sec. 3.1) is
     returned beside the observer's own count.
     """
-    parts = {"tdo": _count([s.python for s in spec.step if s.part == "tdo"]),
-             "tdc": _count([s.python for s in spec.step if s.part == "tdc"])}
-    total = _count([s.python for s in spec.step])
-    guard = ast.parse(spec.finite_check.python, mode="eval")
+    code = spec.code["python"]
+    parts = {"tdo": _count([s.text for s in code.step if s.part == "tdo"]),
+             "tdc": _count([s.text for s in code.step if s.part == "tdc"])}
+    total = _count([s.text for s in code.step])
+    guard = ast.parse(code.finite_check.text, mode="eval")
     r = spec.relative_degree
     return {
         "additions": total["additions"],
@@ -248,79 +357,92 @@ def _summary(design: Design) -> tuple[str, ...]:
     )
 
 
-def _state_fields(macro: str, real: str, r: int, n: int) -> tuple[StateField, ...]:
-    def array(name: str, length_macro: str, length: int, meaning: str) -> StateField:
-        return StateField(
-            name, "real", length, meaning,
-            c_declaration=f"{real} {name}[{macro}_{length_macro}];",
-            c_init=f"for (i = 0u; i < {macro}_{length_macro}; ++i) {{ s->{name}[i] = zero; }}",
-            python_init=f"[0.0] * {length_macro}")
-    return (
-        array("zhat", "RELATIVE_DEGREE", r, "observer state zhat_1,k ... zhat_r,k"),
-        array("u_history", "HISTORY_LENGTH", n, "ring: applied inputs u_{k-1} ... u_{k-N}"),
-        array("w_history", "HISTORY_LENGTH", n, "ring: observer estimates w_{k-1} ... w_{k-N}"),
-        StateField("head", "index", 1, "ring slot of u_{k-N}, w_{k-N}; written next",
-                   c_declaration="uint32_t head;", c_init="s->head = 0u;", python_init="0"),
+def _target_code(design: Design, say: Spelling) -> TargetCode:
+    """The printed pieces of one target."""
+    r = design.relative_degree
+    d, ds = design.tdc_delay_samples, design.tdo_delay_samples
+    n = max(d, ds)
+    folded = {name: (meaning, value) for name, meaning, value, _ in code_constants(design)}
+    ts_meaning, ts = folded.pop("SAMPLE_TIME")          # public, below; the rest are folded coefficients
+    public = (
+        Constant("RELATIVE_DEGREE", "r: observer states zhat_1 ... zhat_r", say.integer(r)),
+        Constant("TDC_DELAY", "d = L / Ts: delay of the control law [samples]", say.integer(d)),
+        Constant("TDO_DELAY", "ds = L* / Ts: delay of the observer [samples]", say.integer(ds)),
+        Constant("HISTORY_LENGTH", "max(d, ds): entries of each ring buffer", say.integer(n)),
+        Constant("SAMPLE_TIME", ts_meaning, say.real(ts)),
+    )
+    step, finite, commit = _step(design, say)
+    return TargetCode(
+        public_constants=public,
+        constants=tuple(Constant(name, meaning, say.real(value)) for name, (meaning, value) in folded.items()),
+        zero=say.real(0.0),
+        state_fields=tuple(FieldCode(f.name, f.meaning, say.declaration(f), say.init(f))
+                           for f in _state_fields(r, n)),
+        slots=_slots(say, d, ds, n),
+        step=step,
+        finite_check=Statement(finite, "state",
+                               "every new value finite, else the sample is dropped (y_k reaches w_k "
+                               "through K_r e_k, K_r != 0, and r_k reaches u_k through b_m r_k)"),
+        commit=commit,
+        last_input=say.last_input(),
     )
 
 
-def _slots(macro: str, d: int, ds: int, n: int) -> tuple[Statement, ...]:
+def _state_fields(r: int, n: int) -> tuple[StateField, ...]:
+    return (
+        StateField("zhat", "real", r, "RELATIVE_DEGREE", "observer state zhat_1,k ... zhat_r,k"),
+        StateField("u_history", "real", n, "HISTORY_LENGTH", "ring: applied inputs u_{k-1} ... u_{k-N}"),
+        StateField("w_history", "real", n, "HISTORY_LENGTH", "ring: observer estimates w_{k-1} ... w_{k-N}"),
+        StateField("head", "index", 1, "", "ring slot of u_{k-N}, w_{k-N}; written next"),
+    )
+
+
+def _slots(say: Spelling, d: int, ds: int, n: int) -> tuple[Statement, ...]:
     """Ring slots of the samples d and ds steps back: head - delay, wrapped."""
-    def slot(name: str, delay_macro: str, delay: int, symbol: str) -> Statement:
-        if delay == n:
-            c = f"const uint32_t {name} = s->head;"
-        else:
-            delay_c = f"{macro}_{delay_macro}"
-            c = (f"const uint32_t {name} = (s->head >= {delay_c}) ? s->head - {delay_c} "
-                 f": s->head + ({macro}_HISTORY_LENGTH - {delay_c});")
-        return Statement(c, f"{name} = head - {delay_macro}", "index",
+    def slot(name: str, delay_name: str, delay: int, symbol: str) -> Statement:
+        return Statement(say.slot(name, say.constant(delay_name), delay == n), "index",
                          f"ring slot of u_{{k-{symbol}}} and w_{{k-{symbol}}}")
     return (slot("slot_d", "TDC_DELAY", d, "d"), slot("slot_ds", "TDO_DELAY", ds, "ds"))
 
 
-def _step(design: Design, say: _Spelling, clipped: bool) -> tuple[list[_Line], str, list[_Line]]:
-    """One sample in one language: the arithmetic, the finiteness condition on its results,
-    and the statements that commit them to the state."""
+def _step(design: Design, say: Spelling) -> tuple[tuple[Statement, ...], str, tuple[Statement, ...]]:
+    """One sample in one target: the arithmetic, the finiteness condition on its results, and the
+    statements that commit them to the state."""
     r = design.relative_degree
+    clipped = design.input_limits is not None
     k = say.constant
     zhat = [f"{say.field('zhat')}[{i}]" for i in range(r)]
     u_history, w_history = say.field("u_history"), say.field("w_history")
-
-    def let(name: str, value: str) -> str:
-        return f"{say.real}{name} = {value}{say.end}"
 
     law = [f"{k('A_M1')} * {zhat[0]} - {w_history}[slot_d]"]
     law += [f"{k(f'A_M{i + 1}')} * {zhat[i]}" for i in range(1, r)]
     law += [f"{k('B_M')} * r"]
     command = "u_unclipped" if clipped else "u"
     step = [
-        (let("e", f"{zhat[0]} - y"), "tdo", "e_k = zhat_1,k - y_k"),
-        (let(command, f"{u_history}[slot_d] + {k('INV_B_HAT')} * ({' + '.join(law)})"), "tdc",
-         "(30) u_k = u_{k-d} + (1/b_hat) (-w_{k-d} + sum_i a_mi zhat_i,k + b_m r_k)"),
+        Statement(say.let("e", f"{zhat[0]} - y"), "tdo", "e_k = zhat_1,k - y_k"),
+        Statement(say.let(command, f"{u_history}[slot_d] + {k('INV_B_HAT')} * ({' + '.join(law)})"), "tdc",
+                  "(30) u_k = u_{k-d} + (1/b_hat) (-w_{k-d} + sum_i a_mi zhat_i,k + b_m r_k)"),
     ]
     if clipped:
-        step.append((let("u", say.clip(command, k("U_MIN"), k("U_MAX"))), "tdc",
-                     "u_k clipped to input_limits: the applied input is what is stored"))
-    step.append((let("w", f"{k('ALPHA')} * {w_history}[slot_ds] + {k('ALPHA_B_HAT')} * "
-                          f"(u - {u_history}[slot_ds]) + {k(f'K_{r}')} * e"), "tdo",
-                 "(29) w_k = alpha (w_{k-ds} - b_hat u_{k-ds} + b_hat u_k) + K_r e_k, "
-                 "as alpha w_{k-ds} + (alpha b_hat) (u_k - u_{k-ds}) + K_r e_k"))
+        step.append(Statement(say.let("u", say.clip(command, k("U_MIN"), k("U_MAX"))), "tdc",
+                              "u_k clipped to input_limits: the applied input is what is stored"))
+    step.append(Statement(say.let("w", f"{k('ALPHA')} * {w_history}[slot_ds] + {k('ALPHA_B_HAT')} * "
+                                       f"(u - {u_history}[slot_ds]) + {k(f'K_{r}')} * e"), "tdo",
+                          "(29) w_k = alpha (w_{k-ds} - b_hat u_{k-ds} + b_hat u_k) + K_r e_k, "
+                          "as alpha w_{k-ds} + (alpha b_hat) (u_k - u_{k-ds}) + K_r e_k"))
     for i in range(r - 1):
-        step.append((let(f"zhat_next_{i + 1}", f"{zhat[i]} + {k('SAMPLE_TIME')} * "
-                                               f"({zhat[i + 1]} + {k(f'K_{i + 1}')} * e)"), "tdo",
-                     f"zhat_{i + 1},k+1 = zhat_{i + 1},k + Ts (zhat_{i + 2},k + K_{i + 1} e_k)"))
-    step.append((let(f"zhat_next_{r}", f"{zhat[r - 1]} + {k('SAMPLE_TIME')} * w"), "tdo",
-                 f"zhat_{r},k+1 = zhat_{r},k + Ts w_k"))
+        step.append(Statement(say.let(f"zhat_next_{i + 1}", f"{zhat[i]} + {k('SAMPLE_TIME')} * "
+                                                            f"({zhat[i + 1]} + {k(f'K_{i + 1}')} * e)"), "tdo",
+                              f"zhat_{i + 1},k+1 = zhat_{i + 1},k + Ts (zhat_{i + 2},k + K_{i + 1} e_k)"))
+    step.append(Statement(say.let(f"zhat_next_{r}", f"{zhat[r - 1]} + {k('SAMPLE_TIME')} * w"), "tdo",
+                          f"zhat_{r},k+1 = zhat_{r},k + Ts w_k"))
 
-    new_values = [command, "w", *(f"zhat_next_{i + 1}" for i in range(r))]
-    finite = say.conjunction.join(say.finite(v) for v in new_values)
-    if say.end:        # C: one test of the sum of (v - v), which is NaN unless every v is finite
-        finite = f"{design.name}_is_number({finite})"
-    commit = [(f"{u_history}[{say.field('head')}] = u{say.end}", "state", ""),
-              (f"{w_history}[{say.field('head')}] = w{say.end}", "state", "")]
-    commit += [(f"{zhat[i]} = zhat_next_{i + 1}{say.end}", "state", "") for i in range(r)]
-    commit.append((say.advance, "state", ""))
-    return step, finite, commit
+    finite = say.all_finite([command, "w", *(f"zhat_next_{i + 1}" for i in range(r))])
+    head = say.field("head")
+    commit = [say.assign(f"{u_history}[{head}]", "u"), say.assign(f"{w_history}[{head}]", "w")]
+    commit += [say.assign(zhat[i], f"zhat_next_{i + 1}") for i in range(r)]
+    commit.append(say.advance())
+    return tuple(step), finite, tuple(Statement(text, "state", "") for text in commit)
 
 
 def _count(statements: list[str]) -> dict[str, int]:

@@ -61,13 +61,16 @@ def design_for(plant: PlantSpec, analysis: Analysis, force: bool = False) -> Des
 def generate(plant: PlantSpec, analysis: Analysis, templates_dir: Path | None = None,
              force: bool = False) -> Generation:
     """Design, lower and render; nothing is written (see Generation.write)."""
+    from . import __version__        # the package's metadata; toolchain/__init__ imports this module
     design = design_for(plant, analysis, force)
-    spec = lower(design)
+    spec = lower(design, plant.sha256)
     files = render(spec, templates_dir)
     counts = operation_counts(spec)
     summary = {
         "name": plant.name,
-        "plant_file": Path(plant.file).as_posix(),
+        "plant_file": spec.plant_file,          # the file's name, percent-encoded; no folder
+        "plant_sha256": spec.plant_sha256,
+        "iol_gen_version": __version__,         # here only: the generated files carry no version
         "relative_degree": design.relative_degree,
         "precision": design.precision,
         "files": sorted(files),

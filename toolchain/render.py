@@ -1,69 +1,134 @@
-"""Render a CodegenSpec through the Jinja2 templates into source files (stage 5).
+"""Render a CodegenSpec through each target's templates into source files (stage 5).
 
 The templates only lay out the strings the CodegenSpec holds. Output is byte-identical on
 every run: no timestamps, no tool version, nothing iterated in an unspecified order.
+
+Every template, built in or from --templates, renders in Jinja2's immutable sandbox: it reads the
+values it is handed and nothing else (docs/templates.md says what it receives and may do). A user
+template that fails in any way is a TemplateError naming the template file and its line; a built-in
+one that fails is a bug (RuntimeError).
 """
 from __future__ import annotations
 
+import hashlib
+from dataclasses import dataclass
+from importlib.resources import files
 from pathlib import Path
 
 import jinja2
+import jinja2.sandbox
 
-from .errors import PlantError
-from .lower import CodegenSpec, operation_counts, state_bytes
+from .errors import TemplateError
+from .lower import TARGETS, CodegenSpec, operation_counts, state_bytes
 
-TEMPLATES = Path(__file__).resolve().parent.parent / "templates"
+# The built-in templates, one folder per target: the repository's templates/ folder, which
+# pyproject.toml installs as the package toolchain.templates (editable or from a wheel).
+BUILT_IN = files("toolchain.templates")
 
-# template file (under TEMPLATES) -> output file name, NAME replaced by the plant name
-OUTPUTS = {
-    "c/controller.h.jinja": "NAME.h",
-    "c/controller.c.jinja": "NAME.c",
-    "python/controller.py.jinja": "NAME.py",
-}
+
+@dataclass(frozen=True)
+class TemplateSource:
+    """One template's text, and how errors and the generated files name it."""
+    name: str         # errors: "c/controller.c.jinja (built in)" or the path of the user's file
+    text: str
+    origin: str       # the generated files: "c/controller.c.jinja (built in)", or the file name
+                      # and SHA-256 of a user template (never its folder)
+    built_in: bool
 
 
 def render(spec: CodegenSpec, templates_dir: Path | None = None) -> dict[str, str]:
-    """File name -> text for NAME.h, NAME.c and NAME.py.
+    """File name -> text for every target's files (NAME.h, NAME.c, NAME.py).
 
     `templates_dir` (the CLI's --templates DIR) is a flat folder of templates named as the
     built-in ones (controller.c.jinja ...); each one found there replaces the built-in
-    template of that name, the others come from the repository's templates/ folder.
+    template of that name, the others are the built-in ones.
     """
-    templates_dir = None if templates_dir is None else Path(templates_dir)
     overrides = _overrides(templates_dir)
-    context = {"spec": spec, "counts": operation_counts(spec), "state_bytes": state_bytes(spec)}
-    files = {}
-    for template_path, output in sorted(OUTPUTS.items()):
-        file_name = Path(template_path).name
-        source = overrides.get(file_name, TEMPLATES / template_path)
-        origin = (f"{file_name} from {templates_dir.as_posix()}" if file_name in overrides
-                  else f"templates/{template_path}")
-        try:
-            template = _environment().from_string(source.read_text(encoding="utf-8"))
-            text = template.render(context, template=origin)
-        except jinja2.TemplateError as error:
-            raise PlantError(f"template {origin}: {error}", file=str(source)) from None
-        files[output.replace("NAME", spec.name)] = text
-    return dict(sorted(files.items()))
+    counts, size = operation_counts(spec), state_bytes(spec)
+    rendered = {}
+    for target in TARGETS:
+        for file_name, output in target.outputs.items():
+            source = overrides.get(file_name) or built_in_template(target.name, file_name)
+            rendered[output.replace("NAME", spec.name)] = render_template(
+                source, spec=spec, code=spec.code[target.name], counts=counts, state_bytes=size)
+    return dict(sorted(rendered.items()))
 
 
-def _environment() -> jinja2.Environment:
-    return jinja2.Environment(undefined=jinja2.StrictUndefined, trim_blocks=True,
-                              lstrip_blocks=True, keep_trailing_newline=True,
-                              autoescape=False)
+def built_in_template(target: str, file_name: str) -> TemplateSource:
+    """The built-in template templates/TARGET/FILE_NAME."""
+    name = f"{target}/{file_name} (built in)"
+    return TemplateSource(name, (BUILT_IN / target / file_name).read_text(encoding="utf-8"), name, True)
 
 
-def _overrides(templates_dir: Path | None) -> dict[str, Path]:
+def user_template(path: Path) -> TemplateSource:
+    """A template file of --templates, read as UTF-8 text."""
+    if path.is_dir():
+        raise TemplateError("is a folder, not a template file", str(path))
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise TemplateError(f"cannot read the template: {exc.strerror or exc}", str(path)) from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise TemplateError(f"the template is not UTF-8 text (byte {exc.start})", str(path),
+                            line=raw[:exc.start].count(b"\n") + 1) from None
+    digest = hashlib.sha256(raw).hexdigest()
+    return TemplateSource(str(path), text, f"{path.name} (from --templates, SHA-256 {digest})", False)
+
+
+def render_template(source: TemplateSource, **context) -> str:
+    """The text of one template, rendered in the sandbox with `context` and `template` (its origin)."""
+    environment = jinja2.sandbox.ImmutableSandboxedEnvironment(
+        loader=jinja2.FunctionLoader(lambda name: (source.text, source.name, lambda: True)
+                                     if name == source.name else None),
+        undefined=jinja2.StrictUndefined, trim_blocks=True, lstrip_blocks=True,
+        keep_trailing_newline=True, autoescape=False)
+    try:
+        return environment.get_template(source.name).render(context, template=source.origin)
+    except jinja2.TemplateSyntaxError as error:
+        line, message = error.lineno, f"syntax error: {error.message}"
+    except Exception as error:  # whatever the template's own code raised: undefined, sandbox, 1/0 ...
+        line, message = _template_line(error, source.name), _describe(error)
+    if source.built_in:
+        raise RuntimeError(f"the built-in template {source.name} fails at line {line}: {message}")
+    raise TemplateError(message, source.name, line=line)
+
+
+def _describe(error: Exception) -> str:
+    if isinstance(error, jinja2.sandbox.SecurityError):
+        return f"not allowed in the template sandbox: {error}"
+    if isinstance(error, jinja2.UndefinedError):
+        return f"undefined: {error}"
+    if isinstance(error, jinja2.TemplateNotFound):
+        return f"a template may not include or import another ({error.name!r})"
+    return f"{type(error).__name__}: {error}"
+
+
+def _template_line(error: BaseException, name: str) -> int | None:
+    """The template line the error was raised at (Jinja2 rewrites the traceback so that the
+    template's frames carry its file name and line), innermost first."""
+    line = None
+    traceback = error.__traceback__
+    while traceback is not None:
+        if traceback.tb_frame.f_code.co_filename == name:
+            line = traceback.tb_lineno
+        traceback = traceback.tb_next
+    return line
+
+
+def _overrides(templates_dir: Path | None) -> dict[str, TemplateSource]:
     """Override templates by file name; a .jinja file that matches no built-in is an error
     (a misspelt name would otherwise be ignored silently)."""
     if templates_dir is None:
         return {}
+    templates_dir = Path(templates_dir)
     if not templates_dir.is_dir():
-        raise PlantError("not a folder of templates", file=str(templates_dir), key="--templates")
-    known = sorted(Path(path).name for path in OUTPUTS)
+        raise TemplateError("not a folder of templates", str(templates_dir), "--templates")
+    known = sorted(name for target in TARGETS for name in target.outputs)
     found = {path.name: path for path in sorted(templates_dir.glob("*.jinja"))}
     unknown = sorted(set(found) - set(known))
     if unknown:
-        raise PlantError(f"unknown template {', '.join(unknown)}; the templates are "
-                         f"{', '.join(known)}", file=str(templates_dir), key="--templates")
-    return found
+        raise TemplateError(f"unknown template {', '.join(unknown)}; the templates are "
+                            f"{', '.join(known)}", str(templates_dir), "--templates")
+    return {name: user_template(path) for name, path in found.items()}
