@@ -15,10 +15,10 @@ FENCE = re.compile(r"^```.*?^```", re.MULTILINE | re.DOTALL)
 CODE_SPAN = re.compile(r"`[^`\n]*`")
 HEADING = re.compile(r"^#{1,6}\s+(.*?)\s*#*\s*$", re.MULTILINE)
 # What a user of the repository reads or runs: the docs, the help text and docstrings, the templates
-# and what they generate, the plant files, the results and benchmark reports.
-USER_VISIBLE = ("README.md", "BENCHMARKS.md", "Makefile", "pyproject.toml", "docs/*.md", "toolchain/*.py",
-                "templates/**/*", "generated/**/*", "plants/*.yaml", "results/README.md", "benchmarks/**/*.py",
-                "benchmarks/**/*.c", "benchmarks/**/*.h")
+# and what they generate, the plant files, the studies, examples, results and benchmark reports.
+USER_VISIBLE = ("README.md", "BENCHMARKS.md", "Makefile", "pyproject.toml", ".ci/*", "docs/*.md", "toolchain/*.py",
+                "templates/**/*", "generated/**/*", "plants/*.yaml", "studies/**/*", "examples/**/*",
+                "results/README.md", "benchmarks/**/*.py", "benchmarks/**/*.c", "benchmarks/**/*.h")
 
 
 def links(page: Path) -> list[str]:
