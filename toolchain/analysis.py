@@ -5,13 +5,13 @@ where a person reads them and they are small enough to read.
 """
 from __future__ import annotations
 
-import itertools
 import math
 import signal
 import threading
+import time
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Callable, Iterator, Sequence
+from typing import Callable, Iterable, Iterator, Sequence
 
 import mpmath
 import numpy as np
@@ -28,9 +28,13 @@ SAMPLE_POINTS = 6
 
 @dataclass(frozen=True)
 class ZeroDynamics:
-    equations: tuple[sp.Expr, ...] | None          # eta_dot on z = 0, in eta1 ... eta(n-r); None if unknown
+    """The internal dynamics with the output held at the operating point's value y0 = h(x0): z = (y0, 0, ..., 0).
+    The equations, the eigenvalues and the classification all refer to that one output value."""
+    equations: tuple[sp.Expr, ...] | None          # eta_dot on z = (y0, 0, ..., 0), in eta1 ... eta(n-r); None if unknown
     eigenvalues: tuple[complex, ...]               # of the linearized zero dynamics at the operating point
     classification: str                            # minimum_phase | non_minimum_phase | inconclusive | none
+    output_value: sp.Expr = sp.Integer(0)          # y0 = h(x0), exact, in the parameters (0: z = 0)
+    output_value_nominal: float = 0.0              # y0 with the parameters at their nominal values
 
 
 @dataclass(frozen=True)
@@ -49,6 +53,7 @@ class Analysis:
     jacobian_det: sp.Expr | None
     zero_dynamics: ZeroDynamics | None
     warnings: tuple[str, ...]
+    not_found_within: tuple[tuple[str, str], ...] = ()   # (report field, the budget it was not found within)
 
     def b_function(self) -> Callable[[np.ndarray], np.ndarray]:
         """b(x) at states (m, n) with parameters at nominal values."""
@@ -65,45 +70,74 @@ class Analysis:
 class AnalysisLimits:
     max_nodes: int = 2_000_000
     max_seconds: float = 120.0
+    max_symbolic_nodes: int = 1_000_000    # expression nodes the symbolic zero dynamics may write
 
 
 class _TimeUp(BaseException):
     """The analysis ran out of time (a BaseException, so that `except Exception` in a library cannot keep it)."""
 
 
+class _OverBudget(Exception):
+    """The symbolic zero dynamics wrote more expression nodes than their budget."""
+
+
 RETRY_SECONDS = 0.25       # after the time is up, the alarm repeats until the analysis has stopped
+_clock = time.monotonic
+
+
+class _Deadline:
+    """The analysis's time limit: check() raises _TimeUp once it has passed. The analysis and its graph call
+    check() at their loop points, so the limit holds in every thread; stop() ends it."""
+
+    def __init__(self, seconds: float):
+        self.seconds = seconds
+        self.active = seconds > 0
+        self.end = _clock() + seconds
+
+    def check(self) -> None:
+        if self.active and _clock() > self.end:
+            raise _TimeUp()
+
+    def stop(self) -> None:
+        self.active = False
 
 
 @contextmanager
-def _time_limit(seconds: float) -> Iterator[None]:
-    """Raise _TimeUp after `seconds`, and again every RETRY_SECONDS until it gets through: a library's bare
-    `except:` may swallow one (mpmath has some). SIGALRM: only in the main thread, elsewhere unbounded."""
-    if seconds <= 0 or threading.current_thread() is not threading.main_thread():
-        yield
+def _time_limit(seconds: float) -> Iterator[_Deadline]:
+    """A _Deadline after `seconds` (0: none). In the main thread also SIGALRM, which stops a long call into
+    SymPy between two of the deadline's checks; it repeats every RETRY_SECONDS until it gets through (a
+    library's bare `except:` may swallow one: mpmath has some). Elsewhere only the checks apply."""
+    deadline = _Deadline(seconds)
+    if not deadline.active or threading.current_thread() is not threading.main_thread():
+        try:
+            yield deadline
+        finally:
+            deadline.stop()
         return
-    armed = [True]
 
     def expire(signum, frame):
-        if armed[0]:
+        if deadline.active:
             raise _TimeUp()
 
     previous = signal.signal(signal.SIGALRM, expire)
     try:
         signal.setitimer(signal.ITIMER_REAL, seconds, RETRY_SECONDS)
-        yield
+        yield deadline
     finally:
-        armed[0] = False           # first: from here on an alarm does nothing
+        deadline.stop()            # first: from here on an alarm does nothing
         signal.setitimer(signal.ITIMER_REAL, 0)
         signal.signal(signal.SIGALRM, previous)
 
 
 def analyze(plant: PlantSpec, limits: AnalysisLimits = AnalysisLimits()) -> Analysis:
-    """Analyse a validated plant. Raises PlantError for internal coordinates that fail their checks,
-    and when the work exceeds `limits`."""
-    graph = Graph(max_nodes=limits.max_nodes)
+    """Analyse a validated plant (in any thread). Raises PlantError for internal coordinates that fail their
+    checks, and when the work exceeds `limits` before the relative degree, a, b, well-definedness and the
+    zero-dynamics eigenvalues are known; the symbolic zero dynamics come last, and what of them does not
+    fit the limits is reported as not found within them (Analysis.not_found_within)."""
     try:
-        with _time_limit(limits.max_seconds):
-            return _analyze(plant, graph)
+        with _time_limit(limits.max_seconds) as deadline:
+            graph = Graph(max_nodes=limits.max_nodes, checkpoint=deadline.check)
+            return _analyze(plant, graph, limits, deadline)
     except GraphTooLarge as exc:
         raise plant.error("f", f"the analysis stopped: {exc} (raise the bound with --max-nodes)") from None
     except _TimeUp:
@@ -111,7 +145,7 @@ def analyze(plant: PlantSpec, limits: AnalysisLimits = AnalysisLimits()) -> Anal
                                f"(raise the bound with --max-seconds)") from None
 
 
-def _analyze(plant: PlantSpec, graph: Graph) -> Analysis:
+def _analyze(plant: PlantSpec, graph: Graph, limits: AnalysisLimits, deadline: _Deadline) -> Analysis:
     cache: dict = {}
     states = plant.states
     n = len(states)
@@ -127,6 +161,7 @@ def _analyze(plant: PlantSpec, graph: Graph) -> Analysis:
     relative_degree = None
     b = None
     for k in range(n):
+        deadline.check()
         candidate = graph.lie(derivatives[-1], g_field)
         verdict = identically_zero(graph, candidate, samples)
         if verdict == "unproven":
@@ -157,12 +192,16 @@ def _analyze(plant: PlantSpec, graph: Graph) -> Analysis:
     internal, source, jacobian_det, equations = None, "none", None, None
     eigenvalues: tuple[complex, ...] = ()
     classification = "none"
+    not_found: tuple[tuple[str, str], ...] = ()
+    output_value = _output_value(plant)
     if relative_degree < n:
-        internal, source = _internal_coordinates(plant, graph, output_derivatives, g_field, samples)
-        if internal is not None:
-            jacobian_det, equations = _normal_form(plant, graph, output_derivatives, internal)
-        found = (_zero_dynamics_eigenvalues(plant, graph, output_derivatives, f_nodes, g_nodes, a, b)
-                 if well_defined else None)
+        # first the numbers (fast, and all the design needs), then the symbolic equations within their budget
+        deadline.check()
+        found = None
+        if well_defined:
+            found, kinks = _zero_dynamics_eigenvalues(plant, graph, output_derivatives, f_nodes, g_nodes, a, b)
+            if kinks:
+                warnings.append(_kink_warning(graph, kinks))
         if found is None:
             classification = "inconclusive"
             if well_defined:
@@ -171,9 +210,32 @@ def _analyze(plant: PlantSpec, graph: Graph) -> Analysis:
                                 "not classified")
         else:
             eigenvalues, classification = found, classify(found)
-    zero_dynamics = ZeroDynamics(equations, eigenvalues, classification)
+        internal, source = _internal_coordinates(plant, graph, output_derivatives, g_field, samples)
+        if internal is not None:
+            jacobian_det, equations, not_found = _symbolic_normal_form(
+                plant, graph, output_derivatives, internal, f_field, output_value, limits, deadline)
+            if not_found:
+                fields = " and ".join("the zero-dynamics equations" if key == "zero_dynamics.equations" else
+                                      "det d(z, eta)/dx" for key, _ in not_found)
+                warnings.append(f"{fields} {'were' if len(not_found) > 1 else 'was'} not found within "
+                                f"{not_found[0][1]}; the eigenvalues and the classification do not depend on "
+                                f"{'them' if len(not_found) > 1 else 'it'}")
+    zero_dynamics = ZeroDynamics(equations, eigenvalues, classification, output_value, float(at_x0["h"][0]))
     return Analysis(plant, graph, relative_degree, well_defined, output_derivatives, a, b, b0,
-                    internal, source, jacobian_det, zero_dynamics, tuple(warnings))
+                    internal, source, jacobian_det, zero_dynamics, tuple(warnings), not_found)
+
+
+def _output_value(plant: PlantSpec) -> sp.Expr:
+    """y0 = h(x0), exact (the operating point's numbers as written: 0.1 is 1/10), symbolic in the parameters."""
+    return plant.h[0].xreplace({x: sp.Rational(repr(v)) for x, v in plant.operating_point.items()})
+
+
+def _kink_warning(graph: Graph, kinks: Sequence[int]) -> str:
+    names = sorted({str(graph.to_sympy(node)) if graph.tree_size(node) <= 200 else f"a {graph.kind[node]}(...)"
+                    for node in kinks})
+    return (f"{', '.join(names)} {'is' if len(names) == 1 else 'are'} at the kink (argument 0) at the operating point, "
+            f"where no derivative exists: the linearization takes d sign(s)/ds = 0 and d abs(s)/ds = sign(s), their "
+            f"values beside the kink, so the zero-dynamics eigenvalues are those of the smooth part")
 
 
 # ------------------------------------------------------------------ bounded symbolic work
@@ -323,8 +385,7 @@ def _is_equilibrium(f0: np.ndarray, g0: np.ndarray) -> bool:
 def _internal_coordinates(plant, graph, output_derivatives, g_field, samples):
     """Check the given eta, or find eta with L_g eta = 0 from constant null-space directions of g."""
     n, r = len(plant.states), len(output_derivatives)
-    z = [graph.to_sympy(node) for node in output_derivatives] if all(
-        graph.tree_size(node) <= READABLE_TREE_SIZE for node in output_derivatives) else None
+    readable = all(graph.tree_size(node) <= READABLE_TREE_SIZE for node in output_derivatives)
     if plant.internal_coordinates is not None:
         eta = plant.internal_coordinates
         if len(eta) != n - r:
@@ -336,17 +397,35 @@ def _internal_coordinates(plant, graph, output_derivatives, g_field, samples):
                 raise plant.error(f"internal_coordinates[{j}]",
                                   f"L_g eta{j + 1} = {tidy(graph.to_sympy(lg))} is not identically zero: "
                                   f"eta{j + 1} = {e} is not an internal coordinate (its derivative contains u)")
-        if z is not None and not _nonsingular(plant, [*z, *eta]):
+        if readable and len(_independent_rows(plant, graph, output_derivatives, eta)) < n - r:
             raise plant.error("internal_coordinates", f"the Jacobian of (z, eta) is singular at the operating "
                                                       f"point: (z, eta) is not a change of coordinates there")
         return tuple(eta), "given"
-    if z is None:
+    if not readable:
         return None, "unknown"
-    candidates = _null_space_directions(plant)
-    for combination in itertools.combinations(candidates, n - r):
-        if _nonsingular(plant, [*z, *combination]):
-            return tuple(combination), "found"
-    return None, "unknown"
+    chosen = _independent_rows(plant, graph, output_derivatives, _null_space_directions(plant))
+    return (tuple(chosen), "found") if len(chosen) == n - r else (None, "unknown")
+
+
+def _independent_rows(plant, graph, output_derivatives, candidates: Sequence[sp.Expr]) -> list[sp.Expr]:
+    """The first candidates (in order) that complete z to coordinates at the operating point: each is taken
+    when its gradient there is independent of z's and of those taken before, up to n - r of them. For
+    independence this greedy choice is the first combination that works, the one a search of all would find.
+    None are taken where dz/dx is not finite or not of rank r there."""
+    n, r = len(plant.states), len(output_derivatives)
+    rows = _jacobian_at(plant, graph, output_derivatives)
+    if rows is None or np.linalg.matrix_rank(rows) < r:
+        return []
+    chosen: list[sp.Expr] = []
+    for candidate in candidates:
+        if len(chosen) == n - r:
+            break
+        graph.checkpoint()
+        gradient = _jacobian_at(plant, graph, [graph.from_sympy(candidate)])
+        if gradient is not None and np.linalg.matrix_rank(np.vstack([rows, gradient])) == len(rows) + 1:
+            rows = np.vstack([rows, gradient])
+            chosen.append(candidate)
+    return chosen
 
 
 def _null_space_directions(plant: PlantSpec) -> list[sp.Expr]:
@@ -367,75 +446,157 @@ def _null_space_directions(plant: PlantSpec) -> list[sp.Expr]:
     return out
 
 
-def _nonsingular(plant: PlantSpec, coordinates: Sequence[sp.Expr]) -> bool:
-    point = {**plant.operating_point, **plant.parameters}
-    jac = np.array([[complex(sp.diff(c, x).subs(point)) for x in plant.states] for c in coordinates])
-    if not np.all(np.isfinite(jac)):
-        return False
-    return bool(np.linalg.matrix_rank(jac) == len(plant.states))
+def _jacobian_at(plant: PlantSpec, graph: Graph, nodes: Sequence[int]) -> np.ndarray | None:
+    """d node_i / dx_j at the operating point (nominal parameters); None where one is not finite in double.
+    The derivatives are the DAG's: sign and abs have their values beside a kink (see Graph.jacobian)."""
+    entries = [d for row in graph.jacobian(nodes, plant.states) for d in row]
+    point = {s: np.array([v]) for s, v in {**plant.operating_point, **plant.parameters}.items()}
+    values, _ = graph.evaluate(entries, point)
+    matrix = np.array([float(np.ravel(v)[0]) for v in values]).reshape(len(nodes), len(plant.states))
+    return matrix if np.all(np.isfinite(matrix)) else None
 
 
-def _normal_form(plant, graph, output_derivatives, internal):
-    """The Jacobian determinant of (z, eta), and eta_dot on z = 0 written in eta (when it can be found)."""
+# ------------------------------------------------------------------ the symbolic normal form, within a budget
+
+class _Budget:
+    """Expression nodes the symbolic normal form may still write (counted as trees, stopping at the budget)."""
+
+    def __init__(self, nodes: int, deadline: _Deadline):
+        self.nodes = nodes
+        self.left = nodes
+        self.deadline = deadline
+
+    def spend(self, expressions: Iterable[sp.Expr]) -> None:
+        self.deadline.check()
+        for expr in expressions:
+            for _ in sp.preorder_traversal(expr):
+                self.left -= 1
+                if self.left < 0:
+                    raise _OverBudget()
+
+
+def _symbolic_normal_form(plant, graph, output_derivatives, internal, f_field, output_value, limits, deadline):
+    """(det d(z, eta)/dx, eta_dot on z = (y0, 0, ..., 0), what was not found within which budget). Both are
+    optional: past the symbolic budget, the time limit or the graph's node bound they are left out and named."""
+    budget = _Budget(limits.max_symbolic_nodes, deadline)
+    jacobian_det = None
+    try:
+        jacobian_det = _jacobian_det(plant, graph, output_derivatives, internal, budget)
+        return jacobian_det, _zero_dynamics_equations(plant, graph, output_derivatives, internal, f_field,
+                                                      output_value, budget), ()
+    except (_OverBudget, _TimeUp, GraphTooLarge) as stop:
+        deadline.stop()            # what follows is quick; the alarm must not stop it
+        within = {_OverBudget: f"the symbolic budget of {limits.max_symbolic_nodes} expression nodes "
+                               f"(raise it with --max-symbolic-nodes)",
+                  _TimeUp: f"the time limit of {limits.max_seconds:g} s (raise it with --max-seconds)",
+                  GraphTooLarge: f"the graph's bound of {limits.max_nodes} nodes (raise it with --max-nodes)"}[type(stop)]
+        missing = ("zero_dynamics.equations",) if jacobian_det is not None else ("jacobian_det", "zero_dynamics.equations")
+        return jacobian_det, None, tuple((key, within) for key in missing)
+
+
+def _jacobian_det(plant, graph, output_derivatives, internal, budget) -> sp.Expr | None:
+    """det d(z, eta)/dx, factored where that cannot swell; None where z is too large to read."""
     if any(graph.tree_size(node) > READABLE_TREE_SIZE for node in output_derivatives):
-        return None, None
+        return None
+    rows = [*output_derivatives, *(graph.from_sympy(e) for e in internal)]
+    jacobian = sp.Matrix([[graph.to_sympy(d) for d in row] for row in graph.jacobian(rows, plant.states)])
+    budget.spend(jacobian)
+    jacobian_det = jacobian.det()
+    budget.spend([jacobian_det])
+    return jacobian_det if swells(jacobian_det) else sp.factor(sp.expand(jacobian_det))
+
+
+def _zero_dynamics_equations(plant, graph, output_derivatives, internal, f_field, output_value, budget):
+    """eta_dot with y held at y0 and its derivatives at 0, written in eta (None where it cannot be found)."""
+    if any(graph.tree_size(node) > READABLE_TREE_SIZE for node in output_derivatives):
+        return None
     z = [graph.to_sympy(node) for node in output_derivatives]
-    coordinates = sp.Matrix([*z, *internal])
-    jacobian_det = coordinates.jacobian(plant.states).det()
-    jacobian_det = jacobian_det if swells(jacobian_det) else sp.factor(sp.expand(jacobian_det))
     eta_symbols = sp.symbols(f"eta1:{len(internal) + 1}", real=True)
-    eta_dot = [expand_if_cheap(sum(sp.diff(e, x) * fx for x, fx in zip(plant.states, plant.f))) for e in internal]
-    equations = [*(zk for zk in z), *(e - s for e, s in zip(internal, eta_symbols))]
-    solved = _eliminate(eta_dot, equations, list(plant.states))
-    return jacobian_det, (tuple(tidy(e) for e in solved) if solved is not None else None)
+    eta_dot = [expand_if_cheap(graph.to_sympy(graph.lie(graph.from_sympy(e), f_field))) for e in internal]
+    budget.spend(eta_dot)
+    equations = [z[0] - output_value, *z[1:], *(e - s for e, s in zip(internal, eta_symbols))]
+    solved = _eliminate(eta_dot, equations, list(plant.states), budget)
+    return tuple(tidy(e) for e in solved) if solved is not None else None
 
 
-def _eliminate(targets, equations, unknowns, depth=0):
+def _eliminate(targets, equations, unknowns, budget: _Budget):
     """Rewrite `targets` free of `unknowns` using `equations` (= 0), solving linear ones one at a time.
 
-    An equation is linear in x where its derivative in x is free of x (no expansion: (x1 + x2 + 1)**64
-    is seen to be nonlinear from 64*(x1 + x2 + 1)**63 without writing out its 2145 terms)."""
-    if not any(t.has(*unknowns) for t in targets):
-        return targets
-    if depth > 8 or not equations:
-        return None
-    for i, eq in enumerate(equations):
-        for x in unknowns:
-            if not eq.has(x):
-                continue
+    An equation is linear in x where its derivative in x is free of the unknowns (no expansion: (x1 + x2 + 1)**64
+    is seen to be nonlinear from 64*(x1 + x2 + 1)**63 without writing out its 2145 terms). An equation in one
+    unknown is solved first (no other order does better); otherwise every choice is tried in turn, and a set of
+    equations and unknowns that failed once is not tried again. Everything written is charged to `budget`."""
+    failed: set = set()
+    solutions: dict = {}
+
+    def linear_solution(eq, x, unknowns):
+        """x = value from eq where eq is linear in x, else None (the verdict holds while eq is unchanged)."""
+        if (eq, x) not in solutions:
             coefficient = sp.diff(eq, x)
-            if coefficient.has(*unknowns) or expand_if_cheap(coefficient) == 0:
-                continue
-            value = -eq.subs(x, 0) / coefficient
-            rest = [expand_if_cheap(e.subs(x, value)) for j, e in enumerate(equations) if j != i]
-            found = _eliminate([expand_if_cheap(t.subs(x, value)) for t in targets], rest,
-                               [u for u in unknowns if u != x], depth + 1)
-            if found is not None:
-                return found
-    return None
+            budget.spend([coefficient])
+            linear = not coefficient.has(*unknowns) and expand_if_cheap(coefficient) != 0
+            solutions[eq, x] = -eq.subs(x, 0) / coefficient if linear else None
+        return solutions[eq, x]
+
+    def substitute(targets, equations, values):
+        targets = [expand_if_cheap(t.xreplace(values)) for t in targets]
+        equations = [(i, expand_if_cheap(e.xreplace(values))) for i, e in equations]
+        budget.spend([*targets, *(e for _, e in equations)])
+        return targets, equations
+
+    def in_one_unknown(equations, unknowns):
+        """{equation id: (x, value)} for the first equation in each unknown x that is linear in x alone."""
+        found: dict = {}
+        for i, eq in equations:
+            present = [x for x in unknowns if x in eq.free_symbols]
+            if len(present) == 1 and present[0] not in {x for x, _ in found.values()}:
+                value = linear_solution(eq, present[0], unknowns)
+                if value is not None:
+                    found[i] = (present[0], value)
+        return found
+
+    def solve(targets, equations, unknowns):
+        while any(t.has(*unknowns) for t in targets):
+            single = in_one_unknown(equations, unknowns)     # these values are free of unknowns: all at once
+            if not single:
+                break
+            values = dict(single.values())
+            targets, equations = substitute(targets, [(j, e) for j, e in equations if j not in single], values)
+            unknowns = [u for u in unknowns if u not in values]
+        else:
+            return targets
+        key = (frozenset(i for i, _ in equations), frozenset(unknowns))
+        if not equations or key in failed:
+            return None
+        for i, eq in equations:
+            for x in unknowns:
+                value = linear_solution(eq, x, unknowns) if eq.has(x) else None
+                if value is None:
+                    continue
+                found = solve(*substitute(targets, [(j, e) for j, e in equations if j != i], {x: value}),
+                              [u for u in unknowns if u != x])
+                if found is not None:
+                    return found
+        failed.add(key)
+        return None
+
+    return solve(list(targets), list(enumerate(equations)), list(unknowns))
 
 
 # ------------------------------------------------------------------ zero dynamics
 
-def _zero_dynamics_eigenvalues(plant, graph, output_derivatives, f_nodes, g_nodes, a, b) -> tuple[complex, ...] | None:
-    """Eigenvalues of the linearized zero dynamics: the eta-block of the closed loop f + g u*, u* = -a/b,
-    in coordinates (z, N^T x) with N the null space of dz/dx at the operating point; None where that
-    linearization is not finite in double precision."""
-    states = plant.states
-    n, r = len(states), len(output_derivatives)
-    unit_fields = [graph.field(states, [graph.one if i == j else graph.zero for i in range(n)]) for j in range(n)]
-    point = {**plant.operating_point, **plant.parameters}
-    values = {s: np.array([v]) for s, v in point.items()}
+def _zero_dynamics_eigenvalues(plant, graph, output_derivatives, f_nodes, g_nodes, a, b):
+    """(eigenvalues of the linearized zero dynamics, sign and abs nodes at their kink there): the eta-block of
+    the closed loop f + g u*, u* = -a/b, in coordinates (z, N^T x) with N the null space of dz/dx at the
+    operating point. The eigenvalues are None where that linearization is not finite in double precision."""
+    r = len(output_derivatives)
     u_star = graph.neg(graph.div(a, b))
     closed_loop = [graph.add(fi, graph.mul(gi, u_star)) for fi, gi in zip(f_nodes, g_nodes)]
-    roots = [graph.lie(c, e) for c in closed_loop for e in unit_fields]
-    roots += [graph.lie(zk, e) for zk in output_derivatives for e in unit_fields]
-    results, _ = graph.evaluate(roots, values)
-    numbers = np.array([float(np.ravel(v)[0]) for v in results])
-    if not np.all(np.isfinite(numbers)):
-        return None
-    jac_f = numbers[: n * n].reshape(n, n)
-    jac_z = numbers[n * n:].reshape(r, n)
+    kinks = graph.kinks([*closed_loop, *output_derivatives], {**plant.operating_point, **plant.parameters})
+    jac_f = _jacobian_at(plant, graph, closed_loop)
+    jac_z = _jacobian_at(plant, graph, output_derivatives)
+    if jac_f is None or jac_z is None:
+        return None, kinks
     _, _, vt = np.linalg.svd(jac_z)
     null = vt[r:].T
     transform = np.vstack([jac_z, null.T])
@@ -445,7 +606,7 @@ def _zero_dynamics_eigenvalues(plant, graph, output_derivatives, f_nodes, g_node
     rounding = 1e-12 * max(1.0, float(np.linalg.norm(jac_f)))    # parts below this are rounding noise
     snapped = [complex(v.real if abs(v.real) > rounding else 0.0, v.imag if abs(v.imag) > rounding else 0.0)
                for v in eigenvalues]
-    return tuple(sorted(snapped, key=lambda v: (v.real, v.imag)))
+    return tuple(sorted(snapped, key=lambda v: (v.real, v.imag))), kinks
 
 
 def classify(eigenvalues: Sequence[complex]) -> str:

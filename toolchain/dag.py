@@ -32,10 +32,16 @@ class GraphTooLarge(Exception):
     """The DAG grew past its node budget."""
 
 
-class Graph:
-    """A hash-consed expression DAG. Node kinds: sym, const, add, mul, pow, atan2, and UNARY functions."""
+CHECK_EVERY = 1024           # nodes built or evaluated between two calls of the graph's checkpoint
 
-    def __init__(self, max_nodes: int = 2_000_000):
+
+class Graph:
+    """A hash-consed expression DAG. Node kinds: sym, const, add, mul, pow, atan2, and UNARY functions.
+
+    `checkpoint` is called every CHECK_EVERY nodes built or evaluated: a cooperative time limit raises there.
+    """
+
+    def __init__(self, max_nodes: int = 2_000_000, checkpoint: Callable[[], None] = lambda: None):
         self.kind: list[str] = []
         self.args: list[tuple] = []
         self._index: dict[tuple, int] = {}
@@ -43,6 +49,7 @@ class Graph:
         self._fields: dict[tuple[int, ...], int] = {}
         self._symbol_index: dict[sp.Symbol, int] = {}
         self.max_nodes = max_nodes
+        self.checkpoint = checkpoint
         self.zero = self.const(sp.Integer(0))
         self.one = self.const(sp.Integer(1))
 
@@ -54,6 +61,8 @@ class Graph:
             return found
         if len(self.kind) >= self.max_nodes:
             raise GraphTooLarge(f"more than {self.max_nodes} expression nodes")
+        if len(self.kind) % CHECK_EVERY == 0:
+            self.checkpoint()
         self.kind.append(kind)
         self.args.append(args)
         self._index[key] = len(self.kind) - 1
@@ -176,7 +185,15 @@ class Graph:
             memo[(top, field)] = self._derivative(top, kind, args, components, field)
         return memo[(node, field)]
 
+    def jacobian(self, roots: Sequence[int], symbols: Sequence[sp.Symbol]) -> list[list[int]]:
+        """d root_i / d symbol_j as nodes (Lie derivatives along the coordinate directions)."""
+        n = len(symbols)
+        directions = [self.field(symbols, [self.one if i == j else self.zero for i in range(n)]) for j in range(n)]
+        return [[self.lie(root, e) for e in directions] for root in roots]
+
     def _derivative(self, node: int, kind: str, args: tuple, components: Mapping, field: int) -> int:
+        """One node's derivative from its children's. sign has derivative 0 and abs the derivative sign: their
+        values everywhere but at the kink (argument 0), where none exists; no DiracDelta is ever written."""
         d = lambda a: self._derivatives[(a, field)]  # noqa: E731  (children are done first)
         if kind == "sym":
             return components.get(args[0], self.zero)
@@ -252,8 +269,13 @@ class Graph:
             size[n] = 1 if self.kind[n] in ("sym", "const") else 1 + sum(size[a] for a in self.args[n])
         return size[root]
 
-    def depends_on(self, root: int) -> frozenset[sp.Symbol]:
-        return frozenset(self.args[n][0] for n in self.reachable([root]) if self.kind[n] == "sym")
+    def kinks(self, roots: Sequence[int], point: Mapping[sp.Symbol, float]) -> list[int]:
+        """The sign and abs nodes below `roots` whose argument is 0 at `point` (not resolved from 0 in double):
+        there the derivatives of `jacobian` are the values beside the kink, not derivatives."""
+        nodes = [n for n in self.reachable(roots) if self.kind[n] in ("sign", "abs")]
+        values, magnitudes = self.evaluate([self.args[n][0] for n in nodes], {s: np.array([v]) for s, v in point.items()})
+        return [n for n, v, m in zip(nodes, values, magnitudes)
+                if np.isfinite(v).all() and np.all(np.abs(v) <= RESOLUTION * m)]
 
     def to_sympy(self, root: int) -> sp.Expr:
         out: dict[int, sp.Expr] = {}
@@ -281,29 +303,7 @@ class Graph:
         finite result such as atan(1/0) = pi/2.
         """
         with np.errstate(all="ignore"):
-            val: dict[int, np.ndarray] = {}
-            mag: dict[int, np.ndarray] = {}
-            for n in self.reachable(roots):
-                kind, args = self.kind[n], self.args[n]
-                if kind == "sym":
-                    val[n] = np.asarray(values[args[0]], dtype=float)
-                    mag[n] = np.abs(val[n])
-                elif kind == "const":
-                    val[n] = np.asarray(float(args[0]))
-                    mag[n] = np.abs(val[n])
-                elif kind == "add":
-                    val[n] = val[args[0]] + val[args[1]]
-                    mag[n] = mag[args[0]] + mag[args[1]]
-                elif kind == "mul":
-                    val[n] = val[args[0]] * val[args[1]]
-                    mag[n] = mag[args[0]] * mag[args[1]]
-                else:
-                    inputs = [val[a] for a in args]
-                    defined = np.isfinite(inputs[0]) & np.isfinite(inputs[-1])    # 1**nan is 1 in numpy
-                    val[n] = np.where(defined, _numpy_function(kind, inputs), np.nan)
-                    mag[n] = np.abs(val[n]) + propagated(kind, inputs, val[n], self._slope_magnitudes(args, mag),
-                                                          _NUMPY, RESOLUTION)
-                val[n] = np.where(np.isfinite(val[n]), val[n], np.nan)
+            val, mag = self._evaluate(roots, values, _DOUBLE)
         return [val[r] for r in roots], [mag[r] for r in roots]
 
     def evaluate_precise(self, root: int, values: Mapping[sp.Symbol, float],
@@ -315,26 +315,35 @@ class Graph:
         the root (1/0, atan2(0, 0), sqrt(-1)) and OverflowError where a value passes 2**PRECISE_MAX_BITS (an
         exp(exp(...)) tower), so the work stays small.
         """
+        precise = SimpleNamespace(number=mpmath.mpf, constant=lambda c: mpmath.mpmathify(sp.N(c, digits + 10)),
+                                  function=precise_function, finish=lambda v: v)
         with mpmath.workdps(digits):
-            val: dict[int, mpmath.mpf] = {}
-            mag: dict[int, mpmath.mpf] = {}
-            for n in self.reachable([root]):
-                kind, args = self.kind[n], self.args[n]
-                if kind == "sym":
-                    val[n] = mpmath.mpf(values[args[0]])
-                    mag[n] = abs(val[n])
-                elif kind == "const":
-                    val[n] = mpmath.mpmathify(sp.N(args[0], digits + 10))
-                    mag[n] = abs(val[n])
-                elif kind == "add":
-                    val[n] = val[args[0]] + val[args[1]]
-                    mag[n] = mag[args[0]] + mag[args[1]]
-                elif kind == "mul":
-                    val[n] = val[args[0]] * val[args[1]]
-                    mag[n] = mag[args[0]] * mag[args[1]]
-                else:
-                    val[n], mag[n] = precise_function(kind, [val[a] for a in args], self._slope_magnitudes(args, mag))
+            val, mag = self._evaluate([root], values, precise)
             return val[root], mag[root]
+
+    def _evaluate(self, roots: Sequence[int], values: Mapping, arithmetic: SimpleNamespace) -> tuple[dict, dict]:
+        """Values and rounding magnitudes of the nodes below `roots`, in the arithmetic given (numpy doubles or
+        mpmath numbers: its `number`, `constant`, `function` (value and magnitude of a function node) and
+        `finish` (applied to every value)). The same rules for both, so both carry the same guarantees."""
+        val: dict = {}
+        mag: dict = {}
+        for i, n in enumerate(self.reachable(roots), start=1):
+            if i % CHECK_EVERY == 0:
+                self.checkpoint()
+            kind, args = self.kind[n], self.args[n]
+            if kind in ("sym", "const"):
+                val[n] = arithmetic.number(values[args[0]]) if kind == "sym" else arithmetic.constant(args[0])
+                mag[n] = abs(val[n])
+            elif kind == "add":
+                val[n] = val[args[0]] + val[args[1]]
+                mag[n] = mag[args[0]] + mag[args[1]]
+            elif kind == "mul":
+                val[n] = val[args[0]] * val[args[1]]
+                mag[n] = mag[args[0]] * mag[args[1]]
+            else:
+                val[n], mag[n] = arithmetic.function(kind, [val[a] for a in args], self._slope_magnitudes(args, mag))
+            val[n] = arithmetic.finish(val[n])
+        return val, mag
 
     def _slope_magnitudes(self, args: tuple, mag: Mapping) -> list:
         """The magnitudes a function carries through its slope: 0 for a state or parameter, whose value is
@@ -351,6 +360,13 @@ class Graph:
             results, _ = self.evaluate(roots, values)
             return np.stack([np.broadcast_to(r, (points.shape[0],)) for r in results], axis=1)
         return evaluate
+
+
+def _double_function(kind: str, inputs: list[np.ndarray], mags: list) -> tuple[np.ndarray, np.ndarray]:
+    """(value, rounding magnitude) of one function node in double; NaN where an input is not finite."""
+    defined = np.isfinite(inputs[0]) & np.isfinite(inputs[-1])    # 1**nan is 1 in numpy
+    value = np.where(defined, _numpy_function(kind, inputs), np.nan)
+    return value, np.abs(value) + propagated(kind, inputs, value, mags, _NUMPY, RESOLUTION)
 
 
 def _numpy_function(kind: str, args: list[np.ndarray]) -> np.ndarray:
@@ -422,6 +438,8 @@ _NUMPY = SimpleNamespace(cos=np.cos, sin=np.sin, sqrt=np.sqrt, cosh=np.cosh, sin
                          inf=np.inf, where=np.where, times=_array_times, minimum=np.minimum,
                          continuity_of_power=lambda c, d: np.where((c > 0) & (c < 1), d ** np.clip(c, 0, 1), np.inf))
 _MPMATH = mp_namespace(mpmath.mp)
+_DOUBLE = SimpleNamespace(number=lambda v: np.asarray(v, dtype=float), constant=lambda c: np.asarray(float(c)),
+                          function=_double_function, finish=lambda v: np.where(np.isfinite(v), v, np.nan))
 
 
 def precise_function(kind: str, args: list, mags: list) -> tuple[mpmath.mpf, mpmath.mpf]:
@@ -455,10 +473,6 @@ def _mpmath_function(kind: str, args: list):
     if kind == "sign":
         return mpmath.sign(args[0])
     return getattr(mpmath, kind)(args[0])
-
-
-def is_finite(x: float) -> bool:
-    return isinstance(x, float) and math.isfinite(x)
 
 
 def shared_form(graph: Graph, roots: Sequence[int], prefix: str = "_t") -> tuple[list[tuple[str, str]], list[str]]:

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import sympy as sp
 
-from .analysis import READABLE_TREE_SIZE, Analysis, expand_if_cheap
+from .analysis import READABLE_TREE_SIZE, Analysis, ZeroDynamics, expand_if_cheap
 from .dag import shared_form
 
 
@@ -71,10 +71,14 @@ def analysis_json(analysis: Analysis) -> dict:
         if analysis.well_defined and analysis.relative_degree < len(plant.states):
             block["eigenvalues"] = [_pair(v) for v in zd.eigenvalues]
         block["classification"] = zd.classification
+        if zd.output_value != 0:                   # the output held at y(x0); absent: at 0 (z = 0)
+            block["output_value"] = zd.output_value_nominal
         out["zero_dynamics"] = block
     out["internal_coordinates_source"] = analysis.internal_coordinates_source
     out["b_at_operating_point"] = analysis.b_at_operating_point
     out["warnings"] = list(analysis.warnings)
+    if analysis.not_found_within:                  # fields left out because a budget ran out
+        out["not_found_within"] = dict(analysis.not_found_within)
     return out
 
 
@@ -107,7 +111,7 @@ def analysis_text(analysis: Analysis) -> str:
     if analysis.internal_coordinates is not None:
         source = {"given": "given; checked", "found": "found"}[analysis.internal_coordinates_source]
         lines += [f"  eta{j + 1} = {e}" for j, e in enumerate(analysis.internal_coordinates)]
-        lines.append(f"    ({source}: L_g eta = 0, det d(z, eta)/dx = {analysis.jacobian_det})")
+        lines.append(f"    ({source}: L_g eta = 0, {_jacobian_det_text(analysis)})")
     elif r < n:
         lines.append("  eta: internal coordinates not known (give internal_coordinates to have them checked)")
     zd = analysis.zero_dynamics
@@ -115,9 +119,12 @@ def analysis_text(analysis: Analysis) -> str:
     if r == n:
         lines.append("Zero dynamics: none (r = n, the system is fully linearizable).")
     else:
-        lines.append("Zero dynamics (z = 0):")
+        lines.append(f"Zero dynamics ({_held_output(zd, r)}):")
+        not_found = dict(analysis.not_found_within)
         if zd.equations is not None:
             lines += [f"  eta{j + 1}' = {e}" for j, e in enumerate(zd.equations)]
+        elif "zero_dynamics.equations" in not_found:
+            lines.append(f"  equations not found within {not_found['zero_dynamics.equations']}")
         else:
             lines.append("  equations not found in closed form")
         if analysis.well_defined:
@@ -125,6 +132,27 @@ def analysis_text(analysis: Analysis) -> str:
             lines.append(f"  linearized at the operating point: eigenvalues {values}")
         lines.append(f"  => {zd.classification.replace('_', ' ')}")
     return "\n".join(lines + _warnings(analysis)) + "\n"
+
+
+def _jacobian_det_text(analysis: Analysis) -> str:
+    if analysis.jacobian_det is not None:
+        return f"det d(z, eta)/dx = {analysis.jacobian_det}"
+    not_found = dict(analysis.not_found_within)
+    if "jacobian_det" in not_found:
+        return f"det d(z, eta)/dx not found within {not_found['jacobian_det']}"
+    return "det d(z, eta)/dx not written out: z is too large to read"
+
+
+def _held_output(zero_dynamics: ZeroDynamics, r: int) -> str:
+    """Where the zero dynamics are taken: z = 0, or y held at y(x0) with its derivatives 0."""
+    y0 = zero_dynamics.output_value
+    if y0 == 0:
+        return "z = 0"
+    value = str(y0)
+    if not y0.is_Rational:
+        value += f" = {zero_dynamics.output_value_nominal:.6g}" + ("" if y0.is_number else " at the nominal parameters")
+    z = str(y0) if r == 1 else f"({', '.join([str(y0)] + ['0'] * (r - 1))})"
+    return f"z = {z}: y held at its operating-point value y(x0) = {value}"
 
 
 def _complex_text(v: complex) -> str:
