@@ -70,6 +70,10 @@ def _add_limits(parser: argparse.ArgumentParser) -> None:
                        help="nodes of the Lie-derivative graph (default %(default)s)")
     group.add_argument("--max-seconds", type=float, default=AnalysisLimits.max_seconds, metavar="S",
                        help="wall time of the symbolic analysis, 0 for none (default %(default)s)")
+    group.add_argument("--max-symbolic-nodes", type=int, default=AnalysisLimits.max_symbolic_nodes, metavar="N",
+                       help="expression nodes the symbolic zero-dynamics equations may write; past them (or past "
+                            "--max-seconds) they are reported as not found, the rest of the report stands "
+                            "(default %(default)s)")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -201,7 +205,8 @@ def _add_generation_options(parser: argparse.ArgumentParser) -> None:
 def _load(args: argparse.Namespace):
     limits = Limits(max_chars=args.max_expression_chars, max_nodes=args.max_expression_nodes,
                     max_exponent=args.max_exponent)
-    return load_and_analyze(args.plant, limits, AnalysisLimits(max_nodes=args.max_nodes, max_seconds=args.max_seconds))
+    return load_and_analyze(args.plant, limits, AnalysisLimits(max_nodes=args.max_nodes, max_seconds=args.max_seconds,
+                                                               max_symbolic_nodes=args.max_symbolic_nodes))
 
 
 def _summary_text(generation: Generation, out_dir: Path) -> str:
