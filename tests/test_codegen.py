@@ -12,6 +12,7 @@ import math
 import re
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +22,9 @@ from toolchain.design import Design, DesignChecks
 from toolchain.errors import PlantError, TemplateError
 from toolchain.lower import TARGETS, lower, operation_counts, state_bytes
 from toolchain.render import BUILT_IN, built_in_template, render, render_template
+from toolchain.spec import load_plant
+
+from conftest import MINIMAL, PLANTS
 
 GCC = shutil.which("gcc")
 GXX = shutil.which("g++")
@@ -539,3 +543,34 @@ def test_lower_refuses_what_it_cannot_generate():
                 dict(precision="float", sample_time=1e-50)):
         with pytest.raises(ValueError):
             lower(paper_design(**bad))
+
+
+# ----------------------------------------------------------------------------------------
+# Names: the generated module is imported by the plant's name.
+
+@pytest.mark.parametrize("name, kind", [("class", "a Python keyword"), ("lambda", "a Python keyword"),
+                                        ("math", "a module of Python.s standard library"), ("random", "a module of Python.s standard library"),
+                                        ("json", "a module of Python.s standard library")])
+def test_a_plant_named_after_a_keyword_or_standard_module_is_refused(plant_file, name, kind):
+    path = plant_file(MINIMAL.replace("name: demo", f"name: {name}"))
+    with pytest.raises(PlantError, match=f"'{name}' is {kind}.*could not be imported as {name}") as caught:
+        load_plant(path)
+    assert (caught.value.file, caught.value.key, caught.value.line) == (str(path), "name", 1)
+
+
+ACCEPTED_NAMES = sorted({load_plant(p).name for p in PLANTS.glob("*.yaml")} | {"math_plant", "classes", "os2", "match"})
+
+
+def test_every_accepted_name_imports_as_itself(tmp_path):
+    """The plants' names and near misses of refused ones (`match` is a soft keyword, which
+    `import match` accepts) import as the module the generator wrote, from a fresh interpreter."""
+    for name in ACCEPTED_NAMES:
+        generate(paper_design(name=name), tmp_path / name)
+    check = ("import importlib, sys\n"
+             "for folder, name in zip(sys.argv[1::2], sys.argv[2::2]):\n"
+             "    sys.path.insert(0, folder)\n"
+             "    module = importlib.import_module(name)\n"
+             "    assert module.__file__ == f'{folder}/{name}.py' and module.Controller().step(0.0, 1.0) != 0.0, name\n")
+    arguments = [str(a) for name in ACCEPTED_NAMES for a in (tmp_path / name, name)]
+    subprocess.run([sys.executable, "-I", "-B", "-c", check, *arguments], check=True, cwd=tmp_path,
+                   capture_output=True, text=True)
