@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from toolchain.cli import main
 from toolchain.design import Design, DesignChecks
 from toolchain.errors import PlantError, TemplateError
 from toolchain.lower import TARGETS, lower, operation_counts, state_bytes
@@ -574,3 +575,18 @@ def test_every_accepted_name_imports_as_itself(tmp_path):
     arguments = [str(a) for name in ACCEPTED_NAMES for a in (tmp_path / name, name)]
     subprocess.run([sys.executable, "-I", "-B", "-c", check, *arguments], check=True, cwd=tmp_path,
                    capture_output=True, text=True)
+
+
+@pytest.mark.parametrize("kind", ["syntax", "mro"])
+def test_a_failing_template_is_exit_2_with_one_line_and_nothing_written(tmp_path, capsys, kind):
+    text, line, _ = TEMPLATE_FAILURES[kind]
+    templates = tmp_path / "ours"
+    templates.mkdir()
+    (templates / "controller.py.jinja").write_text(text)
+    out = tmp_path / "out"
+    code = main(["generate", str(PLANTS / "third_order.yaml"), "-o", str(out), "--force",
+                 "--templates", str(templates)])
+    error = capsys.readouterr().err
+    assert code == 2 and not out.exists()
+    assert error.startswith(f"iol-gen: error: {templates / 'controller.py.jinja'}:{line}: ")
+    assert error.count("\n") == 1 and "Traceback" not in error
