@@ -11,6 +11,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from analysis_chain import iol_gen_seconds, plain_sympy_with_timeout  # noqa: E402
 from bounded_work import bounded_work_section  # noqa: E402
+from dense_analysis import dense_analysis_section  # noqa: E402
 from toolchain.output import write_file  # noqa: E402
 from step_bench import (firmware_size_rows, operation_count_rows, relative_degree_rows,  # noqa: E402
                         step_cost_rows)
@@ -62,6 +63,7 @@ def main() -> int:
          + relative_degree_rows(ROOT / "benchmarks" / "step_cost.png")),
         ("simulation rate", lambda: _simulate_section()),
         ("symbolic analysis", lambda: analysis_section(range(2, 13), args.plain_timeout)),
+        ("dense analysis", dense_analysis_section),
         ("bounded work", bounded_work_section),
     ]
     for title, section in sections:
