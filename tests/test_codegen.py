@@ -447,7 +447,8 @@ TEMPLATE_FAILURES = {        # template text -> (line, what the message says)
 
 
 @pytest.mark.parametrize("kind", sorted(TEMPLATE_FAILURES))
-def test_every_template_failure_names_the_template_and_line(tmp_path, kind):
+def test_every_template_failure_names_the_template_and_line(tmp_path, monkeypatch, kind):
+    monkeypatch.chdir(tmp_path)                       # where an escape would run `touch pwned`
     text, line, message = TEMPLATE_FAILURES[kind]
     template = tmp_path / "controller.py.jinja"
     template.write_text(text)
@@ -455,7 +456,7 @@ def test_every_template_failure_names_the_template_and_line(tmp_path, kind):
     with pytest.raises(TemplateError, match=message) as caught:
         render(spec, tmp_path)
     assert (caught.value.file, caught.value.line) == (str(template), line)
-    assert not (tmp_path / "pwned").exists() and not Path("pwned").exists()
+    assert not (tmp_path / "pwned").exists()
     assert spec.code["c"].step                        # the spec is untouched
 
 
