@@ -19,6 +19,7 @@ from toolchain.spec import parse_plant
 
 SIZES = (6, 7, 8, 9, 10, 12, 14, 16, 18, 20)
 TARGET_SECONDS = 5.0          # the whole report at 20 states
+RUNS = 3                      # each time is the best of this many
 # the full report at commit 668d1a3, before the numbers came first: 6 to 8 measured here the same way; from 9
 # states on it stopped at its 120 s time limit with no report (issue 13 item 9, at 9 and 20 states)
 BEFORE = {6: "1.3", 7: "8.1", 8: "105", 9: "> 120, no report", 20: "> 120, no report"}
@@ -39,32 +40,38 @@ def dense_plant_text(n: int, seed: int = 0) -> str:
 
 
 def iol_gen_seconds(text: str, limits: AnalysisLimits = AnalysisLimits()) -> tuple[float, dict]:
-    """Wall time of reading, analysing and printing the JSON report (SymPy's cache emptied first: no run
-    profits from the one before), and the report."""
-    sp.core.cache.clear_cache()
-    start = time.perf_counter()
-    out = analysis_json(analyze(parse_plant(text, "dense.yaml"), limits))
-    return time.perf_counter() - start, out
+    """Wall time of reading, analysing and printing the JSON report, best of RUNS (SymPy's cache emptied
+    before each: no run profits from the one before), and the report."""
+    best = float("inf")
+    for _ in range(RUNS):
+        sp.core.cache.clear_cache()
+        start = time.perf_counter()
+        out = analysis_json(analyze(parse_plant(text, "dense.yaml"), limits))
+        best = min(best, time.perf_counter() - start)
+    return best, out
 
 
 def plain_sympy_seconds(text: str) -> float:
-    """r, a and b in plain SymPy: gradients of h and L_f h as row vectors, no simplification."""
-    sp.core.cache.clear_cache()
-    start = time.perf_counter()
-    plant = parse_plant(text, "dense.yaml")
-    x, f, g = sp.Matrix(plant.states), sp.Matrix(plant.f), sp.Matrix(plant.g)
-    lf_h = (sp.Matrix([plant.h[0]]).jacobian(x) * f)[0]
-    assert (sp.Matrix([plant.h[0]]).jacobian(x) * g)[0] == 0
-    gradient = sp.Matrix([lf_h]).jacobian(x)
-    a, b = (gradient * f)[0], (gradient * g)[0]
-    str(a), str(b)
-    return time.perf_counter() - start
+    """r, a and b in plain SymPy (reading included): gradients of h and L_f h as row vectors, no
+    simplification; best of RUNS, SymPy's cache emptied before each."""
+    best = float("inf")
+    for _ in range(RUNS):
+        sp.core.cache.clear_cache()
+        start = time.perf_counter()
+        plant = parse_plant(text, "dense.yaml")
+        x, f, g = sp.Matrix(plant.states), sp.Matrix(plant.f), sp.Matrix(plant.g)
+        lf_h = (sp.Matrix([plant.h[0]]).jacobian(x) * f)[0]
+        assert (sp.Matrix([plant.h[0]]).jacobian(x) * g)[0] == 0
+        gradient = sp.Matrix([lf_h]).jacobian(x)
+        str((gradient * f)[0]), str((gradient * g)[0])            # a and b
+        best = min(best, time.perf_counter() - start)
+    return best
 
 
 def dense_analysis_section() -> list[str]:
     rows = ["## Symbolic analysis: dense plants of relative degree 2", "",
             "`benchmarks/dense_analysis.py`: x_i' = -x_i + sum_j (c_ij x_j + d_ij x_j^2) with seeded coefficients, "
-            "g = e2, y = x1. Wall time of reading, analysing and printing the JSON report: with a symbolic budget of "
+            f"g = e2, y = x1. Wall time (best of {RUNS}) of reading, analysing and printing the JSON report: with a symbolic budget of "
             "0 (relative degree, a, b, well-definedness and the zero-dynamics eigenvalues: what comes first) and "
             "in full (with the internal coordinates, det d(z, eta)/dx and the attempt at the zero-dynamics "
             "equations, which are quadratic here and reported as not found); plain SymPy computing r, a and b "
@@ -72,6 +79,7 @@ def dense_analysis_section() -> list[str]:
             "at 20 states.", "",
             "| states | numbers first [s] | full report [s] | zero-dynamics equations | plain SymPy r, a, b [s] "
             "| before [s] |", "|---:|---:|---:|---|---:|---:|"]
+    iol_gen_seconds(dense_plant_text(3))          # warm-up: SymPy's and numpy's first-call costs are not the plant's
     for n in SIZES:
         text = dense_plant_text(n)
         first, _ = iol_gen_seconds(text, AnalysisLimits(max_symbolic_nodes=0))
