@@ -10,9 +10,10 @@ from pathlib import Path
 
 import yaml
 
-from toolchain.analysis import analyze
+from toolchain.analysis import AnalysisLimits, analyze
 from toolchain.errors import PlantError
 from toolchain.pipeline import generate
+from toolchain.report import analysis_json
 from toolchain.spec import parse_plant
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -26,10 +27,10 @@ READER_CASES = [          # (what it was before, expression put into g[1])
 ]
 
 
-def chain(n: int, h: str, operating_point: str = "{x1: 0.5}") -> str:
-    """x_i' = x_{i+1}, x_n' = -x1 + u, output h."""
+def chain(n: int, h: str, operating_point: str = "{x1: 0.5}", f_last: str = "-x1") -> str:
+    """x_i' = x_{i+1}, x_n' = f_last + u, output h."""
     states = [f"x{i}" for i in range(1, n + 1)]
-    f = [f"x{i + 1}" for i in range(1, n)] + ["-x1"]
+    f = [f"x{i + 1}" for i in range(1, n)] + [f_last]
     return (f"name: chain\nstates: [{', '.join(states)}]\ninputs: [u]\noutputs: [y]\n"
             f"f: [{', '.join(f)}]\ng: [{', '.join(['0'] * (n - 1) + ['1'])}]\nh: ['{h}']\n"
             f"operating_point: {operating_point}\n")
@@ -39,7 +40,15 @@ ANALYSIS_CASES = [        # (what it was before, plant text)
     ("110 s", "h = (x1 + x2 + 1)**64, 3 states", chain(3, "(x1 + x2 + 1)**64")),
     ("crash (OverflowError)", "h = exp(exp(exp(exp(exp(exp(x1)))))), 3 states", chain(3, "exp(" * 6 + "x1" + ")" * 6)),
     ("120 s (time limit)", "h = exp(...(x1/1000)...), 20 levels, 3 states", chain(3, "exp(" * 20 + "x1/1000" + ")" * 20)),
+    ("10 s", "zero dynamics eta2' = -2 sinh(1) + pi**64/2**64",
+     "name: zd\nstates: [x1, x2, x3]\ninputs: [u]\noutputs: [y]\nf: [2, x1, '(atan2(1, x1))**64']\n"
+     "g: ['1', '0', sinh(1)]\nh: [x1]\n"),
+    ("over 120 s", "zero dynamics eta2' = pi**64/2**64 - pi log(2)/m",
+     "name: zd\nstates: [x1, x2, x3]\ninputs: [u]\noutputs: [y]\nf: [pi, x1, '(atan2(1, x1))**64']\n"
+     "g: [m, '0', log(2)]\nh: [x1]\nparameters: {m: 0.5}\n"),
 ]
+PRINTED = chain(3, "(x1 + x2 + 1)**64", "{x1: 0.5, x2: 0.25, x3: 0.125}", f_last="-x1 + x2**64*x3**63")
+LIMITED = chain(160, "sin(x1)*x2", "{}", f_last="-sin(x1)*cos(x2)*exp(x3)")     # about 10 s without the limit
 DELAYS = [(50, 50), (100, 100), (250, 1), (1, 250), (250, 250)]
 
 
@@ -70,6 +79,13 @@ def input_rows() -> list[str]:
             return f"r = {analysis.relative_degree}, well defined: {analysis.well_defined}"
         seconds, outcome = _timed(job)
         rows.append(f"| {label} | {before} | {seconds:.2f} | {outcome} |")
+    analysis = analyze(parse_plant(PRINTED, "bench.yaml"))
+    seconds, outcome = _timed(lambda: (analysis_json(analysis), "printed")[1])
+    rows.append(f"| the analysis of h = (x1 + x2 + 1)**64, f3 = -x1 + x2**64 x3**63 printed as JSON | 16 s | "
+                f"{seconds:.2f} | {outcome} |")
+    seconds, outcome = _timed(lambda: analyze(parse_plant(LIMITED, "bench.yaml"), AnalysisLimits(max_seconds=1.0)))
+    rows.append(f"| a 160-state chain under --max-seconds 1 (read and analysed until the limit) | about 10 s "
+                f"without the limit | {seconds:.2f} | {outcome} |")
     return rows + [""]
 
 

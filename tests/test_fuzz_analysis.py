@@ -7,13 +7,14 @@ import json
 import math
 import random
 import re
-import time
 
 import pytest
 import sympy as sp
 import yaml
 from hypothesis import given, settings, strategies as st
+from sympy.core.expr import Expr
 
+from toolchain import analysis as stage
 from toolchain.analysis import AnalysisLimits, analyze
 from toolchain.dag import DOUBLE_MAX, DOUBLE_MIN
 from toolchain.errors import PlantError
@@ -25,6 +26,9 @@ from conftest import MINIMAL, PLANTS
 from test_fuzz_reader import BUDGET, FILE, assert_located, cpu_time_bound, flow
 
 ANALYSIS_SECONDS = 10.0          # CPU seconds for reading, analysing and reporting one small random plant
+HANG_SECONDS = 60.0              # CPU seconds that only a hang reaches: the cases below took 110 s and more before
+                                 # their fixes. Tests bound the work by counts; speed is measured by make bench
+POWER_TERMS = 2145               # terms of (x1 + x2 + 1)**64 written out: C(66, 2)
 ORACLE_OPS = 1500                # the independent SymPy derivatives stop where they grow past this many operations
 ORACLE_SECONDS = 5.0             # CPU seconds for the oracle of one example; beyond, the example is not checked
 POINTS = 4                       # random points for the numeric comparisons
@@ -275,8 +279,7 @@ def chain(n: int, f_last: str = "-x1", h: str = "x1", extra: str = "") -> str:
 
 
 def timed_analysis(text: str, limits: AnalysisLimits = AnalysisLimits(), seconds: float = ANALYSIS_SECONDS):
-    """(analysis or PlantError, wall seconds), within the CPU-time bound."""
-    start = time.perf_counter()
+    """The analysis or the PlantError of `text`, within the CPU-time bound (a hang guard)."""
     with cpu_time_bound(seconds):
         try:
             plant = parse_plant(text, FILE)
@@ -286,25 +289,51 @@ def timed_analysis(text: str, limits: AnalysisLimits = AnalysisLimits(), seconds
         except PlantError as err:
             assert_located(err, text)
             result = err
-    return result, time.perf_counter() - start
+    return result
+
+
+class Expansions:
+    """The terms of every expansion SymPy makes (Expr.expand, which sympy.expand, Poly and Matrix.det call)
+    while a function wrapped by `during` runs: the work that swelled, counted rather than timed."""
+
+    def __init__(self, monkeypatch):
+        self.terms: list[int] = []
+        self._depth = 0
+        real = Expr.expand
+
+        def expand(expr, *args, **kwargs):
+            out = real(expr, *args, **kwargs)
+            if self._depth:
+                self.terms.append(len(sp.Add.make_args(out)))
+            return out
+        monkeypatch.setattr(Expr, "expand", expand)
+
+    def during(self, function):
+        def counted(*args, **kwargs):
+            self._depth += 1
+            try:
+                return function(*args, **kwargs)
+            finally:
+                self._depth -= 1
+        return counted
 
 
 @pytest.mark.parametrize("n", [10, 60, 150])
 def test_many_states(n):
-    analysis, _ = timed_analysis(chain(n))
+    analysis = timed_analysis(chain(n))
     assert analysis.relative_degree == n and analysis.well_defined
 
 
 def test_analysis_time_limit_stops_a_large_chain():
     text = chain(160, f_last="-sin(x1)*cos(x2)*exp(x3)", h="sin(x1)*x2")     # about 10 s without the limit
-    result, seconds = timed_analysis(text, AnalysisLimits(max_seconds=1.0, max_nodes=10**8))
+    result = timed_analysis(text, AnalysisLimits(max_seconds=1.0, max_nodes=10**8))
+    # the limit, not the end of the work, stopped it (how soon after 1 s: make bench, bounded work)
     assert isinstance(result, PlantError) and "--max-seconds" in result.message and result.key == "f"
-    assert seconds < 5.0                  # 1 s of analysis plus reading 160 states
 
 
 def test_node_limit_stops_the_derivatives():
     text = chain(12, f_last="sin(x1*x12)*exp(x2*x11) + x3**5*x10**7", h="x1*x2")
-    result, _ = timed_analysis(text, AnalysisLimits(max_nodes=100))
+    result = timed_analysis(text, AnalysisLimits(max_nodes=100))
     assert isinstance(result, PlantError) and "--max-nodes" in result.message and result.key == "f"
 
 
@@ -316,7 +345,7 @@ def test_node_limit_stops_the_derivatives():
 ], ids=["power64", "power64_nested", "sin_nested", "sqrt_of_powers"])
 def test_expression_pressure_is_bounded(h):
     text = chain(3, f_last="-x1 + x2**64*x3**63", h=h, extra="operating_point: {x1: 0.5, x2: 0.25, x3: 0.125}\n")
-    result, _ = timed_analysis(text)
+    result = timed_analysis(text)
     assert isinstance(result, PlantError) or result.relative_degree is not None
 
 
@@ -359,7 +388,7 @@ def test_tiny_b_at_the_operating_point(g):
 
 @pytest.mark.parametrize("g", ["1 - tanh(25)", "cos(1e-9) - 1"], ids=["tanh", "cos"])
 def test_constant_g_below_double_resolution(g):
-    result, _ = timed_analysis(MINIMAL.replace("g: [0, 1]", f"g: [{flow(g)}, 1]"))
+    result = timed_analysis(MINIMAL.replace("g: [0, 1]", f"g: [{flow(g)}, 1]"))
     assert isinstance(result, PlantError) or result.relative_degree == 1
 
 
@@ -383,13 +412,13 @@ def test_b_vanishing_at_x0():
 def test_atan2_with_zero_first_argument(f):
     """Found here (fixed): SymPy writes atan2(0, x) as pi*Heaviside(-x), which the DAG lacks; the reader
     now writes Heaviside(a) as (1 + sign(a))/2."""
-    result, _ = timed_analysis(MINIMAL.replace("f: [x2, -x1]", f"f: [x2, {flow(f)}]"))
+    result = timed_analysis(MINIMAL.replace("f: [x2, -x1]", f"f: [x2, {flow(f)}]"))
     assert result.relative_degree == 2 and result.well_defined
 
 
 def test_tower_of_exponentials():
     """Found here (fixed): sympy.N overflowed on the operating-point value of an exp tower."""
-    result, _ = timed_analysis(chain(3, h="exp(" * 6 + "x1" + ")" * 6, extra="operating_point: {x1: 0.5}\n"))
+    result = timed_analysis(chain(3, h="exp(" * 6 + "x1" + ")" * 6, extra="operating_point: {x1: 0.5}\n"))
     assert isinstance(result, PlantError) and result.key == "h[0]"
 
 
@@ -398,7 +427,7 @@ def test_tower_of_exponentials():
 def test_undefined_value_at_the_operating_point(g):
     """Found here (fixed): SymPy's nan and AccumBounds at x0 crashed complex(); 1/0 must not hide in
     atan(1/0) = pi/2, nor atan2(0, 0) (undefined; 0 in C) in a finite value."""
-    result, _ = timed_analysis(with_g(g))
+    result = timed_analysis(with_g(g))
     assert isinstance(result, PlantError) and result.key == "g[1]"
 
 
@@ -411,33 +440,40 @@ def test_linearization_not_finite_at_the_operating_point(f3, h):
     g = "[0, 1, 0]" if h == "x1" else "[0, 0, 1]"
     text = (f"name: fuzz\nstates: [x1, x2, x3]\ninputs: [u]\noutputs: [y]\nf: [x2, x1, {flow(f3)}]\n"
             f"g: {g}\nh: [{flow(h)}]\noperating_point: {{x3: {0.5 if 'acos' in h else 0}}}\n")
-    result, _ = timed_analysis(text)
+    result = timed_analysis(text)
     assert isinstance(result, PlantError) or result.zero_dynamics.classification == "inconclusive"
 
 
 def test_nested_exponentials_are_quick():
     """Found here (fixed): sympy.N computed ln 2 to millions of digits for the operating-point value; h(x0)
     is about exp(4e6), beyond double and beyond the 60-digit evaluation's bound: h[0] is not finite there."""
-    result, _ = timed_analysis(chain(3, h="exp(" * 20 + "x1/1000" + ")" * 20, extra="operating_point: {x1: 0.5}\n"),
-                               seconds=ANALYSIS_SECONDS / 2)
+    result = timed_analysis(chain(3, h="exp(" * 20 + "x1/1000" + ")" * 20, extra="operating_point: {x1: 0.5}\n"))
     assert isinstance(result, PlantError) and result.key == "h[0]" and "not finite" in result.message
 
 
-def test_printing_is_bounded():
-    """Found here (fixed): printing expanded every expression under 4000 tree nodes, 16 s for this one."""
+def test_printing_is_bounded(monkeypatch):
+    """Found here (fixed): printing expanded every expression under 4000 tree nodes, 16 s for this one
+    (h written out has POWER_TERMS terms)."""
     text = chain(3, f_last="-x1 + x2**64*x3**63", h="(x1 + x2 + 1)**64",
                  extra="operating_point: {x1: 0.5, x2: 0.25, x3: 0.125}\n")
     analysis = analyze(parse_plant(text, FILE))
-    with cpu_time_bound(ANALYSIS_SECONDS / 2):
-        analysis_json(analysis)
+    expansions = Expansions(monkeypatch)
+    with cpu_time_bound(ANALYSIS_SECONDS):
+        expansions.during(analysis_json)(analysis)
+    assert max(expansions.terms, default=0) < POWER_TERMS
 
 
 @pytest.mark.slow
-def test_normal_form_of_a_64th_power_is_quick():
-    """Found here (fixed): the elimination wrote out (x1 + x2 + 1)**64 to test linearity (110 s; now about 2 s)."""
-    result, _ = timed_analysis(chain(3, h="(x1 + x2 + 1)**64", extra="operating_point: {x1: 0.5}\n"),
-                               seconds=ANALYSIS_SECONDS / 2)
+def test_normal_form_of_a_64th_power_is_bounded(monkeypatch):
+    """Found here (fixed): the elimination wrote out (x1 + x2 + 1)**64 to test linearity (110 s). It expands
+    nothing as large now. (Matrix.det of the Jacobian still writes out an 8128-term determinant, most of the
+    4 s this takes; the time is in make bench.)"""
+    expansions = Expansions(monkeypatch)
+    monkeypatch.setattr(stage, "_eliminate", expansions.during(stage._eliminate))
+    result = timed_analysis(chain(3, h="(x1 + x2 + 1)**64", extra="operating_point: {x1: 0.5}\n"),
+                            seconds=HANG_SECONDS)
     assert result.relative_degree == 2 and result.well_defined
+    assert max(expansions.terms, default=0) < POWER_TERMS
 
 
 def third_order_with(**design) -> str:
@@ -530,11 +566,18 @@ def test_infinite_slope(g, x0, b0):
     ("2", "['1', '0', sinh(1)]", -2 * sp.sinh(1) + sp.pi**64 / 2**64),
     ("pi", "[m, '0', log(2)]", sp.pi**64 / 2**64 - sp.pi * sp.log(2) / sp.Symbol("m", real=True)),
 ], ids=["constant", "with_a_parameter"])
-def test_zero_dynamics_with_a_64th_power_are_not_simplified(f1, g, eta2_dot):
+def test_zero_dynamics_with_a_64th_power_are_not_simplified(monkeypatch, f1, g, eta2_dot):
     """Found by make fuzz (fixed; 10 s 'hangs'): simplify spent seconds in trigsimp on the constant
     eta2' = -2*sinh(1) + pi**64/2**64, and over two minutes on pi**64/2**64 - pi*log(2)/m. Numbers are not
-    simplified, and high powers of anything but a name count as swelling."""
+    simplified, and high powers of anything but a name count as swelling: simplify is given neither
+    (it is given other, small expressions: the count is not zero)."""
     text = (f"name: fuzz\nstates: [x1, x2, x3]\ninputs: [u]\noutputs: [y]\n"
             f"f: [{f1}, x1, '(atan2(1, x1))**64']\ng: {g}\nh: [x1]\nparameters: {{m: 0.5}}\n")
-    result, _ = timed_analysis(text, seconds=ANALYSIS_SECONDS / 5)
+    given = []
+    simplify = sp.simplify
+    monkeypatch.setattr(sp, "simplify", lambda expr, *args, **kw: given.append(expr) or simplify(expr, *args, **kw))
+    result = timed_analysis(text)
     assert result.relative_degree == 1 and result.zero_dynamics.equations == (0, eta2_dot)
+    high_powers = [e for e in given if any(p.exp.is_Number and abs(p.exp) >= 64 and not p.base.is_Symbol
+                                           for p in sp.sympify(e).atoms(sp.Pow))]
+    assert given and not high_powers

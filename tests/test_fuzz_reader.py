@@ -4,9 +4,7 @@ the file, that key and its line. Budgets: tests/conftest.py (IOL_GEN_FUZZ=1 for 
 from __future__ import annotations
 
 import json
-import math
 import signal
-import time
 from contextlib import contextmanager
 from typing import Iterator
 
@@ -17,7 +15,7 @@ from hypothesis import given, settings, strategies as st
 from toolchain.analysis import analyze
 from toolchain.errors import PlantError
 from toolchain.expr import Limits
-from toolchain.spec import MAX_FILE_BYTES, load_plant, parse_plant
+from toolchain.spec import MAX_FILE_BYTES, load_plant, parse_plant, plant_from_dict
 
 from conftest import MINIMAL, PLANTS
 
@@ -373,19 +371,28 @@ def test_root_of_a_huge_integer_is_bounded(expression):
     assert err.key == "g[1]" and err.line == 6 and err.message == f"(10**64)**64 is {OUTSIDE}"
 
 
-def test_many_names_read_in_linear_time():
-    """Found here (fixed): a list membership test per declared name; 20,000 parameters took 3.8 s. Four
-    times the names must cost well under the 16 times of quadratic work (best of three CPU times)."""
-    def seconds(count: int) -> float:
-        text = MINIMAL + "parameters: {" + ", ".join(f"p{i}: {i}" for i in range(count)) + "}\n"
-        best = math.inf
-        for _ in range(3):
-            start = time.process_time()
-            with cpu_time_bound(READ_SECONDS):
-                assert len(parse_plant(text, FILE).parameters) == count
-            best = min(best, time.process_time() - start)
-        return best
-    assert seconds(20_000) < 8 * seconds(5_000)
+class CountedName(str):
+    """A name that counts how often it is compared: a list membership test compares it with every entry."""
+    comparisons = 0
+
+    def __eq__(self, other):
+        CountedName.comparisons += 1
+        return str.__eq__(self, other)
+
+    __hash__ = str.__hash__
+
+
+def test_many_names_are_read_in_linear_work(monkeypatch):
+    """Found here (fixed): a list membership test per declared name; 20,000 parameters took 3.8 s (n**2 / 2
+    comparisons). Declared names are looked up by hash: at most one comparison per name. (A plant given as a
+    mapping keeps these names; a file's are plain text. The time of 68,000 read from a file: make bench.)"""
+    count = 3000
+    data = yaml.safe_load(MINIMAL)
+    data["parameters"] = {CountedName(f"p{i}"): i for i in range(count)}
+    monkeypatch.setattr(CountedName, "comparisons", 0)
+    with cpu_time_bound(READ_SECONDS):
+        assert len(plant_from_dict(data, FILE).parameters) == count
+    assert CountedName.comparisons <= count
 
 
 @pytest.mark.parametrize("where", ["design.sample_time", "parameters.m", "operating_point.x1"])
