@@ -39,44 +39,44 @@ def dense_plant_text(n: int, seed: int = 0) -> str:
             f"f: [{', '.join(repr(e) for e in f)}]\ng: [{', '.join(g)}]\nh: [x1]\n")
 
 
+def best_of(job) -> tuple[float, object]:
+    """(wall time of job(), best of RUNS, SymPy's cache emptied before each: no run profits from the one
+    before; job's result)."""
+    best = float("inf")
+    for _ in range(RUNS):
+        sp.core.cache.clear_cache()
+        start = time.perf_counter()
+        result = job()
+        best = min(best, time.perf_counter() - start)
+    return best, result
+
+
 def iol_gen_seconds(text: str, limits: AnalysisLimits = AnalysisLimits()) -> tuple[float, dict]:
-    """Wall time of reading, analysing and printing the JSON report, best of RUNS (SymPy's cache emptied
-    before each: no run profits from the one before), and the report."""
-    best = float("inf")
-    for _ in range(RUNS):
-        sp.core.cache.clear_cache()
-        start = time.perf_counter()
-        out = analysis_json(analyze(parse_plant(text, "dense.yaml"), limits))
-        best = min(best, time.perf_counter() - start)
-    return best, out
+    """Reading, analysing and printing the JSON report: (seconds, the report)."""
+    return best_of(lambda: analysis_json(analyze(parse_plant(text, "dense.yaml"), limits)))
 
 
-def plain_sympy_seconds(text: str) -> float:
-    """r, a and b in plain SymPy (reading included): gradients of h and L_f h as row vectors, no
-    simplification; best of RUNS, SymPy's cache emptied before each."""
-    best = float("inf")
-    for _ in range(RUNS):
-        sp.core.cache.clear_cache()
-        start = time.perf_counter()
-        plant = parse_plant(text, "dense.yaml")
-        x, f, g = sp.Matrix(plant.states), sp.Matrix(plant.f), sp.Matrix(plant.g)
-        lf_h = (sp.Matrix([plant.h[0]]).jacobian(x) * f)[0]
-        assert (sp.Matrix([plant.h[0]]).jacobian(x) * g)[0] == 0
-        gradient = sp.Matrix([lf_h]).jacobian(x)
-        str((gradient * f)[0]), str((gradient * g)[0])            # a and b
-        best = min(best, time.perf_counter() - start)
-    return best
+def plain_sympy(text: str) -> tuple[sp.Expr, sp.Expr]:
+    """a and b in plain SymPy (reading included): gradients of h and L_f h as row vectors, no simplification."""
+    plant = parse_plant(text, "dense.yaml")
+    x, f, g = sp.Matrix(plant.states), sp.Matrix(plant.f), sp.Matrix(plant.g)
+    lf_h = (sp.Matrix([plant.h[0]]).jacobian(x) * f)[0]
+    assert (sp.Matrix([plant.h[0]]).jacobian(x) * g)[0] == 0          # r > 1
+    gradient = sp.Matrix([lf_h]).jacobian(x)
+    a, b = (gradient * f)[0], (gradient * g)[0]
+    str(a), str(b)
+    return a, b
 
 
 def dense_analysis_section() -> list[str]:
     rows = ["## Symbolic analysis: dense plants of relative degree 2", "",
             "`benchmarks/dense_analysis.py`: x_i' = -x_i + sum_j (c_ij x_j + d_ij x_j^2) with seeded coefficients, "
-            f"g = e2, y = x1. Wall time (best of {RUNS}) of reading, analysing and printing the JSON report: with a symbolic budget of "
-            "0 (relative degree, a, b, well-definedness and the zero-dynamics eigenvalues: what comes first) and "
-            "in full (with the internal coordinates, det d(z, eta)/dx and the attempt at the zero-dynamics "
-            "equations, which are quadratic here and reported as not found); plain SymPy computing r, a and b "
-            f"only; and the full report before the numbers came first (commit 668d1a3). Target: the full report under {TARGET_SECONDS:g} s "
-            "at 20 states.", "",
+            f"g = e2, y = x1. Wall time (best of {RUNS}) of reading, analysing and printing the JSON report: with "
+            "a symbolic budget of 0 (relative degree, a, b, well-definedness and the zero-dynamics eigenvalues: "
+            "what comes first) and in full (with the internal coordinates, det d(z, eta)/dx and the attempt at "
+            "the zero-dynamics equations, which are quadratic here and reported as not found); plain SymPy "
+            "computing r, a and b only; and the full report before the numbers came first (commit 668d1a3). "
+            f"Target: the full report under {TARGET_SECONDS:g} s at {SIZES[-1]} states.", "",
             "| states | numbers first [s] | full report [s] | zero-dynamics equations | plain SymPy r, a, b [s] "
             "| before [s] |", "|---:|---:|---:|---|---:|---:|"]
     iol_gen_seconds(dense_plant_text(3))          # warm-up: SymPy's and numpy's first-call costs are not the plant's
@@ -87,12 +87,11 @@ def dense_analysis_section() -> list[str]:
         assert out["relative_degree"] == 2 and out["well_defined"] and len(out["zero_dynamics"]["eigenvalues"]) == n - 2
         equations = ("found" if "equations" in out["zero_dynamics"] else
                      "not found within the budget" if "not_found_within" in out else "not found (nonlinear)")
-        rows.append(f"| {n} | {first:.2f} | {full:.2f} | {equations} | {plain_sympy_seconds(text):.2f} "
-                    f"| {BEFORE.get(n, '')} |")
+        plain, _ = best_of(lambda: plain_sympy(text))
+        rows.append(f"| {n} | {first:.2f} | {full:.2f} | {equations} | {plain:.2f} | {BEFORE.get(n, '')} |")
         print(rows[-1], flush=True)
-    full_20 = float(rows[-1].split("|")[3])
-    verdict = "meets" if full_20 < TARGET_SECONDS else "MISSES"
-    return rows + ["", f"At 20 states the full report takes {full_20:.2f} s: {verdict} the target of "
+    verdict = "meets" if full < TARGET_SECONDS else "MISSES"
+    return rows + ["", f"At {SIZES[-1]} states the full report takes {full:.2f} s: {verdict} the target of "
                        f"{TARGET_SECONDS:g} s.", ""]
 
 
