@@ -10,12 +10,15 @@ import dataclasses
 import json
 import math
 
+import mpmath
 import numpy as np
 import pytest
 import yaml
 
-from toolchain.design import (checks_json, closed_loop_matrix, format_checks, make_design, spectral_radius,
-                              zoh_integrator_chain)
+import toolchain.design as design_module
+from toolchain.design import (RATIO_EDGE_TOLERANCE, RATIO_SCAN, checks_json, closed_loop_matrix, format_checks,
+                              gain_stability, integrator_chain, make_design, sampled_loop, scan_gain_intervals,
+                              spectral_radius, stable_ratio_intervals, zoh_integrator_chain)
 from toolchain.errors import PlantError
 from toolchain.spec import PlantSpec, parse_plant
 
@@ -403,3 +406,98 @@ def test_overflowing_design_numbers_fail_the_check_instead_of_crashing():
     plant = plant_with(tdc__b_hat=1e-300, tdo__gains=[-1.0, -179769314.0])
     design = make_design(plant, 2, paper_b, "minimum_phase", force=True)
     assert not design.checks.passed
+
+
+# ---------------------------------------------------------------- the edges of the stable intervals
+
+def random_designs(count: int, seed: int) -> list:
+    """Designs of every relative degree 1-3 with delays up to 30 samples, reference and observer poles
+    spread over decades, any alpha: a seeded sample."""
+    rng = np.random.default_rng(seed)
+    designs = []
+    for _ in range(count):
+        r = int(rng.integers(1, 4))
+        model = -np.sort(10 ** rng.uniform(0, 2, r))
+        observer = -10 ** rng.uniform(1.5, 3.5, r)
+        block = {"sample_time": float(10 ** rng.uniform(-4, -2)),
+                 "reference_model": {"poles": [float(p) for p in model]},
+                 "tdc": {"b_hat": float(10 ** rng.uniform(-2, 3)), "delay": 0},
+                 "tdo": {"poles": [float(p) for p in observer], "alpha": float(rng.uniform(0.05, 1)), "delay": 0}}
+        block["tdc"]["delay"] = int(rng.integers(1, 31)) * block["sample_time"]
+        block["tdo"]["delay"] = int(rng.integers(1, 31)) * block["sample_time"]
+        designs.append(make_design(plant_with(chain_plant(r), block), r, unit_b, "none", force=True))
+    return designs
+
+
+EDGE_DESIGNS = [make_design(plant_with(text, block), r, unit_b, "none", force=True) for text, block, r, _ in LOOPS]
+EDGE_DESIGNS += random_designs(16, seed=1)
+
+
+def precise_radius(loop, ratio: float) -> float:
+    """The spectral radius with the eigenvalues near it refined in 30 digits (mpmath inverse iteration
+    from numpy's values), where double eigenvalues are too coarse to tell."""
+    matrix = loop.matrix(ratio)
+    eigenvalues = np.linalg.eigvals(matrix)
+    top = np.max(np.abs(eigenvalues))
+    with mpmath.workdps(30):
+        exact = mpmath.matrix(matrix.tolist())
+        refined = []
+        for guess in eigenvalues[np.abs(eigenvalues) > top - 1e-9]:
+            shifted = exact - mpmath.mpc(guess) * mpmath.eye(len(matrix))
+            vector = mpmath.matrix([1] * len(matrix))
+            for _ in range(4):
+                vector = mpmath.lu_solve(shifted, vector)
+                vector = vector / mpmath.norm(vector)
+            value = (vector.H * exact * vector)[0] / (vector.H * vector)[0]
+            refined.append(float(abs(value)))
+    return max(refined)
+
+
+@pytest.mark.parametrize("design", EDGE_DESIGNS, ids=[f"design{i}" for i in range(len(EDGE_DESIGNS))])
+def test_edges_agree_with_the_bisection_scan(design):
+    """The edge method against the scan it replaced (1,000 points, each edge bisected to 1e-9): the same
+    intervals, each end within the scan's 1e-9 (the scan keeps the stable side of its last bracket).
+    Where a mode crosses the circle slowly, the scan's double eigenvalues (radius known to about
+    1e-12) place the edge less well than that; there eigenvalues refined in 30 digits say which edge is right."""
+    loop = sampled_loop(design, integrator_chain(design))
+    fast, slow = gain_stability(loop).intervals, scan_gain_intervals(loop)
+    assert len(fast) == len(slow)
+    for edge, scan_edge in zip(np.ravel(fast), np.ravel(slow)):
+        if abs(edge - scan_edge) > RATIO_EDGE_TOLERANCE * scan_edge:
+            assert abs(precise_radius(loop, edge) - 1) <= 1e-13 < abs(precise_radius(loop, scan_edge) - 1)
+
+
+def test_the_edge_designs_have_edges():
+    """The comparison above is not empty: a third of the designs have a stable interval with two real edges."""
+    with_edges = [design for design in EDGE_DESIGNS
+                  if any(RATIO_SCAN[0] < lo and hi < RATIO_SCAN[1] for lo, hi in stable_ratio_intervals(design))]
+    assert len(with_edges) >= len(EDGE_DESIGNS) // 3
+
+
+def test_the_transfer_function_is_that_of_the_whole_loop():
+    """G(e^(i theta)) with the delay line eliminated against a dense solve of (z I - base) x = b."""
+    design = paper_design(tdc__delay=0.03, tdo__delay=0.007)
+    loop = sampled_loop(design, integrator_chain(design))
+    theta = np.array([1e-3, 0.1, 1.0, 2.5, 3.1])
+    dense = [loop.input_row @ np.linalg.solve(np.exp(1j * t) * np.eye(len(loop.base)) - loop.base, loop.input_column)
+             for t in theta]
+    np.testing.assert_allclose(loop.transfer(theta), dense, rtol=1e-10)
+
+
+def test_long_delays_cost_a_bounded_number_of_eigenvalue_solves(monkeypatch):
+    """d = 250 samples (the longest the design accepts): the scan took about 1,300 eigenvalue solves of the
+    254-state loop; the edges take one for the law, one per sub-interval and one per sampled ratio."""
+    solves = []
+    original = design_module._eigenvalues
+    monkeypatch.setattr(design_module, "_eigenvalues", lambda matrix: solves.append(len(matrix)) or original(matrix))
+    chain = {"sample_time": 4e-5, "reference_model": {"coefficients": [-4, -2], "gain": 4},
+             "tdc": {"b_hat": 4, "delay": 0.01}, "tdo": {"gains": [-100, -1000], "alpha": 0.8, "delay": 4e-5},
+             "check_region": {"x2": [-0.5, 0.5]}}
+    design = make_design(plant_with(design=chain), 2, paper_b, "minimum_phase", force=True)
+    assert design.tdc_delay_samples == 250
+    assert len(solves) <= 12 and max(solves) == 254
+    (low, high), = design.checks.stable_ratio_intervals
+    assert 0.01 < low < high < 1
+    # the edges are edges: the loop is stable just inside each and unstable just outside
+    for edge, inward in ((low, 1 + 1e-6), (high, 1 - 1e-6)):
+        assert spectral_radius(design, edge * inward) < 1 < spectral_radius(design, edge / inward)
