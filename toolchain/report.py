@@ -10,6 +10,9 @@ from .analysis import READABLE_TREE_SIZE, Analysis, ZeroDynamics, expand_if_chea
 from .dag import shared_form
 
 
+PRINTED_VALUE_CHARS = 60       # a longer exact y(x0) (0.5**4096 has 1234 digits) is printed rounded
+
+
 @dataclass(frozen=True)
 class PrintedExpressions:
     """Expression texts in SymPy syntax; `subexpressions` is non-empty when they were too large to spell out."""
@@ -148,10 +151,11 @@ def _held_output(zero_dynamics: ZeroDynamics, r: int) -> str:
     y0 = zero_dynamics.output_value
     if y0 == 0:
         return "z = 0"
-    value = str(y0)
+    exact = str(y0) if len(str(y0)) <= PRINTED_VALUE_CHARS else f"{zero_dynamics.output_value_nominal:.6g} (rounded)"
+    value = exact
     if not y0.is_Rational:
         value += f" = {zero_dynamics.output_value_nominal:.6g}" + ("" if y0.is_number else " at the nominal parameters")
-    z = str(y0) if r == 1 else f"({', '.join([str(y0)] + ['0'] * (r - 1))})"
+    z = exact if r == 1 else f"({', '.join([exact] + ['0'] * (r - 1))})"
     return f"z = {z}: y held at its operating-point value y(x0) = {value}"
 
 
