@@ -315,6 +315,12 @@ def test_zero_dynamics_with_y_zero_at_the_operating_point_keep_z_zero():
     assert "output_value" not in zd and "Zero dynamics (z = 0):\n" in analysis_text(analysis)
 
 
+def test_no_output_value_without_zero_dynamics():
+    """r = n: nothing is held, the report is as it was whatever y(x0) is."""
+    out = analysis_json(analyze(parse_plant(MINIMAL + "operating_point: {x1: 2}\n", "p.yaml")))
+    assert out["relative_degree"] == 2 and out["zero_dynamics"] == {"classification": "none"}
+
+
 def test_output_value_in_the_parameters():
     """y(x0) = m + 1 stays symbolic in the equations (parameters are symbolic) and is 2 at m = 1; r = 2."""
     text = (HELD_OUTPUT.replace("[x1, x2]", "[x1, x3, x2]").replace("f: [0, (x1 - 1)*x2]", "f: [x3, 0, (x1 - m)*x2]")

@@ -74,7 +74,7 @@ def analysis_json(analysis: Analysis) -> dict:
         if analysis.well_defined and analysis.relative_degree < len(plant.states):
             block["eigenvalues"] = [_pair(v) for v in zd.eigenvalues]
         block["classification"] = zd.classification
-        if zd.output_value != 0:                   # the output held at y(x0); absent: at 0 (z = 0)
+        if zd.output_value != 0 and analysis.relative_degree < len(plant.states):   # absent: y held at 0 (z = 0)
             block["output_value"] = zd.output_value_nominal
         out["zero_dynamics"] = block
     out["internal_coordinates_source"] = analysis.internal_coordinates_source
