@@ -471,3 +471,18 @@ def test_generate_modes_follow_the_umask_and_the_main_job_keeps_the_rules(tmp_pa
     main_job = cli(str(plant), "--force", cwd=tmp_path)
     assert main_job.returncode == 2 and "generated/third_order: is a folder iol-gen did not write" in main_job.stderr
     assert (mine / "third_order.c").read_text() == "/* my own */\n"
+
+
+def test_an_os_error_outside_the_outputs_is_exit_2_with_the_path(monkeypatch, capsys):
+    """A temporary folder that cannot be made (here: no space) is the machine's refusal, not a bug."""
+    import importlib
+    from toolchain.cli import main
+    verify_stage = importlib.import_module("toolchain.verify")
+
+    def no_space(*args, **kwargs):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), "/tmp/iol-gen-verify-x")
+
+    monkeypatch.setattr(verify_stage.tempfile, "TemporaryDirectory", no_space)
+    monkeypatch.chdir(ROOT)
+    assert main(["verify", "plants/third_order.yaml"]) == 2
+    assert capsys.readouterr().err == "iol-gen: error: /tmp/iol-gen-verify-x: No space left on device\n"

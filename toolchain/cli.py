@@ -380,6 +380,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Terminated:
         print("iol-gen: terminated", file=sys.stderr)
         return 128 + signal.SIGTERM
+    except OSError as exc:  # the machine refused (no space, a temporary folder, permissions): not a bug
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"iol-gen: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
     except Exception as exc:  # a bug, not a user error: say so in one line unless --debug
         if args.debug:
             raise
