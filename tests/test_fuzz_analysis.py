@@ -226,6 +226,31 @@ def test_random_plants_agree_with_sympy(text):
         pass                              # the test's own SymPy is too slow here: not a finding
 
 
+@settings(max_examples=BUDGET // 2)
+@given(plants())
+def test_the_symbolic_budget_never_changes_what_comes_first(text):
+    """Issue 13 item 9: with a symbolic budget of one expression node, a random plant's report keeps every
+    field but det d(z, eta)/dx and the zero-dynamics equations, which are named in not_found_within instead."""
+    result = analyse(text)
+    if result is None:
+        return
+    plant, _, report = result
+    with cpu_time_bound(ANALYSIS_SECONDS):
+        small = analysis_json(analyze(plant, AnalysisLimits(max_symbolic_nodes=1)))
+    missing = set(small.get("not_found_within", {}))
+    assert missing <= {"jacobian_det", "zero_dynamics.equations"}
+    assert "not_found_within" not in report
+    full_zero_dynamics, small_zero_dynamics = report.get("zero_dynamics", {}), small.get("zero_dynamics", {})
+    assert ("equations" in full_zero_dynamics) <= ("equations" in small_zero_dynamics or "zero_dynamics.equations" in missing)
+    assert ("jacobian_det" in report) <= ("jacobian_det" in small or "jacobian_det" in missing)
+    assert {k: v for k, v in small_zero_dynamics.items() if k != "equations"} == \
+        {k: v for k, v in full_zero_dynamics.items() if k != "equations"}
+    ignore = {"jacobian_det", "zero_dynamics", "warnings", "not_found_within"}
+    assert {k: v for k, v in small.items() if k not in ignore} == {k: v for k, v in report.items() if k not in ignore}
+    assert small["warnings"][:len(report["warnings"])] == report["warnings"]
+    assert len(small["warnings"]) == len(report["warnings"]) + (1 if missing else 0)
+
+
 NUMBER = re.compile(r"(?<![\w.])(?:\d+\.\d*|\.\d+|\d+)(?:[eE][-+]?\d+)?")
 DESIGN = yaml.safe_load((PLANTS / "third_order.yaml").read_text())["design"]
 
