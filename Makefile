@@ -47,7 +47,7 @@ paper: $(STAMP)
 # per plant, a folder to copy into a firmware project: NAME.h, NAME.c and an example main.c
 FIRMWARE_FLAGS ?= --force
 firmware: $(STAMP)
-	$(BIN)/python -m toolchain.firmware firmware $(FIRMWARE_FLAGS)
+	$(BIN)/iol-gen firmware firmware $(FIRMWARE_FLAGS)
 
 # the property-based tests with about 25 times more examples (tests/conftest.py, profile "fuzz")
 fuzz: $(STAMP)

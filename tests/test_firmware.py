@@ -212,7 +212,7 @@ def test_fused_multiply_add_would_change_the_bits(tmp_path):
 # make firmware: the folders, as written, compile for the host and for the Cortex-M4F.
 
 def _package(out_dir: Path, *options: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "toolchain.firmware", str(out_dir), *options],
+    return subprocess.run([sys.executable, "-m", "toolchain.cli", "firmware", str(out_dir), *options],
                           cwd=ROOT, capture_output=True, text=True)
 
 

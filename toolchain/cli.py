@@ -17,6 +17,8 @@ from .analysis import AnalysisLimits
 from .design import Design, format_checks
 from .errors import OutputError, PlantError
 from .expr import Limits
+from .firmware import firmware_plants, package
+from .lower import PRECISIONS
 from .output import check_not_input
 from .pipeline import Generation, design_for, generate, load_and_analyze, write_generation
 from .reference import parameter_values
@@ -47,6 +49,7 @@ examples:
                                              the closed loop (TDC + TDO) against the reference model
   iol-gen simulate plants/third_order.yaml --controller numdiff --noise 0.01 --json
   iol-gen verify plants/third_order.yaml     the generated C and Python against the CasADi reference
+  iol-gen firmware                           firmware/NAME/ for every plants/*.yaml with a design block
 
 exit codes: 0 success (also when the relative degree is not well defined, or a simulated loop
               diverges: those are results),
@@ -158,6 +161,20 @@ def _parser() -> argparse.ArgumentParser:
                           "instead of freshly generated files")
     ver.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     _add_limits(ver)
+    fw = commands.add_parser(
+        "firmware", help="per plant, a folder for a firmware project: NAME.h, NAME.c and an example main.c",
+        description="For every plant file with a design block (default: plants/*.yaml), OUTDIR/NAME/ holds "
+                    "NAME.h and NAME.c as `iol-gen generate` writes them, and main.c: a minimal example that "
+                    "calls NAME_step once per sample, whose header comment is the integration note (call rate, "
+                    "state size, units, precision, non-finite and saturation behaviour, compile flags). Every "
+                    "plant is generated before anything is written; each folder is replaced atomically.")
+    fw.add_argument("out_dir", nargs="?", type=Path, default=Path("firmware"), metavar="OUTDIR",
+                    help="where the per-plant folders go (default: firmware)")
+    fw.add_argument("--plants", nargs="+", type=Path, metavar="FILE",
+                    help="plant files (default: every plants/*.yaml with a design block)")
+    fw.add_argument("--precision", choices=sorted(PRECISIONS), help="override design.precision of every plant")
+    fw.add_argument("--force", action="store_true",
+                    help="package a design whose checks fail (the note lists the failures)")
     return parser
 
 
@@ -345,7 +362,18 @@ def _verify(args: argparse.Namespace) -> int:
     return 0 if verification.passed else 1
 
 
-HANDLERS = {"run": _run, "analyze": _analyze, "generate": _generate, "simulate": _simulate, "verify": _verify}
+def _firmware(args: argparse.Namespace) -> int:
+    if args.plants is None and not Path("plants").is_dir():
+        raise PlantError("no plants/ folder here: run from the repository, or name the files with --plants",
+                         key="--plants")
+    paths = args.plants if args.plants is not None else firmware_plants(Path("plants"))
+    for folder in package(paths, args.out_dir, args.precision, args.force):
+        print(f"wrote {folder}/")
+    return 0
+
+
+HANDLERS = {"run": _run, "analyze": _analyze, "generate": _generate, "simulate": _simulate, "verify": _verify,
+            "firmware": _firmware}
 
 
 class Terminated(BaseException):

@@ -1,6 +1,6 @@
-"""`make firmware`: per plant, a folder a firmware engineer copies into a project.
+"""`iol-gen firmware` (`make firmware`): per plant, a folder a firmware engineer copies into a project.
 
-    python -m toolchain.firmware [OUTDIR] [--plants FILE ...] [--precision float|double] [--force]
+    iol-gen firmware [OUTDIR] [--plants FILE ...] [--precision float|double] [--force]
 
 For every plant file with a design block (default: plants/*.yaml), OUTDIR/NAME/ (default
 firmware/NAME/) holds NAME.h and NAME.c, as `iol-gen generate` writes them, and main.c: a
@@ -12,19 +12,16 @@ note lists the failures).
 """
 from __future__ import annotations
 
-import argparse
-import dataclasses
-import sys
 import textwrap
 from pathlib import Path
 from typing import Sequence
 
 from .errors import PlantError
-from .lower import PRECISIONS, lower, operation_counts, state_bytes
+from .api import generate, load_plant
+from .lower import lower, operation_counts, state_bytes
 from .output import check_not_input, write_folder
-from .pipeline import Generation, generate, load_and_analyze
+from .pipeline import Generation
 from .render import built_in_template, render_template
-from .spec import load_plant
 
 EXAMPLE_TEMPLATE = ("c", "example_main.c.jinja")   # (target, file) under templates/
 EXAMPLE_SAMPLES = 1000                   # samples the example's main runs before it returns
@@ -43,15 +40,8 @@ def firmware_plants(folder: Path) -> list[Path]:
 
 def firmware_generation(path: Path, precision: str | None = None, force: bool = False) -> Generation:
     """The generated controller of one plant file, in `precision` (default: the file's)."""
-    plant, analysis = load_and_analyze(path)
-    if plant.design is None:
-        raise plant.error("design", "the plant file has no design block; it is needed to generate a controller")
-    if precision is not None:
-        if precision not in PRECISIONS:
-            raise PlantError(f"must be one of {', '.join(sorted(PRECISIONS))}, got {precision!r}",
-                             key="--precision")
-        plant = dataclasses.replace(plant, design=dataclasses.replace(plant.design, precision=precision))
-    return generate(plant, analysis, force=force)
+    values = {} if precision is None else {"precision": precision}
+    return generate(load_plant(path), force=force, **values)
 
 
 def firmware_files(generation: Generation) -> dict[str, str]:
@@ -94,7 +84,7 @@ def _note(generation: Generation) -> dict:
     if design.precision == "double":
         precision = ("On an FPU with single precision only (Cortex-M4F, M33) double runs in "
                      "software helpers (__aeabi_dadd ...): use design.precision: float, or "
-                     "python -m toolchain.firmware --precision float.")
+                     "iol-gen firmware --precision float.")
     else:
         precision = ("Single precision runs on the FPU of a Cortex-M4F or M33; nothing is "
                      "promoted to double.")
@@ -136,32 +126,3 @@ def _wrap(text: str, width: int) -> list[str]:
 def _comment_safe(text: str) -> str:
     """Text that cannot end the C comment it is printed in."""
     return text.replace("*/", "* /")
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m toolchain.firmware", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("out_dir", nargs="?", type=Path, default=Path("firmware"), metavar="OUTDIR",
-                        help="where the per-plant folders go (default: firmware)")
-    parser.add_argument("--plants", nargs="+", type=Path, metavar="FILE",
-                        help="plant files (default: every plants/*.yaml with a design block)")
-    parser.add_argument("--precision", choices=sorted(PRECISIONS),
-                        help="override design.precision of every plant")
-    parser.add_argument("--force", action="store_true",
-                        help="package a design whose checks fail (the note lists the failures)")
-    args = parser.parse_args(argv)
-    try:
-        if args.plants is None and not Path("plants").is_dir():
-            raise PlantError("no plants/ folder here: run from the repository, or name the files "
-                             "with --plants", key="--plants")
-        paths = args.plants if args.plants is not None else firmware_plants(Path("plants"))
-        for folder in package(paths, args.out_dir, args.precision, args.force):
-            print(f"wrote {folder}/")
-    except PlantError as error:
-        print(f"firmware: error: {error}", file=sys.stderr)
-        return 2
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
