@@ -304,7 +304,7 @@ def test_a_run_killed_at_the_swap_leaves_a_whole_folder_and_the_next_run_cleans_
 def test_a_leftover_staging_folder_does_not_block_and_what_a_user_put_there_moves_in(tmp_path):
     target = tmp_path / "gen"
     write_folder({"a.c": "1\n"}, target)
-    stale = tmp_path / ".gen.iol-gen-stale"       # as a killed run leaves it: a manifest, our files
+    stale = tmp_path / ".gen.iol-gen-stale_01"    # as a killed run leaves it: a manifest, our files
     stale.mkdir()
     (stale / "a.c").write_text("half")
     (stale / MANIFEST).write_text(f"{'0' * 64}  a.c\n")
@@ -315,6 +315,11 @@ def test_a_leftover_staging_folder_does_not_block_and_what_a_user_put_there_move
     write_folder({"a.c": "2\n"}, target)
     assert (target / "a.c").read_text() == "2\n" and (target / "rescued.txt").read_text() == "mine\n"
     assert not stale.exists() and (old_code / "a.c").read_text() == "older\n"
+    other = tmp_path / ".gen.iol-gen-x.iol-gen-abcdefgh"    # the staging of a folder named gen.iol-gen-x
+    other.mkdir()
+    (other / "a.c").write_text("theirs\n")
+    write_folder({"a.c": "3\n"}, target)
+    assert (other / "a.c").read_text() == "theirs\n"
 
 
 def _writer(target, tag, rounds):

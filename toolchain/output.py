@@ -47,6 +47,7 @@ from .errors import OutputError
 
 MANIFEST = ".iol-gen-manifest"
 STAGING = ".iol-gen-"             # .NAME.iol-gen-XXXXXXXX: a folder being built, or the previous one
+STAGING_RANDOM = 8                # the random characters mkdtemp appends
 LOCK = ".iol-gen-lock"            # .NAME.iol-gen-lock beside the target
 RENAME_EXCHANGE = 2               # <linux/fs.h>
 AT_FDCWD = -100
@@ -288,10 +289,13 @@ def _renameat2():
 # ---------------------------------------------------------------- staging folders and the lock
 
 def _staging_folders(path: Path) -> list[Path]:
-    """The staging folders of `path` beside it (under the lock: all of them are left by ended runs)."""
+    """The staging folders of `path` beside it (under the lock: all of them are left by ended runs).
+    Their names end in the 8 random characters of mkdtemp, so another target's (`.NAME.iol-gen-x.iol-gen-...`
+    of a folder named NAME.iol-gen-x) never match."""
     prefix = f".{path.name}{STAGING}"
     return sorted(path.parent / name for name in os.listdir(path.parent)
-                  if name.startswith(prefix) and name != f".{path.name}{LOCK}"
+                  if name.startswith(prefix) and len(name) == len(prefix) + STAGING_RANDOM
+                  and name[len(prefix):].replace("_", "").isalnum()
                   and (path.parent / name).is_dir() and not (path.parent / name).is_symlink())
 
 
