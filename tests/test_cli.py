@@ -5,7 +5,10 @@ import json
 import subprocess
 import sys
 
+from toolchain.analysis import analyze
 from toolchain.cli import main
+from toolchain.report import analysis_text
+from toolchain.spec import load_plant
 
 from conftest import MINIMAL, PLANTS, ROOT
 
@@ -29,14 +32,10 @@ def test_not_well_defined_is_exit_0(capsys):
     assert json.loads(capsys.readouterr().out)["well_defined"] is False
 
 
-def test_human_output_is_whiteboard_equations(capsys):
+def test_human_output_is_the_reports_text(capsys):
+    """What the equations say is tested in test_report.py; the command prints exactly them."""
     assert main(["analyze", str(PLANTS / "third_order.yaml")]) == 0
-    text = capsys.readouterr().out
-    assert "Relative degree r = 2" in text
-    assert "z2' = a(x) + b(x) u" in text
-    assert "b(x) = 3*x2**2 + 1" in text
-    assert "eta1' = -eta1" in text
-    assert "minimum phase" in text
+    assert capsys.readouterr().out == analysis_text(analyze(load_plant(PLANTS / "third_order.yaml")))
 
 
 def test_bad_file_one_line_no_traceback(plant_file):
