@@ -26,13 +26,14 @@ delivers to the main thread only. In any other thread the analysis runs without 
 """
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import tempfile
 import threading
 import warnings
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Mapping, Sequence
 
 from .analysis import Analysis, AnalysisLimits
 from .analysis import analyze as _analyze
@@ -46,6 +47,9 @@ from .simulate import simulate as _simulate
 from .spec import PlantSpec, design_block, simulation_block, with_blocks
 from .spec import load_plant as _load_plant
 from .spec import plant_from_dict as _plant_from_dict
+from .tune import PidOptions, PidTuning, TuneOptions, Tuning, read_source
+from .tune import tune as _tune
+from .tune import tune_pid as _tune_pid
 from .verify import Verification, generated_step
 from .verify import verify as _verify
 
@@ -258,6 +262,39 @@ def verify(plant: PlantSpec, *, generated: str | Path | None = None, compiler: s
     plant = with_values(plant, **values)
     analysis = _analysis_for(plant, analysis, limits)
     return _verify(plant, analysis, None if generated is None else Path(generated), compiler)
+
+
+def tune(source: PlantSpec | str | Path | Mapping[str, Any], *, controller: str = "tdo", free: Sequence[str] = (),
+         options: TuneOptions | PidOptions | None = None, analysis: Analysis | None = None,
+         limits: AnalysisLimits = AnalysisLimits(), progress: Callable[[float], None] | None = None,
+         **values: Any) -> Tuning | PidTuning:
+    """The designs `iol-gen tune` finds, best first (`tuning[0]` is chosen; `.to_json()` is what
+    `iol-gen tune --json` prints). PlantError when none passes, saying what to relax.
+
+    `source`: a plant file's path or a mapping may leave out design.tdc and design.tdo (they are
+    searched); a PlantSpec always has them, so name what to search in `free` (tdc, tdo, pid, or one
+    key such as tdo.alpha). Every other design key is held, and so is a key set by keyword.
+    `controller`: tdo (the TDC + TDO design) or pid (the comparison PID, by ITAE). `options`: the grid
+    and criteria (TuneOptions, PidOptions). `progress(fraction)` is called now and then.
+
+    >>> small = TuneOptions(tdc_delays=(1, 2), tdo_delays=(1,), alphas=(0.8,))
+    >>> tuning = tune(plant_from_dict(EXAMPLE_PLANT), free=["tdc", "tdo"], options=small)
+    >>> tuning[0].checks[0].passed, tuning[0].settled
+    (True, True)
+    >>> sorted(tuning.to_json())[:3]
+    ['b_range', 'checked', 'chosen']
+    """
+    if controller not in ("tdo", "pid"):
+        raise ValueError(f"controller must be tdo or pid, got {controller!r}")
+    read = read_source(source, free)
+    if values:
+        held = {"tdo.observer" if path in ("tdo.gains", "tdo.poles") else path
+                for block, path in (KEYWORDS[k] for k in values if k in KEYWORDS) if block == "design"}
+        read = dataclasses.replace(read, plant=with_values(read.plant, **values), fixed=read.fixed | held, text=None)
+    search = _tune_pid if controller == "pid" else _tune
+    return search(read, options=options or (PidOptions() if controller == "pid" else TuneOptions()),
+                  analysis=None if analysis is None else _analysis_for(read.plant, analysis, limits),
+                  analysis_limits=limits, progress=progress)
 
 
 def _analysis_for(plant: PlantSpec, analysis: Analysis | None, limits: AnalysisLimits) -> Analysis:
