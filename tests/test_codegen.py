@@ -79,10 +79,13 @@ def chain_design(r: int, **changes) -> Design:
 # ----------------------------------------------------------------------------------------
 # The independent implementation: ERRATA.md, per sample, with plain lists as full histories.
 
-def errata_controller(design: Design, ys, rs, number=float, regrouped: bool = True) -> list:
+def errata_controller(design: Design, ys, rs, number=float, regrouped: bool = True,
+                      start: tuple[float, float] = (0.0, 0.0)) -> list:
     """u_k for every sample. `number` is float (double) or np.float32 (float arithmetic);
     `regrouped` writes (29) as the generated code does, alpha w + (alpha b_hat)(u - u_ds) + K_r e,
-    otherwise as ERRATA prints it. Constants are computed in double and rounded once."""
+    otherwise as ERRATA prints it. Constants are computed in double and rounded once. `start` =
+    (y0, u0): the law at rest there (zhat = (y0, 0, ...), every u before the first sample u0, every
+    w 0), u0 clipped to the input limits."""
     r, d, ds = design.relative_degree, design.tdc_delay_samples, design.tdo_delay_samples
     ts = number(design.sample_time)
     a_m = [number(a) for a in design.reference_coefficients]
@@ -90,15 +93,18 @@ def errata_controller(design: Design, ys, rs, number=float, regrouped: bool = Tr
     inverse_b_hat, alpha_b_hat = number(1.0 / design.b_hat), number(design.alpha * design.b_hat)
     gains = [number(k) for k in design.tdo_gains]
     zero = number(0.0)
+    y0, u0 = number(start[0]), number(start[1])
+    if design.input_limits is not None:
+        u0 = min(max(u0, number(design.input_limits[0])), number(design.input_limits[1]))
     u_past, w_past = [], []                   # every applied sample, oldest first
-    zhat = [zero] * r
+    zhat = [y0] + [zero] * (r - 1)
     out = []
 
-    def back(history, delay):
-        return history[-delay] if len(history) >= delay else zero
+    def back(history, delay, before=zero):
+        return history[-delay] if len(history) >= delay else before
 
     for y, command in zip(ys, rs):
-        last = u_past[-1] if u_past else zero
+        last = u_past[-1] if u_past else u0
         if not (math.isfinite(y) and math.isfinite(command)):
             out.append(last)
             continue
@@ -107,14 +113,14 @@ def errata_controller(design: Design, ys, rs, number=float, regrouped: bool = Tr
         total = -back(w_past, d)
         for i in range(r):
             total = total + a_m[i] * zhat[i]
-        u = back(u_past, d) + inverse_b_hat * (total + b_m * command)
+        u = back(u_past, d, u0) + inverse_b_hat * (total + b_m * command)
         unclipped = u
         if design.input_limits is not None:
             u = min(max(u, number(design.input_limits[0])), number(design.input_limits[1]))
         if regrouped:
-            w = alpha * back(w_past, ds) + alpha_b_hat * (u - back(u_past, ds)) + gains[-1] * e
+            w = alpha * back(w_past, ds) + alpha_b_hat * (u - back(u_past, ds, u0)) + gains[-1] * e
         else:
-            w = alpha * (back(w_past, ds) - b_hat * back(u_past, ds) + b_hat * u) + gains[-1] * e
+            w = alpha * (back(w_past, ds) - b_hat * back(u_past, ds, u0) + b_hat * u) + gains[-1] * e
         new = [zhat[i] + ts * (zhat[i + 1] + gains[i] * e) for i in range(r - 1)]
         new.append(zhat[r - 1] + ts * w)
         if not all(math.isfinite(v) for v in (unclipped, w, *new)):
@@ -159,7 +165,7 @@ def load_python(path: Path):
 class CController:
     """The generated C, compiled into a shared library with a sizeof probe, via ctypes."""
 
-    def __init__(self, design: Design, folder: Path):
+    def __init__(self, design: Design, folder: Path, start: tuple[float, float] | None = None):
         paths = generate(design, folder)
         name = design.name
         probe = folder / "probe.c"
@@ -177,11 +183,16 @@ class CController:
         self.State = type("State", (ctypes.Structure,), {"_fields_": fields})
         self.lib.probe_state_size.restype = ctypes.c_size_t
         getattr(self.lib, f"{name}_init").argtypes = [ctypes.c_void_p]
+        self.init_at = getattr(self.lib, f"{name}_init_at")
+        self.init_at.argtypes = [ctypes.c_void_p, real, real]
         self._step = getattr(self.lib, f"{name}_step")
         self._step.argtypes = [ctypes.c_void_p, real, real]
         self._step.restype = real
         self.state = self.State()
-        getattr(self.lib, f"{name}_init")(ctypes.byref(self.state))
+        if start is None:
+            getattr(self.lib, f"{name}_init")(ctypes.byref(self.state))
+        else:
+            self.init_at(ctypes.byref(self.state), *start)
 
     def step(self, y: float, r: float) -> float:
         return self._step(ctypes.byref(self.state), y, r)
@@ -223,7 +234,7 @@ def test_c_compiles_strictly_and_needs_no_library(tmp_path, precision):
             named = [(kind, n) for kind, n in symbols if not n.startswith(".L")]
             assert {kind for kind, _ in named} <= {"T", "t"}, named
             assert sorted(n for kind, n in named if kind == "T") == \
-                ["third_order_init", "third_order_step"]
+                ["third_order_init", "third_order_init_at", "third_order_step"]
     if GXX is None:
         pytest.skip("g++ not installed: the C++ builds were not tried")
     subprocess.run([GXX, *CXX_FLAGS, "-O2", "-c", str(paths[".c"]), "-o",
@@ -252,6 +263,8 @@ def test_c_follows_the_firmware_rules(tmp_path):
     assert literals and all(lit.endswith("f") for lit in literals), literals
     assert "#ifndef THIRD_ORDER_H" in header and 'extern "C"' in header
     assert "void third_order_init(third_order_state_t *s);" in header
+    assert ("void third_order_init_at(third_order_state_t *s, third_order_real_t y0, "
+            "third_order_real_t u0);") in header
     assert ("third_order_real_t third_order_step(third_order_state_t *s, third_order_real_t y, "
             "third_order_real_t r);") in header
     # every macro is prefixed
@@ -321,6 +334,98 @@ def test_saturation_stores_the_clipped_input(tmp_path):
     unclipped = [min(max(u, limits[0]), limits[1])
                  for u in errata_controller(paper_design(), ys, rs)]
     assert unclipped != expected
+
+
+# ----------------------------------------------------------------------------------------
+# The bumpless start: NAME_init_at(s, y0, u0) and Controller.reset(y0, u0).
+
+STARTS = {"inside the limits": (0.5, 0.3), "u0 above the high limit": (-0.25, 7.5)}
+
+
+@needs_gcc
+@pytest.mark.parametrize("precision", ["double", "float"])
+def test_init_with_no_arguments_is_init_at_zero_zero(tmp_path, precision):
+    """NAME_init(s) leaves the same fields as NAME_init_at(s, 0, 0) (every one +0.0, the ring index 0),
+    over a state filled with NaN patterns first; reset() the same lists as reset(0.0, 0.0) after a run."""
+    design = paper_design(precision=precision, input_limits=(-2.0, 3.0))
+    c = CController(design, tmp_path)
+    name = design.name
+    states = []
+    for start in (None, (0.0, 0.0)):
+        state = c.State()
+        ctypes.memset(ctypes.byref(state), 0xFF, ctypes.sizeof(state))
+        if start is None:
+            getattr(c.lib, f"{name}_init")(ctypes.byref(state))
+        else:
+            c.init_at(ctypes.byref(state), *start)
+        c.state = state
+        states.append(c.state_values())
+    assert states[0] == states[1] == [0.0] * (2 + 2 * 10) + [0]
+    assert all(math.copysign(1.0, v) == 1.0 for v in states[0])          # +0.0, not -0.0
+    python = load_python(generate(design, tmp_path / "py")[".py"]).Controller()
+    run(python, *drive_signals(100))
+    python.reset()
+    after_reset = python_state(python)
+    python.reset(0.0, 0.0)
+    assert python_state(python) == after_reset == [0.0] * (2 + 2 * 10) + [0]
+
+
+@needs_gcc
+@pytest.mark.parametrize("precision", ["double", "float"])
+@pytest.mark.parametrize("which", sorted(STARTS))
+def test_init_at_starts_c_python_and_the_errata_equations_alike(tmp_path, precision, which):
+    """From init_at(y0, u0) the double C, the Python and the independent implementation give the
+    same bits over a run (the float C the float arithmetic's); u0 beyond a limit is clipped."""
+    start = STARTS[which]
+    design = paper_design(precision=precision, input_limits=(-5.0, 5.0))
+    ys, rs = drive_signals(2000)
+    c_output = run(CController(design, tmp_path, start), ys, rs)
+    python = load_python(generate(design, tmp_path / "py")[".py"]).Controller()
+    python.reset(*start)
+    python_output = run(python, ys, rs)
+    number = float if precision == "double" else np.float32
+    expected = [float(u) for u in errata_controller(design, ys, rs, number=number, start=start)]
+    assert c_output == expected
+    if precision == "double":
+        assert python_output == expected
+    # the start matters: from rest at 0 the same signals give other inputs
+    assert expected[:50] != [float(u) for u in errata_controller(design, ys, rs, number=number)][:50]
+
+
+@needs_gcc
+@pytest.mark.parametrize("precision", ["double", "float"])
+def test_at_rest_at_the_start_the_input_stays_u0(tmp_path, precision):
+    """Bumpless: started at (y0, u0) and fed y = r = y0 (b_m = -a_m1: the reference model is at rest
+    there), the law returns exactly u0 at every sample and its observer stays at y0."""
+    design = paper_design(precision=precision)
+    y0, u0 = 0.5, -1.25                      # exact in float: no rounding hides a bump
+    c = CController(design, tmp_path, (y0, u0))
+    python = load_python(generate(design, tmp_path / "py")[".py"]).Controller()
+    python.reset(y0, u0)
+    samples = 3 * design.tdc_delay_samples + 5          # past every delay line
+    assert run(c, [y0] * samples, [y0] * samples) == [u0] * samples
+    assert run(python, [y0] * samples, [y0] * samples) == [u0] * samples
+    assert list(c.state.zhat) == python._zhat == [y0, 0.0]
+    # started at rest at 0 instead, the same signals move the input
+    from_zero = run(CController(design, tmp_path / "zero"), [y0] * samples, [y0] * samples)
+    assert max(abs(u - u0) for u in from_zero) > 0.1
+
+
+@needs_gcc
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_init_at_takes_a_non_finite_start_as_zero(tmp_path, bad):
+    """A y0 or u0 that is not finite starts from 0 there: the state stays finite, in C and Python."""
+    design = paper_design(input_limits=(-5.0, 5.0))
+    c = CController(design, tmp_path)
+    python = load_python(generate(design, tmp_path / "py")[".py"]).Controller()
+    for start, same_as in (((bad, 0.3), (0.0, 0.3)), ((0.5, bad), (0.5, 0.0))):
+        c.init_at(ctypes.byref(c.state), *start)
+        python.reset(*start)
+        bad_c, bad_python = c.state_values(), python_state(python)
+        c.init_at(ctypes.byref(c.state), *same_as)
+        python.reset(*same_as)
+        assert bad_c == c.state_values() and bad_python == python_state(python)
+        assert all(math.isfinite(v) for v in bad_c)
 
 
 @needs_gcc

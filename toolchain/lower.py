@@ -59,7 +59,6 @@ class FieldCode:
     name: str
     meaning: str
     declaration: str     # C: "third_order_real_t zhat[THIRD_ORDER_RELATIVE_DEGREE];"; "" where none
-    init: str            # the statement that zeroes it (C: inside NAME_init; Python: in reset)
 
 
 @dataclass(frozen=True)
@@ -77,6 +76,8 @@ class TargetCode:
     constants: tuple[Constant, ...]          # the step's coefficients (the .c file's macros)
     zero: str                                # 0 in the design's precision: "0.0" | "0.0f"
     state_fields: tuple[FieldCode, ...]
+    start: tuple[Statement, ...]             # the state at rest at the output y0 with the input u0 held
+                                             # (the body of NAME_init_at; of reset in Python)
     slots: tuple[Statement, ...]             # ring slots of the delayed samples
     step: tuple[Statement, ...]              # the arithmetic of one sample, in order
     finite_check: Statement                  # condition: every new value is finite
@@ -110,14 +111,17 @@ class Spelling(Protocol):
     def real(self, value: float) -> str: ...                      # a literal in the design's precision
     def constant(self, name: str) -> str: ...                     # a named constant, in the step
     def field(self, name: str) -> str: ...                        # a state field, in the step
+    def member(self, name: str) -> str: ...                       # a state field, outside the step
     def let(self, name: str, value: str) -> str: ...              # a new real local
     def assign(self, target: str, value: str) -> str: ...
     def all_finite(self, values: Sequence[str]) -> str: ...       # condition: every value finite
+    def select(self, condition: str, then: str, otherwise: str) -> str: ...   # expression
     def clip(self, value: str, low: str, high: str) -> str: ...   # expression
     def slot(self, name: str, delay: str, full: bool) -> str: ...  # head - delay, wrapped (full: delay = N)
     def advance(self) -> str: ...                                 # move the ring index on one slot
     def declaration(self, field: StateField) -> str: ...
-    def init(self, field: StateField) -> str: ...
+    def opaque_zero(self, name: str) -> tuple[str, ...]: ...      # a real local 0 the compiler cannot fold
+    def fill(self, field: StateField, value: str) -> str: ...     # every entry of a real field to value
     def last_input(self) -> str: ...                              # expression: the last applied input
 
 
@@ -143,6 +147,9 @@ class CSpelling:
     def field(self, name: str) -> str:
         return f"s->{name}"
 
+    def member(self, name: str) -> str:
+        return f"s->{name}"
+
     def let(self, name: str, value: str) -> str:
         return f"const {self.real_type} {name} = {value};"
 
@@ -152,6 +159,9 @@ class CSpelling:
     def all_finite(self, values: Sequence[str]) -> str:
         # one test of the sum of (v - v), which is NaN unless every v is finite
         return f"{self.prefix}_is_number({' + '.join(f'({v} - {v})' for v in values)})"
+
+    def select(self, condition: str, then: str, otherwise: str) -> str:
+        return f"{condition} ? {then} : {otherwise}"
 
     def clip(self, value: str, low: str, high: str) -> str:
         return f"({value} < {low}) ? {low} : (({value} > {high}) ? {high} : {value})"
@@ -171,11 +181,14 @@ class CSpelling:
             return f"uint32_t {field.name};"
         return f"{self.real_type} {field.name}[{self.constant(field.length_name)}];"
 
-    def init(self, field: StateField) -> str:
-        if field.kind == "index":
-            return f"s->{field.name} = 0u;"
-        return (f"for (i = 0u; i < {self.constant(field.length_name)}; ++i) "
-                f"{{ s->{field.name}[i] = zero; }}")
+    def opaque_zero(self, name: str) -> tuple[str, ...]:
+        # read through a volatile: no loop that stores it can become a call to memset
+        return (f"volatile {self.real_type} {name}_source = {self.real(0.0)};",
+                f"const {self.real_type} {name} = {name}_source;")
+
+    def fill(self, field: StateField, value: str) -> str:
+        return (f"for (uint32_t i = 0u; i < {self.constant(field.length_name)}; ++i) "
+                f"{{ s->{field.name}[i] = {value}; }}")
 
     def last_input(self) -> str:
         length = self.constant("HISTORY_LENGTH")
@@ -198,6 +211,9 @@ class PythonSpelling:
     def field(self, name: str) -> str:
         return name
 
+    def member(self, name: str) -> str:
+        return f"self._{name}"
+
     def let(self, name: str, value: str) -> str:
         return f"{name} = {value}"
 
@@ -206,6 +222,9 @@ class PythonSpelling:
 
     def all_finite(self, values: Sequence[str]) -> str:
         return " and ".join(f"isfinite({v})" for v in values)
+
+    def select(self, condition: str, then: str, otherwise: str) -> str:
+        return f"{then} if {condition} else {otherwise}"
 
     def clip(self, value: str, low: str, high: str) -> str:
         return f"{low} if {value} < {low} else ({high} if {value} > {high} else {value})"
@@ -219,10 +238,11 @@ class PythonSpelling:
     def declaration(self, field: StateField) -> str:
         return ""
 
-    def init(self, field: StateField) -> str:
-        if field.kind == "index":
-            return f"self._{field.name} = 0"
-        return f"self._{field.name} = [{self.real(0.0)}] * {field.length_name}"
+    def opaque_zero(self, name: str) -> tuple[str, ...]:
+        return (f"{name} = {self.real(0.0)}",)
+
+    def fill(self, field: StateField, value: str) -> str:
+        return f"self._{field.name} = [{value}] * {field.length_name}"
 
     def last_input(self) -> str:
         return "u_history[head - 1]"
@@ -376,8 +396,8 @@ def _target_code(design: Design, say: Spelling) -> TargetCode:
         public_constants=public,
         constants=tuple(Constant(name, meaning, say.real(value)) for name, (meaning, value) in folded.items()),
         zero=say.real(0.0),
-        state_fields=tuple(FieldCode(f.name, f.meaning, say.declaration(f), say.init(f))
-                           for f in _state_fields(r, n)),
+        state_fields=tuple(FieldCode(f.name, f.meaning, say.declaration(f)) for f in _state_fields(r, n)),
+        start=_start(design, say, _state_fields(r, n)),
         slots=_slots(say, d, ds, n),
         step=step,
         finite_check=Statement(finite, "state",
@@ -395,6 +415,37 @@ def _state_fields(r: int, n: int) -> tuple[StateField, ...]:
         StateField("w_history", "real", n, "HISTORY_LENGTH", "ring: observer estimates w_{k-1} ... w_{k-N}"),
         StateField("head", "index", 1, "", "ring slot of u_{k-N}, w_{k-N}; written next"),
     )
+
+
+def _start(design: Design, say: Spelling, fields: Sequence[StateField]) -> tuple[Statement, ...]:
+    """NAME_init_at(s, y0, u0): the law at rest at the output y0 with the input u0 held, so that a
+    step with r_k = y0 and y_k = y0 returns u0 and changes nothing. A y0 or u0 that is not finite
+    is taken as 0 (the state stays finite, as the step keeps it); u0 is clipped to input_limits
+    (the delay line holds inputs that were applied)."""
+    zhat, u_history, w_history, head = fields
+    k = say.constant
+    zero = say.opaque_zero("zero")
+    start = [Statement(zero[0], "state", "0 that the compiler cannot fold (C reads it through a volatile, so no "
+                                         "loop below becomes a call to memset, which a bare-metal build may not link)")]
+    start += [Statement(text, "state", "") for text in zero[1:]]
+    finite_u = "u_finite" if design.input_limits is not None else "u_start"
+    start += [
+        Statement(say.let("y_start", say.select(say.all_finite(["y0"]), "y0", "zero")), "state",
+                  "a y0 or u0 that is not finite starts from 0: the state stays finite"),
+        Statement(say.let(finite_u, say.select(say.all_finite(["u0"]), "u0", "zero")), "state", ""),
+    ]
+    if design.input_limits is not None:
+        start.append(Statement(say.let("u_start", say.clip(finite_u, k("U_MIN"), k("U_MAX"))), "state",
+                               "u0 clipped to input_limits: the delay line holds inputs that were applied"))
+    start += [
+        Statement(say.fill(zhat, "zero"), "tdo", "observer at rest at y0: zhat_1 = y0, its derivatives "
+                                                 "zhat_2 ... zhat_r = 0"),
+        Statement(say.assign(f"{say.member(zhat.name)}[0]", "y_start"), "tdo", ""),
+        Statement(say.fill(u_history, "u_start"), "tdc", "u_{k-1} ... u_{k-N}: u0 held"),
+        Statement(say.fill(w_history, "zero"), "tdo", "w_{k-1} ... w_{k-N}, the estimates of y^(r): 0 at rest"),
+        Statement(say.assign(say.member(head.name), say.integer(0)), "index", "ring index to the first slot"),
+    ]
+    return tuple(start)
 
 
 def _slots(say: Spelling, d: int, ds: int, n: int) -> tuple[Statement, ...]:

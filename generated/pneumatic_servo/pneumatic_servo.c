@@ -32,19 +32,33 @@ static int pneumatic_servo_is_number(pneumatic_servo_real_t v)
     return v <= v;
 }
 
-void pneumatic_servo_init(pneumatic_servo_state_t *s)
+void pneumatic_servo_init_at(pneumatic_servo_state_t *s, pneumatic_servo_real_t y0, pneumatic_servo_real_t u0)
 {
-    /*
-     * 0 read through a volatile: the compiler cannot turn the loops below into a call to
-     * memset, which a bare-metal build may not link.
-     */
+    /* 0 that the compiler cannot fold (C reads it through a volatile, so no loop below becomes a call to memset, which a bare-metal build may not link) */
     volatile pneumatic_servo_real_t zero_source = 0.0f;
     const pneumatic_servo_real_t zero = zero_source;
-    uint32_t i;
-    for (i = 0u; i < PNEUMATIC_SERVO_RELATIVE_DEGREE; ++i) { s->zhat[i] = zero; }
-    for (i = 0u; i < PNEUMATIC_SERVO_HISTORY_LENGTH; ++i) { s->u_history[i] = zero; }
-    for (i = 0u; i < PNEUMATIC_SERVO_HISTORY_LENGTH; ++i) { s->w_history[i] = zero; }
+    /* a y0 or u0 that is not finite starts from 0: the state stays finite */
+    const pneumatic_servo_real_t y_start = pneumatic_servo_is_number((y0 - y0)) ? y0 : zero;
+    const pneumatic_servo_real_t u_finite = pneumatic_servo_is_number((u0 - u0)) ? u0 : zero;
+    /* u0 clipped to input_limits: the delay line holds inputs that were applied */
+    const pneumatic_servo_real_t u_start = (u_finite < PNEUMATIC_SERVO_U_MIN) ? PNEUMATIC_SERVO_U_MIN : ((u_finite > PNEUMATIC_SERVO_U_MAX) ? PNEUMATIC_SERVO_U_MAX : u_finite);
+    /* observer at rest at y0: zhat_1 = y0, its derivatives zhat_2 ... zhat_r = 0 */
+    for (uint32_t i = 0u; i < PNEUMATIC_SERVO_RELATIVE_DEGREE; ++i) { s->zhat[i] = zero; }
+    s->zhat[0] = y_start;
+    /* u_{k-1} ... u_{k-N}: u0 held */
+    for (uint32_t i = 0u; i < PNEUMATIC_SERVO_HISTORY_LENGTH; ++i) { s->u_history[i] = u_start; }
+    /* w_{k-1} ... w_{k-N}, the estimates of y^(r): 0 at rest */
+    for (uint32_t i = 0u; i < PNEUMATIC_SERVO_HISTORY_LENGTH; ++i) { s->w_history[i] = zero; }
+    /* ring index to the first slot */
     s->head = 0u;
+}
+
+void pneumatic_servo_init(pneumatic_servo_state_t *s)
+{
+    /* 0 read through a volatile, as in pneumatic_servo_init_at */
+    volatile pneumatic_servo_real_t zero_source = 0.0f;
+    const pneumatic_servo_real_t zero = zero_source;
+    pneumatic_servo_init_at(s, zero, zero);
 }
 
 pneumatic_servo_real_t pneumatic_servo_step(pneumatic_servo_state_t *s, pneumatic_servo_real_t y, pneumatic_servo_real_t r)

@@ -28,7 +28,7 @@
  *
  * Non-finite values: when y or r is NaN or infinite, or any new value (u_k before clipping,
  * w_k, zhat_k+1) is not finite, the sample is dropped: the state is left untouched (it stays
- * finite) and pneumatic_servo_step returns the last applied input (0 after pneumatic_servo_init).
+ * finite) and pneumatic_servo_step returns the last applied input (u0 after pneumatic_servo_init_at).
  * The check needs IEEE arithmetic: -ffast-math (-ffinite-math-only) removes it.
  *
  * Numbers: the generated Python performs the same operations in the same order, so it equals
@@ -59,7 +59,7 @@ extern "C" {
 
 typedef float pneumatic_servo_real_t;
 
-/* The controller's state, owned by the caller; set it up with pneumatic_servo_init. */
+/* The controller's state, owned by the caller; set it up with pneumatic_servo_init_at or pneumatic_servo_init. */
 typedef struct {
     pneumatic_servo_real_t zhat[PNEUMATIC_SERVO_RELATIVE_DEGREE];  /* observer state zhat_1,k ... zhat_r,k */
     pneumatic_servo_real_t u_history[PNEUMATIC_SERVO_HISTORY_LENGTH];  /* ring: applied inputs u_{k-1} ... u_{k-N} */
@@ -67,7 +67,16 @@ typedef struct {
     uint32_t head;  /* ring slot of u_{k-N}, w_{k-N}; written next */
 } pneumatic_servo_state_t;
 
-/* Observer, delay lines and ring index to 0. */
+/*
+ * The controller at rest at the measured output y0 with the input u0 held (bumpless start):
+ * the observer at y0 with zero derivatives, the delay line of u holding u0, w at 0. A first
+ * step with y = r = y0 then returns u0. Start with the output the sensor reads and the input
+ * that holds the plant there (the steady-state input); a y0 or u0 that is not finite counts
+ * as 0, and u0 is clipped to the input limits where the design has them.
+ */
+void pneumatic_servo_init_at(pneumatic_servo_state_t *s, pneumatic_servo_real_t y0, pneumatic_servo_real_t u0);
+
+/* pneumatic_servo_init_at(s, 0, 0): observer, delay lines and ring index to 0. */
 void pneumatic_servo_init(pneumatic_servo_state_t *s);
 
 /* One sample: measured output y_k and command r_k in, applied input u_k out. */

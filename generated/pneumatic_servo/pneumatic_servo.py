@@ -16,7 +16,7 @@ The algorithm of iol-gen's docs/algorithm.md, with the same operations in the sa
 generated C (pneumatic_servo.c), computed in double: it equals the C of this design in
 double precision bit for bit. Delay lines are ring buffers of HISTORY_LENGTH = max(d, ds) entries. When y or r
 is NaN or infinite, or any new value is not finite, the sample is dropped: the state is
-left untouched and step returns the last applied input (0 after reset).
+left untouched and step returns the last applied input (u0 after reset(y0, u0)).
 """
 from math import isfinite
 
@@ -45,12 +45,28 @@ class Controller:
     def __init__(self) -> None:
         self.reset()
 
-    def reset(self) -> None:
-        """Observer, delay lines and ring index to 0."""
-        self._zhat = [0.0] * RELATIVE_DEGREE  # observer state zhat_1,k ... zhat_r,k
-        self._u_history = [0.0] * HISTORY_LENGTH  # ring: applied inputs u_{k-1} ... u_{k-N}
-        self._w_history = [0.0] * HISTORY_LENGTH  # ring: observer estimates w_{k-1} ... w_{k-N}
-        self._head = 0  # ring slot of u_{k-N}, w_{k-N}; written next
+    def reset(self, y0: float = 0.0, u0: float = 0.0) -> None:
+        """At rest at the measured output y0 with the input u0 held (bumpless start): the observer
+        at y0 with zero derivatives, the delay line of u holding u0, w at 0; a first step with
+        y = r = y0 then returns u0. reset() sets observer, delay lines and ring index to 0."""
+        y0 = float(y0)
+        u0 = float(u0)
+        # 0 that the compiler cannot fold (C reads it through a volatile, so no loop below becomes a call to memset, which a bare-metal build may not link)
+        zero = 0.0
+        # a y0 or u0 that is not finite starts from 0: the state stays finite
+        y_start = y0 if isfinite(y0) else zero
+        u_finite = u0 if isfinite(u0) else zero
+        # u0 clipped to input_limits: the delay line holds inputs that were applied
+        u_start = U_MIN if u_finite < U_MIN else (U_MAX if u_finite > U_MAX else u_finite)
+        # observer at rest at y0: zhat_1 = y0, its derivatives zhat_2 ... zhat_r = 0
+        self._zhat = [zero] * RELATIVE_DEGREE
+        self._zhat[0] = y_start
+        # u_{k-1} ... u_{k-N}: u0 held
+        self._u_history = [u_start] * HISTORY_LENGTH
+        # w_{k-1} ... w_{k-N}, the estimates of y^(r): 0 at rest
+        self._w_history = [zero] * HISTORY_LENGTH
+        # ring index to the first slot
+        self._head = 0
 
     def step(self, y: float, r: float) -> float:
         """One sample: measured output y_k and command r_k in, applied input u_k out."""

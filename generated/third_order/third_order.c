@@ -28,19 +28,31 @@ static int third_order_is_number(third_order_real_t v)
     return v <= v;
 }
 
-void third_order_init(third_order_state_t *s)
+void third_order_init_at(third_order_state_t *s, third_order_real_t y0, third_order_real_t u0)
 {
-    /*
-     * 0 read through a volatile: the compiler cannot turn the loops below into a call to
-     * memset, which a bare-metal build may not link.
-     */
+    /* 0 that the compiler cannot fold (C reads it through a volatile, so no loop below becomes a call to memset, which a bare-metal build may not link) */
     volatile third_order_real_t zero_source = 0.0;
     const third_order_real_t zero = zero_source;
-    uint32_t i;
-    for (i = 0u; i < THIRD_ORDER_RELATIVE_DEGREE; ++i) { s->zhat[i] = zero; }
-    for (i = 0u; i < THIRD_ORDER_HISTORY_LENGTH; ++i) { s->u_history[i] = zero; }
-    for (i = 0u; i < THIRD_ORDER_HISTORY_LENGTH; ++i) { s->w_history[i] = zero; }
+    /* a y0 or u0 that is not finite starts from 0: the state stays finite */
+    const third_order_real_t y_start = third_order_is_number((y0 - y0)) ? y0 : zero;
+    const third_order_real_t u_start = third_order_is_number((u0 - u0)) ? u0 : zero;
+    /* observer at rest at y0: zhat_1 = y0, its derivatives zhat_2 ... zhat_r = 0 */
+    for (uint32_t i = 0u; i < THIRD_ORDER_RELATIVE_DEGREE; ++i) { s->zhat[i] = zero; }
+    s->zhat[0] = y_start;
+    /* u_{k-1} ... u_{k-N}: u0 held */
+    for (uint32_t i = 0u; i < THIRD_ORDER_HISTORY_LENGTH; ++i) { s->u_history[i] = u_start; }
+    /* w_{k-1} ... w_{k-N}, the estimates of y^(r): 0 at rest */
+    for (uint32_t i = 0u; i < THIRD_ORDER_HISTORY_LENGTH; ++i) { s->w_history[i] = zero; }
+    /* ring index to the first slot */
     s->head = 0u;
+}
+
+void third_order_init(third_order_state_t *s)
+{
+    /* 0 read through a volatile, as in third_order_init_at */
+    volatile third_order_real_t zero_source = 0.0;
+    const third_order_real_t zero = zero_source;
+    third_order_init_at(s, zero, zero);
 }
 
 third_order_real_t third_order_step(third_order_state_t *s, third_order_real_t y, third_order_real_t r)

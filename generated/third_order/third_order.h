@@ -28,7 +28,7 @@
  *
  * Non-finite values: when y or r is NaN or infinite, or any new value (u_k before clipping,
  * w_k, zhat_k+1) is not finite, the sample is dropped: the state is left untouched (it stays
- * finite) and third_order_step returns the last applied input (0 after third_order_init).
+ * finite) and third_order_step returns the last applied input (u0 after third_order_init_at).
  * The check needs IEEE arithmetic: -ffast-math (-ffinite-math-only) removes it.
  *
  * Numbers: the generated Python performs the same operations in the same order, so it equals
@@ -59,7 +59,7 @@ extern "C" {
 
 typedef double third_order_real_t;
 
-/* The controller's state, owned by the caller; set it up with third_order_init. */
+/* The controller's state, owned by the caller; set it up with third_order_init_at or third_order_init. */
 typedef struct {
     third_order_real_t zhat[THIRD_ORDER_RELATIVE_DEGREE];  /* observer state zhat_1,k ... zhat_r,k */
     third_order_real_t u_history[THIRD_ORDER_HISTORY_LENGTH];  /* ring: applied inputs u_{k-1} ... u_{k-N} */
@@ -67,7 +67,16 @@ typedef struct {
     uint32_t head;  /* ring slot of u_{k-N}, w_{k-N}; written next */
 } third_order_state_t;
 
-/* Observer, delay lines and ring index to 0. */
+/*
+ * The controller at rest at the measured output y0 with the input u0 held (bumpless start):
+ * the observer at y0 with zero derivatives, the delay line of u holding u0, w at 0. A first
+ * step with y = r = y0 then returns u0. Start with the output the sensor reads and the input
+ * that holds the plant there (the steady-state input); a y0 or u0 that is not finite counts
+ * as 0, and u0 is clipped to the input limits where the design has them.
+ */
+void third_order_init_at(third_order_state_t *s, third_order_real_t y0, third_order_real_t u0);
+
+/* third_order_init_at(s, 0, 0): observer, delay lines and ring index to 0. */
 void third_order_init(third_order_state_t *s);
 
 /* One sample: measured output y_k and command r_k in, applied input u_k out. */
