@@ -142,6 +142,24 @@ def test_a_noexec_temporary_folder_is_a_compiler_error_naming_it(noexec_folder):
     assert list(noexec_folder.iterdir()) == []             # the temporary folder was removed
 
 
+@needs_gcc
+def test_a_noexec_bind_mount_of_a_probed_filesystem_is_probed_again(tmp_path):
+    """A bind mount shares the filesystem (st_dev) of what it shows: the probe's memory keys on noexec too."""
+    shown, mirror = tmp_path / "shown", tmp_path / "mirror"
+    shown.mkdir()
+    mirror.mkdir()
+    bound = subprocess.run(["mount", "--bind", str(shown), str(mirror)], capture_output=True)
+    if bound.returncode != 0:
+        pytest.skip("cannot bind-mount here (needs root)")
+    try:
+        subprocess.run(["mount", "-o", "remount,bind,noexec", str(mirror)], check=True)
+        assert probe([GCC], shown) is None
+        error = probe([GCC], mirror)
+        assert isinstance(error, CompilerError) and "noexec" in error.message, error
+    finally:
+        subprocess.run(["umount", "--lazy", str(mirror)], check=True)
+
+
 # ---------------------------------------------------------------- through the command line
 
 @pytest.mark.parametrize("command", [["verify", PLANT], ["simulate", PLANT, "--implementation", "c"]])

@@ -61,7 +61,7 @@ PROBE_SOURCES = {                       # two files, as the real build has
 }
 NOT_CPLUSPLUS = '#ifdef __cplusplus\n#error "the compiler compiles C as C++"\n#endif\n'
 COMPILER_SECONDS = 120                  # one compilation; beyond, the compiler is taken to hang
-_working_compilers: set[tuple] = set()  # (compiler words, filesystem of the build folder) that passed the probe
+_working_compilers: set[tuple] = set()  # (compiler words, filesystem and noexec of the build folder) that passed
 
 
 def c_compiler() -> list[str]:
@@ -115,10 +115,11 @@ def check_compiler(compiler: Sequence[str], build_dir: Path) -> None:
     """Compile, load and call two one-line C functions with the flags of the real build, in `build_dir`.
 
     When that fails the toolchain is broken, not the generated code: CompilerError (exit 2) with the
-    compiler's own message. A compiler that passed once on a filesystem is not probed there again."""
+    compiler's own message. A compiler that passed once on a filesystem (and mount) is not probed there again."""
     build_dir = Path(build_dir)
     build_dir.mkdir(parents=True, exist_ok=True)
-    key = (tuple(compiler), os.stat(build_dir).st_dev)
+    noexec = os.statvfs(build_dir).f_flag & getattr(os, "ST_NOEXEC", 0)      # a noexec bind mount shares st_dev
+    key = (tuple(compiler), os.stat(build_dir).st_dev, noexec)
     if key in _working_compilers:
         return
     shown = shlex.join(compiler)
