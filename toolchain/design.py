@@ -932,12 +932,14 @@ def stationary_gain(matrix: np.ndarray, column: np.ndarray, row: np.ndarray) -> 
 
 # ---------------------------------------------------------------- reports
 
+def json_number(value: float) -> float | None:
+    """A number for JSON: None where it is not finite (JSON has no NaN or infinity)."""
+    return float(value) if math.isfinite(value) else None
+
+
 def checks_json(design: Design) -> dict:
     """The checks as a JSON-ready mapping (part of the generation summary); NaN becomes null."""
     checks = design.checks
-
-    def number(value: float) -> float | None:
-        return float(value) if math.isfinite(value) else None
 
     def margin(m: Margin | None) -> dict | None:
         return None if m is None else {"down": m.down, "up": m.up, "down_to_scan_limit": m.down_to_scan_limit,
@@ -946,25 +948,25 @@ def checks_json(design: Design) -> dict:
     return {
         "passed": checks.passed,
         "region": {x: [lo, hi] for x, (lo, hi) in checks.region.items()},
-        "b_ratio_min": number(checks.b_ratio_min),
-        "b_ratio_max": number(checks.b_ratio_max),
+        "b_ratio_min": json_number(checks.b_ratio_min),
+        "b_ratio_max": json_number(checks.b_ratio_max),
         "stable_ratio_interval": list(checks.stable_ratio_interval) if checks.stable_ratio_interval else None,
         "stable_ratio_intervals": [list(interval) for interval in checks.stable_ratio_intervals],
         "ratio_scan": list(RATIO_SCAN),
-        "spectral_radius_max": number(checks.spectral_radius_max),
+        "spectral_radius_max": json_number(checks.spectral_radius_max),
         "b_margin": margin(checks.b_margin),
         "plant_loops": [{
             "point": loop.label, "state": dict(loop.state), "input": loop.input,
-            "spectral_radius": number(loop.spectral_radius), "moved_radius": number(loop.moved_radius),
-            "frequency": number(loop.frequency), "verdict": loop.verdict,
+            "spectral_radius": json_number(loop.spectral_radius), "moved_radius": json_number(loop.moved_radius),
+            "frequency": json_number(loop.frequency), "verdict": loop.verdict,
             "fixed_modes": [[mode.real, mode.imag] for mode in loop.fixed_modes],
             "stable_gain_intervals": [list(interval) for interval in loop.stable_gain_intervals],
-            "margin": margin(loop.margin), "noise_to_input": number(loop.noise_to_input),
+            "margin": margin(loop.margin), "noise_to_input": json_number(loop.noise_to_input),
         } for loop in checks.plant_loops],
         "plant_notes": list(checks.plant_notes),
-        "margin": number(checks.margin),
-        "noise_to_input": number(checks.noise_to_input),
-        "input_noise_std": number(checks.input_noise_std),
+        "margin": json_number(checks.margin),
+        "noise_to_input": json_number(checks.noise_to_input),
+        "input_noise_std": json_number(checks.input_noise_std),
         "not_covered": list(NOT_COVERED),
         "zero_dynamics": checks.zero_dynamics,
         "warnings": list(checks.warnings),

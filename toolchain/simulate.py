@@ -21,7 +21,7 @@ from typing import Callable, Mapping, Sequence
 import casadi as ca
 import numpy as np
 
-from .design import Design
+from .design import Design, json_number
 from .output import write_file
 from .reference import (law_state_layout, make_integrator, output_function, reference_law,
                         reference_model_response)
@@ -281,15 +281,13 @@ def simulate(plant: PlantSpec, design: Design, controller: str = "tdo", noise_am
 
 def result_json(result: SimulationResult) -> dict:
     """The contract's summary: exactly CONTRACT_KEYS, non-finite numbers as None."""
-    def number(value: float) -> float | None:
-        return float(value) if math.isfinite(value) else None
     return {
         "controller": result.controller,
         "diverged": bool(result.diverged),
-        "tracking_rms": number(result.tracking_rms),
-        "tracking_max": number(result.tracking_max),
-        "final_output": number(result.final_output),
-        "max_abs_input": number(result.max_abs_input),
+        "tracking_rms": json_number(result.tracking_rms),
+        "tracking_max": json_number(result.tracking_max),
+        "final_output": json_number(result.final_output),
+        "max_abs_input": json_number(result.max_abs_input),
         "samples": int(result.samples),
     }
 

@@ -32,7 +32,7 @@ import casadi as ca
 import numpy as np
 
 from .analysis import Analysis
-from .design import Design
+from .design import Design, json_number
 from .errors import CompilerError, PlantError
 from .pipeline import design_for, generate
 from .reference import law_state_layout, reference_law
@@ -441,20 +441,18 @@ def verify(plant: PlantSpec, analysis: Analysis, generated: Path | None = None,
 def verification_json(verification: Verification) -> dict:
     """The contract's keys (passed, max_abs_u_error_c, max_abs_u_error_python, samples) and more;
     non-finite numbers (code that could not run) as null."""
-    def number(value: float) -> float | None:
-        return float(value) if math.isfinite(value) else None
     v = verification
     out = {
         "passed": v.passed,
-        "max_abs_u_error_c": number(v.max_abs_u_error_c),
-        "max_abs_u_error_python": number(v.max_abs_u_error_python),
+        "max_abs_u_error_c": json_number(v.max_abs_u_error_c),
+        "max_abs_u_error_python": json_number(v.max_abs_u_error_python),
         "samples": v.samples,
         "name": v.name,
         "generated": v.generated,
         "precision": v.precision,
-        "max_abs_u": number(v.max_abs_u),
-        "tolerance_c": number(v.tolerance_c),
-        "tolerance_python": number(v.tolerance_python),
+        "max_abs_u": json_number(v.max_abs_u),
+        "tolerance_c": json_number(v.tolerance_c),
+        "tolerance_python": json_number(v.tolerance_python),
         "diverged": v.diverged,
         "checks_passed": v.checks_passed,
         "errors": list(v.errors),
