@@ -336,27 +336,28 @@ def test_an_analysis_is_reused_only_for_its_own_plant():
 # ---------------------------------------------------------------- threads
 
 def test_the_api_works_outside_the_main_thread():
+    """Issue 11: analyze installed a SIGALRM handler and worked in the main thread only. In a thread the
+    API gives what it gives in the main thread, with no warning (the time limit itself: test_analysis)."""
     plant = toolchain.plant_from_dict(EXAMPLE_PLANT)
-    results, errors, caught = {}, [], []
 
-    def work() -> None:
+    def work() -> tuple:
+        return (toolchain.analyze(plant).to_json(), toolchain.generate(plant).files,
+                toolchain.simulate(plant, duration=0.2).to_json())
+
+    results, errors = [], []
+
+    def run() -> None:
         try:
-            with warnings.catch_warnings(record=True) as seen:
-                warnings.simplefilter("always")
-                results["relative_degree"] = toolchain.analyze(plant).relative_degree
-                results["passed"] = toolchain.generate(plant).checks.passed
-            caught.extend(str(w.message) for w in seen)
-        except BaseException as exc:            # reported below, in the test's thread
+            with warnings.catch_warnings():
+                warnings.simplefilter("error")
+                results.append(work())
+        except BaseException as exc:            # handed back to the test's thread
             errors.append(exc)
 
-    thread = threading.Thread(target=work)
+    thread = threading.Thread(target=run)
     thread.start()
     thread.join()
-    assert errors == [] and results == {"relative_degree": 2, "passed": True}
-    assert caught and all("no time limit" in message for message in caught)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")          # in the main thread the time limit holds: no warning
-        toolchain.analyze(plant)
+    assert errors == [] and results == [work()]
 
 
 # ---------------------------------------------------------------- the example script
@@ -372,3 +373,12 @@ def test_the_example_script_designs_simulates_and_plots(tmp_path):
     source = (ROOT / "examples" / "design_and_simulate.py").read_text()
     imports = {line.split()[1] for line in source.splitlines() if line.startswith(("import ", "from "))}
     assert imports == {"__future__", "sys", "pathlib", "toolchain"}      # the API only
+
+
+def test_the_api_functions_keep_their_names_after_their_modules_load():
+    """toolchain.simulate, .verify and .tune are functions, though toolchain/simulate.py ... are modules too."""
+    import toolchain.simulate  # noqa: F401  (loads the module of the same name)
+    import toolchain.tune  # noqa: F401
+    import toolchain.verify  # noqa: F401
+    for name in ("simulate", "verify", "tune"):
+        assert getattr(toolchain, name) is getattr(toolchain.api, name)

@@ -20,17 +20,15 @@ plant file's would be; None removes the key; giving poles where the file gives g
 coefficients) replaces them. `with_values` returns the changed plant; `generate`, `simulate` and
 `verify` take the same keywords. An unknown keyword is a TypeError that lists the known ones.
 
-Time limit: `limits.max_seconds` bounds the symbolic analysis through SIGALRM, which Python
-delivers to the main thread only. In any other thread the analysis runs without a time limit
-(`limits.max_nodes` still bounds its size); a warning says so.
+Every function works in any thread. The analysis's time limit (`limits.max_seconds`) is checked
+at the analysis's own steps in every thread; in the main thread SIGALRM also stops a long single
+SymPy call between two of those checks, which elsewhere can run past the limit until it returns.
 """
 from __future__ import annotations
 
 import dataclasses
 import difflib
 import tempfile
-import threading
-import warnings
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -167,9 +165,6 @@ def analyze(plant: PlantSpec, limits: AnalysisLimits = AnalysisLimits()) -> Anal
     >>> analysis.to_json()["b"]
     '1/m'
     """
-    if limits.max_seconds > 0 and threading.current_thread() is not threading.main_thread():
-        warnings.warn("iol-gen: outside the main thread the analysis has no time limit (max_seconds); "
-                      "max_nodes still bounds it", RuntimeWarning, stacklevel=2)
     return _analyze(plant, limits)
 
 
