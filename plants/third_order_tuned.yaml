@@ -16,12 +16,12 @@ design:
     coefficients: [-4, -2]
     gain: 4
   tdc:
-    b_hat: 20.4
+    b_hat: 2.21
     delay: 0.001
   tdo:
-    poles: [-165, -165]
+    poles: [-500, -500]
     alpha: 0.6
-    delay: 0.008
+    delay: 0.004
   precision: double
 simulation:
   duration: 10

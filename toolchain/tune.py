@@ -61,6 +61,8 @@ POLE_MULTIPLE = 3.0                        # ... from this times the reference m
 POLE_LIMIT = 0.5                           # ... up to |p| Ts = this (well below the Nyquist rate)
 B_HAT_DIGITS = 3                           # b_hat and the poles are written to this many digits
 MIN_MARGIN = 1.0 + MARGIN_WARNING          # a tuned design is never within the checks' warning band
+MARGIN_GOAL = 2.0                          # b may halve or double: margins beyond count as equal
+GOAL_SPARE = 1.1                           # b_hat aims at the goal with 10 % to spare
 NOISE_BUDGET = 0.05                        # predicted std of u at most this fraction of the input range
 SHORTLIST = 5                              # simulated designs that must settle ...
 MAX_SIMULATIONS = 10                       # ... out of at most this many runs
@@ -197,6 +199,7 @@ class TuneOptions:
     observer_poles: tuple[float, ...] | None = None   # repeated real poles [rad/s, < 0]; None: the ladder
     alphas: tuple[float, ...] = ALPHAS
     min_margin: float = MIN_MARGIN
+    margin_goal: float = MARGIN_GOAL
     noise_budget: float = NOISE_BUDGET                 # fraction of input_limits' range
     shortlist: int = SHORTLIST
     max_simulations: int = MAX_SIMULATIONS
@@ -215,6 +218,7 @@ class Candidate:
     b_hat: float
     stable_interval: tuple[float, float] | None   # b/b_hat interval of the nominal loop holding the b range
     bound: float                       # the margin of the nominal loop over the b range: >= the full margin
+    span: float = 0.0                  # hi / lo of its widest stable interval (0: none)
 
 
 @dataclass(frozen=True, eq=False)
@@ -376,7 +380,10 @@ def tune(source: str | Path | Mapping | PlantSpec | TuneSource, free: Iterable[s
     nominal = [c for c in candidates if c.bound > 1]
     if not nominal:
         raise plant.error("design", _nothing_passes(plant, read, b_range, candidates, [], [], options))
-    order = sorted(nominal, key=lambda c: -c.bound)
+    # margins beyond the checks' scan of the gain (a factor 4 up, 1000 down) are not told apart
+    cap = min(RATIO_SCAN[1], 1 / RATIO_SCAN[0]) if any(s.linearization.points for s in scenarios) else math.inf
+    ceiling = min(options.margin_goal, cap)
+    order = sorted(nominal, key=lambda c: (-min(c.bound, ceiling), -c.span))
     if options.exhaustive:
         order = [c for c in order if c.bound >= options.min_margin]
 
@@ -389,13 +396,11 @@ def tune(source: str | Path | Mapping | PlantSpec | TuneSource, free: Iterable[s
             report(0.3 + 0.3 * len(checked) / len(order))
         return tuned
 
-    # margins beyond the checks' scan of the gain (a factor 4 up, 1000 down) are not told apart
-    cap = min(RATIO_SCAN[1], 1 / RATIO_SCAN[0]) if any(s.linearization.points for s in scenarios) else math.inf
     if options.exhaustive:
         ranked = [t for t in map(evaluate, order) if t.rejected is None]
-        stream = iter(sorted(ranked, key=lambda t: (-t.margin, -t.candidate.bound)))
+        stream = iter(sorted(ranked, key=lambda t: (-min(t.margin, ceiling), -t.candidate.span)))
     else:
-        stream = _best_first(order, evaluate, options, cap)
+        stream = _best_first(order, evaluate, options, ceiling)
     designs, notes = _simulated(plant, stream, scenarios, options, lambda f: report(0.6 + 0.4 * f))
     report(1.0)
     accepted = [d for d in designs if d.rejected is None]
@@ -452,9 +457,11 @@ def _candidates(plant: PlantSpec, fixed: frozenset[str], base: Design, r: int, b
         gains = base.tdo_gains if pole is None else _gains(pole, r)
         unit = dataclasses.replace(base, b_hat=1.0, tdc_delay_samples=d, tdo_delay_samples=ds, tdo_gains=gains,
                                    alpha=alpha)
-        b_hat, interval, bound = _centre(stable_ratio_intervals(unit), b_range,
-                                         spec.tdc.b_hat if "tdc.b_hat" in fixed else None)
-        candidates.append(Candidate(d, ds, pole, alpha, b_hat, interval, bound))
+        intervals = stable_ratio_intervals(unit)
+        b_hat, interval, bound = _choose_b_hat(intervals, b_range, spec.tdc.b_hat if "tdc.b_hat" in fixed else None,
+                                               options.margin_goal)
+        span = max((hi / lo for lo, hi in intervals), default=0.0)
+        candidates.append(Candidate(d, ds, pole, alpha, b_hat, interval, bound, span))
         if i % max(1, len(grid) // 10) == 0:
             progress(i / len(grid))
     return candidates
@@ -465,20 +472,33 @@ def _gains(pole: float, r: int) -> tuple[float, ...]:
     return tuple(-float(c) for c in np.poly(np.full(r, pole))[1:])
 
 
-def _centre(intervals: Sequence[tuple[float, float]], b_range: tuple[float, float],
-            b_hat: float | None) -> tuple[float, tuple[float, float] | None, float]:
-    """(b_hat, the interval holding b / b_hat, the margin there): b_hat given, or the geometric centre
-    of the b range in the widest interval. Margin 0 where no interval holds the range."""
+def _choose_b_hat(intervals: Sequence[tuple[float, float]], b_range: tuple[float, float], b_hat: float | None,
+                  goal: float) -> tuple[float, tuple[float, float] | None, float]:
+    """(b_hat, the stable interval holding b / b_hat, the margin there; 0 where none holds it).
+
+    b_hat given: that one. Else, in each interval wide enough: the margin may reach `goal` both ways
+    (b may move by that factor down and up): the b_hat nearest to b (the geometric mean of b / b_hat
+    over the range nearest 1) that keeps it; where it cannot, the geometric centre, the largest margin.
+    To B_HAT_DIGITS digits. The goal is aimed at with GOAL_SPARE to spare: the loops around the plant
+    may have a little less margin than the nominal one, and rounding takes a little."""
     sign = 1.0 if b_range[0] > 0 else -1.0
     low, high = sorted(abs(b) for b in b_range)
-    choices = [b_hat] if b_hat is not None else [sign * _digits(math.sqrt(low * high / (lo * hi)))
-                                                 for lo, hi in intervals if hi / lo > high / low]
+    middle, half = math.sqrt(low * high), math.sqrt(high / low)      # b's geometric mean; range = middle /* half
+    aim = goal * GOAL_SPARE
+    choices = [b_hat] if b_hat is not None else []
+    for lo, hi in intervals if b_hat is None else ():
+        if hi / lo <= high / low:
+            continue
+        centre = math.sqrt(lo * hi)                                   # b / b_hat at the middle of b's range
+        near = min(max(1.0, lo * aim * half), hi / (aim * half)) if hi / lo > (aim * half) ** 2 else centre
+        choices.append(sign * _digits(middle / near))
     best = (b_hat if b_hat is not None else math.nan, None, 0.0)
     for choice in choices:
         q_low, q_high = sorted((b_range[0] / choice, b_range[1] / choice))
         for lo, hi in intervals:
-            if lo < q_low and q_high < hi and min(q_low / lo, hi / q_high) > best[2]:
-                best = (choice, (lo, hi), min(q_low / lo, hi / q_high))
+            margin = min(q_low / lo, hi / q_high)
+            if lo < q_low and q_high < hi and min(margin, goal) > min(best[2], goal):
+                best = (choice, (lo, hi), margin)
     return best
 
 
@@ -540,19 +560,22 @@ def _evaluate(plant: PlantSpec, fixed: frozenset[str], r: int, candidate: Candid
 
 
 def _best_first(order: Sequence[Candidate], evaluate: Callable[[Candidate], TunedDesign],
-                options: TuneOptions, cap: float) -> Iterator[TunedDesign]:
-    """The accepted designs by their full margin, largest first, checking only as many as that needs:
-    a design's margin is at most min(its candidate's bound, cap), and `order` is by bound. Equal
-    margins (at the cap) rank by the bound."""
+                options: TuneOptions, ceiling: float) -> Iterator[TunedDesign]:
+    """The accepted designs by rank, best first, checking only as many as that needs. The rank is the
+    margin up to `ceiling` (the goal, or the most the checks tell apart), then the span of the stable
+    b/b_hat interval (wider first). A design's margin is at most its candidate's bound, and `order`
+    is by min(bound, ceiling), then span: a checked design ranks above every unchecked one once its
+    rank is at least their best possible."""
     heap: list[tuple[float, float, int, TunedDesign]] = []
     for index, candidate in enumerate(order):
-        while heap and -heap[0][0] >= min(candidate.bound, cap):
+        possible = (-min(candidate.bound, ceiling), -candidate.span)
+        while heap and heap[0][:2] <= possible:
             yield heapq.heappop(heap)[3]
         if candidate.bound < options.min_margin:
             break
         tuned = evaluate(candidate)
         if tuned.rejected is None:
-            heapq.heappush(heap, (-tuned.margin, -candidate.bound, index, tuned))
+            heapq.heappush(heap, (-min(tuned.margin, ceiling), -candidate.span, index, tuned))
     while heap:
         yield heapq.heappop(heap)[3]
 
@@ -600,13 +623,19 @@ def _nothing_passes(plant: PlantSpec, read: TuneSource, b_range: tuple[float, fl
     factor = b_range[1] / b_range[0]
     lines = [f"no design passes (of {len(candidates)} searched): "]
     widest = max((c for c in candidates if c.stable_interval), key=lambda c: c.bound, default=None)
-    spans = [hi / lo for c in candidates for lo, hi in ([c.stable_interval] if c.stable_interval else [])]
-    if not any(c.bound > 1 for c in candidates):
-        span = f"at most a factor {max(spans):.4g}" if spans else "no interval that holds it"
+    span = max(c.span for c in candidates)
+    if not any(c.bound > 1 for c in candidates) and span <= factor:
         lines[0] += (f"b(x) varies by a factor {factor:.4g} over the check region ({b_range[0]:.4g} to "
-                     f"{b_range[1]:.4g}) and the stable b/b_hat intervals of the nominal loop span {span}")
+                     f"{b_range[1]:.4g}), and the widest stable b/b_hat interval of the nominal loop spans a "
+                     f"factor {span:.4g}" if span else "the nominal loop is stable for no b/b_hat")
         lines.append("relax: narrow design.check_region, or widen the stable interval with a faster sample time "
                      "(smaller design.sample_time) or a slower reference model")
+    elif not any(c.bound > 1 for c in candidates):
+        b_hat = plant.design.tdc.b_hat
+        lines[0] += (f"with the held b_hat = {b_hat:g}, b(x)/b_hat ranges over [{b_range[0] / b_hat:.4g}, "
+                     f"{b_range[1] / b_hat:.4g}] in the check region, which no stable interval of the nominal "
+                     f"loop holds (the widest spans a factor {span:.4g}, enough for b's {factor:.4g})")
+        lines.append("relax: search b_hat (--free tdc.b_hat)")
     elif not simulated:
         reasons = [t.rejected for t in checked if t.rejected]
         lines[0] += (f"{sum(c.bound > 1 for c in candidates)} have a stable nominal loop over the b range, "
