@@ -12,6 +12,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from analysis_chain import iol_gen_seconds, plain_sympy_with_timeout  # noqa: E402
 from bounded_work import bounded_work_section  # noqa: E402
 from dense_analysis import dense_analysis_section  # noqa: E402
+from design_check import design_check_section  # noqa: E402
 from toolchain.output import write_file  # noqa: E402
 from step_bench import (firmware_size_rows, operation_count_rows, relative_degree_rows,  # noqa: E402
                         step_cost_rows)
@@ -65,6 +66,7 @@ def main() -> int:
         ("symbolic analysis", lambda: analysis_section(range(2, 13), args.plain_timeout)),
         ("dense analysis", dense_analysis_section),
         ("bounded work", bounded_work_section),
+        ("design check", design_check_section),
     ]
     for title, section in sections:
         print(f"== {title}", flush=True)

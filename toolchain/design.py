@@ -1,9 +1,10 @@
 """TDC/TDO design numbers from the `design` block, and the stability checks of that design (stage 3).
 
 `make_design` turns the plant file's `design` block into the numbers of the discrete algorithm of
-ERRATA.md (reference model, TDC, TDO, delays in samples) and checks the design before any code is
-generated: the range of b(x)/b_hat over a region of states, the exact discrete-time closed loop of
-TDC + TDO on the nominal plant y^(r) = b u, and the zero dynamics.
+docs/algorithm.md (reference model, TDC, TDO, delays in samples) and checks the design before any code
+is generated: the range of b(x)/b_hat over a region of states, the exact sampled closed loop of
+TDC + TDO on the nominal plant y^(r) = b u and on the plant's own linearization at its operating
+point and at the command's steady state, and the zero dynamics (docs/design-checks.md).
 """
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ import numpy as np
 from .dag import DOUBLE_MAX, DOUBLE_MIN
 from .spec import PlantSpec
 
-MAX_DELAY_SAMPLES = 250           # the loop check costs about (2 d)^3 per scan point: 250 takes ~30 s
+MAX_DELAY_SAMPLES = 250           # each eigenvalue solve of the loop check costs about (n + r + d)^3
 DELAY_TOLERANCE = 1e-9            # relative tolerance for "a whole multiple of sample_time"
 POLE_TOLERANCE = 1e-9             # relative: a pole this close to real is real; conjugates match
 DEFAULT_REGION_HALF_WIDTH = 1.0   # default check region: operating point +/- this in every state
@@ -123,7 +124,7 @@ class PlantLoopCheck:
 
 @dataclass(frozen=True)
 class Design:
-    """A complete, validated TDC + TDO design in the discrete form of ERRATA.md."""
+    """A complete, validated TDC + TDO design in the discrete form of docs/algorithm.md."""
     name: str                                      # plant name (C symbol prefix)
     plant_file: str
     relative_degree: int                           # r
@@ -552,7 +553,7 @@ def zoh_integrator_chain(relative_degree: int, sample_time: float) -> tuple[np.n
 
 
 def closed_loop_matrix(design: Design, b: float) -> np.ndarray:
-    """State-transition matrix of TDC + TDO (ERRATA.md) on the nominal plant y^(r) = b u, ZOH, command 0.
+    """State-transition matrix of TDC + TDO (docs/algorithm.md) on the nominal plant y^(r) = b u, ZOH, command 0.
 
     The loop state at sample k, before y_k is measured, is
         [y, y', ..., y^(r-1)]            plant (r)
@@ -607,7 +608,7 @@ def integrator_chain(design: Design) -> SampledPlant:
 
 @dataclass(frozen=True, eq=False)
 class SampledLoop:
-    """The exact sampled loop of TDC + TDO (ERRATA.md, command 0, no input limits) around a SampledPlant
+    """The exact sampled loop of TDC + TDO (docs/algorithm.md, command 0, no input limits) around a SampledPlant
     whose input is multiplied by `gain`: X_{k+1} = matrix(gain) X_k, X = [x, zhat, v_{k-1} ... v_{k-D}].
 
     Around y^(r) = b_hat u the gain is b/b_hat; around a plant's linearization it scales its B.
