@@ -418,7 +418,10 @@ def _plant_loop_check(design: Design, point: PlantPoint, law: np.ndarray) -> Pla
 
 
 def _point_text(state: Mapping[str, float], u: float) -> str:
-    return ", ".join(f"{x} = {v:.4g}" for x, v in state.items()) + f"; u = {u:.4g}"
+    """x = ...; u = ..., with Newton's residues (1e-39 where the point has a zero) printed as 0."""
+    floor = 1e-12 * max(1.0, *(abs(v) for v in state.values()), abs(u))
+    shown = lambda v: f"{v if abs(v) > floor else 0.0:.4g}"
+    return ", ".join(f"{x} = {shown(v)}" for x, v in state.items()) + f"; u = {shown(u)}"
 
 
 def _plant_hint(b_hat: float, intervals: Sequence[tuple[float, float]]) -> str:
@@ -426,7 +429,16 @@ def _plant_hint(b_hat: float, intervals: Sequence[tuple[float, float]]) -> str:
     if not intervals:
         low, high = sorted((b_hat / RATIO_SCAN[1], b_hat / RATIO_SCAN[0]))
         return f"; it is unstable for every b_hat from {low:.4g} to {high:.4g}"
-    ranges = " or ".join("between {:.4g} and {:.4g}".format(*sorted((b_hat / hi, b_hat / lo))) for lo, hi in intervals)
+    def between(lo: float, hi: float) -> str:          # an end at the scan's limit is not an edge
+        (low, low_open), (high, high_open) = sorted(((b_hat / hi, hi >= RATIO_SCAN[1]), (b_hat / lo, lo <= RATIO_SCAN[0])))
+        if low_open and high_open:
+            return f"anywhere from {low:.4g} to {high:.4g} (as far as checked)"
+        if low_open:
+            return f"up to {high:.4g} (checked down to {low:.4g})"
+        if high_open:
+            return f"from {low:.4g} (checked up to {high:.4g})"
+        return f"between {low:.4g} and {high:.4g}"
+    ranges = " or ".join(between(lo, hi) for lo, hi in intervals)
     return f"; it would be stable with b_hat {ranges} (other checks aside)"
 
 
