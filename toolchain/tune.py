@@ -498,7 +498,7 @@ def _choose_b_hat(intervals: Sequence[tuple[float, float]], b_range: tuple[float
         for lo, hi in intervals:
             margin = min(q_low / lo, hi / q_high)
             if lo < q_low and q_high < hi and min(margin, goal) > min(best[2], goal):
-                best = (choice, (lo, hi), margin)
+                best = (choice, (float(lo), float(hi)), float(margin))
     return best
 
 
@@ -757,7 +757,7 @@ def tune_pid(source: str | Path | Mapping | PlantSpec | TuneSource, free: Iterab
     if not math.isfinite(trials[0].itae):
         raise plant.error("design.pid", f"every one of the {len(trials)} PIDs tried diverged on the simulated plant; "
                                         f"give design.pid.kp (and ki, kd) near a working PID to start from")
-    searched = tuple(key for key in PID_KEYS if key not in read.fixed and key != "pid.cutoff")
+    searched = tuple(key for key in PID_KEYS if key not in read.fixed)       # pid.cutoff: the numdiff filter
     fixed = tuple(f"design.{key}" for key in PID_KEYS if key in read.fixed)
     why = (f"the smallest ITAE ({trials[0].itae:.4g}) of the {len(trials)} PIDs simulated"
            + (f"; the next is {trials[1].itae:.4g}" if len(trials) > 1 else ""))
