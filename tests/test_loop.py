@@ -276,7 +276,7 @@ def test_commands_without_a_final_value_have_no_steady_state():
     design = make_design(plant, 2, lambda p: np.full(len(p), 2.0), "none")
     linearization = plant_linearization(ramp, design)
     assert [p.label for p in linearization.points] == ["operating point"]
-    assert linearization.notes == ("a ramp command has no steady state: only the operating point is checked",)
+    assert linearization.notes == ("a ramp command has no steady state: none is checked",)
     alone = dataclasses.replace(plant, simulation=None)
     assert [p.label for p in plant_linearization(alone, design).points] == ["operating point"]
 
@@ -436,3 +436,14 @@ def test_the_edges_of_the_plant_loop_agree_with_the_scan():
     assert len(fast) == len(slow) >= 1
     for (a, b), (c, d) in zip(fast, slow):
         assert abs(a - c) <= 1e-9 * c and abs(b - d) <= 1e-9 * d
+
+
+def test_a_plant_checked_at_no_point_gets_a_warning():
+    """No equilibrium at the operating point and a command that never settles: the plant loop is not
+    checked, and the checks say so."""
+    text = PENDULUM.replace("f: [rate, -w2*sin(angle) - d*rate]", "f: [1 + rate**2, 0]")
+    plant = parse_plant(text, "never_rests.yaml")
+    checks = make_design(plant, 2, lambda p: np.full(len(p), 2.0), "none", force=True,
+                         linearize=lambda design: plant_linearization(plant, design)).checks
+    assert checks.plant_loops == () and len(checks.plant_notes) == 2
+    assert any("not checked around the plant itself" in warning for warning in checks.warnings)

@@ -380,6 +380,10 @@ def check_design(plant: PlantSpec, design: Design, b_function: BFunction, zero_d
         if loop.margin is not None:
             warnings += _margin_warning(f"the loop around the plant at {where}", loop.margin)
 
+    if linearization is not None and not linearization.points:
+        warnings.append("The loop was not checked around the plant itself at any point (see the notes): only "
+                        "around y^(r) = b u, which leaves out every other dynamic of the plant.")
+
     if zero_dynamics == "non_minimum_phase":
         failures.append("The zero dynamics are non-minimum-phase (an eigenvalue of the linearized zero dynamics "
                         "has positive real part): input/output linearization would make the internal states diverge.")

@@ -16,7 +16,7 @@ from .design import Design, PlantLinearization, PlantPoint, SampledPlant
 from .reference import discretize_zoh, make_integrator, output_function, plant_function
 from .spec import PlantSpec
 
-EQUILIBRIUM_TOLERANCE = 1e-9      # residual of f + g u at an equilibrium, relative to the size of its terms
+EQUILIBRIUM_TOLERANCE = 1e-9      # relative residual of f + g u (and of h - y_ref) at an equilibrium
 NEWTON_ITERATIONS = 50
 NEWTON_STEP_TOLERANCE = 1e-14     # relative: Newton stops when its step is this small
 SAME_POINT_TOLERANCE = 1e-9       # relative distance under which two points are one
@@ -95,13 +95,11 @@ def plant_linearization(plant: PlantSpec, design: Design) -> PlantLinearization:
     start = np.array([plant.simulation.initial_state.get(str(s), plant.operating_point[s]) for s in plant.states])
     try:
         xs, us = steady_state(plant, target, start, u0, simulated=False)
-        solved = True
     except RuntimeError:
-        solved = False
-    if not solved:
         notes.append(f"no steady state of the command (y = {target:.6g}) was found: Newton from the simulation's "
                      f"initial state did not converge to one; it is not checked")
-    elif any(_same(point, xs, us) for point in points):
+        return PlantLinearization(tuple(points), tuple(notes))
+    if any(_same(point, xs, us) for point in points):
         notes.append("the steady state of the command is the operating point")
     else:
         add("steady state of the command", xs, us)
@@ -115,7 +113,7 @@ def _steady_output(plant: PlantSpec, design: Design) -> tuple[float | None, str]
         return None, "no simulation block: no command, so no steady state of one is checked"
     final_values = {"step": lambda: simulation.reference_value}       # ramp, sine, ... have none
     if simulation.reference_kind not in final_values:
-        return None, f"a {simulation.reference_kind} command has no steady state: only the operating point is checked"
+        return None, f"a {simulation.reference_kind} command has no steady state: none is checked"
     return design.reference_gain / -design.reference_coefficients[0] * final_values[simulation.reference_kind](), ""
 
 
