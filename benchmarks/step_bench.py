@@ -4,7 +4,7 @@ same law, operation counts against the paper's, Cortex-M4F sizes, and the cost a
 Every *_rows function returns markdown lines for BENCHMARKS.md. The steps run in one harness
 (benchmarks/step/harness.c), built with the same compiler and flags, on the same inputs:
   generated  iol-gen's NAME.c (with its non-finite guard)
-  hand       benchmarks/step/hand.c: ERRATA.md's equations with two ring buffers, no guard
+  hand       benchmarks/step/hand.c: the equations of docs/algorithm.md with two ring buffers, no guard
   hand+guard the same with -DHAND_GUARD: the generated step's handling of non-finite values
   casadi     the same law as a casadi.Function (delay lines shifted each sample), emitted by
              casadi.CodeGenerator; the harness swaps two state vectors, nothing is copied
@@ -91,7 +91,7 @@ def chain_design(r: int, precision: str = "double") -> Design:
 # ---------------------------------------------------------------- the steps
 
 def casadi_law(design: Design) -> ca.Function:
-    """ERRATA.md's law as casadi_law(state, y, r) -> (u, next_state), state = (zhat, u_{k-1} ...
+    """The law of docs/algorithm.md as casadi_law(state, y, r) -> (u, next_state), state = (zhat, u_{k-1} ...
     u_{k-N}, w_{k-1} ... w_{k-N}), the delay lines shifted by one each sample. No guard."""
     r_deg, d, ds = design.relative_degree, design.tdc_delay_samples, design.tdo_delay_samples
     n = max(d, ds)
@@ -216,7 +216,7 @@ def step_cost_rows(precisions: tuple[str, ...] = ("double", "float")) -> list[st
             f"instructions inside the step function under callgrind ({COUNT_STEPS} steps), "
             f"ns per step including the call (best of {TIME_PROCESSES * TIME_REPEATS} runs of "
             f"{TIME_STEPS} steps). "
-            "hand: `benchmarks/step/hand.c` (ERRATA's equations, ring buffers, no guard); "
+            "hand: `benchmarks/step/hand.c` (the equations of docs/algorithm.md, ring buffers, no guard); "
             "casadi: the same law as a `casadi.Function`, delay lines shifted each sample, "
             "emitted by `casadi.CodeGenerator`; hand+guard: hand.c with `-DHAND_GUARD`, the "
             "generated step's handling of non-finite values (y, r and every new value checked; "

@@ -3,12 +3,12 @@ description: >
   Rodless pneumatic cylinder of Lee and Chang (1998), Sec. 5 (600 mm stroke, 40 mm bore, 500 g piston,
   5 bar gauge supply, 700 l/min proportional 5/3 valve, 0.04313 mm encoder, 2 kHz). The paper cites Liu and
   Bobrow (1988), whose equations are not at hand; this is the standard model of Richer and Hurmuzlu
-  (ASME JDSMC 122(3), 2000) with the numbers of ../shared/reference/pneumatic.md. States: position y [m],
+  (ASME JDSMC 122(3), 2000), with the paper's numbers where it gives them and assumed ones (below) elsewhere. States: position y [m],
   velocity v [m/s], chamber pressures pa, pb [Pa abs]. Input u in [-1, 1]: valve opening (u > 0 feeds
   chamber a and vents b). Design model (input-affine): the u > 0 flow paths with choked flow,
   mdot = CfAv u C1 Pu / sqrt(T). Simulated plant (simulation.plant): both flow paths selected by the sign
   of u, choked or subsonic flow, valve saturation, end stops and encoder quantisation. Assumed values
-  (engineering guesses, from pneumatic.md): dead volume V0 = 1e-5 m^3 per side, CfAv = 1.17e-5 m^2 (700 l/min
+  (engineering guesses): dead volume V0 = 1e-5 m^3 per side, CfAv = 1.17e-5 m^2 (700 l/min
   at the assumed rating point), friction Fc = 15 N, vs = 0.01 m/s, cv = 40 N s/m, initial chamber pressures
   3.5e5 Pa. Output: the position counted from the power-up position `home` (an incremental encoder
   reads 0 there, and the generated controller starts its observer at 0), so the paper's 300 mm step is
@@ -46,8 +46,8 @@ g:
 h: [y - home]
 operating_point: {y: 0.3, v: 0, pa: 3.5e5, pb: 3.5e5}
 design:
-  # Chosen by `search_tdo_designs` in toolchain/experiment.py (python -m toolchain.experiment results/ writes
-  # the table): a grid over d, ds, a triple observer pole and alpha; the exact discrete loop check must hold
+  # Chosen by `search_tdo_designs` in studies/pneumatic_experiment.py (python -m studies.pneumatic_experiment DIR
+  # writes the table): a grid over d, ds, a triple observer pole and alpha; the exact discrete loop check must hold
   # over the check region at 0.5 kg and 1.0 kg (b/b_hat in [0.079, 0.889] for this b_hat) with a margin of
   # 1.4 either way, the encoder's quantisation noise at the valve must stay below a std of 0.15; of those,
   # the best simulated tracking on the true plant at both masses. b_hat is the geometric centre of the

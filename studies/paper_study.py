@@ -2,7 +2,7 @@
 with the pneumatic experiment of Sec. 5 (studies/pneumatic_experiment.py).
 
 Figures 1 and 2 of the paper (TDO against numerical differentiation, without and with measurement
-noise), a sweep of the noise amplitude, ERRATA.md's alpha sweep, and the stability finding of the
+noise), a sweep of the noise amplitude, the alpha sweep of docs/algorithm.md, and the stability finding of the
 design check carried into a 60 s run: the steady state, the linearized loop there, and what the
 simulation measures. Every number in results/README.md is computed by this run from iol-gen's own
 functions (simulate, the design checks, the reference, toolchain.metrics); templates/paper.md.jinja
@@ -38,8 +38,8 @@ from .report import PLANTS, REPOSITORY, figure_axes, png, relative, render, resu
 PLANT = PLANTS / "third_order.yaml"
 NOISE_AMPLITUDES = (0.0, 0.001, 0.003, 0.01, 0.03, 0.1)       # uniform, +-A
 FIGURE_2_NOISE = ("gaussian", 0.001)                          # the caption of Fig. 2: sigma = 0.001
-ALPHAS = (0.8, 0.9, 0.95, 1.0)         # ERRATA.md: 0.8 tracks, 0.9 converges with a larger error, 0.95 and 1 diverge
-ERRATA_NOISE = (0.03, 0.1)             # ERRATA.md: TDO stable for uniform noise up to about 0.03, diverged at 0.1
+ALPHAS = (0.8, 0.9, 0.95, 1.0)         # docs/algorithm.md: 0.8 tracks, 0.9 converges with a larger error, 0.95 and 1 diverge
+ERRATA_NOISE = (0.03, 0.1)             # docs/algorithm.md: TDO stable for uniform noise up to about 0.03, diverged at 0.1
 LONG_RUN = 60.0                                               # [s]
 REMEDY_B_HAT = 8.0                                            # inside the range the design check suggests
 FOLLOWS = 0.05         # "follows y_d": max |y - y_m| below 5 % of the unit step
@@ -172,7 +172,7 @@ def claim_numbers(s: Study) -> dict:
     fig2 = {"sluggish_factor": SLUGGISH, "sluggish_holds": None not in rises and rises[1] > SLUGGISH * rises[0],
             "tdo_increase": tdo2.tracking_rms - tdo0.tracking_rms,
             "num_increase": num2.tracking_rms - num0.tracking_rms}
-    # ERRATA.md: the noise amplitude and alpha where the TDO loop diverges
+    # docs/algorithm.md: the noise amplitude and alpha where the TDO loop diverges
     stable = [a for a, (run, _) in s.sweep.items() if not run.diverged]
     diverged = [a for a, (run, _) in s.sweep.items() if run.diverged]
     a08, a09, a095, a1 = (s.alphas[a] for a in ALPHAS)

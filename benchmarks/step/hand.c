@@ -1,5 +1,5 @@
 /*
- * ERRATA.md's discrete TDC + TDO, written the way a firmware engineer would write it by hand:
+ * The discrete TDC + TDO of docs/algorithm.md, written the way a firmware engineer would write it by hand:
  * the equations as printed, loops over the observer states, two ring buffers of N = max(d, ds)
  * entries. No input limits. With -DHAND_GUARD it also does what the generated step does with
  * non-finite values: a NaN or infinite y, r or new value drops the sample (the state is left

@@ -1,5 +1,5 @@
 /*
- * A TDC + TDO step written by hand from paper/ERRATA.md, for benchmarks/step_bench.py: the
+ * A TDC + TDO step written by hand from docs/algorithm.md, for benchmarks/step_bench.py: the
  * yardstick the generated step is measured against. The design numbers come from
  * hand_design.h, which step_bench.py writes (HAND_R, HAND_D, HAND_DS, HAND_N = max(d, ds),
  * HAND_TS, HAND_B_HAT, HAND_B_M, HAND_ALPHA, HAND_A_M, HAND_K, hand_real_t).
