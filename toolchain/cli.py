@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
+import math
 import signal
 import sys
 import tempfile
@@ -14,6 +14,7 @@ from typing import Callable, Sequence
 
 from . import __version__
 from .analysis import AnalysisLimits
+from .dag import DOUBLE_MIN
 from .design import Design, format_checks
 from .errors import OutputError, PlantError
 from .expr import Limits
@@ -23,10 +24,14 @@ from .output import check_not_input
 from .pipeline import Generation, design_for, generate, load_and_analyze, write_generation
 from .reference import parameter_values
 from .report import analysis_json, analysis_text
-from .simulate import CONTROLLERS, SimulationResult, plot_result, result_json, simulate, write_csv
+from .simulate import (CONTROLLERS, MAX_STEPS, SimulationResult, plot_result, result_json, sample_count, simulate,
+                       write_csv)
+from .spec import MAX_NOISE_AMPLITUDE, underflows
+from .terminal import EscapingStream, WriteFailed, json_text
 from .verify import generated_step, verification_json, verification_text, verify
 
 PROGRESS_AFTER_SECONDS = 2.0     # a run that takes longer reports its progress on stderr
+MAX_SECONDS = 1e6                # the largest --max-seconds (about 11 days; 0 is no limit at all)
 
 DESCRIPTION = """\
 iol-gen: input/output linearization by time delay control (TDC) with a time delay observer (TDO).
@@ -63,20 +68,29 @@ exit codes: 0 success (also when the relative degree is not well defined, or a s
 
 def _add_limits(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("bounds on the work (raise them for very large plants)")
-    group.add_argument("--max-expression-chars", type=int, default=Limits.max_chars, metavar="N",
+    group.add_argument("--max-expression-chars", type=_count, default=Limits.max_chars, metavar="N",
                        help="characters in one expression (default %(default)s)")
-    group.add_argument("--max-expression-nodes", type=int, default=Limits.max_nodes, metavar="N",
+    group.add_argument("--max-expression-nodes", type=_count, default=Limits.max_nodes, metavar="N",
                        help="syntax nodes in one expression (default %(default)s)")
-    group.add_argument("--max-exponent", type=int, default=Limits.max_exponent, metavar="N",
+    group.add_argument("--max-exponent", type=_count, default=Limits.max_exponent, metavar="N",
                        help="largest numeric exponent, |p| in x**p (default %(default)s)")
-    group.add_argument("--max-nodes", type=int, default=AnalysisLimits.max_nodes, metavar="N",
+    group.add_argument("--max-nodes", type=_count, default=AnalysisLimits.max_nodes, metavar="N",
                        help="nodes of the Lie-derivative graph (default %(default)s)")
-    group.add_argument("--max-seconds", type=float, default=AnalysisLimits.max_seconds, metavar="S",
-                       help="wall time of the symbolic analysis, 0 for none (default %(default)s)")
-    group.add_argument("--max-symbolic-nodes", type=int, default=AnalysisLimits.max_symbolic_nodes, metavar="N",
+    group.add_argument("--max-seconds", type=_seconds, default=AnalysisLimits.max_seconds, metavar="S",
+                       help=f"wall time of the symbolic analysis, 0 for none, at most {MAX_SECONDS:g} "
+                            f"(default %(default)s)")
+    group.add_argument("--max-symbolic-nodes", type=_count, default=AnalysisLimits.max_symbolic_nodes, metavar="N",
                        help="expression nodes the symbolic zero-dynamics equations may write; past them (or past "
                             "--max-seconds) they are reported as not found, the rest of the report stands "
                             "(default %(default)s)")
+
+
+
+def _add_steps(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--max-steps", type=_count, default=MAX_STEPS, metavar="N",
+                        help="integration steps of the closed-loop run: samples x simulation.substeps with rk4, "
+                             "samples with cvodes; the trajectory is kept, so this bounds the memory too "
+                             "(default %(default)s)")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -134,7 +148,7 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--implementation", choices=("reference", "c", "python"), default="reference",
                      help="which tdo runs: the CasADi reference law (default), the generated C (compiled with "
                           "the system C compiler, loaded with ctypes) or the generated Python")
-    sim.add_argument("--noise", type=_non_negative, metavar="A",
+    sim.add_argument("--noise", type=_noise, metavar="A",
                      help="amplitude of the measurement noise, overriding simulation.noise.amplitude "
                           "(uniform: +-A; gaussian: sigma A)")
     sim.add_argument("--plant-param", action="append", type=_assignment, default=[], metavar="NAME=VALUE",
@@ -146,6 +160,7 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--plot", type=Path, metavar="FILE.png",
                      help="plot y against y_m, the other states, u and the estimated derivatives (PNG)")
     _add_limits(sim)
+    _add_steps(sim)
 
     ver = commands.add_parser(
         "verify", help="the generated C and Python against the CasADi reference law, sample by sample",
@@ -161,6 +176,7 @@ def _parser() -> argparse.ArgumentParser:
                           "instead of freshly generated files")
     ver.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     _add_limits(ver)
+    _add_steps(ver)
     fw = commands.add_parser(
         "firmware", help="per plant, a folder for a firmware project: NAME.h, NAME.c and an example main.c",
         description="For every plant file with a design block (default: plants/*.yaml), OUTDIR/NAME/ holds "
@@ -181,18 +197,16 @@ def _parser() -> argparse.ArgumentParser:
 def _assignment(text: str) -> tuple[str, float]:
     """NAME=VALUE of --plant-param."""
     name, equals, value = text.partition("=")
-    try:
-        if not (equals and name.strip()):
-            raise ValueError
-        return name.strip(), float(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected NAME=VALUE with a number VALUE, got {text!r}") from None
+    if not (equals and name.strip()):
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE with a number VALUE, got {text!r}")
+    return name.strip(), _number(value)
 
 
-def _non_negative(text: str) -> float:
+def _noise(text: str) -> float:
     value = _number(text)
-    if not value >= 0:
-        raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text!r}")
+    if not 0 <= value <= MAX_NOISE_AMPLITUDE:
+        raise argparse.ArgumentTypeError(f"must be a number from 0 to {MAX_NOISE_AMPLITUDE:.4g} (the noise spans "
+                                         f"[-A, A], which a double must hold), got {text!r}")
     return value
 
 
@@ -203,11 +217,36 @@ def _positive(text: str) -> float:
     return value
 
 
+def _seconds(text: str) -> float:
+    value = _number(text)
+    if not 0 <= value <= MAX_SECONDS:
+        raise argparse.ArgumentTypeError(f"must be a number of seconds from 0 (no limit) to {MAX_SECONDS:g}, "
+                                         f"got {text!r}")
+    return value
+
+
 def _number(text: str) -> float:
+    """A number as the plant file's number fields take it: finite, and 0 or a normal double."""
     try:
-        return float(text)
+        value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+    if underflows(text, value) or (value and abs(value) < DOUBLE_MIN):
+        raise argparse.ArgumentTypeError(f"{text!r} is below the range of a double (about 2.2e-308)")
+    return value
+
+
+def _count(text: str) -> int:
+    """A bound of the work: a whole number >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 1, got {text[:40]!r}")
+    return value
 
 
 def _add_generation_options(parser: argparse.ArgumentParser) -> None:
@@ -266,7 +305,7 @@ def _generate(args: argparse.Namespace) -> int:
     except OutputError as exc:
         raise exc.located("", "--output") from None
     if args.json:
-        print(json.dumps(generation.summary, indent=2, sort_keys=True))
+        print(json_text(generation.summary, sort_keys=True))
     else:
         print(_summary_text(generation, args.output), end="")
     return 0
@@ -275,7 +314,7 @@ def _generate(args: argparse.Namespace) -> int:
 def _analyze(args: argparse.Namespace) -> int:
     _, analysis = _load(args)
     if args.json:
-        print(json.dumps(analysis_json(analysis), indent=2))
+        print(json_text(analysis_json(analysis)))
     else:
         print(analysis_text(analysis), end="")
     return 0
@@ -313,12 +352,13 @@ def _simulate(args: argparse.Namespace) -> int:
         raise PlantError(f"--implementation {args.implementation} is a tdo controller; "
                          f"--controller {args.controller} has only its built-in one", plant.file, "--implementation")
     design = design_for(plant, analysis, force=True)
+    sample_count(plant, design.sample_time, args.max_steps)      # before the generated code is built
     _note_failed_checks(design)
     with tempfile.TemporaryDirectory(prefix="iol-gen-simulate-") as scratch:
         step = None if args.implementation == "reference" else \
             generated_step(plant, analysis, args.implementation, Path(scratch))
         result = simulate(plant, design, args.controller, args.noise, overrides, step=step,
-                          progress=_progress(f"simulating {plant.name}"))
+                          progress=_progress(f"simulating {plant.name}"), max_steps=args.max_steps)
     for option, path, write in (("--csv", args.csv, write_csv), ("--plot", args.plot, plot_result)):
         if path is not None:
             try:
@@ -329,7 +369,7 @@ def _simulate(args: argparse.Namespace) -> int:
     if args.json:
         summary = {**result_json(result), "implementation": args.implementation if args.controller == "tdo" else None,
                    "noise_amplitude": noise, "plant_parameters": overrides, "checks_passed": design.checks.passed}
-        print(json.dumps(summary, indent=2))
+        print(json_text(summary))
     else:
         print(_simulation_text(plant.name, result, args.implementation, noise, plant.simulation.noise_kind,
                                design.sample_time), end="")
@@ -354,9 +394,9 @@ def _simulation_text(name: str, result: SimulationResult, implementation: str, n
 
 def _verify(args: argparse.Namespace) -> int:
     plant, analysis = _load(args)
-    verification = verify(plant, analysis, args.generated)
+    verification = verify(plant, analysis, args.generated, max_steps=args.max_steps)
     if args.json:
-        print(json.dumps(verification_json(verification), indent=2))
+        print(json_text(verification_json(verification)))
     else:
         print(verification_text(verification), end="")
     return 0 if verification.passed else 1
@@ -386,20 +426,36 @@ def _terminate(signum, frame) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    parser = _parser()
-    first = next((a for a in argv if not a.startswith("-")), None)
-    if first is not None and first not in HANDLERS:
-        argv.insert(argv.index(first), "run")
-    args = parser.parse_args(argv)
-    if args.command is None:
-        parser.print_help()
-        return 2
+    """One command; returns its exit status (EPILOG). Everything printed goes through EscapingStream
+    (control characters from outside escaped); Ctrl-C anywhere prints one line and returns 130; an
+    output pipe whose reader went away (`iol-gen ... | head -c1`) ends the run quietly with 141,
+    128 + SIGPIPE, as a shell reports a command that a closed pipe stopped."""
+    streams = sys.stdout, sys.stderr
+    sys.stdout, sys.stderr = (stream if stream is None else EscapingStream(stream) for stream in streams)
     in_main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _terminate) if in_main_thread else None
+    debug = False
     try:
-        return HANDLERS[args.command](args)
+        argv = list(sys.argv[1:] if argv is None else argv)
+        parser = _parser()
+        first = next((a for a in argv if not a.startswith("-")), None)
+        if first is not None and first not in HANDLERS:
+            argv.insert(argv.index(first), "run")
+        args = parser.parse_args(argv)
+        debug = args.debug
+        if args.command is None:
+            parser.print_help()
+            return 2
+        status = HANDLERS[args.command](args)
+        if sys.stdout is not None:
+            sys.stdout.flush()                 # a closed pipe or a full disk shows here, not at exit
+        return status
     except PlantError as exc:
+        print(f"iol-gen: error: {exc}", file=sys.stderr)
+        return 2
+    except WriteFailed as exc:
+        if exc.closed:
+            return 141
         print(f"iol-gen: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
@@ -413,7 +469,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"iol-gen: error: {where}{exc.strerror or exc}", file=sys.stderr)
         return 2
     except Exception as exc:  # a bug, not a user error: say so in one line unless --debug
-        if args.debug:
+        if debug:
             raise
         print(f"iol-gen: internal error: {type(exc).__name__}: {exc} (rerun with --debug for the traceback)",
               file=sys.stderr)
@@ -421,6 +477,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     finally:
         if in_main_thread:
             signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
+        sys.stdout, sys.stderr = streams
 
 
 if __name__ == "__main__":

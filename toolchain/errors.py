@@ -6,6 +6,8 @@ stage refused: the plant file itself, a template, an output path, or the C compi
 """
 from __future__ import annotations
 
+from .terminal import escape
+
 
 class PlantError(Exception):
     """A problem with what the user wrote (or asked for), located in the plant file."""
@@ -23,11 +25,13 @@ class PlantError(Exception):
                           self.line if self.line is not None else line)
 
     def __str__(self) -> str:
-        where = self.file or "<plant>"
+        """`FILE:LINE: KEY: message`; the file and the key (one line each, from outside) with every
+        unprintable character escaped, a newline too (the message's own lines are kept)."""
+        where = escape(self.file, keep="") if self.file else "<plant>"
         if self.line is not None:
             where += f":{self.line}"
         if self.key:
-            where += f": {self.key}"
+            where += f": {escape(self.key, keep='')}"
         return f"{where}: {self.message}"
 
 

@@ -36,7 +36,8 @@ def sympy_to_casadi(expr: sp.Expr, symbols: Mapping[sp.Symbol, Casadi]) -> Casad
     """Translate a SymPy expression tree into CasADi, replacing each symbol by `symbols[symbol]`.
 
     A constant expression gives a Python float. Shared subtrees are translated once.
-    Raises PlantError (without a location) for a symbol or operation it does not know.
+    Raises PlantError (without a location) for a symbol or operation it does not know, and for a
+    division by zero among the numbers (a parameter value that makes the expression undefined).
     """
     cache: dict[sp.Basic, Casadi] = {}
 
@@ -73,7 +74,12 @@ def sympy_to_casadi(expr: sp.Expr, symbols: Mapping[sp.Symbol, Casadi]) -> Casad
         return float(expr)
     if not isinstance(expr, sp.Basic):
         raise TypeError(f"expected a SymPy expression, got {type(expr).__name__}")
-    return walk(expr)
+    try:
+        return walk(expr)
+    except ZeroDivisionError:            # numbers (parameter values) fold in Python floats: 1/m at m = 0
+        values = ", ".join(f"{s} = {v:g}" for s, v in symbols.items()
+                           if s in expr.free_symbols and isinstance(v, float))
+        raise PlantError(f"{expr} divides by zero at {values}") from None
 
 
 def _power(base: Casadi, exponent: sp.Expr, walk) -> Casadi:

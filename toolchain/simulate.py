@@ -28,6 +28,7 @@ from .reference import (law_state_layout, make_integrator, output_function, refe
 from .spec import PidSpec, PlantSpec
 
 DIVERGENCE_FACTOR = 1e6
+MAX_STEPS = 1_000_000      # integration steps of one run: samples x substeps (rk4), samples (cvodes)
 CONTROLLERS = ("tdo", "numdiff", "pid")
 CONTRACT_KEYS = ("controller", "diverged", "tracking_rms", "tracking_max", "final_output",
                  "max_abs_input", "samples")
@@ -186,6 +187,15 @@ def _sampler(plant: PlantSpec, sample_time: float, method: str, substeps: int,
     return ca.Function("sample", [x, u], [x_next, output(x_next)])
 
 
+def _quantizer(step: float | None) -> Callable[[float], float]:
+    """Rounding of the measured output to a multiple of `step` (none without one); a value too large
+    to count in steps, or not finite, is left as it is."""
+    def quantize(value: float) -> float:
+        level = float(value) / step              # a Python float: inf, not a warning, on overflow
+        return step * round(level) if math.isfinite(level) else value
+    return quantize if step else (lambda value: value)
+
+
 def _noise(kind: str, amplitude: float, seed: int, samples: int) -> np.ndarray:
     rng = np.random.default_rng(seed)
     if kind == "uniform":
@@ -199,28 +209,45 @@ def initial_state(plant: PlantSpec) -> np.ndarray:
     return np.array([given.get(s.name, plant.operating_point[s]) for s in plant.states], dtype=float)
 
 
+def sample_count(plant: PlantSpec, sample_time: float, max_steps: int = MAX_STEPS) -> int:
+    """The samples of simulation.duration, N = round(duration / Ts), checked against the bound on the
+    run's work: N x simulation.substeps RK4 steps (N CVODES calls) at most `max_steps`. The trajectory
+    is kept, so the bound also bounds the memory (about N x (n + r + 7) numbers)."""
+    simulation = plant.simulation
+    ratio = simulation.duration / sample_time                       # inf when Ts is tiny: int() only below the bound
+    samples = int(round(ratio)) if ratio <= max_steps + 1 else None
+    substeps = simulation.substeps if simulation.integrator == "rk4" else 1
+    if samples is None or samples * substeps > max_steps:
+        work = f" x {substeps} RK4 substeps" if substeps > 1 else ""
+        raise plant.error("simulation.duration", f"{simulation.duration:g} s at the sample time {sample_time:g} s "
+                                                 f"is about {ratio:.4g} samples{work}, more than the bound of "
+                                                 f"{max_steps} integration steps (raise it with --max-steps)")
+    if samples < 1:
+        raise plant.error("simulation.duration", f"{simulation.duration:g} s is shorter than one sample "
+                                                 f"({sample_time:g} s)")
+    return samples
+
+
 def simulate(plant: PlantSpec, design: Design, controller: str = "tdo", noise_amplitude: float | None = None,
              parameter_overrides: Mapping[str, float] | None = None,
              step: Callable[[float, float], float] | None = None,
-             progress: Callable[[float], None] | None = None) -> SimulationResult:
+             progress: Callable[[float], None] | None = None, max_steps: int = MAX_STEPS) -> SimulationResult:
     """Run the closed loop over simulation.duration.
 
     `controller` names the run and picks the built-in law; `step(y, r) -> u`, when given, is used
     instead (the generated C or Python). `noise_amplitude` overrides simulation.noise.amplitude;
     `parameter_overrides` (name -> value) change the simulated plant only: model mismatch.
+    `max_steps` bounds the work (`sample_count`); a longer run is a PlantError before it starts.
     """
     if controller not in CONTROLLERS:
         raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}, got {controller!r}")
     simulation = plant.simulation
     if simulation is None:
         raise plant.error("simulation", "simulating needs the simulation block (duration, ...)")
+    samples = sample_count(plant, design.sample_time, max_steps)
     law = _External(step) if step is not None else _controller(plant, design, controller)
     sample = _sampler(plant, design.sample_time, simulation.integrator, simulation.substeps, parameter_overrides)
 
-    samples = int(round(simulation.duration / design.sample_time))
-    if samples < 1:
-        raise plant.error("simulation.duration", f"{simulation.duration} s is shorter than one sample "
-                                                 f"({design.sample_time} s)")
     amplitude = simulation.noise_amplitude if noise_amplitude is None else noise_amplitude
     noise = _noise(simulation.noise_kind, amplitude, simulation.noise_seed, samples)
     command = simulation.reference_value
@@ -228,21 +255,22 @@ def simulate(plant: PlantSpec, design: Design, controller: str = "tdo", noise_am
 
     x = initial_state(plant)
     y = float(output_function(plant, parameter_overrides, simulated=True)(x))
-    step_size = simulation.plant.quantization if simulation.plant is not None else None
-    quantize = (lambda value: step_size * round(value / step_size)) if step_size else (lambda value: value)
-    xs, ys, measured, us, estimates = [], [], [], [], []
+    quantize = _quantizer(simulation.plant.quantization if simulation.plant is not None else None)
+    xs = np.empty((samples, len(plant.states)))                # allocated once: the run's memory is known
+    ys, measured, us = np.empty(samples), np.empty(samples), np.empty(samples)
+    estimates = None                     # (samples, how many the law estimates), once its first step says
     diverged = False
+    run = 0
     report_every = max(1, samples // 10)
     for k in range(samples):
         if progress is not None and k % report_every == 0:
             progress(k / samples)
         y_measured = quantize(y + noise[k])
         u = law.step(y_measured, command)
-        xs.append(x)
-        ys.append(y)
-        measured.append(y_measured)
-        us.append(u)
-        estimates.append(law.estimates)
+        if estimates is None:
+            estimates = np.empty((samples, len(law.estimates)))
+        xs[k], ys[k], measured[k], us[k], estimates[k] = x, y, y_measured, u, law.estimates
+        run = k + 1
         if not (math.isfinite(u) and abs(u) <= bound):
             diverged = True
             break
@@ -258,20 +286,20 @@ def simulate(plant: PlantSpec, design: Design, controller: str = "tdo", noise_am
     if progress is not None:
         progress(1.0)
 
-    run = len(us)
     t = np.arange(run) * design.sample_time
     r = np.full(run, command)
-    y = np.array(ys)
-    u = np.array(us)
-    y_m = reference_model_response(design, r, y[0])
-    error = y - y_m
+    y = ys[:run]
+    u = us[:run]
+    with np.errstate(over="ignore", invalid="ignore"):          # a diverged run's numbers may overflow
+        y_m = reference_model_response(design, r, y[0])
+        error = y - y_m
+        tracking_rms, tracking_max = float(np.sqrt(np.mean(error ** 2))), float(np.max(np.abs(error)))
     return SimulationResult(
         controller=controller, diverged=diverged,
-        tracking_rms=float(np.sqrt(np.mean(error ** 2))), tracking_max=float(np.max(np.abs(error))),
+        tracking_rms=tracking_rms, tracking_max=tracking_max,
         final_output=float(y[-1]), max_abs_input=float(np.max(np.abs(u))), samples=run,
-        t=t, r=r, y=y, y_measured=np.array(measured), y_m=y_m, u=u,
-        x=np.array(xs).reshape(run, len(plant.states)),
-        derivative_estimates=np.array(estimates, dtype=float).reshape(run, -1) if law.estimates else np.zeros((run, 0)),
+        t=t, r=r, y=y, y_measured=measured[:run], y_m=y_m, u=u,
+        x=xs[:run], derivative_estimates=estimates[:run],
         state_names=tuple(s.name for s in plant.states), output_name=plant.outputs[0],
         output_state=plant.states.index(plant.h[0]) if plant.h[0] in plant.states else None,
     )

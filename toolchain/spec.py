@@ -10,7 +10,9 @@ import hashlib
 import keyword
 import math
 import numbers
+import os
 import re
+import stat
 import sys
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -29,6 +31,8 @@ MAX_YAML_NODES = 100_000
 MAX_KEY_CHARS = 200
 MAX_NESTING = 50
 MAX_FILE_BYTES = 1_000_000
+MAX_NOISE_AMPLITUDE = DOUBLE_MAX / 2   # uniform noise spans [-A, A]: 2 A must be a double
+MAX_SUBSTEPS = 1000              # RK4 steps per sample; they are written out in one CasADi expression
 MAX_YAML_INTEGER_DIGITS = 4000   # Python cannot print a whole number of more than 4300 digits
 _HUGE_INTEGER = 10 ** MAX_YAML_INTEGER_DIGITS
 TOP_KEYS = ("name", "description", "states", "inputs", "outputs", "parameters", "f", "g", "h",
@@ -208,7 +212,7 @@ def _value(node, path, lines, budget, constructor, file, depth):
         value = constructor.construct_object(node)
     except (yaml.YAMLError, ValueError) as exc:   # ValueError: a date like 2001-13-01, a 5000-digit integer
         raise PlantError(f"bad value: {str(exc).split(';')[0]}", file, path, node.start_mark.line + 1) from None
-    if isinstance(value, float) and _underflows(node.value, value):
+    if isinstance(value, float) and underflows(node.value, value):
         raise PlantError(f"bad value: {node.value} is below the range of a double (about 2.2e-308) and would read "
                          f"as 0", file, path, node.start_mark.line + 1)
     if isinstance(value, int) and abs(value) >= _HUGE_INTEGER:     # possible in hex: 0xffff...
@@ -217,7 +221,7 @@ def _value(node, path, lines, budget, constructor, file, depth):
     return value
 
 
-def _underflows(text: str, value: float) -> bool:
+def underflows(text: str, value: float) -> bool:
     """Whether a number written nonzero (1e-400) reads as 0.0."""
     return value == 0.0 and re.search(r"[1-9]", re.split(r"[eE]", text)[0]) is not None
 
@@ -284,7 +288,7 @@ class _Reader:
             text, value = value.strip(), float(value)   # YAML 1.1 reads 1e5 and 6.013e5 as text; 1.2 as numbers
             if math.isinf(value):
                 raise self.error(key, f"{text} is beyond the range of a double (about 1.8e308)")
-            if _underflows(text, value):
+            if underflows(text, value):
                 raise self.error(key, f"{text} is below the range of a double (about 2.2e-308) and would read as 0")
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise self.error(key, f"must be a number, got {_kind(value)}")
@@ -300,9 +304,11 @@ class _Reader:
             raise self.error(key, f"must be positive, got {value}")
         return number
 
-    def integer(self, value: Any, key: str, minimum: int) -> int:
+    def integer(self, value: Any, key: str, minimum: int, maximum: int | None = None) -> int:
         if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-            raise self.error(key, f"must be a whole number >= {minimum}, got {value!r}")
+            raise self.error(key, f"must be a whole number >= {minimum}, got {_kind(value)}")
+        if maximum is not None and value > maximum:
+            raise self.error(key, f"must be a whole number from {minimum} to {maximum}, got {_kind(value)}")
         return value
 
     def numbers(self, value: Any, key: str) -> tuple[float, ...]:
@@ -321,11 +327,15 @@ class _Reader:
                 out.append(complex(self.number(v, f"{key}[{i}]")))
                 continue
             try:
-                out.append(complex(str(v).replace(" ", "")))
+                pole = complex(str(v).replace(" ", ""))
             except ValueError:
                 raise self.error(f"{key}[{i}]", f"{v!r} is not a number (write complex poles as \"-1+2j\")") from None
-            if not (math.isfinite(out[-1].real) and math.isfinite(out[-1].imag)):
-                raise self.error(f"{key}[{i}]", f"must be finite, got {v!r}")
+            for part in (pole.real, pole.imag):             # each part a number as number() takes it
+                self.number(part, f"{key}[{i}]")
+            if not math.hypot(pole.real, pole.imag) <= DOUBLE_MAX / 2:     # pole - conjugate stays a double
+                raise self.error(f"{key}[{i}]", f"{v!r} has a magnitude beyond half the range of a double "
+                                                f"(about 9e307)")
+            out.append(pole)
         return tuple(out)
 
     def names(self, value: Any, key: str, taken: Mapping[str, str]) -> tuple[str, ...]:
@@ -365,17 +375,40 @@ def _kind(value: Any) -> str:
 def load_plant(path: str | Path, limits: Limits = Limits()) -> PlantSpec:
     """Read, parse and validate a plant file."""
     file = str(path)
-    try:
-        raw = Path(path).read_bytes()
-    except OSError as exc:
-        raise PlantError(f"cannot read the file: {exc.strerror}", file) from None
-    if len(raw) > MAX_FILE_BYTES:
-        raise PlantError(f"the file has {len(raw)} bytes, more than {MAX_FILE_BYTES}", file)
+    raw = read_bounded(path, MAX_FILE_BYTES, file)
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
         raise PlantError(f"the file is not UTF-8 text (byte {exc.start})", file) from None
     return parse_plant(text, file, limits)
+
+
+def read_bounded(path: str | Path, limit: int, file: str) -> bytes:
+    """The bytes of the regular file at `path`, at most `limit` of them (PlantError at `file` otherwise).
+
+    A FIFO, a device (/dev/zero never ends) or a folder is refused before anything is read: the file
+    is opened non-blocking (a FIFO without a writer would block the open), checked with fstat, and
+    read for at most limit + 1 bytes, so a file that grows while it is read cannot take more.
+    """
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+    except OSError as exc:
+        raise PlantError(f"cannot read the file: {exc.strerror}", file) from None
+    try:
+        mode = os.fstat(fd).st_mode
+        if not stat.S_ISREG(mode):
+            kind = {stat.S_IFDIR: "a folder", stat.S_IFIFO: "a FIFO (named pipe)", stat.S_IFCHR: "a character device",
+                    stat.S_IFBLK: "a block device"}.get(stat.S_IFMT(mode), "not a regular file")
+            raise PlantError(f"cannot read the file: it is {kind}; only regular files are read", file)
+        with os.fdopen(fd, "rb", closefd=False) as handle:
+            raw = handle.read(limit + 1)
+    except OSError as exc:
+        raise PlantError(f"cannot read the file: {exc.strerror}", file) from None
+    finally:
+        os.close(fd)
+    if len(raw) > limit:
+        raise PlantError(f"the file has more than {limit} bytes (the limit of a plant file)", file)
+    return raw
 
 
 def parse_plant(text: str, file: str = "<plant>", limits: Limits = Limits()) -> PlantSpec:
@@ -539,6 +572,9 @@ def _design(rd: _Reader, raw: Any, states: tuple[str, ...]) -> DesignSpec:
             pair = rd.numbers(bounds, f"design.check_region.{s}")
             if len(pair) != 2 or pair[0] > pair[1]:
                 raise rd.error(f"design.check_region.{s}", f"must be [low, high] with low <= high, got {list(pair)}")
+            if math.isinf(pair[1] - pair[0]):
+                raise rd.error(f"design.check_region.{s}", f"[{pair[0]:g}, {pair[1]:g}] is wider than the range of "
+                                                          f"a double (high - low must be at most about 1.8e308)")
             check_region[s] = (pair[0], pair[1])
 
     numdiff_cutoff = 100.0
@@ -576,13 +612,14 @@ def _simulation(rd: _Reader, raw: Any, states: tuple[str, ...]) -> SimulationSpe
     if noise_kind not in ("uniform", "gaussian"):
         raise rd.error("simulation.noise.kind", f"must be uniform or gaussian, got {noise_kind!r}")
     amplitude = rd.number(noise.get("amplitude", 0.0), "simulation.noise.amplitude")
-    if amplitude < 0:
-        raise rd.error("simulation.noise.amplitude", f"must be >= 0, got {amplitude}")
+    if not 0 <= amplitude <= MAX_NOISE_AMPLITUDE:
+        raise rd.error("simulation.noise.amplitude", f"must be from 0 to {MAX_NOISE_AMPLITUDE:.4g} (the noise spans "
+                                                     f"[-A, A], which a double must hold), got {amplitude:g}")
     seed = rd.integer(noise.get("seed", 0), "simulation.noise.seed", 0)
     integrator = raw.get("integrator", "cvodes")
     if integrator not in ("cvodes", "rk4"):
         raise rd.error("simulation.integrator", f"must be cvodes or rk4, got {integrator!r}")
-    substeps = rd.integer(raw.get("substeps", 10), "simulation.substeps", 1)
+    substeps = rd.integer(raw.get("substeps", 10), "simulation.substeps", 1, MAX_SUBSTEPS)
     return SimulationSpec(duration=duration, initial_state=initial_state, reference_kind=kind,
                           reference_value=value, noise_kind=noise_kind, noise_amplitude=amplitude,
                           noise_seed=seed, integrator=integrator, substeps=substeps)

@@ -36,7 +36,7 @@ from .design import Design, json_number
 from .errors import CompilerError, PlantError
 from .pipeline import design_for, generate
 from .reference import law_state_layout, reference_law
-from .simulate import SimulationResult, simulate
+from .simulate import MAX_STEPS, SimulationResult, sample_count, simulate
 from .spec import PlantSpec
 
 DOUBLE_RELATIVE_TOLERANCE = 1e-9        # of the largest |u_ref|: double arithmetic
@@ -97,7 +97,8 @@ def _compile(compiler: Sequence[str], sources: Sequence[Path], library: Path,
     command = [*compiler, *C_FLAGS, *(["-I", str(include)] if include else []), "-o", str(library),
                *(word for source in sources for word in (*C_LANGUAGE, str(source)))]
     try:
-        return subprocess.run(command, capture_output=True, text=True, timeout=COMPILER_SECONDS)
+        return subprocess.run(command, capture_output=True, encoding="utf-8", errors="replace",
+                              timeout=COMPILER_SECONDS)
     except OSError as exc:
         raise CompilerError(f"cannot run the C compiler {shlex.join(compiler)}: {exc.strerror or exc} "
                             "(set CC to a working C compiler)", key="CC") from None
@@ -125,7 +126,7 @@ def check_compiler(compiler: Sequence[str], build_dir: Path) -> None:
     shown = shlex.join(compiler)
     sources = [build_dir / name for name in PROBE_SOURCES]
     for source in sources:
-        source.write_text(NOT_CPLUSPLUS + PROBE_SOURCES[source.name])
+        source.write_text(NOT_CPLUSPLUS + PROBE_SOURCES[source.name], encoding="utf-8")
     library = build_dir / f"libiolgen_probe_{next(_loaded)}.so"
     built = _compile(compiler, sources, library)
     if built.returncode != 0:
@@ -201,7 +202,7 @@ def compile_controller(source_dir: Path, name: str, precision: str, build_dir: P
                      "size_t iolgen_verify_state_size(void);\n"
                      "size_t iolgen_verify_real_size(void);\n"
                      f"size_t iolgen_verify_state_size(void) {{ return sizeof({name}_state_t); }}\n"
-                     f"size_t iolgen_verify_real_size(void) {{ return sizeof({name}_real_t); }}\n")
+                     f"size_t iolgen_verify_real_size(void) {{ return sizeof({name}_real_t); }}\n", encoding="utf-8")
     library = build_dir / f"lib{name}_{next(_loaded)}.so"
     built = _compile(words, [Path(source_dir) / f"{name}.c", sizes], library, include=Path(source_dir))
     if built.returncode != 0:
@@ -226,7 +227,7 @@ def write_fresh(plant: PlantSpec, analysis: Analysis, folder: Path) -> Design:
     generation = generate(plant, analysis, force=True)
     folder.mkdir(parents=True, exist_ok=True)
     for file_name, text in generation.files.items():
-        (folder / file_name).write_text(text)
+        (folder / file_name).write_text(text, encoding="utf-8")
     return generation.design
 
 
@@ -385,17 +386,19 @@ def _max_error(u: np.ndarray | None, reference: np.ndarray) -> float:
 
 
 def verify(plant: PlantSpec, analysis: Analysis, generated: Path | None = None,
-           compiler: str | Sequence[str] | None = None) -> Verification:
+           compiler: str | Sequence[str] | None = None, max_steps: int = MAX_STEPS) -> Verification:
     """Run the generated code of `plant` (fresh, or the files in `generated`) against the reference.
 
     The design comes from the plant file, also when its checks fail (they are reported). Raises
     PlantError for what the user must fix (no simulation block, a missing file) and CompilerError
     when the C compiler ($CC, or `compiler`) fails the probe (check_compiler); code that does not
-    compile, load or run is a failed verification, not an exception.
+    compile, load or run is a failed verification, not an exception. `max_steps` bounds the closed-loop
+    run as in `simulate` (checked before anything is compiled).
     """
     design = design_for(plant, analysis, force=True)
     if plant.simulation is None:
         raise plant.error("simulation", "verify runs the closed loop of the simulation block; the file has none")
+    sample_count(plant, design.sample_time, max_steps)
     name = plant.name
     if generated is not None:
         for suffix in (".h", ".c", ".py"):
@@ -410,7 +413,7 @@ def verify(plant: PlantSpec, analysis: Analysis, generated: Path | None = None,
             check_compiler(compiler, Path(scratch) / "build")     # a broken toolchain stops here, before the run
         except CompilerError as exc:
             raise exc.located(plant.file) from None
-        result = simulate(plant, design, "tdo")
+        result = simulate(plant, design, "tdo", max_steps=max_steps)
         reference = result.u
         source_dir = Path(generated) if generated is not None else Path(scratch) / "generated"
         if generated is None:
