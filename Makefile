@@ -15,9 +15,21 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
-# The paper's own design fails iol-gen's exact discrete-loop check (see README): --force generates it anyway.
+# The paper's own design fails iol-gen's exact discrete-loop check (see README): generate refuses it (exit 2,
+# the two failed checks in two lines). iol-gen tune then searches b_hat, the delays, the observer and alpha
+# for the paper's sample time and reference model, writes the tuned plant file, and the main job generates
+# it without --force (plants/third_order_tuned.yaml is that file, checked in).
 demo: $(STAMP)
-	$(BIN)/iol-gen plants/third_order.yaml --force
+	@mkdir -p build/demo
+	@echo "== the paper's design (plants/third_order.yaml) fails its checks:"
+	@if $(BIN)/iol-gen generate plants/third_order.yaml -o build/demo/paper 2> build/demo/paper.err; then \
+	    echo "unexpected: it passed"; exit 1; \
+	else grep '^  - ' build/demo/paper.err; fi
+	@echo "== iol-gen tune plants/third_order.yaml --free tdc --free tdo:"
+	$(BIN)/iol-gen tune plants/third_order.yaml --free tdc --free tdo \
+	    --write build/demo/third_order_tuned.yaml --name third_order_tuned
+	@echo "== the tuned design passes, without --force:"
+	$(BIN)/iol-gen build/demo/third_order_tuned.yaml
 
 generate: $(STAMP)
 	@for plant in $(DESIGNED); do \

@@ -16,6 +16,7 @@ from design_check import design_check_section  # noqa: E402
 from toolchain.output import write_file  # noqa: E402
 from step_bench import (firmware_size_rows, operation_count_rows, relative_degree_rows,  # noqa: E402
                         step_cost_rows)
+from tune_bench import tune_section  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -67,6 +68,7 @@ def main() -> int:
         ("dense analysis", dense_analysis_section),
         ("bounded work", bounded_work_section),
         ("design check", design_check_section),
+        ("tuning", tune_section),
     ]
     for title, section in sections:
         print(f"== {title}", flush=True)

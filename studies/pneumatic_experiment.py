@@ -6,11 +6,12 @@ and subsonic valve flows, valve saturation, end stops, a 0.04313 mm encoder) for
 The piston mass M is 0.5 kg nominally (Figs. 4, 5) and 1.0 kg in Fig. 6, with the designs unchanged.
 
 What this module does, each step a function:
-1. `search_tdo_designs`: a grid over the TDC delay d, the TDO delay ds, a triple observer pole and
-   alpha. Each candidate must pass the exact discrete loop check of toolchain.design for b/b_hat
-   over the check region at both masses, with a gain margin, and keep the encoder's quantisation
-   noise at the valve small; the shortlist is simulated on the true plant and the best tracking wins.
-2. `tune_pid`: a grid search of kp, ki, kd minimising the ITAE of the simulated step at 0.5 kg.
+1. `search_tdo_designs`: `iol-gen tune`'s search (toolchain.tune) with the experiment's grid over the
+   TDC delay d, the TDO delay ds, a triple observer pole and alpha, and its criteria: the checks of
+   generate at both masses, a margin of 1.4 either way, the encoder's quantisation noise at the valve
+   small; the shortlist is simulated on the true plant at both masses and the best tracking wins.
+2. `tune_comparison_pid`: toolchain.tune_pid over the experiment's kp, ki, kd: the smallest ITAE of the
+   simulated step at 0.5 kg.
 3. `tune_numdiff`: the exact discrete loop of TDC with numerical differentiation (which the
    design check does not cover), and its b_hat chosen by the simulated tracking at 0.5 kg.
 4. `run_experiment`: the three controllers at both masses, measured with toolchain.metrics.
@@ -24,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import itertools
 import math
 import sys
 import time
@@ -34,16 +34,17 @@ from typing import Callable, Mapping, Sequence
 
 import casadi as ca
 import numpy as np
-import sympy as sp
 
 from toolchain.analysis import Analysis
-from toolchain.design import (Design, DesignChecks, check_design, closed_loop_matrix, stable_ratio_intervals,
-                              zoh_integrator_chain)
-from toolchain.metrics import FINAL_WINDOW, RISE_BAND, SETTLING_BAND, StepMetrics, itae, step_metrics
+from toolchain.design import Design, DesignChecks, make_design, zoh_integrator_chain
+from toolchain.loop import plant_linearization
+from toolchain.metrics import FINAL_WINDOW, RISE_BAND, SETTLING_BAND, StepMetrics, step_metrics
 from toolchain.pipeline import design_for, load_and_analyze
 from toolchain.reference import output_function, plant_function
 from toolchain.simulate import SimulationResult, simulate
-from toolchain.spec import PidSpec, PlantSpec
+from toolchain.spec import PlantSpec
+from toolchain.tune import (B_HAT_DIGITS, MARGIN_GOAL, PidOptions, PidTuning, TunedDesign, TuneOptions, Tuning,
+                            b_function_at, tune, tune_pid, with_parameters)
 
 from .report import PLANTS, figure_axes, png, relative, render, write_results
 
@@ -51,18 +52,16 @@ PLANT = PLANTS / "pneumatic_servo.yaml"
 MASS = "M"                                   # the piston-mass parameter
 MASSES = (0.5, 1.0)                          # [kg]: Figs. 4-5, Fig. 6
 
-# 1. the TDO design search
+# 1. the TDO design search: toolchain.tune with the experiment's grid and criteria
 TDC_DELAYS = (1, 2)                          # d = L / Ts
 TDO_DELAYS = (1, 2, 4, 6, 8, 10, 12)         # ds = L* / Ts
 OBSERVER_POLES = (-600.0, -800.0, -1000.0, -1200.0, -1400.0)   # a triple real pole [rad/s]
 ALPHAS = (0.1, 0.2, 0.3, 0.4, 0.8)
 MIN_MARGIN = 1.4          # b may leave the design model's range by this factor either way (the true
                           # plant's subsonic flows make b smaller than the design model's)
-MAX_INPUT_NOISE = 0.15    # std of u from the encoder's quantisation, linear loop: 1/7 of the valve's
-                          # half range, so noise alone does not saturate it
-NOISE_RATIOS = 9          # b/b_hat points over the range where that std is evaluated (the worst counts)
-SHORTLIST = 6             # accepted candidates (largest margin first) simulated on the true plant
-B_HAT_DIGITS = 3          # b_hat: the geometric centre of the stable interval, to 3 significant digits
+MAX_INPUT_NOISE = 0.15    # predicted std of u from the encoder's quantisation: 1/7 of the valve's half
+                          # range, so noise alone does not saturate it
+SHORTLIST = 6             # accepted designs (largest margin first) simulated on the true plant
 PAPER_DESIGN = (1, 1, 0.8)    # d, ds, alpha of the paper's own TDC + TDO (reported for comparison)
 
 # 2. PID tuning (derivative filter: the numerical-differentiation cutoff)
@@ -86,205 +85,73 @@ CALM_OVERSHOOT = 0.01                        # "little oscillation": overshoot a
 # ---------------------------------------------------------------- 1. the TDO design search
 
 @dataclass(frozen=True)
-class Candidate:
-    """One TDC + TDO design of the search grid and what the search measured about it."""
-    tdc_delay_samples: int
-    tdo_delay_samples: int
-    observer_pole: float                         # triple real pole of the TDO gains [rad/s]
-    alpha: float
-    interval: tuple[float, float] | None         # widest stable b/b_hat interval of the exact loop
-    b_hat: float | None                          # centred in it for the b range of both masses
-    margin: float                                # factor b may leave that range by, either way
-    input_noise: float | None                    # worst std of u from the encoder quantisation
-    tracking_rms: tuple[float, ...] | None = None    # per mass, simulated on the true plant [m]
-
-    @property
-    def accepted(self) -> bool:
-        return self.margin >= MIN_MARGIN and self.input_noise is not None and self.input_noise <= MAX_INPUT_NOISE
-
-
-@dataclass(frozen=True)
 class TdoSearch:
-    b_range: tuple[float, float]                 # b over the check region, both masses
-    candidates: tuple[Candidate, ...]            # the whole grid
-    shortlist: tuple[Candidate, ...]             # simulated, largest margin first
-    pick: Candidate | None                       # the shortlisted one with the smallest worst rms
-    widest: Candidate                            # the largest margin of the grid, whatever its noise ...
-    widest_run: SimulationResult                 # ... simulated at MASSES[0]
+    tuning: Tuning                               # toolchain.tune over the grid, at both masses
+    widest: TunedDesign                          # the largest margin of the designs that pass the checks,
+    widest_run: SimulationResult                 # ... whatever their noise, simulated at MASSES[0]
     seconds: float
 
-
-def mass_plant(plant: PlantSpec, mass: float) -> PlantSpec:
-    """The plant with the nominal value of M changed (for b(x) of the analysis at that mass)."""
-    symbol = _parameter(plant, MASS)
-    return dataclasses.replace(plant, parameters={**plant.parameters, symbol: mass})
+    @property
+    def pick(self) -> TunedDesign:
+        return self.tuning[0]
 
 
-def _parameter(plant: PlantSpec, name: str) -> sp.Symbol:
-    for symbol in plant.parameters:
-        if symbol.name == name:
-            return symbol
-    raise plant.error("parameters", f"the experiment needs the parameter {name!r}")
+def mass_sets() -> tuple[dict[str, float], ...]:
+    return tuple({MASS: mass} for mass in MASSES)
 
 
-def b_function_at(plant: PlantSpec, analysis: Analysis) -> Callable[[np.ndarray], np.ndarray]:
-    """b(x) of the analysis with `plant`'s parameter values (e.g. another mass)."""
-    evaluate = analysis.graph.numeric_function([analysis.b], plant.states, plant.parameters)
-    return lambda points: evaluate(points)[:, 0]
+def search_options(plant: PlantSpec) -> TuneOptions:
+    """The experiment's grid and criteria; every design must pass at both masses."""
+    low, high = plant.design.input_limits
+    return TuneOptions(tdc_delays=TDC_DELAYS, tdo_delays=TDO_DELAYS, observer_poles=OBSERVER_POLES, alphas=ALPHAS,
+                       min_margin=MIN_MARGIN, noise_budget=MAX_INPUT_NOISE / (high - low), shortlist=SHORTLIST,
+                       max_simulations=SHORTLIST, exhaustive=True, parameter_sets=mass_sets())
 
 
 def checks_at_masses(plant: PlantSpec, analysis: Analysis, design: Design) -> dict[float, DesignChecks]:
-    """toolchain.design.check_design of `design` with b(x) at each mass of MASSES."""
+    """The checks of `design` (those of generate: the nominal loop and the loops around the plant) with the
+    design model at each mass of MASSES."""
     classification = analysis.zero_dynamics.classification if analysis.zero_dynamics else "none"
     checks = {}
     for mass in MASSES:
-        at_mass = mass_plant(plant, mass)
-        checks[mass] = check_design(at_mass, design, b_function_at(at_mass, analysis), classification)
+        at_mass = with_parameters(plant, {MASS: mass})
+        checks[mass] = make_design(at_mass, design.relative_degree, b_function_at(at_mass, analysis), classification,
+                                   force=True, linearize=lambda unchecked, p=at_mass: plant_linearization(p, unchecked)
+                                   ).checks
     return checks
-
-
-def b_range(checks: Mapping[float, DesignChecks], b_hat: float) -> tuple[float, float]:
-    """(min, max) of b(x) over the check region and every mass."""
-    return (min(c.b_ratio_min for c in checks.values()) * b_hat, max(c.b_ratio_max for c in checks.values()) * b_hat)
-
-
-def candidate_design(base: Design, d: int, ds: int, pole: float, alpha: float, b_hat: float) -> Design:
-    """`base` with the TDC/TDO numbers of a candidate; gains K from prod(s - pole) = s^r - K_1 s^(r-1) - ... - K_r."""
-    r = base.relative_degree
-    gains = tuple(-float(c) for c in np.poly(np.full(r, pole))[1:])
-    return dataclasses.replace(base, tdc_delay_samples=d, tdo_delay_samples=ds, tdo_gains=gains, alpha=alpha,
-                               b_hat=b_hat)
-
-
-def input_noise(design: Design, ratio: float, quantization: float) -> float:
-    """Std of u_k in the exact discrete loop (b = ratio * b_hat) when y carries white noise of
-    variance q^2 / 12 (uniform rounding to the encoder step q).
-
-    closed_loop_matrix's state holds u_{k-1} at index 2r and the measured y enters only through
-    e = zhat_1 - y: the noise input is the y column of the controller rows. The variance is
-    sum_j (C A^j B)^2 sigma^2, summed by doubling: P <- P + A P A^T, A <- A^2.
-    """
-    matrix = closed_loop_matrix(design, ratio * design.b_hat)
-    r = design.relative_degree
-    noise_input = matrix[:, 0].copy()
-    noise_input[:r] = 0.0                        # the plant rows see the true y, not the measured one
-    output = matrix[2 * r]
-    covariance, power = np.outer(noise_input, noise_input), matrix.copy()
-    for _ in range(60):
-        covariance = covariance + power @ covariance @ power.T
-        power = power @ power
-        if not np.all(np.isfinite(power)):
-            return math.inf
-        if np.max(np.abs(power)) < 1e-16:
-            break
-    else:
-        return math.inf
-    return float(math.sqrt(max(output @ covariance @ output, 0.0)) * quantization / math.sqrt(12.0))
-
-
-def _round(value: float, digits: int) -> float:
-    return float(f"{value:.{digits}g}")
-
-
-def evaluate_candidate(base: Design, b_lo: float, b_hi: float, quantization: float,
-                       d: int, ds: int, pole: float, alpha: float) -> Candidate:
-    """Stable interval, centred b_hat, margin and quantisation noise of one grid point."""
-    intervals = stable_ratio_intervals(candidate_design(base, d, ds, pole, alpha, 1.0))
-    if not intervals:
-        return Candidate(d, ds, pole, alpha, None, None, 0.0, None)
-    lo, hi = max(intervals, key=lambda interval: interval[1] / interval[0])
-    b_hat = _round(math.sqrt(b_lo * b_hi / (lo * hi)), B_HAT_DIGITS)
-    margin = min(b_lo / b_hat / lo, hi / (b_hi / b_hat))
-    noise = None
-    if margin >= 1:
-        design = candidate_design(base, d, ds, pole, alpha, b_hat)
-        noise = max(input_noise(design, ratio, quantization)
-                    for ratio in np.geomspace(b_lo / b_hat, b_hi / b_hat, NOISE_RATIOS))
-    return Candidate(d, ds, pole, alpha, (lo, hi), b_hat, float(margin), noise)
-
-
-def tracking_at_masses(plant: PlantSpec, design: Design, controller: str = "tdo") -> tuple[SimulationResult, ...]:
-    return tuple(simulate(plant, design, controller, parameter_overrides={MASS: mass}) for mass in MASSES)
 
 
 def search_tdo_designs(plant: PlantSpec, analysis: Analysis,
                        log: Callable[[str], None] = lambda text: None) -> TdoSearch:
-    """The grid TDC_DELAYS x TDO_DELAYS x OBSERVER_POLES x ALPHAS (about 20 s, then the shortlist's runs)."""
+    """toolchain.tune over TDC_DELAYS x TDO_DELAYS x OBSERVER_POLES x ALPHAS, tdc and tdo searched."""
     start = time.monotonic()
-    base = design_for(plant, analysis, force=True)
-    b_lo, b_hi = b_range(checks_at_masses(plant, analysis, base), base.b_hat)
-    quantization = plant.simulation.plant.quantization if plant.simulation.plant else None
-    if not quantization:
-        raise plant.error("simulation.plant.quantization", "the design search needs the encoder step")
-    log(f"TDO design search: {len(TDC_DELAYS) * len(TDO_DELAYS) * len(OBSERVER_POLES) * len(ALPHAS)} candidates")
-    candidates = [evaluate_candidate(base, b_lo, b_hi, quantization, d, ds, pole, alpha)
-                  for d, ds, pole, alpha in itertools.product(TDC_DELAYS, TDO_DELAYS, OBSERVER_POLES, ALPHAS)]
-    accepted = sorted((c for c in candidates if c.accepted), key=lambda c: -c.margin)
-    shortlist = []
-    for candidate in accepted[:SHORTLIST]:
-        log(f"simulating d = {candidate.tdc_delay_samples}, ds = {candidate.tdo_delay_samples}, "
-            f"pole {candidate.observer_pole:g}, alpha {candidate.alpha:g}")
-        design = candidate_design(base, candidate.tdc_delay_samples, candidate.tdo_delay_samples,
-                                  candidate.observer_pole, candidate.alpha, candidate.b_hat)
-        runs = tracking_at_masses(plant, design)
-        rms = tuple(math.inf if run.diverged else run.tracking_rms for run in runs)
-        shortlist.append(dataclasses.replace(candidate, tracking_rms=rms))
-    pick = min(shortlist, key=lambda c: max(c.tracking_rms)) if shortlist else None
-    widest = max(candidates, key=lambda c: c.margin)
+    log(f"TDO design search (toolchain.tune): {len(TDC_DELAYS) * len(TDO_DELAYS) * len(OBSERVER_POLES) * len(ALPHAS)} "
+        f"candidates at {len(MASSES)} masses")
+    tuning = tune(plant, free=("tdc", "tdo"), options=search_options(plant), analysis=analysis)
+    widest = max((t for t in tuning.checked if all(c.passed for c in t.checks)), key=lambda t: t.margin)
     log("simulating the largest margin of the grid")
-    widest_run = simulate(plant, candidate_design(base, widest.tdc_delay_samples, widest.tdo_delay_samples,
-                                                  widest.observer_pole, widest.alpha, widest.b_hat),
-                          "tdo", parameter_overrides={MASS: MASSES[0]})
-    return TdoSearch((b_lo, b_hi), tuple(candidates), tuple(shortlist), pick, widest, widest_run,
-                     time.monotonic() - start)
+    widest_run = simulate(widest.plant, widest.design, "tdo", parameter_overrides={MASS: MASSES[0]})
+    return TdoSearch(tuning, widest, widest_run, time.monotonic() - start)
 
 
-def is_file_design(design: Design, candidate: Candidate | None) -> bool:
-    """Whether the plant file's design is `candidate` (gains compared to 1e-9 relative)."""
-    if candidate is None:
-        return False
-    expected = candidate_design(design, candidate.tdc_delay_samples, candidate.tdo_delay_samples,
-                                candidate.observer_pole, candidate.alpha, candidate.b_hat)
-    return (design.tdc_delay_samples == expected.tdc_delay_samples
-            and design.tdo_delay_samples == expected.tdo_delay_samples
-            and design.alpha == expected.alpha and design.b_hat == expected.b_hat
-            and np.allclose(design.tdo_gains, expected.tdo_gains, rtol=1e-9, atol=0))
+def is_file_design(design: Design, tuned: TunedDesign) -> bool:
+    """Whether the plant file's design is `tuned`'s (gains compared to 1e-9 relative)."""
+    other = tuned.design
+    return (design.tdc_delay_samples == other.tdc_delay_samples and design.tdo_delay_samples == other.tdo_delay_samples
+            and design.alpha == other.alpha and design.b_hat == other.b_hat
+            and np.allclose(design.tdo_gains, other.tdo_gains, rtol=1e-9, atol=0))
 
 
 # ---------------------------------------------------------------- 2. PID tuning
 
-@dataclass(frozen=True)
-class PidTrial:
-    pid: PidSpec
-    itae: float                                  # integral of t |r - y| dt at 0.5 kg [m s^2]
-
-
-@dataclass(frozen=True)
-class PidSearch:
-    trials: tuple[PidTrial, ...]                 # best first
-    seconds: float
-
-    @property
-    def pick(self) -> PidSpec:
-        return self.trials[0].pid
-
-
-def with_pid(plant: PlantSpec, pid: PidSpec) -> PlantSpec:
-    return dataclasses.replace(plant, design=dataclasses.replace(plant.design, pid=pid))
-
-
-def tune_pid(plant: PlantSpec, design: Design, log: Callable[[str], None] = lambda text: None) -> PidSearch:
-    """PID_KP x PID_KI x PID_KD, derivative filtered at design.numdiff.cutoff; ITAE at MASSES[0]."""
+def tune_comparison_pid(plant: PlantSpec, analysis: Analysis, log: Callable[[str], None] = lambda text: None
+                        ) -> tuple[PidTuning, float]:
+    """toolchain.tune_pid over PID_KP x PID_KI x PID_KD at MASSES[0], the file's derivative cutoff held; (trials, s)."""
     start = time.monotonic()
-    cutoff = plant.design.numdiff_cutoff
-    log(f"PID tuning: {len(PID_KP) * len(PID_KI) * len(PID_KD)} runs at {MASSES[0]:g} kg")
-    trials = []
-    for kp, ki, kd in itertools.product(PID_KP, PID_KI, PID_KD):
-        pid = PidSpec(kp=kp, ki=ki, kd=kd, cutoff=cutoff)
-        run = simulate(with_pid(plant, pid), design, "pid", parameter_overrides={MASS: MASSES[0]})
-        trials.append(PidTrial(pid, math.inf if run.diverged else itae(run.t, run.r - run.y, design.sample_time)))
-    trials.sort(key=lambda trial: trial.itae)
-    return PidSearch(tuple(trials), time.monotonic() - start)
+    log(f"PID tuning (toolchain.tune_pid): {len(PID_KP) * len(PID_KI) * len(PID_KD)} runs at {MASSES[0]:g} kg")
+    tuning = tune_pid(plant, free=("pid.kp", "pid.ki", "pid.kd"), analysis=analysis,
+                      options=PidOptions(kp=PID_KP, ki=PID_KI, kd=PID_KD, parameter_sets=({MASS: MASSES[0]},)))
+    return tuning, time.monotonic() - start
 
 
 # ---------------------------------------------------------------- 3. numerical differentiation
@@ -405,7 +272,8 @@ class Experiment:
     design: Design                               # the plant file's TDC + TDO design
     checks: dict[float, DesignChecks]            # its checks at each mass
     tdo_search: TdoSearch
-    pid_search: PidSearch
+    pid_search: PidTuning                        # the PID trials, best first
+    pid_seconds: float
     numdiff_search: NumdiffSearch
     runs: dict[tuple[str, float], SimulationResult]          # (controller, mass) -> run
     truth: dict[tuple[str, float], np.ndarray]               # (estimator, mass) -> (N, 3) true y', y'', y'''
@@ -445,7 +313,7 @@ def run_experiment(plant: PlantSpec, analysis: Analysis, log: Callable[[str], No
         raise plant.error("design.pid", "the experiment compares with the PID of design.pid")
     checks = checks_at_masses(plant, analysis, design)
     tdo_search = search_tdo_designs(plant, analysis, log)
-    pid_search = tune_pid(plant, design, log)
+    pid_search, pid_seconds = tune_comparison_pid(plant, analysis, log)
     numdiff_search = tune_numdiff(plant, design, log)
     numdiff_design = dataclasses.replace(design, b_hat=numdiff_search.b_hat)
 
@@ -469,7 +337,7 @@ def run_experiment(plant: PlantSpec, analysis: Analysis, log: Callable[[str], No
         plus, minus = (np.array(v).ravel() for v in gains.map(len(points))(points.T))
         true_b_region[mass] = (float(min(plus.min(), minus.min())), float(max(plus.max(), minus.max())))
     quality = {c: _estimate_quality(runs[c, MASSES[0]], truth[c, MASSES[0]], design.sample_time) for c in ESTIMATORS}
-    return Experiment(plant, design, checks, tdo_search, pid_search, numdiff_search, runs, truth, quality,
+    return Experiment(plant, design, checks, tdo_search, pid_search, pid_seconds, numdiff_search, runs, truth, quality,
                       true_b, true_b_region, time.monotonic() - start)
 
 
@@ -533,11 +401,8 @@ def _reference_pole_magnitudes(design: Design) -> np.ndarray:
 
 
 def _file_design_noise(e: Experiment) -> float:
-    """input_noise of the plant file's design, the worst over the b range of both masses."""
-    b_lo, b_hi = e.tdo_search.b_range
-    quantization = e.plant.simulation.plant.quantization
-    return max(input_noise(e.design, ratio, quantization)
-               for ratio in np.geomspace(b_lo / e.design.b_hat, b_hi / e.design.b_hat, NOISE_RATIOS))
+    """The predicted std of u of the plant file's design (the design checks'), the worst of both masses."""
+    return max(checks.input_noise_std for checks in e.checks.values())
 
 
 def _rest_std(run: SimulationResult, sample_time: float) -> float:
@@ -563,22 +428,39 @@ def setup_numbers(e: Experiment) -> dict:
             "seconds": e.seconds, "labels": LABELS, "controllers": CONTROLLERS, "figures": FIGURES}
 
 
+def _row(tuned: TunedDesign) -> dict:
+    """A design of the search as the report's table shows it."""
+    c = tuned.candidate
+    return {"tdc_delay_samples": c.tdc_delay_samples, "tdo_delay_samples": c.tdo_delay_samples,
+            "observer_pole": c.observer_pole, "alpha": c.alpha, "b_hat": tuned.design.b_hat, "interval": c.stable_interval,
+            "margin": tuned.margin, "input_noise": tuned.input_noise_std,
+            "tracking_rms": tuple(run.tracking_rms for run in tuned.runs) or None}
+
+
 def search_numbers(e: Experiment) -> dict:
     """The TDO design search: its grid, its criteria and what passed them."""
     search, b_hat = e.tdo_search, e.design.b_hat
-    margin_ok = [c for c in search.candidates if c.margin >= MIN_MARGIN]
-    paper = [c for c in search.candidates if (c.tdc_delay_samples, c.tdo_delay_samples, c.alpha) == PAPER_DESIGN]
+    tuning = search.tuning
+    passed = [t for t in tuning.checked if all(c.passed for c in t.checks)]
+    margin_ok = [t for t in passed if t.margin >= MIN_MARGIN]
+    paper = max((c for c in tuning.candidates if (c.tdc_delay_samples, c.tdo_delay_samples, c.alpha) == PAPER_DESIGN),
+                key=lambda c: c.bound, default=None)
+    paper_checked = next((t for t in tuning.checked if t.candidate == paper), None)
     at_limit = np.abs(search.widest_run.u) >= max(np.abs(e.design.input_limits))
     return {"model_b": [(e.checks[m].b_ratio_min * b_hat, e.checks[m].b_ratio_max * b_hat) for m in MASSES],
-            "b_range": search.b_range, "b_factor": search.b_range[1] / search.b_range[0],
+            "b_range": tuning.b_range, "b_factor": tuning.b_range[1] / tuning.b_range[0],
             "tdc_delays": list(TDC_DELAYS), "tdo_delays": list(TDO_DELAYS), "poles": [int(p) for p in OBSERVER_POLES],
-            "alphas": list(ALPHAS), "candidates": len(search.candidates), "b_hat_digits": B_HAT_DIGITS,
-            "min_margin": MIN_MARGIN, "max_noise": MAX_INPUT_NOISE,
-            "passing": sum(c.margin >= 1 for c in search.candidates), "margin_ok": len(margin_ok),
-            "accepted": sum(c.accepted for c in search.candidates), "shortlist": search.shortlist,
-            "slowest_pole": max((c.observer_pole for c in margin_ok), default=math.nan), "widest": search.widest,
-            "widest_rms": search.widest_run.tracking_rms, "widest_at_limit": float(np.mean(at_limit)),
-            "paper": max(paper, key=lambda c: c.margin, default=None), "seconds": search.seconds}
+            "alphas": list(ALPHAS), "candidates": tuning.grid, "b_hat_digits": B_HAT_DIGITS, "goal": MARGIN_GOAL,
+            "min_margin": MIN_MARGIN, "max_noise": MAX_INPUT_NOISE, "passing": tuning.nominal,
+            "checks_passed": len(passed), "margin_ok": len(margin_ok),
+            "accepted": sum(t.rejected is None for t in tuning.checked), "shortlist": [_row(t) for t in tuning],
+            "slowest_pole": max((t.candidate.observer_pole for t in margin_ok), default=math.nan),
+            "widest": _row(search.widest), "widest_rms": search.widest_run.tracking_rms,
+            "widest_at_limit": float(np.mean(at_limit)),
+            "paper": None if paper is None else {
+                "tdc_delay_samples": paper.tdc_delay_samples, "alpha": paper.alpha, "observer_pole": paper.observer_pole,
+                "margin": paper.bound, "input_noise": paper_checked.input_noise_std if paper_checked else None},
+            "shortlist_size": SHORTLIST, "seconds": search.seconds}
 
 
 def design_numbers(e: Experiment) -> dict:
@@ -603,8 +485,8 @@ def _stability(ratios: tuple[float, float, float]) -> dict:
 def comparison_numbers(e: Experiment) -> dict:
     """The PID tuning and the numerical-differentiation loop."""
     pid, nd = e.pid_search, e.numdiff_search
-    return {"pid": {"kp": PID_KP, "ki": PID_KI, "kd": PID_KD, "best": pid.trials[:PID_SHOWN],
-                    "file": e.plant.design.pid, "is_pick": e.plant.design.pid == pid.pick, "seconds": pid.seconds},
+    return {"pid": {"kp": PID_KP, "ki": PID_KI, "kd": PID_KD, "best": list(pid)[:PID_SHOWN],
+                    "file": e.plant.design.pid, "is_pick": e.plant.design.pid == pid[0].pid, "seconds": e.pid_seconds},
             "numdiff": {"cutoff": nd.cutoff, "stability": _stability(nd.stable_ratios), "ratio_scan": RATIO_SCAN[:2],
                         "fastest_pole": float(np.max(_reference_pole_magnitudes(e.design))),
                         "sweep": [(cutoff, _stability(ratios)) for cutoff, ratios in nd.sweep.items()],

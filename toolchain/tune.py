@@ -265,8 +265,7 @@ class Tuning:
     fixed: tuple[str, ...]             # design keys held, as plant-file paths
     searched: tuple[str, ...]
     b_range: tuple[float, float]       # b(x) over the check region and every parameter set
-    grid: int                          # grid points
-    nominal: int                       # with a stable nominal loop over the b range
+    candidates: tuple[Candidate, ...]  # the grid, in its order, each with its b_hat and bound
     checked: tuple[TunedDesign, ...]   # every design checked in full, in the order they were
     simulated: int                     # designs simulated
     why: str                           # one line on why designs[0] won
@@ -277,6 +276,15 @@ class Tuning:
 
     def __getitem__(self, index: int) -> TunedDesign:
         return self.designs[index]
+
+    @property
+    def grid(self) -> int:
+        return len(self.candidates)
+
+    @property
+    def nominal(self) -> int:
+        """Grid points with a stable nominal loop over the b range."""
+        return sum(c.bound > 1 for c in self.candidates)
 
     def __iter__(self) -> Iterator[TunedDesign]:
         return iter(self.designs)
@@ -407,7 +415,7 @@ def tune(source: str | Path | Mapping | PlantSpec | TuneSource, free: Iterable[s
     if not accepted:
         raise plant.error("design", _nothing_passes(plant, read, b_range, candidates, checked, designs, options))
     return Tuning(read, tuple(designs), fixed, tuple(f"design.{key}" for key in searched), b_range,
-                  len(candidates), len(nominal), tuple(checked), sum(bool(d.runs) for d in designs),
+                  tuple(candidates), tuple(checked), sum(bool(d.runs) for d in designs),
                   _why(designs, options), tuple(notes))
 
 

@@ -12,12 +12,10 @@ import math
 import numpy as np
 import pytest
 
-from studies.pneumatic_experiment import (MASSES, MAX_INPUT_NOISE, MIN_MARGIN, PLANT, b_range, checks_at_masses,
-                                          input_noise, is_file_design, numdiff_loop_matrix, search_tdo_designs,
-                                          true_input_gains, tune_pid)
-from toolchain.design import zoh_integrator_chain
+from studies.pneumatic_experiment import (MASSES, MAX_INPUT_NOISE, MIN_MARGIN, PLANT, checks_at_masses, is_file_design,
+                                          numdiff_loop_matrix, search_tdo_designs, true_input_gains,
+                                          tune_comparison_pid)
 from toolchain.pipeline import design_for, load_and_analyze
-from toolchain.reference import law_state_layout, reference_law
 from toolchain.simulate import simulate
 from toolchain.verify import verify
 
@@ -98,34 +96,21 @@ def test_true_plant_input_gain_matches_the_flow_equations(pneumatic, point, sign
 # ---------------------------------------------------------------- the design
 
 def test_design_passes_its_checks_at_both_masses_with_the_stated_margins(pneumatic):
+    """The checks of generate at both masses (the loops around the plant included), and the experiment's
+    criteria: the margin of the nominal loop over the b range of both masses, worked out here from the
+    checks' ranges and stable interval, and the checks' predicted std of u."""
     plant, analysis, design = pneumatic          # design_for without force: the checks passed
     checks = checks_at_masses(plant, analysis, design)
     assert all(c.passed for c in checks.values())
+    assert all(len(c.plant_loops) == 2 for c in checks.values())       # the operating point and the steady state
     # b is proportional to 1/M: the check region's range halves at 1 kg
     assert checks[1.0].b_ratio_max == pytest.approx(checks[0.5].b_ratio_max / 2, rel=1e-12)
     lo, hi = design.checks.stable_ratio_interval
-    b_lo, b_hi = b_range(checks, design.b_hat)
-    margin = min(b_lo / design.b_hat / lo, hi / (b_hi / design.b_hat))
-    assert margin >= MIN_MARGIN
-    noise = max(input_noise(design, ratio, ENCODER) for ratio in np.geomspace(b_lo, b_hi, 9) / design.b_hat)
-    assert noise <= MAX_INPUT_NOISE
-
-
-def test_input_noise_matches_a_run_of_the_reference_law(pneumatic):
-    """The reference law (CasADi) on y''' = b u, y rounded noise uniform in +-q/2: std of u."""
-    _, _, design = pneumatic
-    design = dataclasses.replace(design, input_limits=None)
-    ratio = 0.3
-    law, layout = reference_law(design), law_state_layout(design)
-    ad, bd = zoh_integrator_chain(3, design.sample_time)
-    noise = np.random.default_rng(1).uniform(-ENCODER / 2, ENCODER / 2, 40_000)
-    state, z, inputs = np.zeros(layout.size), np.zeros(3), []
-    for n in noise:
-        u, state = law(state, z[0] + n, 0.0)
-        state = np.asarray(state).ravel()
-        z = ad @ z + bd * ratio * design.b_hat * float(u)
-        inputs.append(float(u))
-    assert np.std(inputs[2000:]) == pytest.approx(input_noise(design, ratio, ENCODER), rel=0.05)
+    q_low = min(c.b_ratio_min for c in checks.values())
+    q_high = max(c.b_ratio_max for c in checks.values())
+    assert min(q_low / lo, hi / q_high) >= MIN_MARGIN
+    assert all(c.margin >= MIN_MARGIN for c in checks.values())
+    assert max(c.input_noise_std for c in checks.values()) <= MAX_INPUT_NOISE
 
 
 def test_generated_code_verifies_against_the_reference(pneumatic):
@@ -191,7 +176,9 @@ simulation:
 
 @pytest.mark.slow
 def test_the_plant_file_holds_what_the_searches_pick(pneumatic):
-    """search_tdo_designs and tune_pid (about 30 s) choose the plant file's TDO design and PID."""
+    """search_tdo_designs (toolchain.tune) and tune_comparison_pid (toolchain.tune_pid), about 60 s, choose the
+    plant file's TDO design and PID."""
     plant, analysis, design = pneumatic
     assert is_file_design(design, search_tdo_designs(plant, analysis).pick)
-    assert tune_pid(plant, design).pick == plant.design.pid
+    pid, _ = tune_comparison_pid(plant, analysis)
+    assert pid[0].pid == plant.design.pid
