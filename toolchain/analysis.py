@@ -317,12 +317,16 @@ def _precisely_nonzero(graph: Graph, node: int, points: Sequence[dict]) -> bool 
     return False if evaluated else None
 
 
+def _nominal_point(plant: PlantSpec) -> dict[sp.Symbol, float]:
+    """The operating point with the parameters at their nominal values."""
+    return {**plant.operating_point, **plant.parameters}
+
+
 def _value_at_operating_point(graph: Graph, node: int, plant: PlantSpec) -> float | None:
     """b(x0): the double value where it is resolved, else decided in 60 digits; 0.0 where it is zero, None
     where it is undefined, cannot be resolved, or is not a normal double."""
-    point = {**plant.operating_point, **plant.parameters}
-    (value,), (magnitude,) = graph.evaluate([node], {s: np.array([v]) for s, v in point.items()})
-    value, magnitude = float(np.ravel(value)[0]), float(np.ravel(magnitude)[0])
+    point = _nominal_point(plant)
+    (value,), (magnitude,) = graph.evaluate_at([node], point)
     if np.isfinite(value) and np.isfinite(magnitude) and abs(value) > RESOLUTION * magnitude:
         return value if abs(value) >= DOUBLE_MIN else None
     precise = _precise(graph, node, point)
@@ -351,13 +355,12 @@ def _precise(graph: Graph, node: int, point: dict) -> tuple[mpmath.mpf, mpmath.m
 
 def _at_operating_point(plant: PlantSpec, graph: Graph, nodes: dict[str, list[int]]) -> dict[str, np.ndarray]:
     """f, g and h at the operating point with nominal parameters; an error where one is undefined."""
-    point = {**plant.operating_point, **plant.parameters}
+    point = _nominal_point(plant)
     values = {}
     for key, roots in nodes.items():
-        doubles, _ = graph.evaluate(roots, {s: np.array([v]) for s, v in point.items()})
+        doubles, _ = graph.evaluate_at(roots, point)
         numbers = []
         for i, (node, value) in enumerate(zip(roots, doubles)):
-            value = float(np.ravel(value)[0])
             if not np.isfinite(value):           # exp(800) / exp(799) is finite, but not in double
                 precise = _precise(graph, node, point)
                 if precise is not None and abs(precise[0]) <= DOUBLE_MAX:
@@ -450,9 +453,8 @@ def _jacobian_at(plant: PlantSpec, graph: Graph, nodes: Sequence[int]) -> np.nda
     """d node_i / dx_j at the operating point (nominal parameters); None where one is not finite in double.
     The derivatives are the DAG's: sign and abs have their values beside a kink (see Graph.jacobian)."""
     entries = [d for row in graph.jacobian(nodes, plant.states) for d in row]
-    point = {s: np.array([v]) for s, v in {**plant.operating_point, **plant.parameters}.items()}
-    values, _ = graph.evaluate(entries, point)
-    matrix = np.array([float(np.ravel(v)[0]) for v in values]).reshape(len(nodes), len(plant.states))
+    values, _ = graph.evaluate_at(entries, _nominal_point(plant))
+    matrix = np.array(values).reshape(len(nodes), len(plant.states))
     return matrix if np.all(np.isfinite(matrix)) else None
 
 
@@ -592,7 +594,7 @@ def _zero_dynamics_eigenvalues(plant, graph, output_derivatives, f_nodes, g_node
     r = len(output_derivatives)
     u_star = graph.neg(graph.div(a, b))
     closed_loop = [graph.add(fi, graph.mul(gi, u_star)) for fi, gi in zip(f_nodes, g_nodes)]
-    kinks = graph.kinks([*closed_loop, *output_derivatives], {**plant.operating_point, **plant.parameters})
+    kinks = graph.kinks([*closed_loop, *output_derivatives], _nominal_point(plant))
     jac_f = _jacobian_at(plant, graph, closed_loop)
     jac_z = _jacobian_at(plant, graph, output_derivatives)
     if jac_f is None or jac_z is None:

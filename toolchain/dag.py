@@ -273,9 +273,8 @@ class Graph:
         """The sign and abs nodes below `roots` whose argument is 0 at `point` (not resolved from 0 in double):
         there the derivatives of `jacobian` are the values beside the kink, not derivatives."""
         nodes = [n for n in self.reachable(roots) if self.kind[n] in ("sign", "abs")]
-        values, magnitudes = self.evaluate([self.args[n][0] for n in nodes], {s: np.array([v]) for s, v in point.items()})
-        return [n for n, v, m in zip(nodes, values, magnitudes)
-                if np.isfinite(v).all() and np.all(np.abs(v) <= RESOLUTION * m)]
+        values, magnitudes = self.evaluate_at([self.args[n][0] for n in nodes], point)
+        return [n for n, v, m in zip(nodes, values, magnitudes) if math.isfinite(v) and abs(v) <= RESOLUTION * m]
 
     def to_sympy(self, root: int) -> sp.Expr:
         out: dict[int, sp.Expr] = {}
@@ -305,6 +304,11 @@ class Graph:
         with np.errstate(all="ignore"):
             val, mag = self._evaluate(roots, values, _DOUBLE)
         return [val[r] for r in roots], [mag[r] for r in roots]
+
+    def evaluate_at(self, roots: Sequence[int], point: Mapping[sp.Symbol, float]) -> tuple[list[float], list[float]]:
+        """`evaluate` at one point: the values and rounding magnitudes of `roots` as floats."""
+        values, magnitudes = self.evaluate(roots, {s: np.array([v]) for s, v in point.items()})
+        return [float(np.ravel(v)[0]) for v in values], [float(np.ravel(m)[0]) for m in magnitudes]
 
     def evaluate_precise(self, root: int, values: Mapping[sp.Symbol, float],
                          digits: int = 60) -> tuple[mpmath.mpf, mpmath.mpf]:
