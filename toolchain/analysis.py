@@ -90,7 +90,6 @@ class _Deadline:
     check() at their loop points, so the limit holds in every thread; stop() ends it."""
 
     def __init__(self, seconds: float):
-        self.seconds = seconds
         self.active = seconds > 0
         self.end = _clock() + seconds
 
@@ -464,7 +463,6 @@ class _Budget:
     """Expression nodes the symbolic normal form may still write (counted as trees, stopping at the budget)."""
 
     def __init__(self, nodes: int, deadline: _Deadline):
-        self.nodes = nodes
         self.left = nodes
         self.deadline = deadline
 
