@@ -66,6 +66,7 @@ h: [p]
 design:
   sample_time: 0.001
   reference_model: {poles: [-4, -5]}
+  check_region: {p: [-1, 1], v: [-1, 1]}
 {extra}"""
 SPRING_RUN = """\
 simulation:
@@ -175,7 +176,7 @@ def test_keys_the_file_gives_are_held(plant_file):
     extra = "  tdc: {delay: 0.002}\n  tdo: {alpha: 0.7}\n" + SPRING_RUN
     tuning = tune(plant_file(SPRING.replace("{extra}", extra)), options=SMALL)
     assert tuning.fixed == ("design.tdc.delay", "design.tdo.alpha")
-    assert "design.tdc.b_hat" in tuning.searched and "design.tdo.observer" in tuning.searched
+    assert "design.tdc.b_hat" in tuning.searched and "design.tdo.poles" in tuning.searched
     assert {(d.design.tdc_delay_samples, d.design.alpha) for d in tuning} == {(2, 0.7)}
 
 
@@ -291,8 +292,8 @@ def test_the_table_says_why_the_winner_won(plant_file, capsys):
     ("ball_and_beam", "design: {sample_time: 0.001, reference_model: {poles: [-2, -3, -4]}}\n",
      "relative degree is not well defined"),
     ("cart_pole", "design: {sample_time: 0.001, reference_model: {poles: [-2, -3]}}\n", "non-minimum-phase"),
-    ("slotine_li_state_dependent", "design: {sample_time: 0.001, reference_model: {poles: [-2, -3]}}\n",
-     "narrow design.check_region"),
+    ("slotine_li_state_dependent", "design: {sample_time: 0.001, reference_model: {poles: [-2, -3]},\n"
+                                   "         check_region: {x1: [-1, 1]}}\n", "narrow design.check_region"),
 ])
 def test_plants_no_design_can_pass_exit_2_with_the_reason(plant, extra, message, plant_file, capsys):
     text = (PLANTS / f"{plant}.yaml").read_text() + (extra or "")

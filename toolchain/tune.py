@@ -371,8 +371,8 @@ def tune(source: str | Path | Mapping | PlantSpec | TuneSource, free: Iterable[s
     analysis = analysis if analysis is not None else analyze(plant, analysis_limits)
     classification = _designable(plant, analysis)
     r = analysis.relative_degree
-    searched = tuple(key for key in SEARCHABLE if key not in read.fixed)
-    fixed = tuple(f"design.{key}" for key in SEARCHABLE if key in read.fixed)
+    searched = tuple(f"design.{key}".replace("observer", "poles") for key in SEARCHABLE if key not in read.fixed)
+    fixed = tuple(_held_path(key, plant) for key in SEARCHABLE if key in read.fixed)
 
     first = _plant_with(plant, _block(plant, read.fixed, r, TDC_DELAYS[0], TDO_DELAYS[0],
                                       _ladder(plant, r, options)[0], ALPHAS[0], 1.0))
@@ -414,9 +414,16 @@ def tune(source: str | Path | Mapping | PlantSpec | TuneSource, free: Iterable[s
     accepted = [d for d in designs if d.rejected is None]
     if not accepted:
         raise plant.error("design", _nothing_passes(plant, read, b_range, candidates, checked, designs, options))
-    return Tuning(read, tuple(designs), fixed, tuple(f"design.{key}" for key in searched), b_range,
+    return Tuning(read, tuple(designs), fixed, searched, b_range,
                   tuple(candidates), tuple(checked), sum(bool(d.runs) for d in designs),
                   _why(designs, options), tuple(notes))
+
+
+def _held_path(key: str, plant: PlantSpec) -> str:
+    """The plant-file path of a held key: the observer is tdo.gains or tdo.poles, as the file gives it."""
+    if key == "tdo.observer":
+        key = "tdo.gains" if plant.design.tdo.gains is not None else "tdo.poles"
+    return f"design.{key}"
 
 
 def _scenario(plant: PlantSpec, analysis: Analysis, values: Mapping[str, float], classification: str,
@@ -663,7 +670,7 @@ def _nothing_passes(plant: PlantSpec, read: TuneSource, b_range: tuple[float, fl
                      f"(best margin {simulated[0].margin:.4g})")
         lines.append("relax: a slower reference model, a narrower design.check_region, or wider design.input_limits")
     if read.fixed:
-        held = ", ".join(f"design.{key}" for key in SEARCHABLE if key in read.fixed)
+        held = ", ".join(_held_path(key, plant) for key in SEARCHABLE if key in read.fixed)
         lines.append(f"held as the file gives them: {held} (--free KEY searches one)")
     return "\n  ".join(lines)
 
@@ -868,8 +875,8 @@ def _searched_values(design: Mapping, searched: Sequence[str]) -> dict[tuple[str
     changes = {}
     for key in searched:
         block, leaf = key.split(".")[1:]
-        if leaf == "observer":
-            changes[(block, "poles")] = [_plain_number(p) for p in design["tdo"]["poles"]]
+        if leaf == "poles":
+            changes[(block, leaf)] = [_plain_number(p) for p in design[block][leaf]]
         else:
             changes[(block, leaf)] = _plain_number(design[block][leaf])
     return changes
