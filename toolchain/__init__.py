@@ -12,13 +12,14 @@ from __future__ import annotations
 from importlib.metadata import PackageNotFoundError, version
 
 from .analysis import Analysis, AnalysisLimits
-from .api import (Simulation, analyze, generate, load_plant, plant_from_dict, simulate, verify,
+from .api import (Simulation, analyze, generate, load_plant, plant_from_dict, simulate, tune, verify,
                   with_values)
 from .errors import CompilerError, OutputError, PlantError, TemplateError
 from .expr import Limits
 from .pipeline import Generation
 from .simulate import plot_result, write_csv
 from .spec import PlantSpec
+from .tune import PidOptions, PidTuning, TuneOptions, Tuning
 from .verify import Verification
 
 try:
@@ -27,9 +28,10 @@ except PackageNotFoundError:          # run from a source tree that was never in
     __version__ = "0+unknown"
 
 __all__ = [
-    "load_plant", "plant_from_dict", "with_values", "analyze", "generate", "simulate", "verify",
+    "load_plant", "plant_from_dict", "with_values", "analyze", "generate", "simulate", "verify", "tune",
     "plot_result", "write_csv",
-    "PlantSpec", "Analysis", "Generation", "Simulation", "Verification",
+    "PlantSpec", "Analysis", "Generation", "Simulation", "Verification", "Tuning", "PidTuning",
+    "TuneOptions", "PidOptions",
     "Limits", "AnalysisLimits",
     "PlantError", "TemplateError", "OutputError", "CompilerError",
     "__version__",

@@ -28,6 +28,7 @@ from .simulate import (CONTROLLERS, MAX_STEPS, SimulationResult, plot_result, re
                        write_csv)
 from .spec import MAX_NOISE_AMPLITUDE, underflows
 from .terminal import EscapingStream, WriteFailed, json_text
+from .tune import tune, tune_pid, tuning_text, write_tuned
 from .verify import generated_step, verification_json, verification_text, verify
 
 PROGRESS_AFTER_SECONDS = 2.0     # a run that takes longer reports its progress on stderr
@@ -177,6 +178,35 @@ def _parser() -> argparse.ArgumentParser:
     ver.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     _add_limits(ver)
     _add_steps(ver)
+
+    tun = commands.add_parser(
+        "tune", help="search the design numbers the file leaves out; print the best designs, or write them",
+        description="Search the design keys the plant file does not give (tdc.b_hat, tdc.delay, tdo.poles, tdo.alpha,\n"
+                    "tdo.delay; every key it gives is held) for sample_time and reference_model: a grid, filtered by\n"
+                    "the checks of generate (the nominal loop over the check region, the loop around the plant),\n"
+                    "ranked by margin within a noise budget, the best simulated and ranked by tracking\n"
+                    "(docs/tune.md). Exit 2 when no design passes, with what to relax.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="examples:\n"
+               "  iol-gen tune plants/third_order.yaml --free tdc --free tdo\n"
+               "  iol-gen tune plants/third_order.yaml --free tdc --free tdo --write plants/third_order_tuned.yaml \\\n"
+               "      --name third_order_tuned\n"
+               "  iol-gen tune plants/pneumatic_servo.yaml --controller pid --free pid --json")
+    tun.add_argument("plant", metavar="PLANT.yaml")
+    tun.add_argument("--controller", choices=("tdo", "pid"), default="tdo",
+                     help="tdo: the TDC + TDO design (default); pid: the comparison PID of simulate --controller "
+                          "pid, by the ITAE of the simulated step (writes design.pid)")
+    tun.add_argument("--free", action="append", default=[], metavar="KEY",
+                     help="search a key the file gives: tdc, tdo, pid, or one key (tdc.b_hat, tdo.poles, "
+                          "tdo.alpha, pid.kp, ...); repeatable")
+    tun.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    tun.add_argument("--write", type=Path, metavar="OUT.yaml",
+                     help="write the plant file with the chosen design to OUT.yaml (not the plant file itself): "
+                          "comments and every other key as they were")
+    tun.add_argument("--name", metavar="NAME",
+                     help="with --write: the written file's name key (a tuned copy beside the original gets "
+                          "its own generated/NAME/ and C prefix)")
+    _add_limits(tun)
     fw = commands.add_parser(
         "firmware", help="per plant, a folder for a firmware project: NAME.h, NAME.c and an example main.c",
         description="For every plant file with a design block (default: plants/*.yaml), OUTDIR/NAME/ holds "
@@ -258,11 +288,15 @@ def _add_generation_options(parser: argparse.ArgumentParser) -> None:
                         help="generate even when a design check fails (the failures are still printed)")
 
 
+def _limits(args: argparse.Namespace) -> tuple[Limits, AnalysisLimits]:
+    return (Limits(max_chars=args.max_expression_chars, max_nodes=args.max_expression_nodes,
+                   max_exponent=args.max_exponent),
+            AnalysisLimits(max_nodes=args.max_nodes, max_seconds=args.max_seconds,
+                           max_symbolic_nodes=args.max_symbolic_nodes))
+
+
 def _load(args: argparse.Namespace):
-    limits = Limits(max_chars=args.max_expression_chars, max_nodes=args.max_expression_nodes,
-                    max_exponent=args.max_exponent)
-    return load_and_analyze(args.plant, limits, AnalysisLimits(max_nodes=args.max_nodes, max_seconds=args.max_seconds,
-                                                               max_symbolic_nodes=args.max_symbolic_nodes))
+    return load_and_analyze(args.plant, *_limits(args))
 
 
 def _summary_text(generation: Generation, out_dir: Path) -> str:
@@ -402,6 +436,29 @@ def _verify(args: argparse.Namespace) -> int:
     return 0 if verification.passed else 1
 
 
+def _tune(args: argparse.Namespace) -> int:
+    if args.write is not None:
+        check_not_input(args.write, [args.plant], "--write")
+    elif args.name is not None:
+        raise PlantError("--name names the file --write writes; give --write OUT.yaml too", args.plant, "--name")
+    limits, analysis_limits = _limits(args)
+    search = tune_pid if args.controller == "pid" else tune
+    tuning = search(args.plant, args.free, limits=limits, analysis_limits=analysis_limits,
+                    progress=_progress(f"tuning {args.plant}"))
+    if args.write is not None:
+        try:
+            write_tuned(tuning, args.write, args.name)
+        except OutputError as exc:
+            raise exc.located("", "--write") from None
+    if args.json:
+        print(json_text(tuning.to_json()))
+    else:
+        print(tuning_text(tuning), end="")
+        if args.write is not None:
+            print(f"wrote {args.write}")
+    return 0
+
+
 def _firmware(args: argparse.Namespace) -> int:
     if args.plants is None and not Path("plants").is_dir():
         raise PlantError("no plants/ folder here: run from the repository, or name the files with --plants",
@@ -413,7 +470,7 @@ def _firmware(args: argparse.Namespace) -> int:
 
 
 HANDLERS = {"run": _run, "analyze": _analyze, "generate": _generate, "simulate": _simulate, "verify": _verify,
-            "firmware": _firmware}
+            "firmware": _firmware, "tune": _tune}
 
 
 class Terminated(BaseException):
