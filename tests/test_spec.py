@@ -1,6 +1,8 @@
 """The plant reader: every user error is one located PlantError; valid files give the documented defaults."""
 from __future__ import annotations
 
+import math
+
 import pytest
 import sympy as sp
 
@@ -198,3 +200,77 @@ BAD_TRUE_PLANT = [
 def test_bad_true_plant_is_located(text, key, fragment):
     err = error_of(text)
     assert fragment in err.message and err.key == key and err.line is not None and err.line > 12
+
+
+# ---------------------------------------------------------------- constant expressions in number fields
+
+CONSTANTS = [                        # (text, the double nearest its value, computed here by other means)
+    ("pi/4", math.pi / 4),           # scaling by a power of 2 keeps the nearest double
+    ("2*pi", 2 * math.pi),
+    ("sqrt(2)/2", math.sqrt(2) / 2),  # sqrt is correctly rounded; /2 exact
+    ("1e-3*5", 0.005),
+    ("0.1*3", 0.3),                  # exact, rounded once: not 0.1*3 in floats (0.30000000000000004)
+    ("27**(1/3)", 3.0),
+    ("atan2(1, 1)", math.pi / 4),
+]
+
+# (a file with the field given as T (-T: the field holds minus the text), how to read the field's value)
+FIELDS = [
+    (MINIMAL + "parameters: {m: T}\n", lambda p: p.parameters[sp.Symbol("m", real=True)]),
+    (MINIMAL + "operating_point: {x1: T}\n", lambda p: p.operating_point[p.states[0]]),
+    (DESIGN.replace("b_hat: 4", "b_hat: T"), lambda p: p.design.tdc.b_hat),
+    (DESIGN.replace("{coefficients: [-4, -2]}", "{poles: [-4, -T]}"), lambda p: -p.design.reference_model.poles[1].real),
+    (DESIGN + "  check_region: {x1: [-1, T]}\n", lambda p: p.design.check_region["x1"][1]),
+    (DESIGN + "  input_limits: [-T, 10]\n", lambda p: -p.design.input_limits[0]),
+    (DESIGN + "simulation: {duration: 1, initial_state: {x2: T}}\n", lambda p: p.simulation.initial_state["x2"]),
+    (DESIGN + "simulation: {duration: 1, reference: {kind: step, value: T}}\n", lambda p: p.simulation.reference_value),
+    (DESIGN + "simulation: {duration: 1, noise: {amplitude: T}}\n", lambda p: p.simulation.noise_amplitude),
+    (TRUE_PLANT.replace("{c: 2.5}", "{c: T}"), lambda p: next(iter(p.simulation.plant.parameters.values()))),
+]
+
+
+@pytest.mark.parametrize("text, value", CONSTANTS, ids=[c[0] for c in CONSTANTS])
+@pytest.mark.parametrize("template, read", FIELDS, ids=["parameters", "operating_point", "b_hat", "pole",
+                                                        "check_region", "input_limits", "initial_state",
+                                                        "reference", "noise", "simulated_parameter"])
+def test_number_fields_take_constant_expressions(template, read, text, value):
+    plant = parse_plant(template.replace("-T", f"'-({text})'").replace("T", f"'{text}'"), "p.yaml")
+    assert read(plant) == value
+
+
+REFUSED = [                          # (text, fragment of the message)
+    ("x1", "'x1' is a name"),
+    ("2*m", "'m' is a name"),
+    ("asin(2)", "asin(2) is not real"),
+    ("exp(800)", "outside the range of a double"),
+    ("1/(cos(6)**2 + sin(6)**2 - 1)", "cannot be told from 0"),
+    ("cos(6)**2 + sin(6)**2 - 1", "cannot be told from 0"),
+    ("open(1)", "call of 'open'"),
+    ("pi +", "cannot parse"),
+]
+
+
+@pytest.mark.parametrize("text, fragment", REFUSED, ids=[r[0] for r in REFUSED])
+def test_number_fields_refuse_what_is_not_a_constant_at_the_key_and_line(text, fragment):
+    err = error_of(MINIMAL + f"parameters:\n  m: 1\n  n: '{text}'\n")
+    assert err.key == "parameters.n" and err.line == 10
+    assert err.message.startswith(f"must be a number, got '{text}': ") and fragment in err.message
+    err = error_of(DESIGN + f"simulation:\n  duration: 1\n  reference: {{kind: step, value: '{text}'}}\n")
+    assert err.key == "simulation.reference.value" and err.line == 15 and fragment in err.message
+
+
+@pytest.mark.parametrize("text, fragment", [("1e400", "beyond the range of a double"),
+                                            ("'1e400*1'", "1e400 is not a finite number"),
+                                            ("1e-400", "below the range of a double"),
+                                            ("'1e-200*1e-200'", "outside the range of a double"),
+                                            ("'exp(-745)'", "outside the range of a double")])
+def test_number_fields_keep_the_range_of_a_double(text, fragment):
+    err = error_of(DESIGN.replace("b_hat: 4", f"b_hat: {text}"))
+    assert err.key == "design.tdc.b_hat" and err.line == 11 and fragment in err.message
+
+
+def test_a_constant_expression_is_checked_like_a_number_after_it_is_evaluated():
+    err = error_of(DESIGN.replace("sample_time: 0.001", "sample_time: '-pi/1000'"))
+    assert err.key == "design.sample_time" and "must be positive" in err.message
+    err = error_of(DESIGN.replace("{coefficients: [-4, -2]}", "{poles: [-1, 'x+2j']}"))
+    assert err.key == "design.reference_model.poles[1]" and "not a number" in err.message and "'x' is a name" in err.message

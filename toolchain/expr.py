@@ -93,6 +93,36 @@ def check_name(name: str) -> str | None:
 
 def parse_expression(text: object, symbols: Mapping[str, sp.Symbol], limits: Limits = Limits()) -> sp.Expr:
     """Parse one expression (a string or a number) into SymPy; raises PlantError without a location."""
+    source, tree = _syntax_tree(text, limits)
+    builder = _Builder(symbols, limits, source)
+    result, _ = builder.build(tree.body, 0)
+    result = builder.checked_numbers(result, result.atoms(sp.Number))
+    if result.has(sp.Heaviside):
+        # SymPy writes atan2(0, x) as pi*Heaviside(-x) where it knows x is real and nonzero; the analysis
+        # has no step function, but has sign: H(a) = (1 + sign(a))/2, with SymPy's H(0) = 1/2
+        result = result.replace(sp.Heaviside, lambda argument, *_: (1 + sp.sign(argument)) / 2)
+    return result
+
+
+def constant_value(text: object, limits: Limits = Limits()) -> float:
+    """The double nearest the value of a constant expression (`pi/4`, `2*pi`, `sqrt(2)/2`: numbers, pi,
+    + - * / ** and the functions, no names), under the rules of every constant (real, within the range of
+    a double, told apart from 0); raises PlantError without a location."""
+    source, tree = _syntax_tree(text, limits)
+    called = {id(node.func) for node in ast.walk(tree) if isinstance(node, ast.Call)}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Name) and node.id not in CONSTANTS and id(node) not in called:
+            raise PlantError(f"{node.id!r} is a name; a number field takes a number or a constant expression "
+                             f"such as pi/4 or sqrt(2)/2, without states or parameters")
+    builder = _Builder({}, limits, source)
+    _, known = builder.build(tree.body, 0)
+    if not known.resolved:
+        raise builder._unresolved(tree.body)
+    return float(known.value)
+
+
+def _syntax_tree(text: object, limits: Limits) -> tuple[str, ast.Expression]:
+    """The stripped source and syntax tree of an expression, within the limits on its size."""
     if isinstance(text, bool) or text is None:
         raise PlantError(f"expected an expression, got {text!r}")
     if isinstance(text, (int, float)):
@@ -118,15 +148,7 @@ def parse_expression(text: object, symbols: Mapping[str, sp.Symbol], limits: Lim
     if count > limits.max_nodes:
         raise PlantError(f"expression has {count} syntax nodes, more than the limit {limits.max_nodes} "
                          f"(raise it with --max-expression-nodes)")
-    source = text.strip()
-    builder = _Builder(symbols, limits, source)
-    result, _ = builder.build(tree.body, 0)
-    result = builder.checked_numbers(result, result.atoms(sp.Number))
-    if result.has(sp.Heaviside):
-        # SymPy writes atan2(0, x) as pi*Heaviside(-x) where it knows x is real and nonzero; the analysis
-        # has no step function, but has sign: H(a) = (1 + sign(a))/2, with SymPy's H(0) = 1/2
-        result = result.replace(sp.Heaviside, lambda argument, *_: (1 + sp.sign(argument)) / 2)
-    return result
+    return text.strip(), tree
 
 
 class _Builder:

@@ -23,7 +23,7 @@ import yaml
 
 from .dag import DOUBLE_MAX, DOUBLE_MIN
 from .errors import PlantError
-from .expr import Limits, check_name, parse_expression
+from .expr import Limits, check_name, constant_value, parse_expression
 
 NAME_PATTERN = re.compile(r"[a-z][a-z0-9_]*\Z")
 DECIMAL = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?\Z")
@@ -262,9 +262,10 @@ def _plain(value: Any, path: str, file: str, budget: list[int], depth: int) -> A
 class _Reader:
     """Typed accessors over the composed YAML that raise located PlantErrors."""
 
-    def __init__(self, file: str, lines: Mapping[str, int]):
+    def __init__(self, file: str, lines: Mapping[str, int], limits: Limits = Limits()):
         self.file = file
         self.lines = lines
+        self.limits = limits                            # of the constant expressions in number fields
 
     def error(self, key: str, message: str) -> PlantError:
         return PlantError(message, self.file, key, line_of(self.lines, key))
@@ -290,6 +291,11 @@ class _Reader:
                 raise self.error(key, f"{text} is beyond the range of a double (about 1.8e308)")
             if underflows(text, value):
                 raise self.error(key, f"{text} is below the range of a double (about 2.2e-308) and would read as 0")
+        elif isinstance(value, str):                    # a constant expression: pi/4, 2*pi, sqrt(2)/2
+            try:
+                value = constant_value(value, self.limits)
+            except PlantError as exc:
+                raise self.error(key, f"must be a number, got {_kind(value)}: {exc.message}") from None
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise self.error(key, f"must be a number, got {_kind(value)}")
         if isinstance(value, int) and abs(value) > DOUBLE_MAX:
@@ -328,8 +334,12 @@ class _Reader:
                 continue
             try:
                 pole = complex(str(v).replace(" ", ""))
-            except ValueError:
-                raise self.error(f"{key}[{i}]", f"{v!r} is not a number (write complex poles as \"-1+2j\")") from None
+            except ValueError:                          # a real pole as a constant expression: -2*pi
+                try:
+                    pole = complex(constant_value(v, self.limits))
+                except PlantError as exc:
+                    raise self.error(f"{key}[{i}]", f"{v!r} is not a number (write complex poles as \"-1+2j\"; a "
+                                                    f"real one may be a constant expression): {exc.message}") from None
             for part in (pole.real, pole.imag):             # each part a number as number() takes it
                 self.number(part, f"{key}[{i}]")
             if not math.hypot(pole.real, pole.imag) <= DOUBLE_MAX / 2:     # pole - conjugate stays a double
@@ -426,7 +436,7 @@ def plant_from_dict(data: Mapping, file: str = "<plant>", limits: Limits = Limit
 
 def _validate(data: Any, lines: Mapping[str, int], file: str, limits: Limits) -> PlantSpec:
     """The plain values of a plant file -> a PlantSpec; `lines` locates the keys (may be empty)."""
-    rd = _Reader(file, lines)
+    rd = _Reader(file, lines, limits)
     if not isinstance(data, dict):
         raise rd.error("", f"a plant file is a mapping with keys {', '.join(REQUIRED_KEYS)}; got {_kind(data)}")
     rd.mapping(data, "", TOP_KEYS, REQUIRED_KEYS)
