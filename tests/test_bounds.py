@@ -110,6 +110,18 @@ def test_the_largest_substeps_are_accepted(plant_file, capsys):
     assert json.loads(capsys.readouterr().out)["samples"] == 1
 
 
+@pytest.mark.parametrize("where", ["file", "option"])
+def test_a_noise_amplitude_of_minus_zero_is_no_noise(plant_file, capsys, where):
+    """-0.0 passes 0 <= A; numpy's uniform(0.0, -0.0) raised "high - low < 0" (exit 3; found by
+    tests/test_fuzz_cli.py)."""
+    if where == "file":
+        path = demo(plant_file, ("duration: 0.05", "duration: 0.05\n  noise: {amplitude: -0.0}"))
+        assert status("simulate", path) == 0
+    else:
+        assert status("simulate", demo(plant_file), "--noise", "-0") == 0
+    assert "50 samples" in capsys.readouterr().out
+
+
 # ---------------------------------------------------------------- the simulation's work
 
 @pytest.mark.parametrize("where", ["file", "option"])

@@ -197,6 +197,8 @@ def _quantizer(step: float | None) -> Callable[[float], float]:
 
 
 def _noise(kind: str, amplitude: float, seed: int, samples: int) -> np.ndarray:
+    if amplitude == 0:                   # -0.0 too, which numpy's uniform(0.0, -0.0) refuses
+        return np.zeros(samples)
     rng = np.random.default_rng(seed)
     if kind == "uniform":
         return rng.uniform(-amplitude, amplitude, samples)
