@@ -12,7 +12,7 @@ from typing import Callable
 
 from toolchain.pipeline import design_for, load_and_analyze
 from toolchain.simulate import simulate
-from toolchain.verify import generated_step
+from toolchain.verify import generated_controller
 
 ROOT = Path(__file__).resolve().parent.parent
 PLANT = ROOT / "plants" / "third_order.yaml"
@@ -44,9 +44,10 @@ def simulate_section(repeats: int = 3) -> list[str]:
              "|---|---:|---:|---:|"]
     with tempfile.TemporaryDirectory(prefix="iol-gen-bench-") as scratch:
         compile_start = time.perf_counter()
-        c_steps = [generated_step(plant, analysis, "c", Path(scratch) / f"c{i}") for i in range(repeats)]
+        c_steps = [generated_controller(plant, analysis, "c", Path(scratch) / f"c{i}").step for i in range(repeats)]
         compile_seconds = (time.perf_counter() - compile_start) / repeats
-        python_steps = [generated_step(plant, analysis, "python", Path(scratch) / f"py{i}") for i in range(repeats)]
+        python_steps = [generated_controller(plant, analysis, "python", Path(scratch) / f"py{i}").step
+                        for i in range(repeats)]
         runs = [("generated C (ctypes)", True, lambda: simulate(plant, design, "tdo", step=c_steps.pop())),
                 ("generated Python", False, lambda: simulate(plant, design, "tdo", step=python_steps.pop())),
                 ("CasADi reference law", False, lambda: simulate(plant, design, "tdo")),

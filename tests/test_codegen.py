@@ -8,6 +8,7 @@ import ctypes
 import dataclasses
 import hashlib
 import importlib.util
+import json
 import math
 import re
 import shutil
@@ -25,7 +26,7 @@ from toolchain.lower import TARGETS, lower, operation_counts, state_bytes
 from toolchain.render import BUILT_IN, built_in_template, render, render_template
 from toolchain.spec import load_plant
 
-from conftest import MINIMAL, PLANTS
+from conftest import MINIMAL, PLANTS, ROOT
 
 GCC = shutil.which("gcc")
 GXX = shutil.which("g++")
@@ -409,6 +410,22 @@ def test_at_rest_at_the_start_the_input_stays_u0(tmp_path, precision):
     # started at rest at 0 instead, the same signals move the input
     from_zero = run(CController(design, tmp_path / "zero"), [y0] * samples, [y0] * samples)
     assert max(abs(u - u0) for u in from_zero) > 0.1
+
+
+def test_generate_says_that_firmware_must_start_with_init_at_where_the_output_is_not_zero(tmp_path, capsys):
+    """The tank's level is 0.5 m at its operating point: generate's summary.json records the start there
+    (the level, and the pump's steady flow 1000 a2 sqrt(2 g h2)) and its text says to start with
+    tank_level_init_at; for the paper's plant (output 0 at the operating point) it says nothing."""
+    tank = ROOT / "plants" / "tank_level.yaml"
+    assert main(["generate", str(tank), "-o", str(tmp_path / "tank")]) == 0
+    text = capsys.readouterr().out
+    assert "note: the output is 0.5 at the operating point, not 0: firmware must start the controller with " \
+           "tank_level_init_at(&state, y, u0)" in text
+    start = json.loads((tmp_path / "tank" / "summary.json").read_text())["start"]
+    assert start["output"] == 0.5 and start["input"] == pytest.approx(1000 * 1.5e-4 * math.sqrt(2 * 9.81 * 0.5))
+    assert main(["generate", str(ROOT / "plants" / "third_order.yaml"), "-o", str(tmp_path / "paper"), "--force"]) == 0
+    assert "init_at" not in capsys.readouterr().out
+    assert json.loads((tmp_path / "paper" / "summary.json").read_text())["start"] == {"output": 0.0, "input": 0.0}
 
 
 @needs_gcc

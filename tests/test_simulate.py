@@ -13,8 +13,11 @@ import pytest
 from toolchain.design import Design
 from toolchain.errors import PlantError
 from toolchain.reference import law_state_layout, reference_law
+from toolchain.analysis import analyze
+from toolchain.pipeline import design_for
 from toolchain.simulate import (CONTRACT_KEYS, _NumericalDifferentiation, initial_state, plot_result,
-                                result_json, simulate, write_csv)
+                                result_json, saturated_fraction, simulate, steady_input, tail_swing, write_csv)
+from toolchain.verify import load_python_controller, write_fresh
 from toolchain.spec import load_plant, parse_plant
 from conftest import paper_design
 
@@ -137,7 +140,9 @@ def test_initial_state_is_given_over_the_operating_point():
     np.testing.assert_array_equal(initial_state(plant), [0.5, 0.1, 0.2])
     result = simulate(plant, paper_design(), "tdo")
     np.testing.assert_array_equal(result.x[0], [0.5, 0.1, 0.2])
-    assert result.y_m[0] == result.y[0] == 0.5
+    assert result.y_m[0] == result.y[0] == result.start_output == 0.5
+    # f(x0) = (0.199, -0.1, 0.05) is not along g = (0, -1, 1): no constant input holds x0
+    assert result.start_input == 0.0 and "not an equilibrium" in result.start_note
 
 
 @pytest.mark.parametrize("kind", ["uniform", "gaussian"])
@@ -154,6 +159,72 @@ def test_simulate_needs_the_simulation_block(paper_plant):
     with pytest.raises(PlantError) as info:
         simulate(dataclasses.replace(paper_plant, simulation=None), paper_design())
     assert info.value.key == "simulation"
+
+
+# ---------------------------------------------------------------- the bumpless start
+
+TANK = "plants/tank_level.yaml"
+
+
+def test_the_steady_input_of_the_tank_is_its_outflow():
+    """At rest the pump delivers what the lower orifice lets out: 1000 a2 sqrt(2 g h2) L/s (Torricelli)."""
+    plant = load_plant(TANK)
+    assert steady_input(plant, np.array([0.5, 0.5])) == pytest.approx(1000 * 1.5e-4 * math.sqrt(2 * 9.81 * 0.5),
+                                                                     rel=1e-12)
+    assert steady_input(plant, np.array([0.7, 0.5])) is None      # the lower tank fills: no pump flow holds it
+
+
+def test_a_plant_whose_output_is_not_zero_starts_bumplessly(tmp_path):
+    """The tank's level is 0.5 m at its operating point, and h is the level itself. Started at rest there
+    (y0 = 0.5, u0 = the outflow) the loop holds the level exactly until the step at 10 s, and the generated
+    Python started by reset(y0, u0) runs the same loop; started as reset() leaves it (y = u = 0) the same
+    law first turns the pump off and the level drops (measured: 11 mm, the pump off in 15 % of the samples)."""
+    plant = load_plant(TANK)
+    plant = dataclasses.replace(plant, simulation=dataclasses.replace(plant.simulation, duration=40.0,
+                                                                      noise_amplitude=0.0))
+    analysis = analyze(plant)
+    design = design_for(plant, analysis)
+    result = simulate(plant, design, "tdo")
+    u0 = 1000 * 1.5e-4 * math.sqrt(2 * 9.81 * 0.5)
+    assert result.start_output == 0.5 and result.start_input == pytest.approx(u0, rel=1e-12) and not result.start_note
+    before = result.t < 10.0
+    assert np.all(result.y[before] == 0.5) and np.all(result.u[before] == result.start_input)
+    assert np.all(result.y_m[before] == 0.5) and np.all(result.r[before] == 0.5)
+    assert result.settled and result.tracking_max < 1e-3 and result.saturated_fraction == 0.0
+
+    write_fresh(plant, analysis, tmp_path)
+    python = load_python_controller(tmp_path / "tank_level.py")
+    started = simulate(plant, design, "tdo", step=python.step, start=python.reset)
+    np.testing.assert_allclose(started.u, result.u, rtol=0, atol=1e-9)
+    from_zero = simulate(plant, design, "tdo", step=load_python_controller(tmp_path / "tank_level.py").step)
+    assert from_zero.saturated_fraction > 0.05 and from_zero.u[1] == 0.0            # the pump off
+    assert np.max(np.abs(from_zero.y[before] - 0.5)) > 0.005
+    assert from_zero.tracking_max > 10 * result.tracking_max
+
+
+# ---------------------------------------------------------------- verdicts that do not flatter
+
+def test_a_saturated_limit_cycle_is_neither_diverged_nor_settled(paper_plant):
+    """b_hat = 1 puts b/b_hat >= 1 outside the stable interval; the input limits keep the loop bounded, in
+    an oscillation between them (measured: u at a limit in 60 % of the samples, y - y_m swinging by 0.31
+    over the last 0.5 s). Not diverged, and not settled either."""
+    result = simulate(shortened(paper_plant, 5.0), paper_design(b_hat=1.0, input_limits=(-3.0, 3.0)), "tdo")
+    summary = result_json(result)
+    assert summary["diverged"] is False and summary["settled"] is False
+    assert summary["saturated_fraction"] == np.mean(np.abs(result.u) == 3.0) > 0.5
+    assert result.settle_tolerance == 0.01                                # 1 % of the unit step
+    assert result.settle_swing == np.ptp((result.y - result.y_m)[-500:]) > 10 * result.settle_tolerance
+
+
+def test_tail_swing_and_saturated_fraction_count_what_they_say():
+    error = np.concatenate((np.linspace(5.0, 0.0, 90), 0.004 * (-1.0) ** np.arange(10)))
+    assert tail_swing(error) == pytest.approx(0.008)                      # the last tenth only
+    assert tail_swing(np.array([0.0, 1.0, math.nan])) == math.inf
+    u = np.array([-1.0, -0.9999999, 0.0, 0.5, 1.0, float(np.float32(0.1)), 0.1])
+    assert saturated_fraction(u, [(-1.0, 1.0)]) == 3 / 7                    # -1, the float-rounded -1, 1
+    # an actuator limiting at 0.1: at or beyond it the applied input is 0.1 (0.5 and 1 too)
+    assert saturated_fraction(u, [(-1.0, 1.0), (-2.0, 0.1)]) == 6 / 7
+    assert saturated_fraction(u, []) == 0.0
 
 
 # ---------------------------------------------------------------- PID, on a first-order lag
@@ -210,8 +281,9 @@ def test_pid_without_gains_is_a_located_error():
 def test_result_json_has_exactly_the_contract_keys(paper_tdo):
     summary = result_json(paper_tdo)
     assert list(summary) == ["controller", "diverged", "tracking_rms", "tracking_max", "final_output",
-                             "max_abs_input", "samples"]
+                             "max_abs_input", "samples", "settled", "saturated_fraction"]
     assert summary["controller"] == "tdo" and summary["diverged"] is False and summary["samples"] == 10_000
+    assert summary["settled"] is True and summary["saturated_fraction"] == 0.0      # no input limits
     assert all(isinstance(summary[k], float) for k in ("tracking_rms", "tracking_max", "final_output",
                                                         "max_abs_input"))
     broken = dataclasses.replace(paper_tdo, tracking_rms=math.nan, tracking_max=math.inf, diverged=True)

@@ -17,10 +17,12 @@ from toolchain.design import closed_loop_matrix, zoh_integrator_chain
 from toolchain.loop import loop_linearization, steady_state
 from toolchain.metrics import measured_growth, rise_time
 from toolchain.pipeline import design_for, load_and_analyze
-from toolchain.reference import law_state_layout, reference_law
+from toolchain.reference import law_initial_state, law_state_layout, reference_law
 from toolchain.spec import parse_plant
-from toolchain.verify import (DOUBLE_RELATIVE_TOLERANCE, compile_controller, law_linearization,
-                              load_python_controller, noise_gains, run_controller, verify, write_fresh)
+from toolchain.simulate import simulate
+from toolchain.verify import (DOUBLE_RELATIVE_TOLERANCE, FLOAT_NOISE_REFUSED, FLOAT_NOISE_WARNING, compile_controller,
+                              law_linearization, load_python_controller, noise_gains, run_controller, verify,
+                              write_fresh)
 
 from conftest import PLANTS, ROOT
 
@@ -118,8 +120,35 @@ def test_reference_law_and_generated_code_agree_with_a_hand_computed_sequence(tm
     np.testing.assert_allclose(np.array(state).ravel()[layout.zhat], HAND_ZHAT, rtol=0, atol=1e-12)
     c = compile_controller(tmp_path / "generated", "hand", "double", tmp_path / "build")
     python = load_python_controller(tmp_path / "generated" / "hand.py")
-    for step in (c.step, python.step):
-        np.testing.assert_allclose(run_controller(step, HAND_Y, [1.0] * 4), HAND_U, rtol=0, atol=1e-12)
+    for controller in (c, python):
+        np.testing.assert_allclose(run_controller(controller, HAND_Y, [1.0] * 4), HAND_U, rtol=0, atol=1e-12)
+
+
+# The same law started at rest at y0 = 0.5 with u0 = 0.3 (zhat = (0.5, 0), u_{-1} = u_{-2} = 0.3, w 0):
+# k=0, y = r = 0.5: e = 0;  u = 0.3 + (1/2)(-0 - 0.5 - 0 + 0.5) = 0.3;  w = 0.5 (0 - 2 * 0.3 + 2 * 0.3) = 0
+#      zhat = (0.5, 0): nothing moves (bumpless)
+# k=1, y = 0.5, r = 1.5: e = 0;  u = u_{-1} + (1/2)(-0 - 0.5 + 1.5) = 0.8
+#      w = 0.5 (0 - 2 * 0.3 + 2 * 0.8) + 0 = 0.5;  zhat = (0.5 + 0.1 (0 + 0), 0 + 0.1 * 0.5) = (0.5, 0.05)
+# k=2, y = 0.5, r = 1.5: e = 0;  u = u_0 + (1/2)(-w_0 - 0.5 - 2 * 0.05 + 1.5) = 0.3 + 0.45 = 0.75
+HAND_START = (0.5, 0.3)
+HAND_START_R = [0.5, 1.5, 1.5]
+HAND_START_U = [0.3, 0.8, 0.75]
+
+
+@needs_gcc
+def test_the_start_at_rest_agrees_with_a_hand_computed_sequence(tmp_path):
+    plant = parse_plant(HAND, "hand.yaml")
+    design = write_fresh(plant, analyze(plant), tmp_path / "generated")
+    law, state, reference = reference_law(design), law_initial_state(design, *HAND_START), []
+    for r in HAND_START_R:
+        u, state = law(state, HAND_START[0], r)
+        reference.append(float(u))
+    np.testing.assert_allclose(reference, HAND_START_U, rtol=0, atol=1e-12)
+    c = compile_controller(tmp_path / "generated", "hand", "double", tmp_path / "build")
+    python = load_python_controller(tmp_path / "generated" / "hand.py")
+    for controller in (c, python):
+        u = run_controller(controller, [HAND_START[0]] * 3, HAND_START_R, HAND_START)
+        np.testing.assert_allclose(u, HAND_START_U, rtol=0, atol=1e-12)
 
 
 # ---------------------------------------------------------------- corrupted generated code
@@ -211,6 +240,88 @@ def test_float_tolerance_grows_with_the_run():
     long = verify(plant, analysis)
     assert short.passed and long.passed
     assert 1.3 < long.float_bound.sigma / short.float_bound.sigma < 2.5
+
+
+# ---------------------------------------------------------------- the float rounding noise against the input range
+
+def offset_spring(offset: float) -> str:
+    """The API's spring-mass example in float with its output read as p + c: the larger the offset c,
+    the larger every rounding of y (and of the observer's states), against the same input range [-10, 10]."""
+    return f"""\
+name: offset_spring
+states: [p, v]
+inputs: [u]
+outputs: [y]
+parameters: {{m: 2.0, k: 1.0, c: {offset}}}
+f: [v, -k/m*p]
+g: [0, 1/m]
+h: [p + c]
+design:
+  sample_time: 0.001
+  reference_model: {{poles: [-4, -5]}}
+  tdc: {{b_hat: 1.25, delay: 0.01}}
+  tdo: {{poles: [-100, -120], alpha: 0.8, delay: 0.001}}
+  input_limits: [-10, 10]
+  precision: float
+simulation:
+  duration: 2.0
+  reference: {{kind: step, value: {offset + 1}}}
+"""
+
+
+@needs_gcc
+def test_float_noise_that_is_a_sizeable_share_of_the_input_range_is_warned_of(tmp_path, capsys):
+    """At c = 100 the model predicts float rounding noise of 3.55 at u, 18 % of the input range 20 (the
+    float C really strays by 1.0, 5 %): verify passes, with a warning in its text and its JSON. At c = 0 it
+    predicts 0.18 %: no warning."""
+    for offset, warned in ((0.0, False), (100.0, True)):
+        path = tmp_path / f"spring_{offset:g}.yaml"
+        path.write_text(offset_spring(offset))
+        plant, analysis = load_and_analyze(path)
+        result = verify(plant, analysis)
+        assert result.passed and result.checks_passed
+        assert result.float_noise_share == pytest.approx(result.tolerance_c / 20.0, rel=1e-12)
+        assert (FLOAT_NOISE_WARNING < result.float_noise_share <= FLOAT_NOISE_REFUSED) is warned
+        assert bool(result.warnings) is warned
+        if warned:
+            assert 0.5 < result.max_abs_u_error_c < result.tolerance_c      # the noise is real, the model above it
+            assert main(["verify", str(path)]) == 0
+            text = capsys.readouterr().out
+            assert "warning: in float the rounding noise at u is predicted at up to 3.5" in text and "18%" in text
+            assert main(["verify", str(path), "--json"]) == 0
+            out = json.loads(capsys.readouterr().out)
+            assert out["warnings"] == list(result.warnings)
+            assert out["float_model"]["share_of_input_range"] == result.float_noise_share
+
+
+@needs_gcc
+def test_float_noise_over_half_the_input_range_refuses_float(tmp_path, capsys):
+    """At c = 400 the prediction is 14.1 at u, 70 % of the range: float is refused at design.precision, exit 2,
+    before anything is compiled; in double the same plant verifies."""
+    path = tmp_path / "spring.yaml"
+    path.write_text(offset_spring(400.0))
+    assert main(["verify", str(path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    line = offset_spring(400.0).splitlines().index("  precision: float") + 1
+    assert len(err) == 1 and err[0].startswith(f"iol-gen: error: {path}:{line}: design.precision: in float the "
+                                               f"rounding noise at u is predicted at up to 14.")
+    assert "70% of the input range 20" in err[0] and "use precision: double" in err[0]
+    path.write_text(offset_spring(400.0).replace("precision: float", "precision: double"))
+    assert main(["verify", str(path)]) == 0
+
+
+@needs_gcc
+def test_verify_compares_implementations_started_where_the_reference_started(tmp_path):
+    """The tank's loop starts at rest at y0 = 0.5 m with the pump's outflow: the C and Python started the
+    same way match the reference; the same code started from 0 (NAME_init, reset()) does not."""
+    plant, analysis = load_and_analyze("plants/tank_level.yaml")
+    result = verify(plant, analysis)
+    assert result.passed and result.start_output == 0.5 and result.start_input > 0.4
+    design = write_fresh(plant, analysis, tmp_path / "generated")
+    reference = simulate(plant, design, "tdo")
+    python = load_python_controller(tmp_path / "generated" / "tank_level.py")
+    from_zero = run_controller(python, reference.y_measured, reference.r)
+    assert np.max(np.abs(from_zero - reference.u)) > 1e3 * result.tolerance_python
 
 
 # ---------------------------------------------------------------- the paper study's measurements (make paper)

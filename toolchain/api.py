@@ -48,7 +48,7 @@ from .spec import plant_from_dict as _plant_from_dict
 from .tune import PidOptions, PidTuning, TuneOptions, Tuning, read_source
 from .tune import tune as _tune
 from .tune import tune_pid as _tune_pid
-from .verify import Verification, generated_step
+from .verify import Verification, generated_controller
 from .verify import verify as _verify
 
 IMPLEMENTATIONS = ("reference", "c", "python")
@@ -233,9 +233,10 @@ def simulate(plant: PlantSpec, *, controller: str = "tdo", implementation: str =
     analysis = _analysis_for(plant, analysis, limits)
     design = design_for(plant, analysis, force=True)
     with tempfile.TemporaryDirectory(prefix="iol-gen-simulate-") as scratch:
-        step = None if implementation == "reference" else \
-            generated_step(plant, analysis, implementation, Path(scratch))
-        result = _simulate(plant, design, controller, None, overrides, step=step, progress=progress)
+        code = None if implementation == "reference" else \
+            generated_controller(plant, analysis, implementation, Path(scratch))
+        result = _simulate(plant, design, controller, None, overrides, step=None if code is None else code.step,
+                           start=None if code is None else code.reset, progress=progress)
     run = {field.name: getattr(result, field.name) for field in fields(SimulationResult)}
     return Simulation(**run, plant=plant, design=design, plant_parameters=overrides,
                       implementation=implementation if controller == "tdo" else None)

@@ -29,7 +29,7 @@ from .simulate import (CONTROLLERS, MAX_STEPS, SimulationResult, plot_result, re
 from .spec import MAX_NOISE_AMPLITUDE, underflows
 from .terminal import EscapingStream, WriteFailed, json_text
 from .tune import tune, tune_pid, tuning_text, write_tuned
-from .verify import generated_step, verification_json, verification_text, verify
+from .verify import generated_controller, verification_json, verification_text, verify
 
 PROGRESS_AFTER_SECONDS = 2.0     # a run that takes longer reports its progress on stderr
 MAX_SECONDS = 1e6                # the largest --max-seconds (about 11 days; 0 is no limit at all)
@@ -312,6 +312,7 @@ def _summary_text(generation: Generation, out_dir: Path) -> str:
         f"{counts['divisions']} divisions (observer {counts['tdo_additions']} and {counts['tdo_multiplications']}; "
         f"the paper counts (3r+2) = {3 * r + 2} and (2r+3) = {2 * r + 3})",
         f"  state: {generation.summary['state_bytes']} bytes ({generation.design.precision})",
+        *([f"  note: {generation.start_note}"] if generation.start_note else []),
     ]) + "\n"
 
 
@@ -389,9 +390,10 @@ def _simulate(args: argparse.Namespace) -> int:
     sample_count(plant, design.sample_time, args.max_steps)      # before the generated code is built
     _note_failed_checks(design)
     with tempfile.TemporaryDirectory(prefix="iol-gen-simulate-") as scratch:
-        step = None if args.implementation == "reference" else \
-            generated_step(plant, analysis, args.implementation, Path(scratch))
-        result = simulate(plant, design, args.controller, args.noise, overrides, step=step,
+        code = None if args.implementation == "reference" else \
+            generated_controller(plant, analysis, args.implementation, Path(scratch))
+        result = simulate(plant, design, args.controller, args.noise, overrides,
+                          step=None if code is None else code.step, start=None if code is None else code.reset,
                           progress=_progress(f"simulating {plant.name}"), max_steps=args.max_steps)
     for option, path, write in (("--csv", args.csv, write_csv), ("--plot", args.plot, plot_result)):
         if path is not None:
@@ -420,7 +422,12 @@ def _simulation_text(name: str, result: SimulationResult, implementation: str, n
     lines = [f"simulate {name}: {which}, {result.samples} samples of {sample_time:g} s, "
              f"{noise_kind} measurement noise {noise:g}",
              f"  tracking y - y_m: rms {result.tracking_rms:.4g}, max {result.tracking_max:.4g}",
-             f"  final output {result.final_output:.6g}, largest |u| {result.max_abs_input:.4g}"]
+             f"  final output {result.final_output:.6g}, largest |u| {result.max_abs_input:.4g}",
+             f"  {'settled' if result.settled else 'NOT SETTLED'}: y - y_m swings by {result.settle_swing:.3g} over the "
+             f"last tenth of the run (settled: at most {result.settle_tolerance:.3g}, 1 % of the command's range)",
+             f"  input at a limit in {result.saturated_fraction:.1%} of the samples",
+             f"  started at rest at y0 = {result.start_output:.6g} with u0 = {result.start_input:.6g}"
+             + (f" ({result.start_note})" if result.start_note else "")]
     if result.diverged:
         lines.append(f"  DIVERGED at t = {result.t[-1]:.4g} s (the run stopped there)")
     return "\n".join(lines) + "\n"

@@ -6,13 +6,17 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from .analysis import Analysis, AnalysisLimits, analyze
-from .design import Design, DesignChecks, checks_json, make_design
+from .design import Design, DesignChecks, checks_json, json_number, make_design
 from .expr import Limits
 from .loop import plant_linearization
 from .lower import lower, operation_counts, state_bytes
 from .output import write_folder
+from .reference import output_function
 from .render import render
+from .simulate import steady_input
 from .spec import PlantSpec, load_plant
 
 
@@ -37,6 +41,26 @@ class Generation:
     def to_json(self) -> dict:
         """The summary (summary.json, `iol-gen generate --json`)."""
         return copy.deepcopy(self.summary)
+
+    @property
+    def start_note(self) -> str:
+        """What firmware must do to start the controller, when the operating point's output is not 0."""
+        start, name = self.summary["start"], self.plant.name
+        if start["output"] == 0:
+            return ""
+        held = (f"{start['input']:.6g} at the operating point" if start["input"] is not None else
+                "the operating point is not an equilibrium of the design model: the input that holds it where it starts")
+        return (f"the output is {start['output']:.6g} at the operating point, not 0: firmware must start the controller "
+                f"with {name}_init_at(&state, y, u0) (Python: Controller.reset(y, u0)), y the measured output and u0 "
+                f"the input that holds the plant there ({held}); {name}_init starts it at y = 0, u = 0 and kicks the "
+                f"actuator")
+
+
+def operating_start(plant: PlantSpec) -> dict:
+    """The bumpless start at the operating point (summary.json's "start"): the design model's output h(x0)
+    and its steady-state input there (None where no constant input holds x0)."""
+    x0 = np.array(plant.x0, dtype=float)
+    return {"output": json_number(float(output_function(plant)(x0))), "input": steady_input(plant, x0)}
 
 
 def load_and_analyze(path: str | Path, limits: Limits = Limits(),
@@ -77,6 +101,7 @@ def generate(plant: PlantSpec, analysis: Analysis, templates_dir: Path | None = 
         "operations_per_step": counts,
         "state_bytes": state_bytes(spec),
         "checks": checks_json(design),
+        "start": operating_start(plant),
     }
     files = {**files, "summary.json": json.dumps(summary, indent=2, sort_keys=True) + "\n"}
     return Generation(plant, analysis, design, files, summary)

@@ -257,8 +257,8 @@ def law_state_layout(design: Design) -> LawStateLayout:
 def reference_law(design: Design) -> ca.Function:
     """casadi Function 'tdc_tdo_law'(state, y, r) -> (u, next_state): one sample of ERRATA.md.
 
-    The initial state is all zeros (observer and delay lines at 0). A non-finite y or r leaves
-    the state unchanged and returns the last applied input.
+    The initial state is law_initial_state (all zeros: observer and delay lines at 0, or at rest
+    at y0 with u0 held). A non-finite y or r leaves the state unchanged and returns the last applied input.
     """
     layout = law_state_layout(design)
     r_deg, d, ds = design.relative_degree, design.tdc_delay_samples, design.tdo_delay_samples
@@ -290,6 +290,22 @@ def reference_law(design: Design) -> ca.Function:
     next_state = ca.if_else(finite, shifted, state)
     return ca.Function("tdc_tdo_law", [state, y, r], [u_out, next_state],
                        ["state", "y", "r"], ["u", "next_state"])
+
+
+def law_initial_state(design: Design, y0: float, u0: float) -> np.ndarray:
+    """The state of reference_law at rest at the output y0 with the input u0 held (the generated
+    NAME_init_at): zhat = (y0, 0, ..., 0), every earlier u (and the last applied one) u0 clipped to
+    the input limits, every earlier w 0. A y0 or u0 that is not finite counts as 0. (0, 0) gives
+    the all-zero state."""
+    layout = law_state_layout(design)
+    y0, u0 = (float(v) if np.isfinite(v) else 0.0 for v in (y0, u0))
+    if design.input_limits is not None:
+        u0 = min(max(u0, design.input_limits[0]), design.input_limits[1])
+    state = np.zeros(layout.size)
+    state[layout.zhat.start] = y0
+    state[layout.u_history] = u0
+    state[layout.last_input] = u0
+    return state
 
 
 # ---------------------------------------------------------------- the reference model

@@ -6,8 +6,13 @@ the generated C or Python, plugs in as `step(y, r) -> u`.
 
 Conventions: samples k = 0 .. N-1 at t_k = k Ts, N = round(duration / Ts). At each sample the
 output y(t_k) = h(x(t_k)) is measured (plus noise), u_k is computed and held over [t_k, t_k+1).
-The loop has diverged when u or a state is non-finite or exceeds DIVERGENCE_FACTOR * (1 + |r|),
+The loop has diverged when u or a state is non-finite or exceeds DIVERGENCE_FACTOR * (1 + max |r|),
 or when the integrator fails; the run then stops and the result says so (it never raises).
+
+The start is bumpless: every controller starts at rest at the initial output y0 = h(x(0)) with the
+steady-state input u0 of the initial state (f(x0) + g(x0) u0 = 0 on the design model, least squares;
+u0 = 0, and the result says why, where no constant input holds x0). The command r_k (`command`)
+starts from y0 too, and the reference model y_m from y0 at rest follows the same r_k.
 """
 from __future__ import annotations
 
@@ -23,15 +28,20 @@ import numpy as np
 
 from .design import Design, json_number
 from .output import write_file
-from .reference import (law_state_layout, make_integrator, output_function, reference_law,
-                        reference_model_response)
-from .spec import PidSpec, PlantSpec
+from .loop import EQUILIBRIUM_TOLERANCE
+from .reference import (law_initial_state, law_state_layout, make_integrator, output_function, plant_function,
+                        reference_law, reference_model_response)
+from .spec import PidSpec, PlantSpec, SimulationSpec
 
 DIVERGENCE_FACTOR = 1e6
+SETTLE_WINDOW = 0.1        # settled: y - y_m over the last tenth of the run ...
+SETTLE_SWING = 0.01        # ... swings (max - min) by at most 1 % of the command's range
+AT_LIMIT = 1e-6            # u within this share of max(high - low, |limit|) of a limit is at it
+TIME_SLACK = 1e-9          # of a sample: a command time that close to t_k counts as reached at t_k
 MAX_STEPS = 1_000_000      # integration steps of one run: samples x substeps (rk4), samples (cvodes)
 CONTROLLERS = ("tdo", "numdiff", "pid")
 CONTRACT_KEYS = ("controller", "diverged", "tracking_rms", "tracking_max", "final_output",
-                 "max_abs_input", "samples")
+                 "max_abs_input", "samples", "settled", "saturated_fraction")
 
 
 @dataclass(frozen=True, eq=False)
@@ -44,6 +54,13 @@ class SimulationResult:
     final_output: float          # y at the last sample run
     max_abs_input: float
     samples: int
+    settled: bool                # not diverged, and settle_swing <= settle_tolerance
+    settle_swing: float          # max - min of y - y_m over the last tenth of the run
+    settle_tolerance: float      # 1 % of the command's range (of |y0| for a command that does not move)
+    saturated_fraction: float    # share of the samples with u at an input limit (design or actuator)
+    start_output: float          # y0: the controller started at rest there ...
+    start_input: float           # ... with u0 held (0 where the initial state has no steady-state input)
+    start_note: str              # why u0 is 0, or ""
     t: np.ndarray                # (N,) [s]
     r: np.ndarray                # (N,) command
     y: np.ndarray                # (N,) true output h(x)
@@ -58,8 +75,12 @@ class SimulationResult:
 
 
 class _Controller:
-    """One sample of a discrete controller; `estimates` holds its last y, y', ..., y^(r) estimates."""
+    """One sample of a discrete controller; `estimates` holds its last y, y', ..., y^(r) estimates.
+    `start(y0, u0)`, before the first sample, puts it at rest at the output y0 with the input u0."""
     estimates: tuple[float, ...] = ()
+
+    def start(self, y0: float, u0: float) -> None:
+        raise NotImplementedError
 
     def step(self, y: float, r: float) -> float:
         raise NotImplementedError
@@ -69,9 +90,13 @@ class _ReferenceTdo(_Controller):
     """The CasADi reference law; estimates (zhat_1 .. zhat_r at k, w_k)."""
 
     def __init__(self, design: Design):
+        self.design = design
         self.law = reference_law(design)
         self.layout = law_state_layout(design)
         self.state = np.zeros(self.layout.size)
+
+    def start(self, y0: float, u0: float) -> None:
+        self.state = law_initial_state(self.design, y0, u0)
 
     def step(self, y: float, r: float) -> float:
         u, next_state = self.law(self.state, y, r)
@@ -102,7 +127,8 @@ class _NumericalDifferentiation(_Controller):
 
     v_0 = LowPass(y); v_i = LowPass((v_{i-1,k} - v_{i-1,k-1}) / Ts) for i = 1 .. r: each order
     differentiates the filtered signal of the previous one; v_r,k-d plays the role of w_{k-d}.
-    The filters start at rest at the first measurement (the plant is taken as at rest there).
+    The filters start at rest at the first measurement (the plant is taken as at rest there), the
+    delay line of u holding u0.
     """
 
     def __init__(self, design: Design, cutoff: float):
@@ -112,6 +138,9 @@ class _NumericalDifferentiation(_Controller):
         self.previous: list[float] = []                          # v_{i,k-1}, i = 0 .. r-1
         self.u_past = [0.0] * design.tdc_delay_samples           # u_past[j] = u_{k-1-j}
         self.top_past = [0.0] * design.tdc_delay_samples         # v_r at k-1-j
+
+    def start(self, y0: float, u0: float) -> None:
+        self.u_past = [_clip(u0, self.design.input_limits)] * self.design.tdc_delay_samples
 
     def step(self, y: float, r: float) -> float:
         design = self.design
@@ -133,7 +162,8 @@ class _NumericalDifferentiation(_Controller):
 
 
 class _Pid(_Controller):
-    """u = kp e + ki sum(e) Ts + kd LowPass(backward difference of e), e = r - y; clipped, no anti-windup."""
+    """u = kp e + ki sum(e) Ts + kd LowPass(backward difference of e), e = r - y; clipped, no anti-windup.
+    Started at u0: the integral holds u0 / ki (a PID without integral action cannot hold u0 at e = 0)."""
 
     def __init__(self, pid: PidSpec, sample_time: float, input_limits: tuple[float, float] | None):
         self.pid = pid
@@ -142,6 +172,9 @@ class _Pid(_Controller):
         self.filter = _LowPass(pid.cutoff, sample_time)
         self.integral = 0.0
         self.last_error: float | None = None
+
+    def start(self, y0: float, u0: float) -> None:
+        self.integral = u0 / self.pid.ki if self.pid.ki else 0.0
 
     def step(self, y: float, r: float) -> float:
         error = r - y
@@ -154,8 +187,13 @@ class _Pid(_Controller):
 
 
 class _External(_Controller):
-    def __init__(self, step: Callable[[float, float], float]):
+    def __init__(self, step: Callable[[float, float], float], start: Callable[[float, float], None] | None):
         self._step = step
+        self._start = start
+
+    def start(self, y0: float, u0: float) -> None:
+        if self._start is not None:
+            self._start(y0, u0)
 
     def step(self, y: float, r: float) -> float:
         return float(self._step(y, r))
@@ -211,6 +249,71 @@ def initial_state(plant: PlantSpec) -> np.ndarray:
     return np.array([given.get(s.name, plant.operating_point[s]) for s in plant.states], dtype=float)
 
 
+def steady_input(plant: PlantSpec, x: np.ndarray) -> float | None:
+    """The u with f(x) + g(x) u = 0 on the design model (least squares, then checked to
+    EQUILIBRIUM_TOLERANCE of the size of the terms); None where no constant input holds x at rest."""
+    xs, us = ca.SX.sym("x", len(plant.states)), ca.SX.sym("u")
+    xdot = plant_function(plant)(xs, us)
+    f, g = (np.array(m, dtype=float).ravel()
+            for m in ca.Function("affine", [xs], [ca.substitute(xdot, us, 0), ca.jacobian(xdot, us)])(x))
+    if not (np.all(np.isfinite(f)) and np.all(np.isfinite(g))):
+        return None
+    u = 0.0 - float(g @ f / (g @ g)) if g @ g > 0 else 0.0           # 0.0 - : no -0.0 at f = 0
+    at_rest = np.linalg.norm(f + g * u) <= EQUILIBRIUM_TOLERANCE * (np.linalg.norm(f) + np.linalg.norm(g) * abs(u))
+    return u if at_rest else None
+
+
+def command(simulation: SimulationSpec, sample_time: float, samples: int, y0: float) -> np.ndarray:
+    """r_k at t_k = k Ts for simulation.reference, starting from the initial output y0:
+    step: y0 before `time`, `value` from then on; ramp: y0 + slope t; sine: y0 + A sin(2 pi f t);
+    square: y0 + A over the first half of each period, y0 - A over the second; samples: the value of
+    the CSV's last row with t_i <= t_k (zero-order hold; the last value after the last row)."""
+    t = np.arange(samples) * sample_time
+    reached = t + TIME_SLACK * sample_time
+    kind, amplitude = simulation.reference_kind, simulation.reference_amplitude
+    if kind == "step":
+        return np.where(reached >= simulation.reference_time, simulation.reference_value, y0)
+    if kind == "ramp":
+        return y0 + simulation.reference_slope * t
+    if kind == "sine":
+        return y0 + amplitude * np.sin(2.0 * np.pi * simulation.reference_frequency * t)
+    if kind == "square":
+        first_half = np.mod(reached, simulation.reference_period) < simulation.reference_period / 2.0
+        return y0 + np.where(first_half, amplitude, -amplitude)
+    times, values = (np.array(column) for column in zip(*simulation.reference_samples))
+    return values[np.searchsorted(times, reached, side="right") - 1]
+
+
+def command_range(simulation: SimulationSpec, y0: float) -> float:
+    """How far the command moves: |value - y0| (step), |slope| duration (ramp), 2 |A| (sine, square),
+    max - min of the CSV's values (samples)."""
+    kind = simulation.reference_kind
+    if kind == "step":
+        return abs(simulation.reference_value - y0)
+    if kind == "ramp":
+        return abs(simulation.reference_slope) * simulation.duration
+    if kind in ("sine", "square"):
+        return 2.0 * abs(simulation.reference_amplitude)
+    return float(np.ptp([r for _, r in simulation.reference_samples]))
+
+
+def tail_swing(error: np.ndarray) -> float:
+    """max - min of y - y_m over the last SETTLE_WINDOW of the run (at least two samples); inf where it
+    is not finite there."""
+    tail = error[-max(2, math.ceil(SETTLE_WINDOW * len(error))):]
+    return float(np.ptp(tail)) if len(tail) and np.all(np.isfinite(tail)) else math.inf
+
+
+def saturated_fraction(u: np.ndarray, limits: Sequence[tuple[float, float]]) -> float:
+    """The share of the samples where u is at (or beyond) one of the `limits`, within AT_LIMIT (a float
+    build's rounded limit counts; beyond an actuator's limit the applied input is at it)."""
+    at_limit = np.zeros(len(u), dtype=bool)
+    for low, high in limits:
+        slack = AT_LIMIT * max(high - low, abs(low), abs(high))
+        at_limit |= (u <= low + slack) | (u >= high - slack)
+    return float(np.mean(at_limit)) if len(u) else 0.0
+
+
 def sample_count(plant: PlantSpec, sample_time: float, max_steps: int = MAX_STEPS) -> int:
     """The samples of simulation.duration, N = round(duration / Ts), checked against the bound on the
     run's work: N x simulation.substeps RK4 steps (N CVODES calls) at most `max_steps`. The trajectory
@@ -233,11 +336,13 @@ def sample_count(plant: PlantSpec, sample_time: float, max_steps: int = MAX_STEP
 def simulate(plant: PlantSpec, design: Design, controller: str = "tdo", noise_amplitude: float | None = None,
              parameter_overrides: Mapping[str, float] | None = None,
              step: Callable[[float, float], float] | None = None,
-             progress: Callable[[float], None] | None = None, max_steps: int = MAX_STEPS) -> SimulationResult:
+             progress: Callable[[float], None] | None = None, max_steps: int = MAX_STEPS,
+             start: Callable[[float, float], None] | None = None) -> SimulationResult:
     """Run the closed loop over simulation.duration.
 
     `controller` names the run and picks the built-in law; `step(y, r) -> u`, when given, is used
-    instead (the generated C or Python). `noise_amplitude` overrides simulation.noise.amplitude;
+    instead (the generated C or Python), and `start(y0, u0)`, when given, is called before its first
+    sample (the generated NAME_init_at, Controller.reset). `noise_amplitude` overrides simulation.noise.amplitude;
     `parameter_overrides` (name -> value) change the simulated plant only: model mismatch.
     `max_steps` bounds the work (`sample_count`); a longer run is a PlantError before it starts.
     """
@@ -247,16 +352,22 @@ def simulate(plant: PlantSpec, design: Design, controller: str = "tdo", noise_am
     if simulation is None:
         raise plant.error("simulation", "simulating needs the simulation block (duration, ...)")
     samples = sample_count(plant, design.sample_time, max_steps)
-    law = _External(step) if step is not None else _controller(plant, design, controller)
+    law = _External(step, start) if step is not None else _controller(plant, design, controller)
     sample = _sampler(plant, design.sample_time, simulation.integrator, simulation.substeps, parameter_overrides)
 
     amplitude = simulation.noise_amplitude if noise_amplitude is None else noise_amplitude
     noise = _noise(simulation.noise_kind, amplitude, simulation.noise_seed, samples)
-    command = simulation.reference_value
-    bound = DIVERGENCE_FACTOR * (1.0 + abs(command))
 
     x = initial_state(plant)
     y = float(output_function(plant, parameter_overrides, simulated=True)(x))
+    u0 = steady_input(plant, x)
+    start_note = "" if u0 is not None else ("the initial state is not an equilibrium of the design model (no "
+                                            "constant input holds it): the controller starts with u0 = 0")
+    start_input = 0.0 if u0 is None else u0
+    law.start(y, start_input)
+    r = command(simulation, design.sample_time, samples, y)
+    with np.errstate(invalid="ignore"):
+        bound = DIVERGENCE_FACTOR * (1.0 + float(np.max(np.abs(r))))
     quantize = _quantizer(simulation.plant.quantization if simulation.plant is not None else None)
     xs = np.empty((samples, len(plant.states)))                # allocated once: the run's memory is known
     ys, measured, us = np.empty(samples), np.empty(samples), np.empty(samples)
@@ -268,7 +379,7 @@ def simulate(plant: PlantSpec, design: Design, controller: str = "tdo", noise_am
         if progress is not None and k % report_every == 0:
             progress(k / samples)
         y_measured = quantize(y + noise[k])
-        u = law.step(y_measured, command)
+        u = law.step(y_measured, float(r[k]))
         if estimates is None:
             estimates = np.empty((samples, len(law.estimates)))
         xs[k], ys[k], measured[k], us[k], estimates[k] = x, y, y_measured, u, law.estimates
@@ -289,17 +400,24 @@ def simulate(plant: PlantSpec, design: Design, controller: str = "tdo", noise_am
         progress(1.0)
 
     t = np.arange(run) * design.sample_time
-    r = np.full(run, command)
+    r = r[:run]
     y = ys[:run]
     u = us[:run]
     with np.errstate(over="ignore", invalid="ignore"):          # a diverged run's numbers may overflow
         y_m = reference_model_response(design, r, y[0])
         error = y - y_m
         tracking_rms, tracking_max = float(np.sqrt(np.mean(error ** 2))), float(np.max(np.abs(error)))
+        swing = tail_swing(error)
+    tolerance = SETTLE_SWING * (command_range(simulation, y[0]) or abs(y[0]))    # no range (a step to y0): of y0
+    limits = [pair for pair in (design.input_limits, simulation.plant.input_limits if simulation.plant else None)
+              if pair is not None]
     return SimulationResult(
         controller=controller, diverged=diverged,
         tracking_rms=tracking_rms, tracking_max=tracking_max,
         final_output=float(y[-1]), max_abs_input=float(np.max(np.abs(u))), samples=run,
+        settled=not diverged and swing <= tolerance, settle_swing=swing, settle_tolerance=tolerance,
+        saturated_fraction=saturated_fraction(u, limits),
+        start_output=float(y[0]), start_input=start_input, start_note=start_note,
         t=t, r=r, y=y, y_measured=measured[:run], y_m=y_m, u=u,
         x=xs[:run], derivative_estimates=estimates[:run],
         state_names=tuple(s.name for s in plant.states), output_name=plant.outputs[0],
@@ -319,6 +437,8 @@ def result_json(result: SimulationResult) -> dict:
         "final_output": json_number(result.final_output),
         "max_abs_input": json_number(result.max_abs_input),
         "samples": int(result.samples),
+        "settled": bool(result.settled),
+        "saturated_fraction": float(result.saturated_fraction),
     }
 
 
@@ -359,6 +479,7 @@ def plot_result(results: SimulationResult | Sequence[SimulationResult], path: st
     FigureCanvasAgg(figure)
     axes = figure.subplots(panels, 1, sharex=True, squeeze=False)[:, 0]
 
+    axes[0].plot(first.t, first.r, color="0.6", linewidth=0.8, label="r (command)")
     axes[0].plot(first.t, first.y_m, "k--", label=f"{out}_m (reference model)")
     for run in runs:
         axes[0].plot(run.t, run.y, label=f"{out} ({run.controller})")

@@ -33,6 +33,14 @@ MAX_NESTING = 50
 MAX_FILE_BYTES = 1_000_000
 MAX_NOISE_AMPLITUDE = DOUBLE_MAX / 2   # uniform noise spans [-A, A]: 2 A must be a double
 MAX_SUBSTEPS = 1000              # RK4 steps per sample; they are written out in one CasADi expression
+MAX_REFERENCE_FILE_BYTES = 10_000_000   # the CSV of a samples reference (some 500,000 rows)
+REFERENCE_KEYS = {               # simulation.reference: the keys of each kind, and those it requires
+    "step": (("kind", "value", "time"), ()),
+    "ramp": (("kind", "slope"), ("slope",)),
+    "sine": (("kind", "amplitude", "frequency"), ("amplitude", "frequency")),
+    "square": (("kind", "amplitude", "period"), ("amplitude", "period")),
+    "samples": (("kind", "file"), ("file",)),
+}
 MAX_YAML_INTEGER_DIGITS = 4000   # Python cannot print a whole number of more than 4300 digits
 _HUGE_INTEGER = 10 ** MAX_YAML_INTEGER_DIGITS
 TOP_KEYS = ("name", "description", "states", "inputs", "outputs", "parameters", "f", "g", "h",
@@ -115,6 +123,14 @@ class SimulationSpec:
     integrator: str
     substeps: int
     plant: TruePlantSpec | None = None
+    # the command's other numbers (simulation.reference; reference_value is the step's value):
+    reference_time: float = 0.0            # step: when r steps from y(0) to the value [s]
+    reference_slope: float = 0.0           # ramp: r = y(0) + slope t [unit of y / s]
+    reference_amplitude: float = 0.0       # sine: y(0) + A sin(2 pi f t); square: y(0) +- A
+    reference_frequency: float = 0.0       # sine [Hz]
+    reference_period: float = 0.0          # square [s]: + A for the first half of each period
+    reference_file: str | None = None      # samples: the CSV as the plant file names it
+    reference_samples: tuple[tuple[float, float], ...] = ()   # samples: its rows (t, r), t increasing
 
 
 @dataclass(frozen=True)
@@ -611,12 +627,7 @@ def _simulation(rd: _Reader, raw: Any, states: tuple[str, ...]) -> SimulationSpe
     duration = rd.number(raw["duration"], "simulation.duration", positive=True)
     initial = rd.mapping(raw.get("initial_state") or {}, "simulation.initial_state", states)
     initial_state = {s: rd.number(v, f"simulation.initial_state.{s}") for s, v in initial.items()}
-    ref = rd.mapping(raw.get("reference") or {"kind": "step", "value": 1.0}, "simulation.reference",
-                     ("kind", "value"))
-    kind = ref.get("kind", "step")
-    if kind != "step":
-        raise rd.error("simulation.reference.kind", f"must be step, got {kind!r}")
-    value = rd.number(ref.get("value", 1.0), "simulation.reference.value")
+    reference = _reference(rd, raw.get("reference") or {"kind": "step", "value": 1.0})
     noise = rd.mapping(raw.get("noise") or {}, "simulation.noise", ("kind", "amplitude", "seed"))
     noise_kind = noise.get("kind", "uniform")
     if noise_kind not in ("uniform", "gaussian"):
@@ -630,9 +641,96 @@ def _simulation(rd: _Reader, raw: Any, states: tuple[str, ...]) -> SimulationSpe
     if integrator not in ("cvodes", "rk4"):
         raise rd.error("simulation.integrator", f"must be cvodes or rk4, got {integrator!r}")
     substeps = rd.integer(raw.get("substeps", 10), "simulation.substeps", 1, MAX_SUBSTEPS)
-    return SimulationSpec(duration=duration, initial_state=initial_state, reference_kind=kind,
-                          reference_value=value, noise_kind=noise_kind, noise_amplitude=amplitude,
-                          noise_seed=seed, integrator=integrator, substeps=substeps)
+    return SimulationSpec(duration=duration, initial_state=initial_state, noise_kind=noise_kind,
+                          noise_amplitude=amplitude, noise_seed=seed, integrator=integrator, substeps=substeps,
+                          **reference)
+
+
+def _reference(rd: _Reader, raw: Any) -> dict[str, Any]:
+    """simulation.reference -> the SimulationSpec fields of the command (reference_kind, ...)."""
+    key = "simulation.reference"
+    if not isinstance(raw, dict):
+        raise rd.error(key, f"must be a mapping with keys kind, and the kind's own; got {_kind(raw)}")
+    kind = raw.get("kind", "step")
+    if kind not in REFERENCE_KEYS:
+        raise rd.error(f"{key}.kind", f"must be one of {', '.join(REFERENCE_KEYS)}, got {_kind(kind)}")
+    allowed, required = REFERENCE_KEYS[kind]
+    for name in raw:
+        if name not in allowed:
+            owners = [other for other, (keys, _) in REFERENCE_KEYS.items() if name in keys]
+            hint = f" (a key of {' and '.join(owners)})" if owners else ""
+            raise rd.error(f"{key}.{name}", f"unknown key {name!r} for a {kind} reference{hint}; "
+                                            f"a {kind} has {', '.join(allowed)}")
+    for name in required:
+        if name not in raw:
+            raise rd.error(key, f"a {kind} reference needs {', '.join(required)}; {name!r} is missing")
+    out: dict[str, Any] = {"reference_kind": kind, "reference_value": 0.0}
+    if kind == "step":
+        out["reference_value"] = rd.number(raw.get("value", 1.0), f"{key}.value")
+        out["reference_time"] = rd.number(raw.get("time", 0.0), f"{key}.time")
+        if out["reference_time"] < 0:
+            raise rd.error(f"{key}.time", f"must be >= 0 (the run starts at t = 0), got {out['reference_time']:g}")
+    elif kind == "ramp":
+        out["reference_slope"] = rd.number(raw["slope"], f"{key}.slope")
+    elif kind == "sine":
+        out["reference_amplitude"] = rd.number(raw["amplitude"], f"{key}.amplitude")
+        out["reference_frequency"] = rd.number(raw["frequency"], f"{key}.frequency", positive=True)
+    elif kind == "square":
+        out["reference_amplitude"] = rd.number(raw["amplitude"], f"{key}.amplitude")
+        out["reference_period"] = rd.number(raw["period"], f"{key}.period", positive=True)
+    else:
+        out["reference_file"] = raw["file"]
+        out["reference_samples"] = _reference_samples(rd, raw["file"], f"{key}.file")
+    return out
+
+
+def _reference_samples(rd: _Reader, name: Any, key: str) -> tuple[tuple[float, float], ...]:
+    """The rows (t, r) of the CSV `name` (relative to the plant file's folder): a regular file of at most
+    MAX_REFERENCE_FILE_BYTES, UTF-8, one `t, r` pair a line, optionally a header line first; every number
+    finite, t increasing, the first t at most 0. Errors are at `key`, naming the CSV's own line."""
+    if not isinstance(name, str) or not name.strip():
+        raise rd.error(key, f"must be the name of a CSV file of t, r rows, got {_kind(name)}")
+    path = Path(rd.file).parent / name
+    try:
+        raw = read_bounded(path, MAX_REFERENCE_FILE_BYTES, name)
+        text = raw.decode("utf-8")
+    except PlantError as exc:
+        raise rd.error(key, f"{name}: {exc.message.replace('a plant file', 'a reference file')}") from None
+    except UnicodeDecodeError as exc:
+        raise rd.error(key, f"{name}: not UTF-8 text (byte {exc.start})") from None
+    rows: list[tuple[float, float]] = []
+    for number, line in enumerate(text.splitlines(), start=1):
+        fields = [part.strip() for part in line.split(",")]
+        if fields == [""]:
+            continue
+        where = f"{name} line {number}"
+        if len(fields) != 2:
+            raise rd.error(key, f"{where}: {len(fields)} fields; each line is t, r")
+        if not rows and not any(DECIMAL.match(part) for part in fields):
+            continue                                                # a header: t, r
+        t, r = (_csv_number(rd, key, where, label, part) for label, part in zip(("t", "r"), fields))
+        if rows and not t > rows[-1][0]:
+            raise rd.error(key, f"{where}: t = {t:g} does not come after the line before (t = {rows[-1][0]:g}); "
+                                f"t must increase")
+        rows.append((t, r))
+    if not rows:
+        raise rd.error(key, f"{name}: no t, r rows")
+    if rows[0][0] > 0:
+        raise rd.error(key, f"{name}: the first t is {rows[0][0]:g}; the command must be given from t = 0 on "
+                            f"(a first row at t <= 0)")
+    return tuple(rows)
+
+
+def _csv_number(rd: _Reader, key: str, where: str, label: str, text: str) -> float:
+    """One number of the reference CSV, finite and a double."""
+    if not DECIMAL.match(text):
+        raise rd.error(key, f"{where}: {label} = {text!r} is not a number")
+    value = float(text)
+    if math.isinf(value):
+        raise rd.error(key, f"{where}: {label} = {text} is beyond the range of a double (about 1.8e308)")
+    if underflows(text, value) or (value and abs(value) < DOUBLE_MIN):
+        raise rd.error(key, f"{where}: {label} = {text} is below the range of a double (about 2.2e-308)")
+    return value
 
 
 def _true_plant(rd: _Reader, raw: Any, states: tuple[str, ...], inputs: tuple[str, ...],
@@ -722,12 +820,23 @@ def simulation_block(simulation: SimulationSpec) -> dict:
     return {
         "duration": simulation.duration,
         "initial_state": dict(simulation.initial_state),
-        "reference": {"kind": simulation.reference_kind, "value": simulation.reference_value},
+        "reference": reference_block(simulation),
         "noise": {"kind": simulation.noise_kind, "amplitude": simulation.noise_amplitude,
                   "seed": simulation.noise_seed},
         "integrator": simulation.integrator,
         "substeps": simulation.substeps,
     }
+
+
+def reference_block(simulation: SimulationSpec) -> dict:
+    """simulation.reference in the plant file's form: the kind and its own keys (a step's time when not 0)."""
+    kind = simulation.reference_kind
+    keys = {"step": {"value": simulation.reference_value, "time": simulation.reference_time or None},
+            "ramp": {"slope": simulation.reference_slope},
+            "sine": {"amplitude": simulation.reference_amplitude, "frequency": simulation.reference_frequency},
+            "square": {"amplitude": simulation.reference_amplitude, "period": simulation.reference_period},
+            "samples": {"file": simulation.reference_file}}[kind]
+    return _given(kind=kind, **keys)
 
 
 def with_blocks(plant: PlantSpec, design: Mapping | None, simulation: Mapping | None,

@@ -26,7 +26,7 @@ import subprocess
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Sequence
 
 import casadi as ca
 import numpy as np
@@ -40,6 +40,8 @@ from .simulate import MAX_STEPS, SimulationResult, sample_count, simulate
 from .spec import PlantSpec
 
 DOUBLE_RELATIVE_TOLERANCE = 1e-9        # of the largest |u_ref|: double arithmetic
+FLOAT_NOISE_WARNING = 0.10              # float rounding noise at u (the tolerance) over this share of the
+FLOAT_NOISE_REFUSED = 0.50              # input range: a warning; over this, float is refused
 FLOAT_UNIT_ROUNDOFF = 2.0 ** -24        # IEEE single, round to nearest
 CONFIDENCE = 6.0                        # standard deviations of the rounding-noise model
 C_FLAGS = ("-std=c99", "-O2", "-ffp-contract=off", "-fPIC", "-shared")
@@ -159,7 +161,8 @@ def check_compiler(compiler: Sequence[str], build_dir: Path) -> None:
 # ---------------------------------------------------------------- loading the generated code
 
 class CompiledController:
-    """The generated C step in a shared library, loaded with ctypes: `step(y, r) -> u`.
+    """The generated C in a shared library, loaded with ctypes: `step(y, r) -> u`, and `reset(y0, u0)`
+    (NAME_init_at); it starts as NAME_init leaves it.
 
     The state is a byte buffer of sizeof(NAME_state_t), which a two-line helper compiled beside the
     generated file reports (the generated files are not touched).
@@ -170,6 +173,7 @@ class CompiledController:
             lib = ctypes.CDLL(str(library))
             state_size, real_size = lib.iolgen_verify_state_size, lib.iolgen_verify_real_size
             self._init = getattr(lib, f"{name}_init")
+            self._init_at = getattr(lib, f"{name}_init_at")
             self._step = getattr(lib, f"{name}_step")
         except (OSError, AttributeError) as exc:    # the probe's library loaded from here: the code's fault
             raise GeneratedCodeError(f"the compiled C cannot be loaded: {exc}") from None
@@ -180,9 +184,13 @@ class CompiledController:
             raise GeneratedCodeError(f"{name}_real_t has {real_bytes} bytes, but the design says "
                                      f"precision: {precision} ({REAL_BYTES[precision]} bytes)")
         self._init.argtypes, self._init.restype = [ctypes.c_void_p], None
+        self._init_at.argtypes, self._init_at.restype = [ctypes.c_void_p, real, real], None
         self._step.argtypes, self._step.restype = [ctypes.c_void_p, real, real], real
         self._state = ctypes.create_string_buffer(state_size())
         self._init(self._state)
+
+    def reset(self, y0: float = 0.0, u0: float = 0.0) -> None:
+        self._init_at(self._state, y0, u0)
 
     def step(self, y: float, r: float) -> float:
         return float(self._step(self._state, y, r))
@@ -231,28 +239,30 @@ def write_fresh(plant: PlantSpec, analysis: Analysis, folder: Path) -> Design:
     return generation.design
 
 
-def generated_step(plant: PlantSpec, analysis: Analysis, language: str, build_dir: Path,
-                   compiler: str | Sequence[str] | None = None) -> Callable[[float, float], float]:
-    """`step(y, r) -> u` of freshly generated code: 'c' (compiled, loaded with ctypes) or 'python'."""
+def generated_controller(plant: PlantSpec, analysis: Analysis, language: str, build_dir: Path,
+                         compiler: str | Sequence[str] | None = None):
+    """Freshly generated code as a controller with `step(y, r) -> u` and `reset(y0, u0)`: 'c'
+    (compiled, loaded with ctypes) or 'python'."""
     source_dir = Path(build_dir) / "generated"
     design = write_fresh(plant, analysis, source_dir)
     if language == "c":
         try:
-            return compile_controller(source_dir, plant.name, design.precision, Path(build_dir) / "build",
-                                      compiler).step
+            return compile_controller(source_dir, plant.name, design.precision, Path(build_dir) / "build", compiler)
         except CompilerError as exc:
             raise exc.located(plant.file) from None
     if language == "python":
-        return load_python_controller(source_dir / f"{plant.name}.py").step
+        return load_python_controller(source_dir / f"{plant.name}.py")
     raise ValueError(f"language must be 'c' or 'python', got {language!r}")
 
 
-def run_controller(step: Callable[[float, float], float], ys: Sequence[float], rs: Sequence[float]) -> np.ndarray:
-    """u_k = step(y_k, r_k) for the whole sequence."""
+def run_controller(controller, ys: Sequence[float], rs: Sequence[float],
+                   start: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+    """`controller.reset(*start)`, then u_k = controller.step(y_k, r_k) for the whole sequence."""
     try:
-        return np.array([step(float(y), float(r)) for y, r in zip(ys, rs)], dtype=float)
+        controller.reset(*start)
+        return np.array([controller.step(float(y), float(r)) for y, r in zip(ys, rs)], dtype=float)
     except Exception as exc:
-        raise GeneratedCodeError(f"the step fails: {type(exc).__name__}: {exc}") from None
+        raise GeneratedCodeError(f"the code fails: {type(exc).__name__}: {exc}") from None
 
 
 # ---------------------------------------------------------------- the float tolerance
@@ -364,6 +374,11 @@ class Verification:
     tolerance_c: float
     tolerance_python: float
     float_bound: FloatBound | None  # the model behind tolerance_c for a float design
+    float_noise_share: float | None # float: tolerance_c over the input range (float_noise_share)
+    start_output: float             # every implementation started at rest at y0 ...
+    start_input: float              # ... with u0 held (NAME_init_at, reset)
+    start_note: str                 # why u0 is 0, or ""
+    warnings: tuple[str, ...]
     checks_passed: bool
     check_failures: tuple[str, ...]
     errors: tuple[str, ...]         # what could not be compiled, loaded or run
@@ -415,30 +430,62 @@ def verify(plant: PlantSpec, analysis: Analysis, generated: Path | None = None,
             raise exc.located(plant.file) from None
         result = simulate(plant, design, "tdo", max_steps=max_steps)
         reference = result.u
+        bound = float_tolerance(design, result) if design.precision == "float" else None
+        share, warnings = _float_noise(plant, design, result, bound)      # refused here, before compiling
+        start = (result.start_output, result.start_input)
         source_dir = Path(generated) if generated is not None else Path(scratch) / "generated"
         if generated is None:
             write_fresh(plant, analysis, source_dir)
         try:
-            c_step = compile_controller(source_dir, name, design.precision, Path(scratch) / "build", compiler).step
-            u_c = run_controller(c_step, result.y_measured, result.r)
+            c_controller = compile_controller(source_dir, name, design.precision, Path(scratch) / "build", compiler)
+            u_c = run_controller(c_controller, result.y_measured, result.r, start)
         except GeneratedCodeError as exc:
             errors.append(f"C: {exc}")
         try:
-            python_step = load_python_controller(source_dir / f"{name}.py").step
-            u_python = run_controller(python_step, result.y_measured, result.r)
+            python_controller = load_python_controller(source_dir / f"{name}.py")
+            u_python = run_controller(python_controller, result.y_measured, result.r, start)
         except GeneratedCodeError as exc:
             errors.append(f"Python: {exc}")
 
     scale = float(np.max(np.abs(reference)))
     tolerance_double = DOUBLE_RELATIVE_TOLERANCE * scale
-    bound = float_tolerance(design, result) if design.precision == "float" else None
     return Verification(
         name=name, plant_file=plant.file, generated="fresh" if generated is None else Path(generated).as_posix(),
         precision=design.precision, samples=result.samples, diverged=result.diverged, max_abs_u=scale,
         max_abs_u_error_c=_max_error(u_c, reference), max_abs_u_error_python=_max_error(u_python, reference),
         tolerance_c=bound.tolerance if bound else tolerance_double, tolerance_python=tolerance_double,
-        float_bound=bound, checks_passed=design.checks.passed, check_failures=design.checks.failures,
-        errors=tuple(errors))
+        float_bound=bound, float_noise_share=share, start_output=result.start_output,
+        start_input=result.start_input, start_note=result.start_note, warnings=warnings,
+        checks_passed=design.checks.passed, check_failures=design.checks.failures, errors=tuple(errors))
+
+
+def input_range(design: Design, result: SimulationResult) -> float:
+    """The span of the input: design.input_limits, or without them the span of u over the run."""
+    if design.input_limits is not None:
+        return design.input_limits[1] - design.input_limits[0]
+    return float(np.ptp(result.u)) if len(result.u) else 0.0
+
+
+def float_noise_share(design: Design, result: SimulationResult, bound: FloatBound) -> float | None:
+    """The float rounding noise predicted at u (bound.tolerance, CONFIDENCE sigma of float_tolerance's
+    model) as a share of the input range; None where the input has no range (a run with u constant)."""
+    span = input_range(design, result)
+    return bound.tolerance / span if span > 0 else None
+
+
+def _float_noise(plant: PlantSpec, design: Design, result: SimulationResult,
+                 bound: FloatBound | None) -> tuple[float | None, tuple[str, ...]]:
+    """(float_noise_share, warnings); a PlantError at design.precision above FLOAT_NOISE_REFUSED."""
+    share = None if bound is None else float_noise_share(design, result, bound)
+    if share is None or share <= FLOAT_NOISE_WARNING:
+        return share, ()
+    said = (f"in float the rounding noise at u is predicted at up to {bound.tolerance:.3g} ({CONFIDENCE:g} sigma of "
+            f"the float rounding model over this run), {share:.0%} of the input range {input_range(design, result):.4g}")
+    if share > FLOAT_NOISE_REFUSED:
+        raise plant.error("design.precision", f"{said}: a float build would not carry out this design (refused above "
+                                              f"{FLOAT_NOISE_REFUSED:.0%}); use precision: double")
+    return share, (f"{said} (warned above {FLOAT_NOISE_WARNING:.0%}, refused above {FLOAT_NOISE_REFUSED:.0%}): "
+                   f"consider precision: double",)
 
 
 def verification_json(verification: Verification) -> dict:
@@ -459,9 +506,13 @@ def verification_json(verification: Verification) -> dict:
         "diverged": v.diverged,
         "checks_passed": v.checks_passed,
         "errors": list(v.errors),
+        "start_output": json_number(v.start_output),
+        "start_input": json_number(v.start_input),
+        "warnings": list(v.warnings),
     }
     if v.float_bound is not None:
         out["float_model"] = {"sigma": v.float_bound.sigma, "confidence": CONFIDENCE,
+                              "share_of_input_range": v.float_noise_share,
                               "roundings_per_value": v.float_bound.roundings,
                               "magnitudes": v.float_bound.magnitudes, "noise_gains": v.float_bound.noise_gains}
     return out
@@ -485,6 +536,9 @@ def verification_text(verification: Verification) -> str:
              + f", largest |u_ref| = {v.max_abs_u:.4g}",
              line("C:", v.max_abs_u_error_c, v.tolerance_c, c_rule),
              line("Python:", v.max_abs_u_error_python, v.tolerance_python, f"{DOUBLE_RELATIVE_TOLERANCE:g} max|u|")]
+    lines.insert(2, f"  every implementation started at rest at y0 = {v.start_output:.6g} with u0 = {v.start_input:.6g}"
+                    + (f" ({v.start_note})" if v.start_note else ""))
+    lines += [f"  warning: {warning}" for warning in v.warnings]
     lines += [f"  error: {error}" for error in v.errors]
     if not v.checks_passed:
         lines.append("  note: the design fails its checks (verified anyway):")
