@@ -142,8 +142,11 @@ def _parser() -> argparse.ArgumentParser:
         epilog="controllers: tdo (TDC + TDO, the paper's method), numdiff (the same TDC fed with filtered\n"
                "  backward differences, design.numdiff.cutoff), pid (design.pid)\n"
                "--json prints the contract's keys (controller, diverged, tracking_rms, tracking_max,\n"
-               "  final_output, max_abs_input, samples) and implementation, noise_amplitude,\n"
-               "  plant_parameters, checks_passed. Runs longer than a few seconds report progress on stderr.")
+               "  final_output, max_abs_input, samples, settled, saturated_fraction) and implementation,\n"
+               "  noise_amplitude, plant_parameters, checks_passed. settled: not diverged, and y - y_m over the\n"
+               "  last tenth of the run swings by at most 1 % of the command's range. Every controller starts at\n"
+               "  rest at the initial output with the initial state's steady-state input. Runs longer than a\n"
+               "  few seconds report progress on stderr.")
     sim.add_argument("plant", metavar="PLANT.yaml")
     sim.add_argument("--controller", choices=CONTROLLERS, default="tdo", help="default %(default)s")
     sim.add_argument("--implementation", choices=("reference", "c", "python"), default="reference",
@@ -169,7 +172,8 @@ def _parser() -> argparse.ArgumentParser:
                     "measured y_k and command r_k to the generated C (compiled with $CC or gcc -std=c99 -O2 "
                     "-ffp-contract=off, loaded with ctypes) and to the generated Python; compare their u_k "
                     "with the reference's. Passes within 1e-9 of the largest |u| in double arithmetic; a float "
-                    "C within 6 standard deviations of a rounding-noise model of the float step (docs/verification.md). "
+                    "C within 6 standard deviations of a rounding-noise model of the float step (docs/verification.md); "
+                    "that tolerance over 10 % of the input range is warned of, over 50 % refuses float (exit 2). "
                     "Exit 0 when it passes, 1 when it does not.")
     ver.add_argument("plant", metavar="PLANT.yaml")
     ver.add_argument("--generated", type=Path, metavar="DIR",
