@@ -452,7 +452,7 @@ def search_numbers(e: Experiment) -> dict:
             "tdc_delays": list(TDC_DELAYS), "tdo_delays": list(TDO_DELAYS), "poles": [int(p) for p in OBSERVER_POLES],
             "alphas": list(ALPHAS), "candidates": tuning.grid, "b_hat_digits": B_HAT_DIGITS, "goal": MARGIN_GOAL,
             "min_margin": MIN_MARGIN, "max_noise": MAX_INPUT_NOISE, "passing": tuning.nominal,
-            "checks_passed": len(passed), "margin_ok": len(margin_ok),
+            "checked": len(tuning.checked), "checks_passed": len(passed), "margin_ok": len(margin_ok),
             "accepted": sum(t.rejected is None for t in tuning.checked), "shortlist": [_row(t) for t in tuning],
             "slowest_pole": max((t.candidate.observer_pole for t in margin_ok), default=math.nan),
             "widest": _row(search.widest), "widest_rms": search.widest_run.tracking_rms,

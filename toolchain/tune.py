@@ -193,7 +193,7 @@ def _complete(design: dict) -> None:
 
 @dataclass(frozen=True)
 class TuneOptions:
-    """The grid and the criteria of `tune`. None for a grid axis: its default (module constants)."""
+    """The grid and the criteria of `tune` (the defaults: the module's constants)."""
     tdc_delays: tuple[int, ...] = TDC_DELAYS
     tdo_delays: tuple[int, ...] = TDO_DELAYS
     observer_poles: tuple[float, ...] | None = None   # repeated real poles [rad/s, < 0]; None: the ladder
@@ -210,7 +210,7 @@ class TuneOptions:
 
 @dataclass(frozen=True)
 class Candidate:
-    """One grid point, with the b_hat that centres the b range in its widest stable interval."""
+    """One grid point, with the b_hat its stable intervals give (_choose_b_hat) and the margin that leaves."""
     tdc_delay_samples: int
     tdo_delay_samples: int
     observer_pole: float | None        # the repeated real pole [rad/s]; None: the file's observer
@@ -416,7 +416,7 @@ def tune(source: str | Path | Mapping | PlantSpec | TuneSource, free: Iterable[s
         raise plant.error("design", _nothing_passes(plant, read, b_range, candidates, checked, designs, options))
     return Tuning(read, tuple(designs), fixed, searched, b_range,
                   tuple(candidates), tuple(checked), sum(bool(d.runs) for d in designs),
-                  _why(designs, options), tuple(notes))
+                  _why(designs), tuple(notes))
 
 
 def _held_path(key: str, plant: PlantSpec) -> str:
@@ -603,9 +603,7 @@ def _simulated(plant: PlantSpec, stream: Iterator[TunedDesign], scenarios: Seque
         designs = list(itertools.islice(stream, options.shortlist))
         return designs, ["no simulation block: the designs are ranked by margin, not simulated"]
     runs, good, bad = 0, [], []
-    for tuned in stream:
-        if runs >= options.max_simulations or len(good) >= options.shortlist:
-            break
+    for tuned in stream:                # (the stream checks designs as they are asked for: stop first)
         results = tuple(simulate(tuned.plant, tuned.design, "tdo", parameter_overrides=s.values or None)
                         for s in scenarios)
         runs += 1
@@ -616,11 +614,13 @@ def _simulated(plant: PlantSpec, stream: Iterator[TunedDesign], scenarios: Seque
         else:
             what = "diverged" if any(run.diverged for run in results) else "did not settle"
             bad.append(dataclasses.replace(simulated, rejected=f"{what} on the simulated plant"))
+        if runs >= options.max_simulations or len(good) >= options.shortlist:
+            break
     good.sort(key=lambda t: (t.tracking_rms, -t.margin))
     return good + bad, []
 
 
-def _why(designs: Sequence[TunedDesign], options: TuneOptions) -> str:
+def _why(designs: Sequence[TunedDesign]) -> str:
     best = designs[0]
     kept = [d for d in designs if d.rejected is None]
     noise = (f", predicted std of u {best.input_noise_std:.3g}" if math.isfinite(best.input_noise_std) else "")
