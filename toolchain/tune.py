@@ -66,8 +66,6 @@ GOAL_SPARE = 1.1                           # b_hat aims at the goal with 10 % to
 NOISE_BUDGET = 0.05                        # predicted std of u at most this fraction of the input range
 SHORTLIST = 5                              # simulated designs that must settle ...
 MAX_SIMULATIONS = 10                       # ... out of at most this many runs
-SETTLE_WINDOW = 0.1                        # settled: y - y_m over the last tenth of the run ...
-SETTLE_SWING = 0.01                        # ... swings by at most 1 % of the command's range
 SHOWN = 5                                  # designs in the printed table
 
 PID_KP_FACTORS = (0.25, 0.5, 1.0, 2.0, 4.0)    # times kp0 = 1 / |G| at the reference model's bandwidth
@@ -243,7 +241,7 @@ class TunedDesign:
 
     @property
     def settled(self) -> bool | None:
-        return all(settled(run) for run in self.runs) if self.runs else None
+        return all(run.settled for run in self.runs) if self.runs else None
 
     def to_json(self) -> dict:
         """One entry of `tune --json`'s designs."""
@@ -300,17 +298,6 @@ class Tuning:
                 "fixed": list(self.fixed), "searched": list(self.searched), "b_range": list(self.b_range),
                 "grid": self.grid, "nominal_stable": self.nominal, "checked": len(self.checked),
                 "simulated": self.simulated, "why": self.why, "notes": list(self.notes)}
-
-
-def settled(run: SimulationResult) -> bool:
-    """False when the run diverged or y - y_m over its last tenth still swings by more than 1 % of the
-    command's range (the range of the reference model's output over the run; 1 where that is 0)."""
-    if run.diverged:
-        return False
-    tail = slice(int(len(run.t) * (1 - SETTLE_WINDOW)), None)
-    error = (run.y - run.y_m)[tail]
-    span = float(np.ptp(run.y_m)) or 1.0
-    return bool(np.all(np.isfinite(error)) and np.ptp(error) <= SETTLE_SWING * span)
 
 
 # ---------------------------------------------------------------- the plant's side
@@ -699,7 +686,7 @@ class PidTrial:
 
     @property
     def settled(self) -> bool:
-        return all(settled(run) for run in self.runs)
+        return all(run.settled for run in self.runs)
 
     def to_json(self) -> dict:
         return {"pid": _pid_block(self.pid), "itae": self.itae, "tracking_rms": self.tracking_rms,
