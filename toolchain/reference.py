@@ -127,17 +127,29 @@ def _true_plant(plant: PlantSpec) -> TruePlantSpec | None:
     return plant.simulation.plant if plant.simulation is not None else None
 
 
+def _parameter_symbols(plant: PlantSpec, parameter_overrides: Mapping[str, float] | None, simulated: bool,
+                       parametric: bool) -> tuple[dict[sp.Symbol, Casadi], list[ca.SX]]:
+    """What the parameters translate to: their values, or with `parametric` the entries of an input
+    vector p (in parameter_values' order); and the extra inputs ([p], or none)."""
+    values = parameter_values(plant, parameter_overrides, simulated)
+    if not parametric:
+        return dict(values), []
+    p = ca.SX.sym("p", len(values))
+    return {symbol: p[i] for i, symbol in enumerate(values)}, [p]
+
+
 def plant_function(plant: PlantSpec, parameter_overrides: Mapping[str, float] | None = None,
-                   simulated: bool = False) -> ca.Function:
+                   simulated: bool = False, parametric: bool = False) -> ca.Function:
     """casadi Function 'xdot'(x, u) -> f(x) + g(x) u, parameters at their (overridden) values.
 
     With `simulated`, the plant of simulation.plant where one is given: its own dynamics f(x, u)
     (if any), its parameter values and its input limits (the actuator saturates the applied u).
+    With `parametric`, 'xdot'(x, u, p): the parameters are an input (one Function for any values).
     """
     x = ca.SX.sym("x", len(plant.states))
     u = ca.SX.sym("u")
     true_plant = _true_plant(plant) if simulated else None
-    symbols: dict[sp.Symbol, Casadi] = dict(parameter_values(plant, parameter_overrides, simulated))
+    symbols, extra = _parameter_symbols(plant, parameter_overrides, simulated, parametric)
     symbols.update({s: x[i] for i, s in enumerate(plant.states)})
     applied = u
     if true_plant is not None and true_plant.input_limits is not None:
@@ -149,10 +161,10 @@ def plant_function(plant: PlantSpec, parameter_overrides: Mapping[str, float] | 
         g_key = f"g.{plant.inputs[0]}" if f"g.{plant.inputs[0]}" in plant.lines else "g"
         xdot = [_translate(plant, f"f[{i}]", fi, symbols) + _translate(plant, f"{g_key}[{i}]", gi, symbols) * applied
                 for i, (fi, gi) in enumerate(zip(plant.f, plant.g))]
-    return ca.Function("xdot", [x, u], [ca.vertcat(*xdot)], ["x", "u"], ["xdot"])
+    return ca.Function("xdot", [x, u, *extra], [ca.vertcat(*xdot)], ["x", "u", *("p" for _ in extra)], ["xdot"])
 
 
-def _end_stops(plant: PlantSpec, x: Casadi) -> Casadi:
+def end_stops(plant: PlantSpec, x: Casadi) -> Casadi:
     """The state after the end stops of simulation.plant: held at the limit, the rate into it zeroed."""
     true_plant = _true_plant(plant)
     if true_plant is None or not true_plant.end_stops:
@@ -169,13 +181,13 @@ def _end_stops(plant: PlantSpec, x: Casadi) -> Casadi:
 
 
 def output_function(plant: PlantSpec, parameter_overrides: Mapping[str, float] | None = None,
-                    simulated: bool = False) -> ca.Function:
-    """casadi Function 'y'(x) -> h(x), parameters at their (overridden) values."""
+                    simulated: bool = False, parametric: bool = False) -> ca.Function:
+    """casadi Function 'y'(x) -> h(x), parameters at their (overridden) values ('y'(x, p) with `parametric`)."""
     x = ca.SX.sym("x", len(plant.states))
-    symbols: dict[sp.Symbol, Casadi] = dict(parameter_values(plant, parameter_overrides, simulated))
+    symbols, extra = _parameter_symbols(plant, parameter_overrides, simulated, parametric)
     symbols.update({s: x[i] for i, s in enumerate(plant.states)})
     y = [_translate(plant, f"h[{i}]", hi, symbols) for i, hi in enumerate(plant.h)]
-    return ca.Function("y", [x], [ca.vertcat(*y)], ["x"], ["y"])
+    return ca.Function("y", [x, *extra], [ca.vertcat(*y)], ["x", *("p" for _ in extra)], ["y"])
 
 
 def make_integrator(plant: PlantSpec, sample_time: float, method: str = "cvodes", substeps: int = 10,
@@ -202,16 +214,21 @@ def make_integrator(plant: PlantSpec, sample_time: float, method: str = "cvodes"
         h = sample_time / substeps
         x_next = x_k
         for _ in range(substeps):
-            k1 = xdot(x_next, u_k)
-            k2 = xdot(x_next + h / 2 * k1, u_k)
-            k3 = xdot(x_next + h / 2 * k2, u_k)
-            k4 = xdot(x_next + h * k3, u_k)
-            x_next = x_next + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            x_next = rk4_step(xdot, x_next, (u_k,), h)
     else:
         raise ValueError(f"method must be 'cvodes' or 'rk4', got {method!r}")
     if simulated:
-        x_next = _end_stops(plant, x_next)
+        x_next = end_stops(plant, x_next)
     return ca.Function("plant_step", [x_k, u_k], [x_next], ["x", "u"], ["x_next"])
+
+
+def rk4_step(xdot: ca.Function, x: Casadi, inputs: tuple, h: float) -> Casadi:
+    """One classical Runge-Kutta step of x' = xdot(x, *inputs) over h, the inputs held."""
+    k1 = xdot(x, *inputs)
+    k2 = xdot(x + h / 2 * k1, *inputs)
+    k3 = xdot(x + h / 2 * k2, *inputs)
+    k4 = xdot(x + h * k3, *inputs)
+    return x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
 # ---------------------------------------------------------------- the discrete TDC/TDO law

@@ -27,6 +27,7 @@ import casadi as ca
 import numpy as np
 
 from .design import Design, json_number
+from .fastloop import fits, simulate_run
 from .output import write_file
 from .loop import EQUILIBRIUM_TOLERANCE
 from .reference import (law_initial_state, law_state_layout, make_integrator, output_function, plant_function,
@@ -353,7 +354,9 @@ def simulate(plant: PlantSpec, design: Design, controller: str = "tdo", noise_am
         raise plant.error("simulation", "simulating needs the simulation block (duration, ...)")
     samples = sample_count(plant, design.sample_time, max_steps)
     law = _External(step, start) if step is not None else _controller(plant, design, controller)
-    sample = _sampler(plant, design.sample_time, simulation.integrator, simulation.substeps, parameter_overrides)
+    compiled = step is None and fits(plant, controller, simulation.integrator)    # the run in one compiled call
+    sample = None if compiled else _sampler(plant, design.sample_time, simulation.integrator, simulation.substeps,
+                                            parameter_overrides)
 
     amplitude = simulation.noise_amplitude if noise_amplitude is None else noise_amplitude
     noise = _noise(simulation.noise_kind, amplitude, simulation.noise_seed, samples)
@@ -369,33 +372,38 @@ def simulate(plant: PlantSpec, design: Design, controller: str = "tdo", noise_am
     with np.errstate(invalid="ignore"):
         bound = DIVERGENCE_FACTOR * (1.0 + float(np.max(np.abs(r))))
     quantize = _quantizer(simulation.plant.quantization if simulation.plant is not None else None)
-    xs = np.empty((samples, len(plant.states)))                # allocated once: the run's memory is known
-    ys, measured, us = np.empty(samples), np.empty(samples), np.empty(samples)
-    estimates = None                     # (samples, how many the law estimates), once its first step says
-    diverged = False
-    run = 0
-    report_every = max(1, samples // 10)
-    for k in range(samples):
-        if progress is not None and k % report_every == 0:
-            progress(k / samples)
-        y_measured = quantize(y + noise[k])
-        u = law.step(y_measured, float(r[k]))
-        if estimates is None:
-            estimates = np.empty((samples, len(law.estimates)))
-        xs[k], ys[k], measured[k], us[k], estimates[k] = x, y, y_measured, u, law.estimates
-        run = k + 1
-        if not (math.isfinite(u) and abs(u) <= bound):
-            diverged = True
-            break
-        try:
-            x_next, y_next = sample(x, u)
-        except RuntimeError:             # CVODES gives up, e.g. at a finite escape time
-            diverged = True
-            break
-        x, y = x_next.full().ravel(), float(y_next)
-        if not (np.all(np.isfinite(x)) and np.max(np.abs(x)) <= bound):
-            diverged = True
-            break
+    if compiled:
+        xs, ys, measured, us, estimates, run, diverged = simulate_run(
+            plant, design, parameter_overrides, x, y, law_initial_state(design, y, start_input), r, noise, bound,
+            progress)
+    else:
+        xs = np.empty((samples, len(plant.states)))                # allocated once: the run's memory is known
+        ys, measured, us = np.empty(samples), np.empty(samples), np.empty(samples)
+        estimates = None                     # (samples, how many the law estimates), once its first step says
+        diverged = False
+        run = 0
+        report_every = max(1, samples // 10)
+        for k in range(samples):
+            if progress is not None and k % report_every == 0:
+                progress(k / samples)
+            y_measured = quantize(y + noise[k])
+            u = law.step(y_measured, float(r[k]))
+            if estimates is None:
+                estimates = np.empty((samples, len(law.estimates)))
+            xs[k], ys[k], measured[k], us[k], estimates[k] = x, y, y_measured, u, law.estimates
+            run = k + 1
+            if not (math.isfinite(u) and abs(u) <= bound):
+                diverged = True
+                break
+            try:
+                x_next, y_next = sample(x, u)
+            except RuntimeError:             # CVODES gives up, e.g. at a finite escape time
+                diverged = True
+                break
+            x, y = x_next.full().ravel(), float(y_next)
+            if not (np.all(np.isfinite(x)) and np.max(np.abs(x)) <= bound):
+                diverged = True
+                break
     if progress is not None:
         progress(1.0)
 

@@ -637,7 +637,7 @@ def _simulation(rd: _Reader, raw: Any, states: tuple[str, ...]) -> SimulationSpe
         raise rd.error("simulation.noise.amplitude", f"must be from 0 to {MAX_NOISE_AMPLITUDE:.4g} (the noise spans "
                                                      f"[-A, A], which a double must hold), got {amplitude:g}")
     seed = rd.integer(noise.get("seed", 0), "simulation.noise.seed", 0)
-    integrator = raw.get("integrator", "cvodes")
+    integrator = raw.get("integrator", "rk4")            # the compiled loop (toolchain/fastloop.py); cvodes: the reference
     if integrator not in ("cvodes", "rk4"):
         raise rd.error("simulation.integrator", f"must be cvodes or rk4, got {integrator!r}")
     substeps = rd.integer(raw.get("substeps", 10), "simulation.substeps", 1, MAX_SUBSTEPS)

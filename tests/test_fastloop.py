@@ -1,0 +1,169 @@
+"""The compiled closed loop (toolchain/fastloop.py) against CVODES, against the interpreted RK4 it
+replaces, run by run in any batch, with simulate's divergence, its cache and a broken compiler."""
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import pytest
+
+import toolchain
+from toolchain import fastloop
+from toolchain.analysis import analyze
+from toolchain.api import EXAMPLE_PLANT
+from toolchain.errors import CompilerError
+from toolchain.pipeline import design_for
+from toolchain.reference import law_initial_state, law_state_layout, output_function, parameter_values, reference_law
+from toolchain.simulate import command, initial_state, simulate, steady_input
+from toolchain.spec import load_plant
+
+ROOT = Path(__file__).resolve().parent.parent
+# plants/ files that the loop can run: a design and a simulation block
+DESIGNED = sorted(path.name for path in (ROOT / "plants").glob("*.yaml")
+                  if "\ndesign:" in path.read_text() and "\nsimulation:" in path.read_text())
+CVODES_TOLERANCE = 1e-5      # of the output's scale (ranges of r and y, largest |y|): docs/sweep.md (measured at most 1.2e-6, CVODES's own error)
+RK4_TOLERANCE = 1e-9         # relative: the interpreted RK4 and the compiled one differ by libmvec's last bits
+
+
+def loaded(name: str, duration: float | None = None):
+    plant = load_plant(ROOT / "plants" / name)
+    if duration is not None:
+        plant = dataclasses.replace(plant, simulation=dataclasses.replace(plant.simulation, duration=duration))
+    return plant, design_for(plant, analyze(plant), force=True)
+
+
+def with_integrator(plant, integrator: str):
+    return dataclasses.replace(plant, simulation=dataclasses.replace(plant.simulation, integrator=integrator))
+
+
+class ReferenceStep:
+    """The CasADi reference law as an external controller: simulate then runs sample by sample with the
+    interpreted RK4 (make_integrator), the path the compiled loop replaces."""
+
+    def __init__(self, design):
+        self.design, self.law = design, reference_law(design)
+        self.state = np.zeros(law_state_layout(design).size)
+        self.estimates = []                   # (zhat_1 .. zhat_r, w) per sample, as simulate's tdo records them
+
+    def start(self, y0, u0):
+        self.state = law_initial_state(self.design, y0, u0)
+
+    def step(self, y, r):
+        layout = law_state_layout(self.design)
+        u, state = self.law(self.state, y, r)
+        zhat, self.state = self.state[layout.zhat], state.full().ravel()
+        self.estimates.append((*zhat, self.state[layout.w_history][0]))
+        return float(u)
+
+
+def test_every_designed_plant_is_covered():
+    assert {"third_order.yaml", "pneumatic_servo.yaml"} <= set(DESIGNED)
+
+
+@pytest.mark.parametrize("name", DESIGNED)
+def test_compiled_loop_against_cvodes(name):
+    """The fixed-step loop against the CVODES reference (abstol 1e-12, reltol 1e-10, one call per
+    sample) over the first 1000 samples of each designed plant's run, relative to the output's scale."""
+    plant, design = loaded(name)
+    plant, design = loaded(name, duration=min(plant.simulation.duration, 1000 * design.sample_time))
+    fast = simulate(with_integrator(plant, "rk4"), design)
+    reference = simulate(with_integrator(plant, "cvodes"), design)
+    assert fast.samples == reference.samples and fast.diverged == reference.diverged
+    span = max(np.ptp(reference.r), np.ptp(reference.y), np.max(np.abs(reference.y)))
+    assert np.max(np.abs(fast.y - reference.y)) <= CVODES_TOLERANCE * span
+
+
+@pytest.mark.parametrize("name", ["third_order.yaml", "pneumatic_servo.yaml"])
+def test_compiled_loop_is_the_interpreted_rk4(name):
+    """The same RK4 and law, interpreted by CasADi sample by sample: the same numbers (the pneumatic
+    servo: its quantized encoder, end stops and saturation too)."""
+    plant, design = loaded(name, duration=0.5)
+    plant = with_integrator(plant, "rk4")
+    law = ReferenceStep(design)
+    interpreted = simulate(plant, design, step=law.step, start=law.start)
+    fast = simulate(plant, design)
+    assert fast.samples == interpreted.samples
+    assert np.max(np.abs(fast.u - interpreted.u)) <= RK4_TOLERANCE * np.max(np.abs(interpreted.u))
+    assert np.max(np.abs(fast.x - interpreted.x) / (1 + np.abs(interpreted.x))) <= RK4_TOLERANCE
+    assert np.max(np.abs(fast.y_measured - interpreted.y_measured)) <= RK4_TOLERANCE * (1 + np.max(np.abs(fast.y)))
+    expected = np.array(law.estimates)
+    estimates = np.abs(fast.derivative_estimates - expected)
+    assert np.all(estimates <= RK4_TOLERANCE * (1 + np.max(np.abs(expected), axis=0)))
+
+
+def runs_of(plant, design, masses, seeds):
+    """run_loops over the pneumatic servo at these piston masses and noise seeds."""
+    loop = fastloop.closed_loop(plant, design)
+    base = parameter_values(plant, simulated=True)
+    names = [s.name for s in base]
+    parameters = np.array([[m if n == "M" else float(v) for n, v in zip(names, base.values())] for m in masses])
+    x0 = initial_state(plant)
+    y0 = np.array([float(output_function(plant, simulated=True, parametric=True)(x0, p)) for p in parameters])
+    samples = int(round(plant.simulation.duration / design.sample_time))
+    commands = np.array([command(plant.simulation, design.sample_time, samples, y) for y in y0])
+    noise = np.array([np.random.default_rng(seed).uniform(-1e-4, 1e-4, samples) for seed in seeds])
+    states = np.array([law_initial_state(design, y, steady_input(plant, x0)) for y in y0])
+    return fastloop.run_loops(loop, np.tile(x0, (len(masses), 1)), states, y0, parameters, commands, noise)
+
+
+def test_a_run_gives_the_same_numbers_alone_and_in_any_batch():
+    """11 runs (two groups of lanes, the second padded) and each of three of them alone: bit for bit."""
+    plant, design = loaded("pneumatic_servo.yaml", duration=0.2)
+    masses = np.linspace(0.4, 1.2, 11)
+    batch = runs_of(plant, design, masses, range(11))
+    for i in (0, 7, 10):
+        alone = runs_of(plant, design, masses[i:i + 1], [i])
+        assert np.array_equal(alone.records[0], batch.records[i])
+    assert not np.array_equal(batch.records[0], batch.records[1])       # the parameters do reach the plant
+
+
+def test_divergence_stops_where_simulate_stops():
+    """A b_hat far too small blows the spring-mass loop up: the compiled run reports the same
+    sample of divergence as the per-sample loop, and the same numbers up to it."""
+    plant = toolchain.with_values(toolchain.plant_from_dict(EXAMPLE_PLANT), tdc_b_hat=0.05, duration=2.0,
+                                  integrator="rk4")
+    design = design_for(plant, analyze(plant), force=True)
+    law = ReferenceStep(design)
+    interpreted = simulate(plant, design, step=law.step, start=law.start)
+    fast = simulate(plant, design)
+    assert interpreted.diverged and fast.diverged
+    assert fast.samples == interpreted.samples < 2000
+    assert np.allclose(fast.u[:-1], interpreted.u[:-1], rtol=1e-9, atol=0)
+
+
+def test_quantizer_rounds_ties_to_even_as_python():
+    value = ca.SX.sym("v")
+    quantize = ca.Function("q", [value], [fastloop._quantized(value, 0.5)])
+    rng = np.random.default_rng(3)
+    values = [0.25, 0.75, -0.25, -0.75, 1.25, 0.0, 0.49999999999999994 * 0.5, 1e300, -1e300, 3.7e-5,
+              *rng.normal(0, 10, 200)]
+    for v in values:
+        assert float(quantize(v)) == 0.5 * round(v / 0.5), v
+    assert np.isinf(float(quantize(np.inf))) and np.isnan(float(quantize(np.nan)))
+
+
+def test_compiled_once_per_content(tmp_path, monkeypatch):
+    """A new cache folder: compiled once (timed), then found in memory, then on disk by a fresh load."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    monkeypatch.setattr(fastloop, "_loaded", {})
+    plant, design = loaded("third_order.yaml")
+    first = fastloop.closed_loop(plant, design)
+    assert first.compile_seconds > 0 and first.library.parent == tmp_path / "iol-gen" / "loops"
+    assert fastloop.closed_loop(plant, design) is first
+    monkeypatch.setattr(fastloop, "_loaded", {})
+    again = fastloop.closed_loop(plant, design)
+    assert again.library == first.library and again.compile_seconds == 0
+    other = fastloop.closed_loop(*loaded("third_order_tuned.yaml"))
+    assert other.library != first.library
+    assert [p.name for p in (tmp_path / "iol-gen" / "loops").iterdir() if p.name.startswith(".")] == []
+
+
+def test_a_broken_compiler_is_a_compiler_error(tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    monkeypatch.setattr(fastloop, "_loaded", {})
+    plant, design = loaded("third_order.yaml")
+    with pytest.raises(CompilerError) as failure:
+        fastloop.closed_loop(plant, design, compiler="/bin/false")
+    assert failure.value.key == "CC"

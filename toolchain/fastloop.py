@@ -1,0 +1,477 @@
+"""The compiled closed loop: the simulated plant's RK4 and the controller in one C function over a run.
+
+`simulate` integrates the plant one sample at a time from Python; here the whole run is one call.
+The loop of one sample, as CasADi SX functions built from the same pieces as the reference
+(toolchain.reference: the plant with its parameters as an input, `rk4_step`, `end_stops`,
+`reference_law`), is written out as C and compiled once per content:
+
+    for each sample k:   y_k = h(x_k, p); measured = quantize(y_k + noise_k); u_k, law state = law(...)
+                         reference model y_m one ZOH step on; x_k+1 = end_stops(RK4^substeps(x_k, u_k, p))
+
+The C runs LANES loops side by side (struct of arrays: every quantity is a row of LANES numbers,
+one per run), so that the compiler vectorizes across the runs, math functions included (glibc's
+libmvec, through `#pragma omp declare simd`). A batch is padded to whole groups of LANES runs;
+a run's numbers do not depend on its lane or on the other runs of its batch, so a run gives the
+same numbers alone (simulate) as in any batch of a sweep, on any worker of this machine.
+
+The C is keyed by the SHA-256 of its text and of the compile command, and kept in a per-user cache
+(`$XDG_CACHE_HOME/iol-gen/loops`, else `~/.cache/iol-gen/loops`), written atomically: every
+process, and every run of iol-gen, compiles a loop once. Plant parameters, initial states, commands
+and noise are inputs, so one compilation serves a whole sweep.
+
+Accuracy: the arithmetic is that of the interpreted RK4 (`make_integrator(..., 'rk4')`), except that
+the vectorized math functions (pow, exp, tanh, ...) may round differently in the last bits
+(libmvec: within 4 ulp). docs/sweep.md gives the convergence study against CVODES.
+"""
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shlex
+import subprocess
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+import casadi as ca
+import numpy as np
+
+from .design import Design
+from .errors import CompilerError
+from .reference import (discretize_zoh, end_stops, law_state_layout, output_function, parameter_values,
+                        plant_function, reference_law, reference_model_matrices, rk4_step)
+from .spec import PlantSpec
+
+LANES = 8                                # runs side by side in the C (a multiple of every vector width)
+BASE_FLAGS = ("-std=c99", "-O2", "-ffp-contract=off", "-fno-math-errno", "-fno-trapping-math", "-fPIC", "-shared")
+VECTOR_FLAGS = ("-fopenmp-simd",)        # with the libmvec declarations; x86-64: also X86_LEVELS
+X86_LEVELS = (                           # x86-64 with these CPU flags: these compiler flags
+    ({"avx512f", "avx512bw", "avx512cd", "avx512dq", "avx512vl"}, ("-march=x86-64-v4", "-mprefer-vector-width=512")),
+    ({"avx2", "fma", "bmi2"}, ("-march=x86-64-v3",)),   # (-ffp-contract=off: no fused operations in the loop)
+)
+LIBRARIES = ("-lm",)
+CHUNKS = 10                              # a run reports progress after each tenth of its samples
+STRETCH = 4096                           # samples per call at most (bounds the padded lanes' memory)
+# math functions glibc's libmvec has in vector form (2.35 and later): declared `omp declare simd`
+VECTOR_MATH = ("exp", "log", "pow", "sin", "cos", "tan", "asin", "acos", "atan", "atan2", "sinh", "cosh",
+               "tanh", "asinh", "acosh", "atanh", "erf", "hypot", "log1p", "expm1")
+_loaded: dict[str, "CompiledLoop"] = {}  # key -> the loop loaded in this process
+_loading = threading.Lock()
+
+
+# ---------------------------------------------------------------- what a loop computes
+
+@dataclass(frozen=True)
+class LoopProgram:
+    """The C of one closed loop and what its arrays hold."""
+    source: str
+    parameter_names: tuple[str, ...]     # the order of the parameters input
+    states: int                          # n
+    law_size: int                        # the controller's state
+    model_size: int                      # the reference model's state (r)
+    estimates: int                       # the controller's estimates recorded per sample
+    substeps: int
+
+    @property
+    def carry(self) -> int:
+        """Numbers carried from sample to sample: x, the law's state, the reference model's state."""
+        return self.states + self.law_size + self.model_size
+
+    @property
+    def record(self) -> int:
+        """Numbers recorded per sample: x_k (n), its size, y, measured y, y_m, u, the estimates."""
+        return self.states + 5 + self.estimates
+
+
+def fits(plant: PlantSpec, controller: str, integrator: str) -> bool:
+    """Whether the compiled loop runs this simulation: a single-input plant, the RK4 integrator, the
+    built-in TDC + TDO law (the generated code, other controllers and CVODES run sample by sample)."""
+    return len(plant.inputs) == 1 and len(plant.outputs) == 1 and controller == "tdo" and integrator == "rk4"
+
+
+def loop_program(plant: PlantSpec, design: Design, substeps: int) -> LoopProgram:
+    """The C of the loop of the simulated plant (simulation.plant where given) around the TDC + TDO law."""
+    n = len(plant.states)
+    parameters = parameter_values(plant, simulated=True)
+    xdot = plant_function(plant, simulated=True, parametric=True)
+    output = output_function(plant, simulated=True, parametric=True)
+    law = reference_law(design)
+    layout = law_state_layout(design)
+    phi, gamma = discretize_zoh(*reference_model_matrices(design), design.sample_time)
+    quantization = plant.simulation.plant.quantization if plant.simulation.plant is not None else None
+
+    x, p = ca.SX.sym("x", n), ca.SX.sym("p", max(1, len(parameters)))
+    p_used = p[:len(parameters)]
+    state, model = ca.SX.sym("s", layout.size), ca.SX.sym("m", design.relative_degree)
+    r, noise, u = ca.SX.sym("r"), ca.SX.sym("noise"), ca.SX.sym("u")
+
+    y = output(x, p_used)
+    measured = y + noise if quantization is None else _quantized(y + noise, quantization)
+    u_k, next_state = law(state, measured, r)
+    next_model = ca.mtimes(ca.DM(phi), model) + ca.DM(gamma) * r
+    estimates = ca.vertcat(state[layout.zhat], next_state[layout.w_history][0])
+    size = ca.fabs(x[0])                 # max |x_i|, NaN where one is NaN (for the divergence test)
+    for i in range(1, n):
+        size = ca.if_else(ca.logic_or(size > ca.fabs(x[i]), size != size), size, ca.fabs(x[i]))
+    merged = {"cse": True}               # repeated subexpressions computed once: the same numbers, less work
+    sample = ca.Function("sample", [x, state, model, p, r, noise],
+                         [u_k, next_state, next_model, ca.vertcat(x, size, y, measured, model[0], u_k, estimates)], merged)
+    h = design.sample_time / substeps
+    substep = ca.Function("substep", [x, u, p], [rk4_step(xdot, x, (u, p_used), h)], merged)
+    stops = ca.Function("stops", [x], [end_stops(plant, x)], merged)
+    program = LoopProgram(source="", parameter_names=tuple(s.name for s in parameters), states=n,
+                          law_size=layout.size, model_size=design.relative_degree,
+                          estimates=estimates.numel(), substeps=substeps)
+    return LoopProgram(**{**program.__dict__, "source": _c_source(program, sample, substep, stops)})
+
+
+def _quantized(value: ca.SX, step: float) -> ca.SX:
+    """value rounded to a multiple of `step`, ties to even (as Python's round); a value too large to
+    count in steps, or not finite, as it is (simulate's quantizer)."""
+    level = value / step
+    below = ca.floor(level)
+    fraction = level - below                            # exact for |level| < 2**52
+    odd = below - 2 * ca.floor(below / 2)
+    up = ca.logic_or(fraction > 0.5, ca.logic_and(fraction == 0.5, odd != 0))
+    return ca.if_else(ca.fabs(level) < ca.inf, step * (below + up), value)
+
+
+# ---------------------------------------------------------------- C
+
+_BINARY = {ca.OP_ADD: "{0} + {1}", ca.OP_SUB: "{0} - {1}", ca.OP_MUL: "{0} * {1}", ca.OP_DIV: "{0} / {1}",
+           ca.OP_POW: "pow({0}, {1})", ca.OP_CONSTPOW: "pow({0}, {1})", ca.OP_ATAN2: "atan2({0}, {1})",
+           ca.OP_HYPOT: "hypot({0}, {1})", ca.OP_FMOD: "fmod({0}, {1})", ca.OP_COPYSIGN: "copysign({0}, {1})",
+           ca.OP_LT: "({0} < {1} ? 1.0 : 0.0)", ca.OP_LE: "({0} <= {1} ? 1.0 : 0.0)",
+           ca.OP_EQ: "({0} == {1} ? 1.0 : 0.0)", ca.OP_NE: "({0} != {1} ? 1.0 : 0.0)",
+           ca.OP_AND: "(({0} != 0) & ({1} != 0) ? 1.0 : 0.0)", ca.OP_OR: "(({0} != 0) | ({1} != 0) ? 1.0 : 0.0)",
+           ca.OP_IF_ELSE_ZERO: "({0} != 0 ? {1} : 0.0)",
+           # C99 fmin/fmax (a NaN operand gives the other), written so that the compiler vectorizes them
+           ca.OP_FMIN: "(({1} != {1}) | ({0} < {1}) ? {0} : {1})", ca.OP_FMAX: "(({1} != {1}) | ({0} > {1}) ? {0} : {1})"}
+_UNARY = {ca.OP_ASSIGN: "{0}", ca.OP_NEG: "-{0}", ca.OP_SQ: "{0} * {0}", ca.OP_TWICE: "2.0 * {0}",
+          ca.OP_INV: "1.0 / {0}", ca.OP_NOT: "({0} == 0 ? 1.0 : 0.0)", ca.OP_FABS: "fabs({0})",
+          ca.OP_SQRT: "sqrt({0})", ca.OP_FLOOR: "floor({0})", ca.OP_CEIL: "ceil({0})",
+          ca.OP_SIGN: "({0} < 0 ? -1.0 : ({0} > 0 ? 1.0 : {0}))",
+          **{getattr(ca, f"OP_{name.upper()}"): f"{name}({{0}})"
+             for name in ("exp", "log", "sin", "cos", "tan", "asin", "acos", "atan", "sinh", "cosh", "tanh",
+                          "asinh", "acosh", "atanh", "erf", "log1p", "expm1")}}
+_SCALAR_MATH = ("sqrt", "fabs", "floor", "ceil", "fmod", "copysign")
+
+
+def _literal(value: float) -> str:
+    if np.isnan(value):
+        return "__builtin_nan(\"\")"
+    if np.isinf(value):
+        return "__builtin_inf()" if value > 0 else "(-__builtin_inf())"
+    return float(value).hex()
+
+
+def _body(function: ca.Function, inputs: Sequence[Sequence[str]], outputs: Sequence[Sequence[str]],
+          indent: str) -> list[str]:
+    """C statements of one lane of an SX function: every input used is read first (an output may
+    overwrite an input), then the instructions in CasADi's order, on work variables w0, w1, ..."""
+    lines = [f"double {', '.join(f'w{i}' for i in range(function.sz_w()))};"] if function.sz_w() else []
+    reads, body = {}, []
+    for k in range(function.n_instructions()):
+        op, args, result = function.instruction_id(k), function.instruction_input(k), function.instruction_output(k)
+        if op == ca.OP_INPUT:
+            name = reads.setdefault((args[0], args[1]), f"in{args[0]}_{args[1]}")
+            body.append(f"w{result[0]} = {name};")
+        elif op == ca.OP_OUTPUT:
+            body.append(f"{outputs[result[0]][result[1]]} = w{args[0]};")
+        elif op == ca.OP_CONST:
+            body.append(f"w{result[0]} = {_literal(function.instruction_constant(k))};")
+        elif op in _BINARY:
+            body.append(f"w{result[0]} = {_BINARY[op].format(f'w{args[0]}', f'w{args[1]}')};")
+        elif op in _UNARY:
+            body.append(f"w{result[0]} = {_UNARY[op].format(f'w{args[0]}')};")
+        else:
+            raise ValueError(f"the compiled loop has no C for the CasADi operation {op} in {function.name()}")
+    lines += [f"const double in{i}_{nz} = {inputs[i][nz]};" for (i, nz) in sorted(reads)]
+    return [indent + line for line in lines + body]
+
+
+def _lanes(name: str, count: int) -> list[str]:
+    return [f"{name}[{i}][j]" for i in range(count)]
+
+
+def _c_source(program: LoopProgram, sample: ca.Function, substep: ca.Function, stops: ca.Function) -> str:
+    """The C of the loop: `iolgen_loop(samples, groups, carry, parameters, inputs, records)`."""
+    n, law, model = program.states, program.law_size, program.model_size
+    parameters = max(1, len(program.parameter_names))
+    record = [f"rec[{i} * LANES + j]" for i in range(program.record)]
+    sequence = ["seq[j]", "seq[LANES + j]"]
+    step_body = _body(sample, [_lanes("x", n), _lanes("s", law), _lanes("m", model), _lanes("p", parameters),
+                               sequence[:1], sequence[1:]],
+                      [["u[j]"], _lanes("s", law), _lanes("m", model), record], " " * 16)
+    substep_body = _body(substep, [_lanes("x", n), ["u[j]"], _lanes("p", parameters)], [_lanes("x", n)], " " * 20)
+    stops_body = _body(stops, [_lanes("x", n)], [_lanes("x", n)], " " * 16)
+    declarations = [f"#pragma omp declare simd notinbranch\ndouble {name}(double);" for name in VECTOR_MATH
+                    if name not in ("pow", "atan2", "hypot")]
+    declarations += [f"#pragma omp declare simd notinbranch\ndouble {name}(double, double);"
+                     for name in ("pow", "atan2", "hypot")]
+    declarations += [f"double {name}(double{', double' if name in ('fmod', 'copysign') else ''});"
+                     for name in _SCALAR_MATH]
+    groups = [("x", n, 0), ("s", law, n), ("m", model, n + law)]
+    load = [f"            for (int i = 0; i < {size}; i++) for (int j = 0; j < LANES; j++) "
+            f"{name}[i][j] = c[({offset} + i) * LANES + j];" for name, size, offset in groups]
+    store = [f"            for (int i = 0; i < {size}; i++) for (int j = 0; j < LANES; j++) "
+             f"c[({offset} + i) * LANES + j] = {name}[i][j];" for name, size, offset in groups]
+    return "\n".join([
+        "/* iol-gen: the compiled closed loop (toolchain/fastloop.py); written for one plant and design. */",
+        "#include <stddef.h>",
+        f"#define LANES {LANES}",
+        *declarations,
+        "",
+        "void iolgen_loop(int samples, int groups, double *restrict carry, const double *restrict parameters,",
+        "                 const double *restrict inputs, double *restrict records);",
+        "void iolgen_loop(int samples, int groups, double *restrict carry, const double *restrict parameters,",
+        "                 const double *restrict inputs, double *restrict records)",
+        "{",
+        "    for (int g = 0; g < groups; g++) {",
+        f"        double x[{n}][LANES], s[{law}][LANES], m[{model}][LANES], p[{parameters}][LANES], u[LANES];",
+        f"        double *c = carry + (size_t)g * {program.carry} * LANES;",
+        *load,
+        f"        for (int i = 0; i < {parameters}; i++) for (int j = 0; j < LANES; j++) "
+        f"p[i][j] = parameters[((size_t)g * {parameters} + i) * LANES + j];",
+        "        for (int k = 0; k < samples; k++) {",
+        "            const double *seq = inputs + ((size_t)g * samples + k) * 2 * LANES;",
+        f"            double *rec = records + ((size_t)g * samples + k) * {program.record} * LANES;",
+        "            #pragma omp simd",
+        "            for (int j = 0; j < LANES; j++) {",
+        *step_body,
+        "            }",
+        f"            for (int step = 0; step < {program.substeps}; step++) {{",
+        "                #pragma omp simd",
+        "                for (int j = 0; j < LANES; j++) {",
+        *substep_body,
+        "                }",
+        "            }",
+        "            #pragma omp simd",
+        "            for (int j = 0; j < LANES; j++) {",
+        *stops_body,
+        "            }",
+        "        }",
+        *store,
+        "    }",
+        "}",
+        "",
+    ])
+
+
+# ---------------------------------------------------------------- compiling and loading
+
+def cache_folder() -> Path:
+    """Where compiled loops are kept: $XDG_CACHE_HOME/iol-gen/loops, else ~/.cache/iol-gen/loops."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "iol-gen" / "loops"
+
+
+def _build_options() -> list[tuple[str, ...]]:
+    """Compile commands to try, fastest first: vectorized across the runs (on x86-64 for the widest
+    vectors the CPU has), then plain C."""
+    return [BASE_FLAGS + VECTOR_FLAGS + _x86_flags(), BASE_FLAGS]
+
+
+def _x86_flags() -> tuple[str, ...]:
+    if platform.machine() not in ("x86_64", "AMD64"):
+        return ()
+    try:
+        cpu = next((line for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("flags")), "")
+    except OSError:
+        return ()
+    return next((flags for needed, flags in X86_LEVELS if needed <= set(cpu.split())), ())
+
+
+@dataclass(frozen=True)
+class CompiledLoop:
+    """A loaded loop library; `compile_seconds` is 0 where it came from the cache."""
+    program: LoopProgram
+    library: Path
+    command: tuple[str, ...]
+    compile_seconds: float
+    function: object                     # the ctypes function iolgen_loop
+
+    def run(self, carry: np.ndarray, parameters: np.ndarray, inputs: np.ndarray, records: np.ndarray) -> None:
+        """One stretch of samples for groups of LANES runs: carry (groups, carry, LANES) is updated in
+        place; parameters (groups, P, LANES); inputs (groups, samples, 2, LANES) hold r and the noise;
+        the C writes records (groups, samples, record, LANES). Every array C-contiguous doubles."""
+        groups, samples = records.shape[:2]
+        arrays = (carry, parameters, inputs, records)
+        if not all(a.flags.c_contiguous and a.dtype == np.float64 for a in arrays):
+            raise ValueError("the loop's arrays must be C-contiguous float64")
+        pointer = ctypes.POINTER(ctypes.c_double)
+        self.function(int(samples), int(groups), *(a.ctypes.data_as(pointer) for a in arrays))
+
+
+def compile_loop(program: LoopProgram, compiler: str | Sequence[str] | None = None) -> CompiledLoop:
+    """The loop compiled (or found in the cache) and loaded; once per content and process.
+    CompilerError when the C compiler cannot build even the probe of toolchain.verify."""
+    from .verify import compiler_words          # verify runs simulate, which runs this module
+    words = compiler_words(compiler)
+    with _loading:
+        for flags in _build_options():
+            command = (*words, *flags)
+            key = hashlib.sha256("\0".join([program.source, *command, *LIBRARIES]).encode()).hexdigest()
+            if key not in _loaded:
+                loop = _load(program, words, command, key)
+                if loop is None:
+                    continue
+                _loaded[key] = loop
+            return _loaded[key]
+    raise CompilerError(f"{shlex.join(words)} cannot compile the closed loop (toolchain/fastloop.py)", key="CC")
+
+
+def _load(program: LoopProgram, compiler: list[str], command: tuple[str, ...], key: str) -> CompiledLoop | None:
+    """The library of `key` from the cache, compiled into it first where missing; None where this
+    command cannot build it (the caller tries a plainer one)."""
+    from .verify import COMPILER_SECONDS, check_compiler
+    folder = cache_folder()
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError:                              # no writable cache: this process's own folder
+        folder = Path(tempfile.mkdtemp(prefix="iol-gen-loops-"))
+    library = folder / f"loop-{key[:32]}.so"
+    seconds = 0.0
+    if not library.is_file():
+        start = time.perf_counter()
+        with tempfile.TemporaryDirectory(prefix="iol-gen-loop-") as scratch:
+            check_compiler(compiler, Path(scratch) / "probe")
+            source = Path(scratch) / "loop.c"
+            source.write_text(program.source, encoding="utf-8")
+            staged = folder / f".{library.name}.{os.getpid()}.{threading.get_ident()}.tmp"
+            try:
+                result = subprocess.run([*command, "-o", str(staged), "-x", "c", str(source), *LIBRARIES],
+                                        capture_output=True, timeout=COMPILER_SECONDS)
+                if result.returncode != 0 or not staged.is_file():
+                    return None
+                os.replace(staged, library)          # atomic: a reader sees all of it or nothing
+            except (OSError, subprocess.TimeoutExpired):
+                return None
+            finally:
+                staged.unlink(missing_ok=True)
+        seconds = time.perf_counter() - start
+    try:
+        function = ctypes.CDLL(str(library)).iolgen_loop
+    except (OSError, AttributeError):
+        return None
+    function.restype = None
+    return CompiledLoop(program, library, command, seconds, function)
+
+
+# ---------------------------------------------------------------- runs
+
+@dataclass(frozen=True, eq=False)
+class LoopRuns:
+    """The recorded samples of a batch of runs, one row per run: `records` (B, N, record); the fields
+    x (B, N, n) at t_k, y, measured y, y_m, u (B, N), estimates (B, N, E); x_final (B, n) after the
+    last sample."""
+    program: LoopProgram
+    records: np.ndarray
+    x_final: np.ndarray
+
+    def _field(self, offset: int) -> np.ndarray:
+        return self.records[:, :, self.program.states + offset]
+
+    @property
+    def x(self) -> np.ndarray:
+        return self.records[:, :, :self.program.states]
+
+    @property
+    def state_size(self) -> np.ndarray:
+        """max |x_i| at t_k (NaN where one is NaN)."""
+        return self._field(0)
+
+    @property
+    def y(self) -> np.ndarray:
+        return self._field(1)
+
+    @property
+    def y_measured(self) -> np.ndarray:
+        return self._field(2)
+
+    @property
+    def y_m(self) -> np.ndarray:
+        return self._field(3)
+
+    @property
+    def u(self) -> np.ndarray:
+        return self._field(4)
+
+    @property
+    def estimates(self) -> np.ndarray:
+        return self.records[:, :, self.program.states + 5:]
+
+    def divergence(self, bounds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(samples run, diverged) per run, as simulate counts them: a run stops at the first sample
+        whose u, or the state after it, is not finite or exceeds its bound (that sample is kept)."""
+        bound = np.asarray(bounds, dtype=float)[:, None]
+        with np.errstate(invalid="ignore"):
+            final = np.where(np.all(np.isfinite(self.x_final), axis=1), np.max(np.abs(self.x_final), axis=1), np.nan)
+            size_next = np.concatenate([self.state_size[:, 1:], final[:, None]], axis=1)
+            bad = ~(np.isfinite(self.u) & (np.abs(self.u) <= bound)) | ~(size_next <= bound)
+        diverged = bad.any(axis=1)
+        samples = np.where(diverged, np.argmax(bad, axis=1) + 1, self.u.shape[1])
+        return samples, diverged
+
+
+def run_loops(loop: CompiledLoop, x0: np.ndarray, law_states: np.ndarray, start_outputs: np.ndarray,
+              parameters: np.ndarray, commands: np.ndarray, noise: np.ndarray,
+              progress: Callable[[float], None] | None = None) -> LoopRuns:
+    """B closed-loop runs: initial states x0 (B, n), controller states (B, law), initial outputs (B,)
+    (the reference model starts there at rest), parameters (B, P) in program.parameter_names order,
+    commands and noise (B, N). The samples go in stretches of at most STRETCH (CHUNKS with `progress`,
+    reported after each); the padding lanes are dropped after each."""
+    program = loop.program
+    runs, samples = commands.shape
+    groups = -(-runs // LANES)
+    padded = groups * LANES
+
+    def lanes(values: np.ndarray) -> np.ndarray:
+        """(B, ...) -> (groups, ..., LANES), padded with copies of the last run."""
+        values = np.asarray(values, dtype=float)
+        values = np.concatenate([values, np.repeat(values[-1:], padded - runs, axis=0)])
+        return np.ascontiguousarray(np.moveaxis(values.reshape(groups, LANES, *values.shape[1:]), 1, -1))
+
+    model = np.zeros((runs, program.model_size))
+    model[:, 0] = start_outputs
+    carry = lanes(np.concatenate([x0, law_states, model], axis=1))
+    p = lanes(parameters if parameters.shape[1] else np.zeros((runs, 1)))
+    inputs = lanes(np.stack([commands, noise], axis=2))
+    stretches = max(CHUNKS if progress is not None else 1, -(-samples // STRETCH))
+    edges = np.linspace(0, samples, min(samples, stretches) + 1).astype(int)
+    records = np.empty((runs, samples, program.record))
+    for first, last in zip(edges[:-1], edges[1:]):
+        stretch = np.empty((groups, last - first, program.record, LANES))
+        loop.run(carry, p, np.ascontiguousarray(inputs[:, first:last]), stretch)
+        records[:, first:last] = np.moveaxis(stretch, -1, 1).reshape(padded, last - first, program.record)[:runs]
+        if progress is not None:
+            progress(last / samples)
+    final = np.moveaxis(carry, -1, 1).reshape(padded, program.carry)[:runs]
+    return LoopRuns(program=program, records=records, x_final=final[:, :program.states])
+
+
+# ---------------------------------------------------------------- one simulation
+
+def closed_loop(plant: PlantSpec, design: Design, compiler: str | Sequence[str] | None = None) -> CompiledLoop:
+    """The compiled loop of simulate's run of `plant` under `design` (simulation.substeps RK4 steps)."""
+    return compile_loop(loop_program(plant, design, plant.simulation.substeps), compiler)
+
+
+def simulate_run(plant: PlantSpec, design: Design, parameter_overrides: dict | None, x0: np.ndarray, y0: float,
+                 law_state: np.ndarray, commands: np.ndarray, noise: np.ndarray, bound: float,
+                 progress: Callable[[float], None] | None = None):
+    """simulate's run through the compiled loop: (x, y, measured y, u, estimates, samples run, diverged),
+    the arrays cut where the run diverged, as simulate's own loop leaves them."""
+    loop = closed_loop(plant, design)
+    values = list(parameter_values(plant, parameter_overrides, simulated=True).values())
+    runs = run_loops(loop, x0[None], law_state[None], np.array([y0]), np.array([values]).reshape(1, len(values)),
+                     commands[None], noise[None], progress)
+    samples, diverged = runs.divergence(np.array([bound]))
+    k = int(samples[0])
+    return (runs.x[0, :k], runs.y[0, :k], runs.y_measured[0, :k], runs.u[0, :k], runs.estimates[0, :k], k,
+            bool(diverged[0]))
