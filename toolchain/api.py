@@ -40,7 +40,7 @@ from .expr import Limits
 from .pipeline import Generation, design_for
 from .pipeline import generate as _generate
 from .reference import parameter_values
-from .simulate import CONTROLLERS, SimulationResult, result_json
+from .simulate import CONTROLLERS, MAX_STEPS, SimulationResult, result_json, sample_count
 from .simulate import simulate as _simulate
 from .spec import PlantSpec, design_block, simulation_block, with_blocks
 from .spec import load_plant as _load_plant
@@ -118,7 +118,7 @@ def with_values(plant: PlantSpec, **values: Any) -> PlantSpec:
     (1.0, 0.9, 1.0)
     >>> with_values(plant, tdo_alpha="high")
     Traceback (most recent call last):
-    toolchain.errors.PlantError: <plant>: design.tdo.alpha: must be a number, got 'high'
+    toolchain.errors.PlantError: <plant>: design.tdo.alpha: must be a number, got 'high'...
     """
     if not values:
         return plant
@@ -206,14 +206,15 @@ class Simulation(SimulationResult):
 def simulate(plant: PlantSpec, *, controller: str = "tdo", implementation: str = "reference",
              plant_parameters: Mapping[str, float] | None = None, analysis: Analysis | None = None,
              limits: AnalysisLimits = AnalysisLimits(), progress: Callable[[float], None] | None = None,
-             **values: Any) -> Simulation:
+             max_steps: int = MAX_STEPS, **values: Any) -> Simulation:
     """The closed loop over simulation.duration (what `iol-gen simulate` runs).
 
     `controller`: tdo (TDC + TDO), numdiff or pid. `implementation` (tdo only): the CasADi
     reference law, or the generated `c` or `python` in the loop. `plant_parameters` (name ->
     value) change the simulated plant only, not the design (model mismatch). A design whose
     checks fail is simulated anyway; a loop that blows up has `.diverged` set (no exception).
-    `progress(fraction)` is called now and then. Keywords change design and simulation values.
+    `progress(fraction)` is called now and then; `max_steps` bounds the integration steps (and the
+    memory of the trajectory). Keywords change design and simulation values.
 
     >>> result = simulate(plant_from_dict(EXAMPLE_PLANT), duration=1.0, plant_parameters={"m": 2.4})
     >>> result.diverged, result.samples, result.tracking_rms < 0.01
@@ -232,24 +233,26 @@ def simulate(plant: PlantSpec, *, controller: str = "tdo", implementation: str =
     parameter_values(plant, overrides, simulated=True)            # an unknown name fails here, located
     analysis = _analysis_for(plant, analysis, limits)
     design = design_for(plant, analysis, force=True)
+    sample_count(plant, design.sample_time, max_steps)      # too long a run fails before code is built
     with tempfile.TemporaryDirectory(prefix="iol-gen-simulate-") as scratch:
         code = None if implementation == "reference" else \
             generated_controller(plant, analysis, implementation, Path(scratch))
         result = _simulate(plant, design, controller, None, overrides, step=None if code is None else code.step,
-                           start=None if code is None else code.reset, progress=progress)
+                           start=None if code is None else code.reset, progress=progress, max_steps=max_steps)
     run = {field.name: getattr(result, field.name) for field in fields(SimulationResult)}
     return Simulation(**run, plant=plant, design=design, plant_parameters=overrides,
                       implementation=implementation if controller == "tdo" else None)
 
 
 def verify(plant: PlantSpec, *, generated: str | Path | None = None, compiler: str | None = None,
-           analysis: Analysis | None = None, limits: AnalysisLimits = AnalysisLimits(),
+           analysis: Analysis | None = None, limits: AnalysisLimits = AnalysisLimits(), max_steps: int = MAX_STEPS,
            **values: Any) -> Verification:
     """The generated C and Python against the CasADi reference law, sample by sample (`iol-gen verify`).
 
     `generated`: a folder holding NAME.h, NAME.c, NAME.py to verify instead of fresh code;
     `compiler`: the C compiler (default $CC, else gcc). Code that does not compile or run is a
-    failed verification (`.passed` false, `.errors` says why), not an exception.
+    failed verification (`.passed` false, `.errors` says why), not an exception. `max_steps`: as
+    for `simulate`.
 
     >>> verification = verify(plant_from_dict(EXAMPLE_PLANT), duration=0.2)
     >>> verification.passed, verification.samples
@@ -257,7 +260,7 @@ def verify(plant: PlantSpec, *, generated: str | Path | None = None, compiler: s
     """
     plant = with_values(plant, **values)
     analysis = _analysis_for(plant, analysis, limits)
-    return _verify(plant, analysis, None if generated is None else Path(generated), compiler)
+    return _verify(plant, analysis, None if generated is None else Path(generated), compiler, max_steps=max_steps)
 
 
 def tune(source: PlantSpec | str | Path | Mapping[str, Any], *, controller: str = "tdo", free: Sequence[str] = (),

@@ -1,18 +1,16 @@
-"""The `iol-gen` command line: a thin layer over the pipeline functions."""
+"""The `iol-gen` command line: a thin layer over the Python API (toolchain.api)."""
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 import signal
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
 from typing import Callable, Sequence
 
-from . import __version__
+from . import __version__, api
 from .analysis import AnalysisLimits
 from .dag import DOUBLE_MIN
 from .design import Design, format_checks
@@ -21,15 +19,13 @@ from .expr import Limits
 from .firmware import firmware_plants, package
 from .lower import PRECISIONS
 from .output import check_not_input
-from .pipeline import Generation, design_for, generate, load_and_analyze, write_generation
-from .reference import parameter_values
-from .report import analysis_json, analysis_text
-from .simulate import (CONTROLLERS, MAX_STEPS, SimulationResult, plot_result, result_json, sample_count, simulate,
-                       write_csv)
+from .pipeline import Generation
+from .report import analysis_text
+from .simulate import CONTROLLERS, MAX_STEPS, plot_result, write_csv
 from .spec import MAX_NOISE_AMPLITUDE, underflows
 from .terminal import EscapingStream, WriteFailed, json_text
 from .tune import tune, tune_pid, tuning_text, write_tuned
-from .verify import generated_controller, verification_json, verification_text, verify
+from .verify import verification_text
 
 PROGRESS_AFTER_SECONDS = 2.0     # a run that takes longer reports its progress on stderr
 MAX_SECONDS = 1e6                # the largest --max-seconds (about 11 days; 0 is no limit at all)
@@ -300,7 +296,9 @@ def _limits(args: argparse.Namespace) -> tuple[Limits, AnalysisLimits]:
 
 
 def _load(args: argparse.Namespace):
-    return load_and_analyze(args.plant, *_limits(args))
+    limits, analysis_limits = _limits(args)
+    plant = api.load_plant(args.plant, limits)
+    return plant, api.analyze(plant, analysis_limits)
 
 
 def _summary_text(generation: Generation, out_dir: Path) -> str:
@@ -326,10 +324,10 @@ def _run(args: argparse.Namespace) -> int:
     if plant.design is None:
         print("\n(no design block: nothing to generate)")
         return 0
-    generation = generate(plant, analysis, args.templates, args.force)
+    generation = api.generate(plant, analysis=analysis, templates=args.templates, force=args.force)
     out_dir = Path("generated") / plant.name
     check_not_input(out_dir, [args.plant, args.templates])
-    write_generation(generation, out_dir)
+    generation.write(out_dir)
     print()
     print(_summary_text(generation, out_dir), end="")
     return 0
@@ -338,13 +336,13 @@ def _run(args: argparse.Namespace) -> int:
 def _generate(args: argparse.Namespace) -> int:
     check_not_input(args.output, [args.plant, args.templates], "--output")
     plant, analysis = _load(args)
-    generation = generate(plant, analysis, args.templates, args.force)
+    generation = api.generate(plant, analysis=analysis, templates=args.templates, force=args.force)
     try:
-        write_generation(generation, args.output)
+        generation.write(args.output)
     except OutputError as exc:
         raise exc.located("", "--output") from None
     if args.json:
-        print(json_text(generation.summary, sort_keys=True))
+        print(json_text(generation.to_json(), sort_keys=True))
     else:
         print(_summary_text(generation, args.output), end="")
     return 0
@@ -353,7 +351,7 @@ def _generate(args: argparse.Namespace) -> int:
 def _analyze(args: argparse.Namespace) -> int:
     _, analysis = _load(args)
     if args.json:
-        print(json_text(analysis_json(analysis)))
+        print(json_text(analysis.to_json()))
     else:
         print(analysis_text(analysis), end="")
     return 0
@@ -380,51 +378,38 @@ def _simulate(args: argparse.Namespace) -> int:
     for option, path in (("--csv", args.csv), ("--plot", args.plot)):
         if path is not None:
             check_not_input(path, [args.plant], option)
-    plant, analysis = _load(args)
-    overrides = dict(args.plant_param)
-    parameter_values(plant, overrides, simulated=True)            # an unknown name fails here, located
-    if args.duration is not None:
-        if plant.simulation is None:
-            raise plant.error("simulation", "simulating needs the simulation block (duration, ...)")
-        plant = dataclasses.replace(plant, simulation=dataclasses.replace(plant.simulation, duration=args.duration))
     if args.implementation != "reference" and args.controller != "tdo":
         raise PlantError(f"--implementation {args.implementation} is a tdo controller; "
-                         f"--controller {args.controller} has only its built-in one", plant.file, "--implementation")
-    design = design_for(plant, analysis, force=True)
-    sample_count(plant, design.sample_time, args.max_steps)      # before the generated code is built
-    _note_failed_checks(design)
-    with tempfile.TemporaryDirectory(prefix="iol-gen-simulate-") as scratch:
-        code = None if args.implementation == "reference" else \
-            generated_controller(plant, analysis, args.implementation, Path(scratch))
-        result = simulate(plant, design, args.controller, args.noise, overrides,
-                          step=None if code is None else code.step, start=None if code is None else code.reset,
-                          progress=_progress(f"simulating {plant.name}"), max_steps=args.max_steps)
+                         f"--controller {args.controller} has only its built-in one", args.plant, "--implementation")
+    plant, analysis = _load(args)
+    values = {key: value for key, value in (("duration", args.duration), ("noise_amplitude", args.noise))
+              if value is not None}
+    result = api.simulate(plant, controller=args.controller, implementation=args.implementation,
+                          plant_parameters=dict(args.plant_param), analysis=analysis, max_steps=args.max_steps,
+                          progress=_progress(f"simulating {plant.name}"), **values)
+    _note_failed_checks(result.design)
     for option, path, write in (("--csv", args.csv, write_csv), ("--plot", args.plot, plot_result)):
         if path is not None:
             try:
                 write(result, path)
             except OutputError as exc:
                 raise exc.located("", option) from None
-    noise = plant.simulation.noise_amplitude if args.noise is None else args.noise
     if args.json:
-        summary = {**result_json(result), "implementation": args.implementation if args.controller == "tdo" else None,
-                   "noise_amplitude": noise, "plant_parameters": overrides, "checks_passed": design.checks.passed}
-        print(json_text(summary))
+        print(json_text(result.to_json()))
     else:
-        print(_simulation_text(plant.name, result, args.implementation, noise, plant.simulation.noise_kind,
-                               design.sample_time), end="")
+        print(_simulation_text(result), end="")
         for path in (args.csv, args.plot):
             if path is not None:
                 print(f"wrote {path}")
     return 0
 
 
-def _simulation_text(name: str, result: SimulationResult, implementation: str, noise: float, noise_kind: str,
-                     sample_time: float) -> str:
+def _simulation_text(result: api.Simulation) -> str:
     law = {"reference": "the CasADi reference law", "c": "the generated C", "python": "the generated Python"}
-    which = f"tdo ({law[implementation]})" if result.controller == "tdo" else result.controller
-    lines = [f"simulate {name}: {which}, {result.samples} samples of {sample_time:g} s, "
-             f"{noise_kind} measurement noise {noise:g}",
+    which = f"tdo ({law[result.implementation]})" if result.controller == "tdo" else result.controller
+    simulation = result.plant.simulation
+    lines = [f"simulate {result.plant.name}: {which}, {result.samples} samples of {result.design.sample_time:g} s, "
+             f"{simulation.noise_kind} measurement noise {simulation.noise_amplitude:g}",
              f"  tracking y - y_m: rms {result.tracking_rms:.4g}, max {result.tracking_max:.4g}",
              f"  final output {result.final_output:.6g}, largest |u| {result.max_abs_input:.4g}",
              f"  {'settled' if result.settled else 'NOT SETTLED'}: y - y_m swings by {result.settle_swing:.3g} over the "
@@ -439,9 +424,9 @@ def _simulation_text(name: str, result: SimulationResult, implementation: str, n
 
 def _verify(args: argparse.Namespace) -> int:
     plant, analysis = _load(args)
-    verification = verify(plant, analysis, args.generated, max_steps=args.max_steps)
+    verification = api.verify(plant, generated=args.generated, analysis=analysis, max_steps=args.max_steps)
     if args.json:
-        print(json_text(verification_json(verification)))
+        print(json_text(verification.to_json()))
     else:
         print(verification_text(verification), end="")
     return 0 if verification.passed else 1

@@ -105,7 +105,3 @@ def generate(plant: PlantSpec, analysis: Analysis, templates_dir: Path | None = 
     }
     files = {**files, "summary.json": json.dumps(summary, indent=2, sort_keys=True) + "\n"}
     return Generation(plant, analysis, design, files, summary)
-
-
-def write_generation(generation: Generation, out_dir: Path) -> None:
-    generation.write(out_dir)
