@@ -55,6 +55,7 @@ LINE = MINIMAL.count("\n") + 3          # the reference's line (after "simulatio
 
 @pytest.mark.parametrize("reference, key, fragment", [
     ("{kind: pulse}", "simulation.reference.kind", "must be one of step, ramp, sine, square, samples"),
+    ("{kind: []}", "simulation.reference.kind", "must be one of step, ramp, sine, square, samples, got a list"),
     ("{kind: step, frequency: 2}", "simulation.reference.frequency", "for a step reference (a key of sine)"),
     ("{kind: ramp, slope: 1, value: 2}", "simulation.reference.value", "a ramp has kind, slope"),
     ("{kind: sine, amplitude: 1}", "simulation.reference", "'frequency' is missing"),

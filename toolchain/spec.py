@@ -652,7 +652,7 @@ def _reference(rd: _Reader, raw: Any) -> dict[str, Any]:
     if not isinstance(raw, dict):
         raise rd.error(key, f"must be a mapping with keys kind, and the kind's own; got {_kind(raw)}")
     kind = raw.get("kind", "step")
-    if kind not in REFERENCE_KEYS:
+    if not isinstance(kind, str) or kind not in REFERENCE_KEYS:
         raise rd.error(f"{key}.kind", f"must be one of {', '.join(REFERENCE_KEYS)}, got {_kind(kind)}")
     allowed, required = REFERENCE_KEYS[kind]
     for name in raw:
