@@ -16,7 +16,7 @@ design:
     coefficients: [-4, -2]
     gain: 4
   tdc:
-    b_hat: 2.21
+    b_hat: 2.62
     delay: 0.001
   tdo:
     poles: [-500, -500]
