@@ -80,8 +80,10 @@ def test_max_nodes_at_the_smallest_is_a_located_error_not_a_crash(plant_file, ca
 
 
 def test_a_zero_parameter_the_plant_divides_by_is_located(plant_file, capsys):
-    """--plant-param m=0 with g = [0, 1/m] was a ZeroDivisionError (exit 3)."""
-    assert status("simulate", demo(plant_file), "--plant-param", "m=0") == 2
+    """--plant-param m=0 with g = [0, 1/m] was a ZeroDivisionError (exit 3) where the parameters are
+    numbers in the CasADi expressions (CVODES)."""
+    path = demo(plant_file, ("duration: 0.05", "duration: 0.05\n  integrator: cvodes"))
+    assert status("simulate", path, "--plant-param", "m=0") == 2
     assert "g[1]: 1/m divides by zero at m = 0" in capsys.readouterr().err
 
 

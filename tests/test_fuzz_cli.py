@@ -142,11 +142,13 @@ def check(args: list[str], max_steps: int | None) -> None:
         assert "error: " in err, err
     if "--json" in args:
         if status in (0, 1):
-            json.loads(out, parse_constant=lambda name: pytest.fail(f"{name} in the JSON: {out}"))
+            result = json.loads(out, parse_constant=lambda name: pytest.fail(f"{name} in the JSON: {out}"))
+            if max_steps is not None and "samples" in result:
+                assert result["samples"] <= max_steps
         else:
             assert out == "", out
     if max_steps is not None:
-        assert samples <= max_steps
+        assert samples <= max_steps          # the runs sample by sample (CVODES, numdiff, pid, generated code)
 
 
 # ----------------------------------------------------------------------------- the properties
@@ -210,11 +212,13 @@ def test_numeric_keys_end_in_exit_0_1_or_2(plant, max_steps):
         check([command, str(path), *extra], max_steps if command in ("simulate", "verify") else None)
 
 
-def test_the_template_plant_runs():
-    """The values the properties start from work: the properties test the numbers, not a broken plant."""
+@pytest.mark.parametrize("integrator", ["rk4", "cvodes"])
+def test_the_template_plant_runs(integrator):
+    """The values the properties start from work: the properties test the numbers, not a broken plant.
+    CVODES runs sample by sample, each sample one call of _sampler's function (rk4 runs compiled)."""
     with tempfile.TemporaryDirectory() as folder:
         path = Path(folder) / "demo.yaml"
-        path.write_text(PLANT.substitute(VALUES), encoding="utf-8")
+        path.write_text(PLANT.substitute(VALUES, integrator=integrator), encoding="utf-8")
         status, out, err, samples = run(["simulate", str(path), "--json", "--max-steps", "100"])
     assert status == 0, err
-    assert json.loads(out)["samples"] == 50 and samples == 50
+    assert json.loads(out)["samples"] == 50 and samples == (50 if integrator == "cvodes" else 0)
