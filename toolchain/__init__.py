@@ -9,23 +9,66 @@ The Python API (toolchain.api); the `iol-gen` command is a thin layer over it.
 """
 from __future__ import annotations
 
-from importlib.metadata import PackageNotFoundError, version
+import importlib
+import sys
+import types
 
-from .analysis import Analysis, AnalysisLimits
-from .api import (Simulation, analyze, generate, load_plant, plant_from_dict, simulate, tune, verify,
-                  with_values)
-from .errors import CompilerError, OutputError, PlantError, TemplateError
-from .expr import Limits
-from .pipeline import Generation
-from .simulate import plot_result, write_csv
-from .spec import PlantSpec
-from .tune import PidOptions, PidTuning, TuneOptions, Tuning
-from .verify import Verification
+# name -> the module that defines it. They load on first use (PEP 562), so that `import toolchain`
+# is quick and the `iol-gen` command is inside its Ctrl-C handling before SymPy and CasADi load.
+_EXPORTS = {
+    "Analysis": "analysis", "AnalysisLimits": "analysis",
+    "Simulation": "api", "analyze": "api", "generate": "api", "load_plant": "api", "plant_from_dict": "api",
+    "simulate": "api", "tune": "api", "verify": "api", "with_values": "api",
+    "CompilerError": "errors", "OutputError": "errors", "PlantError": "errors", "TemplateError": "errors",
+    "Limits": "expr", "Generation": "pipeline", "plot_result": "simulate", "write_csv": "simulate",
+    "PlantSpec": "spec", "PidOptions": "tune", "PidTuning": "tune", "TuneOptions": "tune", "Tuning": "tune",
+    "Verification": "verify",
+}
 
-try:
-    __version__ = version("iol-gen")
-except PackageNotFoundError:          # run from a source tree that was never installed
-    __version__ = "0+unknown"
+
+def __getattr__(name: str):
+    if name == "__version__":                   # importlib.metadata alone takes tens of milliseconds
+        globals()[name] = _version()
+        return globals()[name]
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    if not name.startswith("_"):                # a submodule: toolchain.api
+        try:
+            return importlib.import_module(f".{name}", __name__)
+        except ModuleNotFoundError as exc:
+            if exc.name != f"{__name__}.{name}":
+                raise
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_EXPORTS})
+
+
+class _Package(types.ModuleType):
+    """The package. Loading a submodule sets the package's attribute of that name; where an API function
+    has the name (simulate, verify, tune), the function stays: toolchain.simulate(plant) after any
+    `import toolchain.simulate` (the modules stay in sys.modules: from toolchain.simulate import ...)."""
+
+    def __setattr__(self, name: str, value) -> None:
+        if isinstance(value, types.ModuleType) and _EXPORTS.get(name, name) != name:
+            return
+        super().__setattr__(name, value)
+
+
+sys.modules[__name__].__class__ = _Package
+
+
+def _version() -> str:
+    """The installed package's version (its metadata), or 0+unknown in a source tree never installed."""
+    from importlib.metadata import PackageNotFoundError, version
+    try:
+        return version("iol-gen")
+    except PackageNotFoundError:
+        return "0+unknown"
+
 
 __all__ = [
     "load_plant", "plant_from_dict", "with_values", "analyze", "generate", "simulate", "verify", "tune",
