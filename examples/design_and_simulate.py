@@ -3,7 +3,7 @@
     python examples/design_and_simulate.py [OUT.png]        (default: design_and_simulate.png)
 
 The plant is the paper's (plants/third_order.yaml). Its own design, b_hat = 4, fails iol-gen's check
-of the exact sampled loop, which says which b_hat would pass; b_hat = 8 is one of them. With it the
+of the exact sampled loop, which says which b_hat would pass; b_hat = 12 is one of them. With it the
 script simulates the time delay observer (tdo) and, for comparison, numerical differentiation
 (numdiff) with a little measurement noise, and plots both against the reference model.
 """
@@ -15,7 +15,7 @@ from pathlib import Path
 import toolchain
 
 PLANT = Path(__file__).resolve().parent.parent / "plants" / "third_order.yaml"
-B_HAT = 8.0            # inside the range the design check suggests for this plant
+B_HAT = 12.0           # inside the range the design check suggests for this plant
 NOISE = 0.001          # amplitude of the uniform measurement noise
 DURATION = 5.0         # [s]
 

@@ -367,7 +367,7 @@ def test_the_example_script_designs_simulates_and_plots(tmp_path):
     result = subprocess.run([sys.executable, str(ROOT / "examples" / "design_and_simulate.py"), str(figure)],
                             capture_output=True, text=True, cwd=tmp_path)
     assert result.returncode == 0, result.stderr
-    assert "fails its check" in result.stdout and "b_hat = 8: checks passed" in result.stdout
+    assert "fails its check" in result.stdout and "b_hat = 12: checks passed" in result.stdout
     assert "tdo: tracking rms" in result.stdout and "diverged" not in result.stdout
     assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     source = (ROOT / "examples" / "design_and_simulate.py").read_text()
