@@ -181,6 +181,18 @@ def test_a_tracking_error_that_overflows_is_null_without_a_warning(plant_file, c
     assert not [w for w in caught if w.filename.endswith("simulate.py")]
 
 
+def test_summary_json_is_strict_json_whatever_the_summary_holds(plant_file, monkeypatch, tmp_path):
+    """summary.json was json.dumps with NaN allowed: a NaN in the summary (here injected into the
+    checks) would be written as NaN, which is not JSON."""
+    import toolchain.pipeline as pipeline
+    real = pipeline.checks_json
+    monkeypatch.setattr(pipeline, "checks_json", lambda design: {**real(design), "injected": float("nan")})
+    assert status("generate", demo(plant_file), "-o", str(tmp_path / "out")) == 0
+    summary = (tmp_path / "out" / "summary.json").read_text(encoding="utf-8")
+    checks = json.loads(summary, parse_constant=lambda name: pytest.fail(f"{name} in summary.json"))["checks"]
+    assert checks["injected"] is None
+
+
 # ---------------------------------------------------------------- reading the plant file
 
 @pytest.mark.parametrize("path, kind", [("/dev/zero", "a character device"), ("/", "a folder")])

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import copy
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,6 +17,7 @@ from .reference import output_function
 from .render import render
 from .simulate import steady_input
 from .spec import PlantSpec, load_plant
+from .terminal import json_text
 
 
 @dataclass(frozen=True)
@@ -103,5 +103,5 @@ def generate(plant: PlantSpec, analysis: Analysis, templates_dir: Path | None = 
         "checks": checks_json(design),
         "start": operating_start(plant),
     }
-    files = {**files, "summary.json": json.dumps(summary, indent=2, sort_keys=True) + "\n"}
+    files = {**files, "summary.json": json_text(summary, sort_keys=True) + "\n"}     # strict JSON: no NaN
     return Generation(plant, analysis, design, files, summary)
