@@ -59,7 +59,8 @@ exit codes: 0 success (also when the relative degree is not well defined, or a s
             2 a problem with the plant file, the command line, an output path or the C compiler
               (one line names file, line and key),
             3 an internal error (a bug: please report it with the plant file),
-            130, 143 interrupted (Ctrl-C, SIGTERM; temporary files are removed)
+            130, 143 interrupted (Ctrl-C, SIGTERM; temporary files are removed),
+            141 the output pipe was closed by its reader (iol-gen ... | head): the run stops quietly
 """
 
 
