@@ -20,6 +20,7 @@ from toolchain.design import (RATIO_EDGE_TOLERANCE, RATIO_SCAN, checks_json, clo
                               gain_stability, integrator_chain, make_design, sampled_loop, scan_gain_intervals,
                               spectral_radius, stable_ratio_intervals, zoh_integrator_chain)
 from toolchain.errors import PlantError
+from toolchain.region import ideal_run
 from toolchain.spec import PlantSpec, parse_plant
 
 # plants/third_order.yaml (Lee and Chang, Sec. 4): b(x) = 3 x2^2 + 1, r = 2.
@@ -315,42 +316,88 @@ def test_paper_stable_interval_is_narrow_and_its_edges_are_right():
 
 # ---------------------------------------------------------------- the design checks
 
-def test_default_region_fails_for_the_paper_plant_and_force_returns_the_design():
-    plant = plant_with(check_region=None)
+# The paper's command (plants/third_order.yaml): a unit step for 10 s from rest at 0.
+PAPER_RUN = "simulation: {duration: 10, reference: {kind: step, value: 1.0}}\n"
+
+
+def paper_ideal_run(step: float = 1e-3) -> np.ndarray:
+    """The states of the paper plant while y follows the reference model y'' = -4 y - 2 y' + 4 exactly from
+    rest (t = 0 ... 10 s every 1 ms), built from the normal form, not from the plant's equations: y in closed
+    form, eta = x2 + x3 from eta' = y^2 - eta (RK4 at `step`), x2 from x2 + x2^3 = eta - y' (y' = x3 - x2^3),
+    x3 = eta - x2."""
+    w = math.sqrt(3.0)
+    y = lambda t: 1 - np.exp(-t) * (np.cos(w * t) + np.sin(w * t) / w)
+    t = np.arange(0.0, 10.0 + step / 2, step)
+    eta = np.zeros_like(t)
+    for k in range(len(t) - 1):
+        f = lambda time, e: y(time) ** 2 - e
+        k1 = f(t[k], eta[k])
+        k2 = f(t[k] + step / 2, eta[k] + step / 2 * k1)
+        k3 = f(t[k] + step / 2, eta[k] + step / 2 * k2)
+        k4 = f(t[k] + step, eta[k] + step * k3)
+        eta[k + 1] = eta[k] + step / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    every = round(1e-3 / step)
+    t, eta = t[::every], eta[::every]
+    dy = 4 / w * np.exp(-t) * np.sin(w * t)
+    x2 = np.array([np.roots([1.0, 0.0, 1.0, -c]).real[np.argmin(abs(np.roots([1.0, 0.0, 1.0, -c]).imag))]
+                   for c in eta - dy])
+    return np.column_stack((y(t), x2, eta - x2))
+
+
+def test_the_default_region_is_a_tube_around_the_ideal_run():
+    """The box it reports is the ideal run's (and the operating point's) widened by a quarter of each state's
+    range; b(x) = 3 x2^2 + 1 is largest at the tube's edge beyond the run's largest |x2|."""
+    run = np.vstack((paper_ideal_run(), np.zeros(3)))
+    low, high = run.min(axis=0), run.max(axis=0)
+    width = 0.25 * (high - low)
+    checks = make_design(plant_with(extra=PAPER_RUN, check_region=None), 2, paper_b, "minimum_phase",
+                         force=True).checks
+    for i, x in enumerate(("x1", "x2", "x3")):
+        # the tube is sampled around 500 of the run's 10,001 states (every 20 ms): extremes to ~1e-4
+        assert checks.region[x] == pytest.approx((low[i] - width[i], high[i] + width[i]), abs=1e-3 * (high[i] - low[i]))
+    largest = max(abs(low[1]), abs(high[1])) + width[1]
+    assert checks.b_ratio_max == pytest.approx((3 * largest ** 2 + 1) / 4, rel=1e-3)
+    assert checks.b_ratio_min == 0.25                                   # x2 = 0 at the start
+    assert "ideal run" in checks.region_source and "25%" in checks.region_source
+    design = make_design(plant_with(extra=PAPER_RUN, check_region=None), 2, paper_b, "minimum_phase", force=True)
+    assert checks_json(design)["region_source"] == checks.region_source
+
+
+def test_the_paper_design_still_fails_over_the_default_region_and_force_returns_it():
+    plant = plant_with(extra=PAPER_RUN, check_region=None)
     with pytest.raises(PlantError) as caught:
         make_design(plant, 2, paper_b, "minimum_phase")
     assert caught.value.key == "design"
-
     design = make_design(plant, 2, paper_b, "minimum_phase", force=True)
     checks = design.checks
-    # Default region: operating point (0, 0, 0) +/- 1; b = 3 x2^2 + 1 spans [1, 4], b_hat = 4.
-    assert dict(checks.region) == {"x1": (-1.0, 1.0), "x2": (-1.0, 1.0), "x3": (-1.0, 1.0)}
-    assert checks.b_ratio_min == pytest.approx(0.25, rel=1e-12)
-    assert checks.b_ratio_max == pytest.approx(1.0, rel=1e-12)
-    assert checks.spectral_radius_max > 1
-    assert not checks.passed and len(checks.failures) == 1
+    assert not checks.passed and len(checks.failures) == 1 and checks.spectral_radius_max > 1
     low, high = checks.stable_ratio_intervals[0]
-    assert f"{high:.4g}" in checks.failures[0]
+    assert checks.b_ratio_max > high                                    # the tube's b/b_hat leaves (0.0201, 0.573)
+    b_min, b_max = 4 * checks.b_ratio_min, 4 * checks.b_ratio_max
+    # The hint: b_hat in (b_max / high, b_min / low).
+    assert f"{b_max / high:.4g}" in checks.failures[0] and f"{b_min / low:.4g}" in checks.failures[0]
     assert checks.failures[0] in caught.value.message
-    # The hint b_hat in (b_max / high, b_min / low) = (4 / high, 1 / low).
-    assert f"{4 / high:.4g}" in checks.failures[0] and f"{1 / low:.4g}" in checks.failures[0]
     text = format_checks(design)
-    assert "FAILED" in text and checks.failures[0] in text
+    assert "FAILED" in text and checks.failures[0] in text and "the default check region: the states" in text
     summary = json.loads(json.dumps(checks_json(design)))
     assert summary["passed"] is False and summary["failures"] == list(checks.failures)
 
 
 def test_a_b_hat_inside_the_hint_passes_the_default_region():
-    # b/b_hat = (3 x2^2 + 1) / 10 in [0.1, 0.4]
-    design = make_design(plant_with(check_region=None, tdc__b_hat=10), 2, paper_b, "minimum_phase")
+    failed = make_design(plant_with(extra=PAPER_RUN, check_region=None), 2, paper_b, "minimum_phase", force=True)
+    b_min, b_max = 4 * failed.checks.b_ratio_min, 4 * failed.checks.b_ratio_max
+    low, high = failed.checks.stable_ratio_intervals[0]
+    b_hat = math.sqrt(b_max / high * b_min / low)                       # the middle of the hint
+    design = make_design(plant_with(extra=PAPER_RUN, check_region=None, tdc__b_hat=b_hat), 2, paper_b, "minimum_phase")
     assert design.checks.passed
-    assert (design.checks.b_ratio_min, design.checks.b_ratio_max) == pytest.approx((0.1, 0.4), rel=1e-12)
+    assert (design.checks.b_ratio_min, design.checks.b_ratio_max) == pytest.approx((b_min / b_hat, b_max / b_hat))
 
 
 def test_region_from_the_plant_file():
     design = make_design(plant_with(), 2, paper_b, "minimum_phase")
     checks = design.checks
     assert dict(checks.region) == {"x1": (0.0, 0.0), "x2": (-0.5, 0.5), "x3": (0.0, 0.0)}
+    assert checks.region_source == "design.check_region"
     assert (checks.b_ratio_min, checks.b_ratio_max) == pytest.approx((0.25, 1.75 / 4), rel=1e-12)
     assert checks.passed and checks.spectral_radius_max < 1
     assert "passed" in format_checks(design)
@@ -362,18 +409,80 @@ def test_region_states_not_named_stay_at_the_operating_point():
     checks = make_design(plant, 2, paper_b, "minimum_phase", force=True).checks
     assert checks.region["x2"] == (2.0, 2.0)
     assert checks.b_ratio_min == checks.b_ratio_max == pytest.approx(13 / 4, rel=1e-12)
-    default = make_design(plant_with(extra="operating_point: {x2: 2}\n", check_region=None),
-                          2, paper_b, "minimum_phase", force=True).checks
-    assert default.region["x2"] == (1.0, 3.0)
-    assert (default.b_ratio_min, default.b_ratio_max) == pytest.approx((1.0, 7.0), rel=1e-12)
 
 
-def test_b_that_is_not_finite_fails():
+def test_without_a_command_the_default_is_the_operating_point_widened_by_a_quarter_of_each_value():
+    """No simulation block: no ideal run. x2 = 2 gives [1.5, 2.5]; the states at 0 are held there, and b(x),
+    which depends on x2 only, draws no warning for them."""
+    plant = plant_with(extra="operating_point: {x2: 2, x3: -0.4}\n", check_region=None)
+    checks = make_design(plant, 2, paper_b, "minimum_phase", force=True).checks
+    assert checks.region["x1"] == (0.0, 0.0) and checks.region["x2"] == (1.5, 2.5)
+    assert checks.region["x3"] == pytest.approx((-0.5, -0.3), rel=1e-15)      # -0.4 -+ 0.1 in doubles
+    assert (checks.b_ratio_min, checks.b_ratio_max) == pytest.approx(((3 * 1.5 ** 2 + 1) / 4, (3 * 2.5 ** 2 + 1) / 4))
+    assert "no simulation block" in checks.region_source
+    assert not any("holds at 0" in warning for warning in checks.warnings)
+
+
+def test_a_state_held_at_0_that_b_depends_on_is_named_in_a_warning():
+    checks = make_design(plant_with(check_region=None), 2, paper_b, "minimum_phase", force=True).checks
+    assert dict(checks.region) == {"x1": (0.0, 0.0), "x2": (0.0, 0.0), "x3": (0.0, 0.0)}
+    held = [warning for warning in checks.warnings if "holds at 0" in warning]
+    assert len(held) == 1 and "depends on x2" in held[0] and "design.check_region.x2" in held[0]
+
+
+def test_a_reference_model_too_fast_for_the_ideal_runs_steps_falls_back_to_the_operating_point():
+    # 10 s in at most 20,000 steps of 0.5 ms: |p| h = 1000 * 5e-4 = 0.5 resolves poles of 1000 rad/s, not 2000
+    fast = {"coefficients": [-4e6, -4e3], "gain": 4e6}                  # a double pole at -2000
+    plant = plant_with(extra=PAPER_RUN.replace("value: 1.0", "value: 1.0}, initial_state: {x2: 0.4"),
+                       check_region=None, sample_time=1e-5, tdc__delay=1e-5, tdo__delay=1e-5, reference_model=fast)
+    checks = make_design(plant, 2, paper_b, "minimum_phase", force=True).checks
+    assert "too long for the reference model's pole at 2000 rad/s" in checks.region_source
+    assert checks.region["x2"] == pytest.approx((-0.1, 0.5))            # [0, 0.4] widened by 0.25 * 0.4
+
+
+def test_the_ideal_run_is_remembered_and_the_same_each_time():
+    first = make_design(plant_with(extra=PAPER_RUN, check_region=None), 2, paper_b, "minimum_phase", force=True)
+    again = make_design(plant_with(extra=PAPER_RUN, check_region=None, tdc__b_hat=10), 2, paper_b, "minimum_phase",
+                        force=True)
+    assert dict(first.checks.region) == dict(again.checks.region)
+    assert ideal_run(plant_with(extra=PAPER_RUN, check_region=None), first) is ideal_run(
+        plant_with(extra=PAPER_RUN, check_region=None, tdc__b_hat=10), again)
+
+
+def line_of(plant: PlantSpec, key: str) -> str:
+    return f"(line {plant.lines[key]})"
+
+
+def test_b_that_is_not_finite_fails_at_the_region_key_with_its_range_and_line():
     def b_with_a_pole(points):
         with np.errstate(divide="ignore"):
             return 1 / points[:, 1]
-    checks = make_design(plant_with(), 2, b_with_a_pole, "minimum_phase", force=True).checks
-    assert any("not finite" in failure for failure in checks.failures)
+    plant = plant_with(check_region={"x1": [-1, 1], "x2": [-0.5, 0.5]})
+    checks = make_design(plant, 2, b_with_a_pole, "minimum_phase", force=True).checks
+    failure, = [failure for failure in checks.failures if "not finite" in failure]
+    assert f"design.check_region.x2 = [-0.5, 0.5] {line_of(plant, 'design.check_region.x2')} holds a point " \
+           f"where b(x) is singular" in failure
+    assert "design.check_region.x1" not in failure                     # b(x) does not depend on x1
+    assert "narrow design.check_region.x2 to a range where b(x) is finite" in failure
+
+
+def test_b_that_changes_sign_fails_once_at_the_region_key():
+    plant = plant_with(check_region={"x2": [-0.5, 0.5]})
+    checks = make_design(plant, 2, lambda points: points[:, 1], "minimum_phase", force=True).checks
+    assert len(checks.failures) == 1                                    # not again as a b/b_hat range
+    assert checks.failures[0].startswith("b(x) vanishes or changes sign in the check region (it ranges over "
+                                         "[-0.5, 0.5]): design.check_region.x2 = [-0.5, 0.5] "
+                                         f"{line_of(plant, 'design.check_region.x2')} holds a point where b(x) = 0")
+
+
+def test_a_default_region_that_meets_b_of_both_signs_says_so_and_names_the_key_to_give():
+    """The command takes y = x1 from 0.5 to -0.5 through the b(x) = x1 = 0 that no design can cross."""
+    text = PAPER_RUN.replace("value: 1.0", "value: -0.5}, initial_state: {x1: 0.5")
+    plant = plant_with(extra="operating_point: {x1: 0.5}\n" + text, check_region=None)
+    checks = make_design(plant, 2, lambda points: points[:, 0], "minimum_phase", force=True).checks
+    failure, = checks.failures
+    assert "vanishes or changes sign" in failure and "of the default check region (the states of the ideal run" in failure
+    assert "give design.check_region.x1" in failure
 
 
 def test_b_with_the_wrong_sign_fails():

@@ -15,15 +15,12 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 from .dag import DOUBLE_MAX, DOUBLE_MIN
+from .region import GIVEN, Region, check_region, held_dependence, region_text
 from .spec import PlantSpec
 
 MAX_DELAY_SAMPLES = 250           # each eigenvalue solve of the loop check costs about (n + r + d)^3
 DELAY_TOLERANCE = 1e-9            # relative tolerance for "a whole multiple of sample_time"
 POLE_TOLERANCE = 1e-9             # relative: a pole this close to real is real; conjugates match
-DEFAULT_REGION_HALF_WIDTH = 1.0   # default check region: operating point +/- this in every state
-GRID_POINTS = 4096                # at most this many grid points in the check region ...
-RANDOM_POINTS = 1000              # ... plus this many uniform random points
-RANDOM_SEED = 0
 RATIO_SCAN = (1e-3, 4.0)          # b/b_hat range searched for stable intervals ...
 RATIO_SCAN_POINTS = 1000          # ... on this many log-spaced points (about 0.8 % apart)
 RATIO_EDGE_TOLERANCE = 1e-9       # relative: bisection stops when an edge is known to this
@@ -69,6 +66,7 @@ class DesignChecks:
     noise_to_input: float = math.nan               # std of u per unit std of white measurement noise
     input_noise_std: float = math.nan              # predicted std of u for simulation.noise and quantization
     warnings: tuple[str, ...] = ()                 # passed, but close to an edge or not decided
+    region_source: str = GIVEN                     # where `region` comes from (toolchain.region.Region.source)
 
     @property
     def passed(self) -> bool:
@@ -314,10 +312,11 @@ def check_design(plant: PlantSpec, design: Design, b_function: BFunction, zero_d
                  linearization: PlantLinearization | None = None) -> DesignChecks:
     """The checks of a design; each failure is one sentence in `failures`.
 
-    1. b(x)/b_hat over the check region: `design.check_region` of the plant file (state: [lo, hi];
-       states not named stay at the operating point), or by default the operating point +/- 1 in
-       every state. Sampled on a grid (at most 4096 points, odd per axis so a symmetric box's
-       centre is on it) plus 1000 uniform random points (seed 0). b(x) must be finite there.
+    1. b(x)/b_hat over the check region (toolchain.region): the box `design.check_region` of the plant
+       file (state: [lo, hi]; states not named stay at the operating point), sampled on a grid (at most
+       4096 points, odd per axis so a symmetric box's centre is on it) plus 1000 uniform random points
+       (seed 0); or by default a tube around the ideal run of the command (each state within a quarter of
+       its range over the run). b(x) must be finite there and keep one sign.
     2. The nominal loop: the exact sampled loop of TDC + TDO around y^(r) = b u (`sampled_loop`,
        ZOH). The intervals of b/b_hat where it is stable (`stable_ratio_intervals`); the sampled
        b/b_hat range must lie inside one. The spectral radius at REGION_RATIO_SAMPLES ratios over the
@@ -332,20 +331,20 @@ def check_design(plant: PlantSpec, design: Design, b_function: BFunction, zero_d
     within MARGIN_WARNING of an edge) and the noise gain of the loop (std of u per unit of white
     measurement noise) with the std of u it predicts for simulation.noise and quantization.
     """
-    region = _check_region(plant)
-    points = _sample_region([region[str(x)] for x in plant.states])
+    region = check_region(plant, design)
+    points = region.sample()
     b_values = np.broadcast_to(np.asarray(b_function(points), dtype=float), (len(points),))
     finite = np.isfinite(b_values)
     ratios = b_values[finite] / design.b_hat
     b_ratio_min = float(ratios.min()) if ratios.size else math.nan
     b_ratio_max = float(ratios.max()) if ratios.size else math.nan
-    region_text = _region_text(region)
-    failures, warnings = [], []
-
-    if not finite.all():
-        example = ", ".join(f"{x} = {v:.4g}" for x, v in zip(plant.states, points[np.argmin(finite)]))
-        failures.append(f"b(x) is not finite at {np.count_nonzero(~finite)} of {len(points)} sampled points of "
-                        f"the check region {region_text} (for example at {example}).")
+    box_text = region_text(region.box)
+    failures, warnings = _region_failures(plant, region, b_function, points, b_values), []
+    if not region.given:
+        warnings += [f"b(x) depends on {x}, which the default check region holds at 0 (neither the ideal run nor "
+                     f"the operating point moves it): b(x) was checked at {x} = 0 only; give design.check_region.{x} "
+                     f"a range" for x in held_dependence(region.box, b_function)]
+    changes_sign = bool(ratios.size) and b_ratio_min <= 0 <= b_ratio_max
 
     nominal = sampled_loop(design, integrator_chain(design))
     law = law_modes(nominal)
@@ -359,9 +358,9 @@ def check_design(plant: PlantSpec, design: Design, b_function: BFunction, zero_d
         if around and all(spectrum.stable for spectrum in stability.spectra.values()):
             b_margin = _margin(around[0], b_ratio_min, b_ratio_max)
             warnings += _margin_warning("the nominal loop y^(r) = b u over the check region", b_margin)
-        else:
+        elif not changes_sign:                 # (that is a failure of the region, above)
             failures.append(f"b(x)/b_hat ranges over [{b_ratio_min:.4g}, {b_ratio_max:.4g}] in the check region "
-                            f"{region_text}, but the exact discrete loop is {_stability_text(intervals)} "
+                            f"{box_text}, but the exact discrete loop is {_stability_text(intervals)} "
                             f"(spectral radius up to {spectral_radius_max:.6g})"
                             f"{_b_hat_hint(design.b_hat, b_ratio_min, b_ratio_max, intervals)}.")
 
@@ -391,7 +390,7 @@ def check_design(plant: PlantSpec, design: Design, b_function: BFunction, zero_d
     margins = [b_margin, *(loop.margin for loop in plant_loops)]
     noise = _noise_to_input(plant, design, nominal, b_function, plant_loops)
     sigma = measurement_noise_std(plant)
-    return DesignChecks(region=region, b_ratio_min=b_ratio_min, b_ratio_max=b_ratio_max,
+    return DesignChecks(region=region.box, region_source=region.source, b_ratio_min=b_ratio_min, b_ratio_max=b_ratio_max,
                         stable_ratio_interval=next(((lo, hi) for lo, hi in intervals if lo <= 1 <= hi), None),
                         spectral_radius_max=float(spectral_radius_max), zero_dynamics=zero_dynamics,
                         failures=tuple(failures), stable_ratio_intervals=intervals, b_margin=b_margin,
@@ -491,47 +490,47 @@ def measurement_noise_std(plant: PlantSpec) -> float | None:
     return math.sqrt(sum(part ** 2 for part in parts)) if parts else None
 
 
-def _check_region(plant: PlantSpec) -> dict[str, tuple[float, float]]:
-    """state name -> (lo, hi): the plant file's check_region, or the operating point +/- 1."""
-    given = plant.design.check_region if plant.design else None
-    region = {}
-    for x in plant.states:
-        x0 = plant.operating_point[x]
-        if given is None:
-            region[str(x)] = (x0 - DEFAULT_REGION_HALF_WIDTH, x0 + DEFAULT_REGION_HALF_WIDTH)
-        else:
-            low, high = given.get(str(x), (x0, x0))
-            region[str(x)] = (float(low), float(high))
-    return region
+def _region_failures(plant: PlantSpec, region: Region, b_function: BFunction, points: np.ndarray,
+                     b_values: np.ndarray) -> list[str]:
+    """Check 1's own failures: b(x) not finite somewhere in the check region, or not of one sign there (then
+    no b_hat fits and the law divides by about 0). Each names the states whose range holds the bad point."""
+    finite = np.isfinite(b_values)
+    failures = []
+    if not finite.all():
+        example = ", ".join(f"{x} = {v:.4g}" for x, v in zip(plant.states, points[np.argmin(finite)]))
+        states = region.offending(b_function, lambda b: not np.all(np.isfinite(b)), points, finite,
+                                  int(np.argmin(finite)))
+        failures.append(f"b(x) is not finite at {np.count_nonzero(~finite)} of {len(points)} sampled points of the "
+                        f"check region (for example at {example}): {_region_key(plant, region, states)} holds a "
+                        f"point where b(x) is singular; {_region_advice(region, states, 'finite')}.")
+    values = b_values[finite]
+    if values.size and values.min() <= 0 <= values.max():
+        def mixed(b: np.ndarray) -> bool:
+            b = b[np.isfinite(b)]
+            return bool(b.size) and b.min() <= 0 <= b.max()
+        sign = np.sign(values[0]) or 1.0             # the points of b's first sign, and one of the other (or 0)
+        first = finite & (b_values * sign > 0)
+        states = region.offending(b_function, mixed, points, first, int(np.argmax(finite & ~first)))
+        failures.append(f"b(x) vanishes or changes sign in the check region (it ranges over [{values.min():.4g}, "
+                        f"{values.max():.4g}]): {_region_key(plant, region, states)} holds a point where b(x) = 0, "
+                        f"so no b_hat fits and the law would divide by about 0; "
+                        f"{_region_advice(region, states, 'of one sign')}.")
+    return failures
 
 
-def _sample_region(box: Sequence[tuple[float, float]]) -> np.ndarray:
-    """Points of the box, shape (m, n): its centre, a grid, and seeded uniform random points."""
-    low = np.array([lo for lo, _ in box], dtype=float)
-    high = np.array([hi for _, hi in box], dtype=float)
-    free = np.flatnonzero(high > low)
-    centre = (low + high) / 2
-    blocks = [centre[np.newaxis, :]]
-    if free.size == 0:
-        return blocks[0]
-    per_axis = int(math.floor(GRID_POINTS ** (1 / free.size) + 1e-9))
-    if per_axis >= 3 and per_axis % 2 == 0:
-        per_axis -= 1
-    if per_axis >= 2:
-        axes = np.meshgrid(*(np.linspace(low[i], high[i], per_axis) for i in free), indexing="ij")
-        grid = np.tile(centre, (per_axis ** free.size, 1))
-        grid[:, free] = np.stack([axis.ravel() for axis in axes], axis=1)
-        blocks.append(grid)
-    random = np.tile(centre, (RANDOM_POINTS, 1))
-    random[:, free] = np.random.default_rng(RANDOM_SEED).uniform(low[free], high[free], (RANDOM_POINTS, free.size))
-    blocks.append(random)
-    return np.concatenate(blocks)
+def _region_key(plant: PlantSpec, region: Region, states: Sequence[str]) -> str:
+    """design.check_region.x = [lo, hi] (line N), one per state, or the default region's ranges."""
+    ranges = [f"{x} = [{region.box[x][0]:.4g}, {region.box[x][1]:.4g}]" for x in states]
+    if region.given:
+        return " and ".join(f"design.check_region.{text}" + (f" (line {plant.lines[key]})" if plant.lines.get(key)
+                            else "") for text, key in zip(ranges, (f"design.check_region.{x}" for x in states)))
+    return f"{' and '.join(ranges)} of the default check region ({region.source})"
 
 
-def _region_text(region: Mapping[str, tuple[float, float]]) -> str:
-    free = [f"{x} in [{lo:g}, {hi:g}]" for x, (lo, hi) in region.items() if hi > lo]
-    fixed = [f"{x} = {lo:g}" for x, (lo, hi) in region.items() if hi == lo]
-    return "(" + ", ".join(free + fixed) + ")"
+def _region_advice(region: Region, states: Sequence[str], kind: str) -> str:
+    keys = " and ".join(f"design.check_region.{x}" for x in states)
+    return (f"narrow {keys} to a range where b(x) is {kind}" if region.given else
+            f"give {keys} a range where b(x) is {kind} (the states the loop must hold)")
 
 
 def _stability_text(intervals: Sequence[tuple[float, float]]) -> str:
@@ -542,8 +541,8 @@ def _stability_text(intervals: Sequence[tuple[float, float]]) -> str:
 
 def _b_hat_hint(b_hat: float, ratio_min: float, ratio_max: float, intervals: Sequence[tuple[float, float]]) -> str:
     """What b_hat would fit, if any (the loop depends on b and b_hat only through b/b_hat)."""
-    if ratio_min <= 0:
-        return "; b(x) vanishes or has the sign opposite to b_hat there, so no b_hat fits this region"
+    if ratio_min <= 0:                     # (b(x) of both signs is a failure of the region)
+        return "; b(x) has the sign opposite to b_hat throughout the region: b_hat must have the sign of b(x)"
     if not intervals:
         return ""
     lo, hi = max(intervals, key=lambda interval: interval[1] / interval[0])
@@ -965,6 +964,7 @@ def checks_json(design: Design) -> dict:
     return {
         "passed": checks.passed,
         "region": {x: [lo, hi] for x, (lo, hi) in checks.region.items()},
+        "region_source": checks.region_source,
         "b_ratio_min": json_number(checks.b_ratio_min),
         "b_ratio_max": json_number(checks.b_ratio_max),
         "stable_ratio_interval": list(checks.stable_ratio_interval) if checks.stable_ratio_interval else None,
@@ -998,7 +998,9 @@ def format_checks(design: Design) -> str:
         f"design checks for {design.name} ({design.plant_file}):",
         f"  discrete loop: r = {design.relative_degree}, Ts = {design.sample_time:g} s, "
         f"d = {design.tdc_delay_samples}, ds = {design.tdo_delay_samples}, b_hat = {design.b_hat:g}",
-        f"  b(x)/b_hat over {_region_text(checks.region)}: [{checks.b_ratio_min:.4g}, {checks.b_ratio_max:.4g}]",
+        f"  b(x)/b_hat over {region_text(checks.region)}: [{checks.b_ratio_min:.4g}, {checks.b_ratio_max:.4g}]",
+        f"    ({'the check region: ' if checks.region_source == GIVEN else 'the default check region: '}"
+        f"{checks.region_source})",
         f"  exact discrete loop on y^(r) = b u: {_stability_text(checks.stable_ratio_intervals)}"
         + ("" if checks.stable_ratio_interval else " (unstable at b = b_hat)"),
         f"  worst spectral radius over that range: {checks.spectral_radius_max:.6g}",
