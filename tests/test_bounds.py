@@ -142,7 +142,8 @@ def test_a_huge_duration_is_refused_before_anything_is_allocated(plant_file, cap
 def test_a_duration_of_infinitely_many_samples_is_refused_by_the_same_bound(plant_file, capsys):
     """1.7e308 s / 1 ms overflows to inf samples: compared, never converted to an int."""
     assert status("simulate", demo(plant_file), "--duration", "1.7e308") == 2
-    assert "is about inf samples, more than the bound" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "is about inf samples" in err and "more than the bound of 1000000 integration steps" in err
 
 
 @pytest.mark.parametrize("integrator, steps_per_sample", [("cvodes", 1), ("rk4", 10)])

@@ -179,7 +179,7 @@ def _run(plant: PlantSpec, design: Design) -> np.ndarray | str:
     from .simulate import command, initial_state
 
     simulation = plant.simulation
-    steps = min(max(1, round(simulation.duration / design.sample_time)), RUN_STEPS)
+    steps = min(max(1, round(min(simulation.duration / design.sample_time, RUN_STEPS))), RUN_STEPS)   # inf: no round
     step = design.sample_time if steps < RUN_STEPS else simulation.duration / RUN_STEPS
     poles = np.roots(np.concatenate(([1.0], [-a for a in reversed(design.reference_coefficients)])))
     if not np.max(np.abs(poles)) * step <= RUN_RESOLUTION:
