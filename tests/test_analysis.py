@@ -465,3 +465,23 @@ def test_double_and_60_digit_evaluation_agree():
     precise, precise_magnitude = graph.evaluate_precise(node, point)
     assert float(precise) == pytest.approx(float(value[0]), rel=1e-14)
     assert float(precise_magnitude) == pytest.approx(float(magnitude[0]), rel=1e-12)
+
+
+def test_determinant_without_expansion():
+    """analysis.determinant eliminates rational rows exactly and takes cofactors of the rest: the same
+    polynomial as SymPy's det on random matrices; for the Jacobian of (z, eta) of h = (x1 + x2 + 1)**64 it
+    writes no expansion (SymPy's det wrote 8128 terms)."""
+    import random
+    from toolchain.analysis import determinant
+    x, y, m = sp.symbols("x y m", real=True)
+    rng = random.Random(7)
+    for _ in range(80):
+        n = rng.randint(1, 4)
+        matrix = sp.Matrix([[sp.Rational(rng.randint(-3, 3), rng.randint(1, 3)) for _ in range(n)] if rng.random() < 0.5
+                            else [rng.choice([x, y, m * x, sp.sin(y), x * y, sp.Integer(0)]) + rng.randint(-2, 2)
+                                  for _ in range(n)] for _ in range(n)])
+        assert sp.expand(determinant(matrix) - matrix.det()) == 0, matrix
+    x1, x2, x3 = sp.symbols("x1 x2 x3", real=True)
+    z = [(x1 + x2 + 1) ** 64, sp.diff((x1 + x2 + 1) ** 64, x1) * x2 + sp.diff((x1 + x2 + 1) ** 64, x2) * x3]
+    jacobian = sp.Matrix([*z, x1]).jacobian([x1, x2, x3])
+    assert determinant(jacobian) == 4096 * (x1 + x2 + 1) ** 126

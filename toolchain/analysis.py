@@ -501,9 +501,45 @@ def _jacobian_det(plant, graph, output_derivatives, internal, budget) -> sp.Expr
     rows = [*output_derivatives, *(graph.from_sympy(e) for e in internal)]
     jacobian = sp.Matrix([[graph.to_sympy(d) for d in row] for row in graph.jacobian(rows, plant.states)])
     budget.spend(jacobian)
-    jacobian_det = jacobian.det()
+    jacobian_det = determinant(jacobian)
     budget.spend([jacobian_det])
     return jacobian_det if swells(jacobian_det) else sp.factor(sp.expand(jacobian_det))
+
+
+COFACTOR_ROWS = 3          # determinants of at most this many rows are written out by cofactors
+
+
+def determinant(matrix: sp.Matrix) -> sp.Expr:
+    """det(matrix) without expanding anything (SymPy's det wrote out 8128 terms for a Jacobian with a 64th
+    power). Rows of rational numbers (linear coordinates) are eliminated exactly: with C = [C_P C_Q] those rows,
+    C_P invertible, and S = [S_P S_Q] the others, det = +-det(C_P) det(S_Q - S_P C_P^-1 C_Q). What is left
+    goes by cofactors, or by SymPy's det past COFACTOR_ROWS rows."""
+    n = matrix.rows
+    numeric = [i for i in range(n) if all(e.is_Rational for e in matrix.row(i))]
+    symbolic = [i for i in range(n) if i not in numeric]
+    pivots = list(matrix.extract(numeric, list(range(n))).rref()[1])
+    if len(pivots) < len(numeric):
+        return sp.Integer(0)                          # the rational rows are dependent
+    rest = [j for j in range(n) if j not in pivots]
+    c_p, c_q = matrix.extract(numeric, pivots), matrix.extract(numeric, rest)
+    s_p, s_q = matrix.extract(symbolic, pivots), matrix.extract(symbolic, rest)
+    sign = _permutation_sign(numeric + symbolic) * _permutation_sign(pivots + rest)
+    return sign * c_p.det() * _cofactor_determinant(s_q - s_p * (c_p.inv() * c_q))
+
+
+def _cofactor_determinant(matrix: sp.Matrix) -> sp.Expr:
+    if matrix.rows > COFACTOR_ROWS:
+        return matrix.det()
+    if matrix.rows == 0:
+        return sp.Integer(1)
+    return sp.Add(*((-1) ** j * matrix[0, j] * _cofactor_determinant(matrix.minor_submatrix(0, j))
+                    for j in range(matrix.cols) if matrix[0, j] != 0))
+
+
+def _permutation_sign(order: Sequence[int]) -> int:
+    """+1 or -1: the parity of the permutation that lists 0 ... n-1 in `order`."""
+    inversions = sum(1 for i in range(len(order)) for j in range(i + 1, len(order)) if order[i] > order[j])
+    return -1 if inversions % 2 else 1
 
 
 def _zero_dynamics_equations(plant, graph, output_derivatives, internal, f_field, output_value, budget):
