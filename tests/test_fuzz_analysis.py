@@ -490,11 +490,11 @@ def test_printing_is_bounded(monkeypatch):
 
 @pytest.mark.slow
 def test_normal_form_of_a_64th_power_is_bounded(monkeypatch):
-    """Found here (fixed): the elimination wrote out (x1 + x2 + 1)**64 to test linearity (110 s). It expands
-    nothing as large now. (Matrix.det of the Jacobian still writes out an 8128-term determinant, most of the
-    4 s this takes; the time is in make bench.)"""
+    """Found here (fixed): the elimination wrote out (x1 + x2 + 1)**64 to test linearity (110 s), and SymPy's
+    Matrix.det the Jacobian's 8128-term determinant (4 s). Neither expands anything as large now."""
     expansions = Expansions(monkeypatch)
     monkeypatch.setattr(stage, "_eliminate", expansions.during(stage._eliminate))
+    monkeypatch.setattr(stage, "_jacobian_det", expansions.during(stage._jacobian_det))
     result = timed_analysis(chain(3, h="(x1 + x2 + 1)**64", extra="operating_point: {x1: 0.5}\n"),
                             seconds=HANG_SECONDS)
     assert result.relative_degree == 2 and result.well_defined
