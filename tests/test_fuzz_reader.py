@@ -348,7 +348,7 @@ def test_file_size(tmp_path):
     with cpu_time_bound(READ_SECONDS):
         assert load_plant(path).name == "demo"
     path.write_text(MINIMAL + "# " + "a" * MAX_FILE_BYTES + "\n")
-    with cpu_time_bound(READ_SECONDS), pytest.raises(PlantError, match="bytes, more than"):
+    with cpu_time_bound(READ_SECONDS), pytest.raises(PlantError, match=f"has more than {MAX_FILE_BYTES} bytes"):
         load_plant(path)
 
 
