@@ -264,7 +264,7 @@ def held_dependence(box: Mapping[str, tuple[float, float]], b_function: BFunctio
             probes = np.tile(centre, (len(PROBES), 1))
             probes[:, i] = PROBES
             values = _b(b_function, probes)
-            if not np.all(values == at_centre):
+            if not np.all((values == at_centre) | (np.isnan(values) & np.isnan(at_centre))):
                 found.append(name)
     return found
 
