@@ -713,3 +713,22 @@ def test_a_failing_template_is_exit_2_with_one_line_and_nothing_written(tmp_path
     assert code == 2 and not out.exists()
     assert error.startswith(f"iol-gen: error: {templates / 'controller.py.jinja'}:{line}: ")
     assert error.count("\n") == 1 and "Traceback" not in error
+
+
+def test_a_template_that_is_a_fifo_or_endless_is_refused_without_reading_it(tmp_path):
+    """--templates files are read as plant files are: regular files only, at most MAX_TEMPLATE_BYTES."""
+    import os
+    from toolchain.errors import TemplateError
+    from toolchain.render import MAX_TEMPLATE_BYTES, user_template
+    fifo = tmp_path / "controller.c.jinja"
+    os.mkfifo(fifo)
+    with pytest.raises(TemplateError, match="FIFO"):
+        user_template(fifo)
+    endless = tmp_path / "controller.h.jinja"
+    endless.symlink_to("/dev/zero")
+    with pytest.raises(TemplateError, match="character device"):
+        user_template(endless)
+    large = tmp_path / "controller.py.jinja"
+    large.write_bytes(b"x" * (MAX_TEMPLATE_BYTES + 1))
+    with pytest.raises(TemplateError, match=f"more than {MAX_TEMPLATE_BYTES} bytes"):
+        user_template(large)

@@ -20,10 +20,12 @@ import jinja2.sandbox
 
 from .errors import TemplateError
 from .lower import TARGETS, CodegenSpec, operation_counts, state_bytes
+from .spec import read_bounded
 
 # The built-in templates, one folder per target: the repository's templates/ folder, which
 # pyproject.toml installs as the package toolchain.templates (editable or from a wheel).
 BUILT_IN = files("toolchain.templates")
+MAX_TEMPLATE_BYTES = 1_000_000        # a --templates file is read up to this size (regular files only)
 
 
 @dataclass(frozen=True)
@@ -64,10 +66,7 @@ def user_template(path: Path) -> TemplateSource:
     """A template file of --templates, read as UTF-8 text."""
     if path.is_dir():
         raise TemplateError("is a folder, not a template file", str(path))
-    try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise TemplateError(f"cannot read the template: {exc.strerror or exc}", str(path)) from None
+    raw = read_bounded(path, MAX_TEMPLATE_BYTES, str(path), "a template", TemplateError)
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:

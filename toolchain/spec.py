@@ -409,8 +409,10 @@ def load_plant(path: str | Path, limits: Limits = Limits()) -> PlantSpec:
     return parse_plant(text, file, limits)
 
 
-def read_bounded(path: str | Path, limit: int, file: str) -> bytes:
-    """The bytes of the regular file at `path`, at most `limit` of them (PlantError at `file` otherwise).
+def read_bounded(path: str | Path, limit: int, file: str, what: str = "a plant file",
+                 error: type[PlantError] = PlantError) -> bytes:
+    """The bytes of the regular file at `path`, at most `limit` of them (`error` at `file` otherwise;
+    `what` names the kind of file in the message about its size).
 
     A FIFO, a device (/dev/zero never ends) or a folder is refused before anything is read: the file
     is opened non-blocking (a FIFO without a writer would block the open), checked with fstat, and
@@ -419,21 +421,21 @@ def read_bounded(path: str | Path, limit: int, file: str) -> bytes:
     try:
         fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
     except OSError as exc:
-        raise PlantError(f"cannot read the file: {exc.strerror}", file) from None
+        raise error(f"cannot read the file: {exc.strerror}", file) from None
     try:
         mode = os.fstat(fd).st_mode
         if not stat.S_ISREG(mode):
             kind = {stat.S_IFDIR: "a folder", stat.S_IFIFO: "a FIFO (named pipe)", stat.S_IFCHR: "a character device",
                     stat.S_IFBLK: "a block device"}.get(stat.S_IFMT(mode), "not a regular file")
-            raise PlantError(f"cannot read the file: it is {kind}; only regular files are read", file)
+            raise error(f"cannot read the file: it is {kind}; only regular files are read", file)
         with os.fdopen(fd, "rb", closefd=False) as handle:
             raw = handle.read(limit + 1)
     except OSError as exc:
-        raise PlantError(f"cannot read the file: {exc.strerror}", file) from None
+        raise error(f"cannot read the file: {exc.strerror}", file) from None
     finally:
         os.close(fd)
     if len(raw) > limit:
-        raise PlantError(f"the file has more than {limit} bytes (the limit of a plant file)", file)
+        raise error(f"the file has more than {limit} bytes (the limit of {what})", file)
     return raw
 
 
@@ -692,10 +694,10 @@ def _reference_samples(rd: _Reader, name: Any, key: str) -> tuple[tuple[float, f
         raise rd.error(key, f"must be the name of a CSV file of t, r rows, got {_kind(name)}")
     path = Path(rd.file).parent / name
     try:
-        raw = read_bounded(path, MAX_REFERENCE_FILE_BYTES, name)
+        raw = read_bounded(path, MAX_REFERENCE_FILE_BYTES, name, "a reference file")
         text = raw.decode("utf-8")
     except PlantError as exc:
-        raise rd.error(key, f"{name}: {exc.message.replace('a plant file', 'a reference file')}") from None
+        raise rd.error(key, f"{name}: {exc.message}") from None
     except UnicodeDecodeError as exc:
         raise rd.error(key, f"{name}: not UTF-8 text (byte {exc.start})") from None
     rows: list[tuple[float, float]] = []
