@@ -49,6 +49,16 @@ def steady_state(plant: PlantSpec, command: float, x_guess: np.ndarray, u_guess:
     raise RuntimeError(f"Newton found no steady state with output {command:g} from the guess")
 
 
+def equilibrium_input(f: np.ndarray, g: np.ndarray) -> float | None:
+    """The u with f + g u = 0 (least squares), where it vanishes to EQUILIBRIUM_TOLERANCE of the size
+    of its terms (|f| + |g| |u|, at least 1: a residual of rounding size is rest); None elsewhere."""
+    if not (np.all(np.isfinite(f)) and np.all(np.isfinite(g))):
+        return None
+    u = 0.0 - float(g @ f / (g @ g)) if g @ g > 0 else 0.0           # 0.0 - : no -0.0 at f = 0
+    scale = max(1.0, float(np.linalg.norm(f) + np.linalg.norm(g) * abs(u)))
+    return u if np.linalg.norm(f + g * u) <= EQUILIBRIUM_TOLERANCE * scale else None
+
+
 def plant_linearization(plant: PlantSpec, design: Design) -> PlantLinearization:
     """The points where design.py checks the law around the plant itself, each linearized (exact
     Jacobians of the design model, by CasADi) and sampled at the design's sample time (ZOH):
@@ -80,8 +90,8 @@ def plant_linearization(plant: PlantSpec, design: Design) -> PlantLinearization:
     x0 = np.array(plant.x0, dtype=float)
     f0, g0, _, _ = evaluate(x0, 0.0)                   # f + g u is affine in u: g = d(f + g u)/du
     f0, g0 = f0.ravel(), g0.ravel()
-    u0 = -float(g0 @ f0 / (g0 @ g0)) if g0 @ g0 > 0 else 0.0      # least squares (the analysis' test)
-    if np.linalg.norm(f0 + g0 * u0) <= EQUILIBRIUM_TOLERANCE * max(1.0, float(np.linalg.norm(f0))):
+    u0 = equilibrium_input(f0, g0)
+    if u0 is not None:
         add("operating point", x0, u0)
     else:
         notes.append(f"the operating point is not an equilibrium of the design model (no constant u makes "

@@ -29,7 +29,7 @@ import numpy as np
 from .design import Design, json_number
 from .fastloop import fits, simulate_run
 from .output import write_file
-from .loop import EQUILIBRIUM_TOLERANCE
+from .loop import equilibrium_input
 from .reference import (law_initial_state, law_state_layout, make_integrator, output_function, plant_function,
                         reference_law, reference_model_response)
 from .spec import PidSpec, PlantSpec, SimulationSpec
@@ -251,17 +251,13 @@ def initial_state(plant: PlantSpec) -> np.ndarray:
 
 
 def steady_input(plant: PlantSpec, x: np.ndarray) -> float | None:
-    """The u with f(x) + g(x) u = 0 on the design model (least squares, then checked to
-    EQUILIBRIUM_TOLERANCE of the size of the terms); None where no constant input holds x at rest."""
+    """The u with f(x) + g(x) u = 0 on the design model (loop.equilibrium_input); None where no constant
+    input holds x at rest."""
     xs, us = ca.SX.sym("x", len(plant.states)), ca.SX.sym("u")
     xdot = plant_function(plant)(xs, us)
     f, g = (np.array(m, dtype=float).ravel()
             for m in ca.Function("affine", [xs], [ca.substitute(xdot, us, 0), ca.jacobian(xdot, us)])(x))
-    if not (np.all(np.isfinite(f)) and np.all(np.isfinite(g))):
-        return None
-    u = 0.0 - float(g @ f / (g @ g)) if g @ g > 0 else 0.0           # 0.0 - : no -0.0 at f = 0
-    at_rest = np.linalg.norm(f + g * u) <= EQUILIBRIUM_TOLERANCE * (np.linalg.norm(f) + np.linalg.norm(g) * abs(u))
-    return u if at_rest else None
+    return equilibrium_input(f, g)
 
 
 def command(simulation: SimulationSpec, sample_time: float, samples: int, y0: float) -> np.ndarray:
