@@ -593,6 +593,28 @@ def test_the_transfer_function_is_that_of_the_whole_loop():
     np.testing.assert_allclose(loop.transfer(theta), dense, rtol=1e-10)
 
 
+def test_extreme_numbers_bound_the_edge_search_and_fall_back_to_the_scan(monkeypatch):
+    """b_hat = 6.6e-301 makes G(e^(i theta)) overflow almost everywhere: refining its phase doubled the
+    grid 40 times (a MemoryError after minutes). The search now stops at EDGE_POINTS_PER_STATE points per
+    loop state and the scan decides, so the design fails its check within bounded work."""
+    evaluated = []
+    original = design_module.SampledLoop.transfer
+    monkeypatch.setattr(design_module.SampledLoop, "transfer",
+                        lambda loop, theta: evaluated.append(len(theta)) or original(loop, theta))
+    scans = []
+    original_scan = design_module.scan_gain_intervals
+    monkeypatch.setattr(design_module, "scan_gain_intervals",
+                        lambda loop, scan=RATIO_SCAN: scans.append(1) or original_scan(loop, scan))
+    design = paper_design(tdc__b_hat=6.6e-301)
+    assert not design.checks.passed
+    assert scans, "the scan decides where the edge search gives up"
+    size = 2 * 2 + max(design.tdc_delay_samples, design.tdo_delay_samples)
+    assert max(evaluated) <= design_module.EDGE_POINTS_PER_STATE * size * 4
+    # an ordinary design never needs the scan
+    scans.clear()
+    assert paper_design().checks.stable_ratio_intervals and not scans
+
+
 def test_long_delays_cost_a_bounded_number_of_eigenvalue_solves(monkeypatch):
     """d = 250 samples (the longest the design accepts): the scan took about 1,300 eigenvalue solves of the
     254-state loop; the edges take one for the law, one per sub-interval and one per sampled ratio."""

@@ -32,7 +32,8 @@ STABILITY_TOLERANCE = 1e-9        # an eigenvalue this close to the unit circle 
 EDGE_GRID_PER_STATE = 16          # edge search: points on the half circle per loop state, ...
 EDGE_NEAR_CIRCLE = 0.5            # ... more near eigenvalues of the open loop this close to the circle ...
 EDGE_PHASE_STEP = math.pi / 8     # ... and where the phase of G turns more than this between neighbours
-EDGE_REFINEMENTS = 40             # at most this many rounds of that refinement
+EDGE_REFINEMENTS = 40             # at most this many rounds of that refinement, ...
+EDGE_POINTS_PER_STATE = 4096      # ... and at most this many points per loop state (else: the scan below)
 EDGE_BISECTIONS = 60              # halvings of each bracket of an edge in theta (to the last bit)
 EDGE_REAL_TOLERANCE = 1e-6        # |Im G| / |G| at an edge: G real there (else a pole of G)
 NOISE_DOUBLINGS = 64              # noise gains: at most 2^64 samples summed ...
@@ -797,7 +798,9 @@ def gain_stability(loop: SampledLoop, at: Sequence[float] = (), scan: tuple[floa
     det(z I - base) (1 - q G(z)): an eigenvalue is on the unit circle at z = e^(i theta) exactly where
     q = 1 / G(e^(i theta)), a real number. The edges are found on the half circle (the loop is real):
     G on a grid (EDGE_GRID_PER_STATE points per loop state, more near the eigenvalues of `base` close to
-    the circle, and more wherever the phase of G turns by more than EDGE_PHASE_STEP between neighbours),
+    the circle, and more wherever the phase of G turns by more than EDGE_PHASE_STEP between neighbours,
+    up to EDGE_POINTS_PER_STATE per state; past that, where extreme numbers make G too wild to follow,
+    the scan of scan_gain_intervals decides instead),
     each sign change of Im G bisected to the last bit of theta, and q = 1 / G kept where it is real,
     positive and inside the scan; z = 1 and z = -1 give an edge where G is finite there. One eigenvalue
     solve per sub-interval between edges (at a gain of `at` inside it where there is one) says whether
@@ -812,7 +815,12 @@ def gain_stability(loop: SampledLoop, at: Sequence[float] = (), scan: tuple[floa
     solves = int(law is None)
     law = law_modes(loop) if law is None else law
     open_loop = np.concatenate((np.linalg.eigvals(loop.base[:loop.plant_order, :loop.plant_order]), law))
-    edges = sorted(set(q for q in _edge_gains(loop, open_loop) if low < q < high))
+    gains = _edge_gains(loop, open_loop)
+    if gains is None:                                 # the brute-force scan: bounded, about 1,300 solves
+        intervals = scan_gain_intervals(loop, scan)
+        return GainStability(intervals, {q: loop_spectrum(loop, q) for q in wanted},
+                             solves + RATIO_SCAN_POINTS + len(wanted))
+    edges = sorted(set(q for q in gains if low < q < high))
     bounds = [low, *edges, high]
     spectra: dict[float, LoopSpectrum] = {}
     stable_parts = []
@@ -843,9 +851,10 @@ def law_modes(loop: SampledLoop) -> np.ndarray:
     return _eigenvalues(block) if np.all(np.isfinite(block)) else np.full(len(block), complex(math.nan))
 
 
-def _edge_gains(loop: SampledLoop, open_loop_modes: np.ndarray) -> list[float]:
+def _edge_gains(loop: SampledLoop, open_loop_modes: np.ndarray) -> list[float] | None:
     """Every positive real q = 1 / G(e^(i theta)), theta in [0, pi]: the gains where an eigenvalue of the
-    loop is on the unit circle (see gain_stability)."""
+    loop is on the unit circle (see gain_stability); None where following the phase of G would take more
+    than EDGE_POINTS_PER_STATE points per loop state."""
     size = len(loop.base)
     grid = np.linspace(0.0, math.pi, EDGE_GRID_PER_STATE * size + 1)[1:-1]
     spacing = grid[0]
@@ -858,11 +867,14 @@ def _edge_gains(loop: SampledLoop, open_loop_modes: np.ndarray) -> list[float]:
     theta = np.unique(np.clip(np.concatenate((grid, extra, ends, math.pi - ends)), 1e-15, math.pi - 1e-15))
     values = loop.transfer(theta)
     for _ in range(EDGE_REFINEMENTS):
-        turn = np.abs(np.angle(values[1:] / values[:-1]))
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):    # poles of G: refined below
+            turn = np.abs(np.angle(values[1:] / values[:-1]))
         coarse = ~np.isfinite(turn) | (turn > EDGE_PHASE_STEP)
         coarse &= np.diff(theta) > 1e-13
         if not coarse.any():
             break
+        if len(theta) + np.count_nonzero(coarse) > EDGE_POINTS_PER_STATE * size:
+            return None                                 # G too wild to follow (extreme numbers): scan instead
         middle = (theta[:-1][coarse] + theta[1:][coarse]) / 2
         order = np.argsort(np.concatenate((theta, middle)))
         theta = np.concatenate((theta, middle))[order]
