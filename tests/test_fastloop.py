@@ -3,6 +3,7 @@ replaces, run by run in any batch, with simulate's divergence, its cache and a b
 from __future__ import annotations
 
 import dataclasses
+import importlib
 from pathlib import Path
 
 import casadi as ca
@@ -15,9 +16,11 @@ from toolchain.analysis import analyze
 from toolchain.api import EXAMPLE_PLANT
 from toolchain.errors import CompilerError
 from toolchain.pipeline import design_for
-from toolchain.reference import law_initial_state, law_state_layout, output_function, parameter_values, reference_law
+from toolchain.reference import law_initial_state, output_function, parameter_values
 from toolchain.simulate import command, initial_state, simulate, steady_input
 from toolchain.spec import load_plant
+
+simulate_module = importlib.import_module("toolchain.simulate")    # toolchain.simulate is the API function
 
 ROOT = Path(__file__).resolve().parent.parent
 # plants/ files that the loop can run: a design and a simulation block
@@ -38,24 +41,12 @@ def with_integrator(plant, integrator: str):
     return dataclasses.replace(plant, simulation=dataclasses.replace(plant.simulation, integrator=integrator))
 
 
-class ReferenceStep:
-    """The CasADi reference law as an external controller: simulate then runs sample by sample with the
-    interpreted RK4 (make_integrator), the path the compiled loop replaces."""
-
-    def __init__(self, design):
-        self.design, self.law = design, reference_law(design)
-        self.state = np.zeros(law_state_layout(design).size)
-        self.estimates = []                   # (zhat_1 .. zhat_r, w) per sample, as simulate's tdo records them
-
-    def start(self, y0, u0):
-        self.state = law_initial_state(self.design, y0, u0)
-
-    def step(self, y, r):
-        layout = law_state_layout(self.design)
-        u, state = self.law(self.state, y, r)
-        zhat, self.state = self.state[layout.zhat], state.full().ravel()
-        self.estimates.append((*zhat, self.state[layout.w_history][0]))
-        return float(u)
+def interpreted(plant, design, controller="tdo"):
+    """simulate sample by sample with the interpreted RK4 (make_integrator) and simulate's own
+    controllers: the path the compiled loop replaces."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(simulate_module, "fits", lambda *args: False)
+        return simulate(plant, design, controller)
 
 
 def test_every_designed_plant_is_covered():
@@ -75,22 +66,23 @@ def test_compiled_loop_against_cvodes(name):
     assert np.max(np.abs(fast.y - reference.y)) <= CVODES_TOLERANCE * span
 
 
-@pytest.mark.parametrize("name", ["third_order.yaml", "pneumatic_servo.yaml"])
-def test_compiled_loop_is_the_interpreted_rk4(name):
-    """The same RK4 and law, interpreted by CasADi sample by sample: the same numbers (the pneumatic
-    servo: its quantized encoder, end stops and saturation too)."""
+@pytest.mark.parametrize("name, controller", [("third_order.yaml", "tdo"), ("third_order.yaml", "numdiff"),
+                                              ("pneumatic_servo.yaml", "tdo"), ("pneumatic_servo.yaml", "numdiff"),
+                                              ("pneumatic_servo.yaml", "pid")])
+def test_compiled_loop_is_the_interpreted_rk4(name, controller):
+    """The same RK4 and controllers, interpreted by CasADi and Python sample by sample: the same
+    numbers (the pneumatic servo: its quantized encoder, end stops and saturation too), with noise."""
     plant, design = loaded(name, duration=0.5)
-    plant = with_integrator(plant, "rk4")
-    law = ReferenceStep(design)
-    interpreted = simulate(plant, design, step=law.step, start=law.start)
-    fast = simulate(plant, design)
-    assert fast.samples == interpreted.samples
-    assert np.max(np.abs(fast.u - interpreted.u)) <= RK4_TOLERANCE * np.max(np.abs(interpreted.u))
-    assert np.max(np.abs(fast.x - interpreted.x) / (1 + np.abs(interpreted.x))) <= RK4_TOLERANCE
-    assert np.max(np.abs(fast.y_measured - interpreted.y_measured)) <= RK4_TOLERANCE * (1 + np.max(np.abs(fast.y)))
-    expected = np.array(law.estimates)
-    estimates = np.abs(fast.derivative_estimates - expected)
-    assert np.all(estimates <= RK4_TOLERANCE * (1 + np.max(np.abs(expected), axis=0)))
+    plant = toolchain.with_values(with_integrator(plant, "rk4"), noise_amplitude=1e-4)
+    slow = interpreted(plant, design, controller)
+    fast = simulate(plant, design, controller)
+    assert fast.samples == slow.samples
+    assert np.max(np.abs(fast.u - slow.u)) <= RK4_TOLERANCE * np.max(np.abs(slow.u))
+    assert np.max(np.abs(fast.x - slow.x) / (1 + np.abs(slow.x))) <= RK4_TOLERANCE
+    assert np.max(np.abs(fast.y_measured - slow.y_measured)) <= RK4_TOLERANCE * (1 + np.max(np.abs(fast.y)))
+    assert fast.derivative_estimates.shape == slow.derivative_estimates.shape
+    estimates = np.abs(fast.derivative_estimates - slow.derivative_estimates)
+    assert np.all(estimates <= RK4_TOLERANCE * (1 + np.max(np.abs(slow.derivative_estimates), axis=0)))
 
 
 def runs_of(plant, design, masses, seeds):
@@ -125,12 +117,10 @@ def test_divergence_stops_where_simulate_stops():
     plant = toolchain.with_values(toolchain.plant_from_dict(EXAMPLE_PLANT), tdc_b_hat=0.05, duration=2.0,
                                   integrator="rk4")
     design = design_for(plant, analyze(plant), force=True)
-    law = ReferenceStep(design)
-    interpreted = simulate(plant, design, step=law.step, start=law.start)
-    fast = simulate(plant, design)
-    assert interpreted.diverged and fast.diverged
-    assert fast.samples == interpreted.samples < 2000
-    assert np.allclose(fast.u[:-1], interpreted.u[:-1], rtol=1e-9, atol=0)
+    slow, fast = interpreted(plant, design), simulate(plant, design)
+    assert slow.diverged and fast.diverged
+    assert fast.samples == slow.samples < 2000
+    assert np.allclose(fast.u[:-1], slow.u[:-1], rtol=1e-9, atol=0)
 
 
 def test_quantizer_rounds_ties_to_even_as_python():

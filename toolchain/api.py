@@ -48,6 +48,7 @@ from .spec import plant_from_dict as _plant_from_dict
 from .tune import PidOptions, PidTuning, TuneOptions, Tuning, read_source
 from .tune import tune as _tune
 from .tune import tune_pid as _tune_pid
+from .sweep import ParameterRange, SweepResult
 from .verify import Verification, generated_controller
 from .verify import verify as _verify
 
@@ -242,6 +243,36 @@ def simulate(plant: PlantSpec, *, controller: str = "tdo", implementation: str =
     run = {field.name: getattr(result, field.name) for field in fields(SimulationResult)}
     return Simulation(**run, plant=plant, design=design, plant_parameters=overrides,
                       implementation=implementation if controller == "tdo" else None)
+
+
+def sweep(plant: PlantSpec, *, runs: int, parameters: Mapping[str, tuple[float, float]] | Sequence[ParameterRange] = (),
+          seed: int = 0, noise: float | None = None, workers: int | None = None, scheduler: str | None = None,
+          analysis: Analysis | None = None, limits: AnalysisLimits = AnalysisLimits(),
+          progress: Callable[[int, int], None] | None = None, **values: Any) -> SweepResult:
+    """Monte Carlo over the simulated plant's parameters, the design fixed (what `iol-gen sweep` runs).
+
+    `parameters`: name -> (low, high), each drawn uniformly; `noise` overrides simulation.noise.amplitude
+    (every run has its own noise seed). Run i's draws depend on (seed, i) only, so the result is the same
+    on `workers` local processes (default: every core) or on the Dask cluster at `scheduler`.
+    `progress(done, runs)` after each chunk of runs. Keywords change design and simulation values.
+
+    >>> result = sweep(plant_from_dict(EXAMPLE_PLANT), runs=16, parameters={"m": (1.5, 2.5)}, workers=1)
+    >>> result.runs, int(result.diverged.sum()), sorted(result.to_json()["worst"]["parameters"])
+    (16, 0, ['m'])
+    """
+    from .sweep import ParameterRange as Range, run_sweep, sweep_job
+    plant = with_values(plant, **values)
+    ranges = [Range(name, *map(float, span)) for name, span in parameters.items()] \
+        if isinstance(parameters, Mapping) else list(parameters)
+    design = design_for(plant, _analysis_for(plant, analysis, limits), force=True)
+    return run_sweep(sweep_job(plant, design, runs, ranges, seed, noise), workers, scheduler, progress)
+
+
+def simulate_worst(result: SweepResult, analysis: Analysis | None = None) -> Simulation:
+    """The worst run of a sweep, run again by `simulate` (its parameters, noise amplitude and seed)."""
+    worst = result.worst
+    noise = {"noise_amplitude": result.noise_amplitude, "noise_seed": int(result.noise_seeds[worst])}
+    return simulate(result.plant, plant_parameters=result.worst_parameters(), analysis=analysis, **noise)
 
 
 def verify(plant: PlantSpec, *, generated: str | Path | None = None, compiler: str | None = None,

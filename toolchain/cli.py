@@ -152,6 +152,9 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--noise", type=_noise, metavar="A",
                      help="amplitude of the measurement noise, overriding simulation.noise.amplitude "
                           "(uniform: +-A; gaussian: sigma A)")
+    sim.add_argument("--noise-seed", type=_seed, metavar="N",
+                     help="seed of the measurement noise, overriding simulation.noise.seed (a sweep's worst run "
+                          "names its own)")
     sim.add_argument("--plant-param", action="append", type=_assignment, default=[], metavar="NAME=VALUE",
                      help="change a parameter of the simulated plant only, the design staying as it is "
                           "(model mismatch); repeatable")
@@ -208,6 +211,31 @@ def _parser() -> argparse.ArgumentParser:
                      help="with --write: the written file's name key (a tuned copy beside the original gets "
                           "its own generated/NAME/ and C prefix)")
     _add_limits(tun)
+    swp = commands.add_parser(
+        "sweep", help="Monte Carlo: the closed loop over sampled plant parameters, the design fixed",
+        description="Run the closed loop of simulate --runs N times, each with the simulated plant's parameters drawn\n"
+                    "uniformly from the --param ranges (and its own noise seed), through the compiled loop (RK4).\n"
+                    "Run i's draws come from (--seed, i) only: the same numbers on any number of workers or a\n"
+                    "Dask cluster. Prints the statistics of the tracking rms and the worst run, with the simulate\n"
+                    "command that runs it again (docs/sweep.md).",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="example:\n  iol-gen sweep plants/pneumatic_servo.yaml --runs 1000 --param M=0.4:1.2 --param Ps=4e5:7e5 "
+               "--plot sweep.png")
+    swp.add_argument("plant", metavar="PLANT.yaml")
+    swp.add_argument("--runs", type=_count, required=True, metavar="N", help="how many runs")
+    swp.add_argument("--param", action="append", type=_range, default=[], metavar="NAME=LOW:HIGH",
+                     help="a parameter of the simulated plant, uniform in [LOW, HIGH]; repeatable")
+    swp.add_argument("--noise", type=_noise, metavar="A",
+                     help="amplitude of the measurement noise, overriding simulation.noise.amplitude")
+    swp.add_argument("--seed", type=_seed, default=0, metavar="S", help="seed of the draws (default %(default)s)")
+    where = swp.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=_count, metavar="W", help="local processes (default: one per core)")
+    where.add_argument("--scheduler", metavar="ADDRESS",
+                       help="send the runs to the Dask distributed scheduler at ADDRESS (tcp://host:8786)")
+    swp.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+    swp.add_argument("--plot", type=Path, metavar="FILE.png",
+                     help="plot the envelopes of y, y - y_m and u over the runs, with the worst run (PNG)")
+    _add_limits(swp)
     fw = commands.add_parser(
         "firmware", help="per plant, a folder for a firmware project: NAME.h, NAME.c and an example main.c",
         description="For every plant file with a design block (default: plants/*.yaml), OUTDIR/NAME/ holds "
@@ -231,6 +259,25 @@ def _assignment(text: str) -> tuple[str, float]:
     if not (equals and name.strip()):
         raise argparse.ArgumentTypeError(f"expected NAME=VALUE with a number VALUE, got {text!r}")
     return name.strip(), _number(value)
+
+
+def _range(text: str):
+    """NAME=LOW:HIGH of sweep --param."""
+    from .sweep import parse_range
+    try:
+        return parse_range(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 0, got {text[:40]!r}")
+    return value
 
 
 def _noise(text: str) -> float:
@@ -383,8 +430,8 @@ def _simulate(args: argparse.Namespace) -> int:
         raise PlantError(f"--implementation {args.implementation} is a tdo controller; "
                          f"--controller {args.controller} has only its built-in one", args.plant, "--implementation")
     plant, analysis = _load(args)
-    values = {key: value for key, value in (("duration", args.duration), ("noise_amplitude", args.noise))
-              if value is not None}
+    values = {key: value for key, value in (("duration", args.duration), ("noise_amplitude", args.noise),
+                                            ("noise_seed", args.noise_seed)) if value is not None}
     result = api.simulate(plant, controller=args.controller, implementation=args.implementation,
                           plant_parameters=dict(args.plant_param), analysis=analysis, max_steps=args.max_steps,
                           progress=_progress(f"simulating {plant.name}"), **values)
@@ -456,6 +503,44 @@ def _tune(args: argparse.Namespace) -> int:
     return 0
 
 
+def _sweep(args: argparse.Namespace) -> int:
+    from .sweep import plot_sweep, sweep_text
+    if args.plot is not None:
+        check_not_input(args.plot, [args.plant], "--plot")
+    plant, analysis = _load(args)
+    bar = _progress_bar(f"sweeping {plant.name}")
+    result = api.sweep(plant, runs=args.runs, parameters=args.param, seed=args.seed, noise=args.noise,
+                       workers=args.workers, scheduler=args.scheduler, analysis=analysis, progress=bar)
+    if args.plot is not None:
+        try:
+            plot_sweep(result, api.simulate_worst(result, analysis=analysis), args.plot)
+        except OutputError as exc:
+            raise exc.located("", "--plot") from None
+    if args.json:
+        print(json_text(result.to_json()))
+    else:
+        print(sweep_text(result), end="")
+        if args.plot is not None:
+            print(f"wrote {args.plot}")
+    return 0
+
+
+def _progress_bar(label: str, width: int = 30) -> Callable[[int, int], None]:
+    """A bar on stderr, one line per tenth of the work, once the work has taken PROGRESS_AFTER_SECONDS."""
+    start = time.monotonic()
+    shown = [-1]
+
+    def report(done: int, total: int) -> None:
+        elapsed = time.monotonic() - start
+        tenth = 10 * done // total
+        if elapsed >= PROGRESS_AFTER_SECONDS and tenth > shown[0]:
+            shown[0] = tenth
+            filled = width * done // total
+            print(f"iol-gen: {label}: [{'#' * filled}{'.' * (width - filled)}] {done}/{total} runs after "
+                  f"{elapsed:.0f} s", file=sys.stderr, flush=True)
+    return report
+
+
 def _firmware(args: argparse.Namespace) -> int:
     if args.plants is None and not Path("plants").is_dir():
         raise PlantError("no plants/ folder here: run from the repository, or name the files with --plants",
@@ -467,7 +552,7 @@ def _firmware(args: argparse.Namespace) -> int:
 
 
 HANDLERS = {"run": _run, "analyze": _analyze, "generate": _generate, "simulate": _simulate, "verify": _verify,
-            "firmware": _firmware, "tune": _tune}
+            "firmware": _firmware, "tune": _tune, "sweep": _sweep}
 
 
 class Terminated(BaseException):

@@ -43,8 +43,8 @@ import numpy as np
 
 from .design import Design
 from .errors import CompilerError
-from .reference import (discretize_zoh, end_stops, law_state_layout, output_function, parameter_values,
-                        plant_function, reference_law, reference_model_matrices, rk4_step)
+from .reference import (discretize_zoh, end_stops, law_initial_state, law_state_layout, output_function,
+                        parameter_values, plant_function, reference_law, reference_model_matrices, rk4_step)
 from .spec import PlantSpec
 
 LANES = 8                                # runs side by side in the C (a multiple of every vector width)
@@ -89,32 +89,122 @@ class LoopProgram:
 
 
 def fits(plant: PlantSpec, controller: str, integrator: str) -> bool:
-    """Whether the compiled loop runs this simulation: a single-input plant, the RK4 integrator, the
-    built-in TDC + TDO law (the generated code, other controllers and CVODES run sample by sample)."""
-    return len(plant.inputs) == 1 and len(plant.outputs) == 1 and controller == "tdo" and integrator == "rk4"
+    """Whether the compiled loop runs this simulation: a single-input plant, the RK4 integrator, a
+    built-in controller (the generated code in the loop, and CVODES, run sample by sample)."""
+    return (len(plant.inputs) == 1 and len(plant.outputs) == 1 and controller in LAWS and integrator == "rk4"
+            and (controller == "tdo" or plant.design is not None)
+            and (controller != "pid" or plant.design.pid is not None))
 
 
-def loop_program(plant: PlantSpec, design: Design, substeps: int) -> LoopProgram:
-    """The C of the loop of the simulated plant (simulation.plant where given) around the TDC + TDO law."""
+# ---------------------------------------------------------------- the controllers, as CasADi
+
+@dataclass(frozen=True, eq=False)
+class _Law:
+    """One sample of a controller: step(state, y, r) -> (u, next state, estimates recorded)."""
+    step: ca.Function
+    size: int
+    estimates: int
+
+
+def _tdo(plant: PlantSpec, design: Design) -> _Law:
+    """The reference law of toolchain.reference; estimates zhat_1 .. zhat_r at k and w_k."""
+    law, layout = reference_law(design), law_state_layout(design)
+    state, y, r = ca.SX.sym("s", layout.size), ca.SX.sym("y"), ca.SX.sym("r")
+    u, next_state = law(state, y, r)
+    estimates = ca.vertcat(state[layout.zhat], next_state[layout.w_history][0])
+    return _Law(ca.Function("tdo", [state, y, r], [u, next_state, estimates]), layout.size, estimates.numel())
+
+
+def _python_clip(u: ca.SX, limits: tuple[float, float] | None) -> ca.SX:
+    """simulate's _clip, min(max(u, low), high), as Python computes it (a NaN stays NaN)."""
+    if limits is None:
+        return u
+    low, high = limits
+    above_low = ca.if_else(low > u, low, u)
+    return ca.if_else(high < above_low, high, above_low)
+
+
+def _low_pass(cutoff: float, sample_time: float, last_input: ca.SX, last_output: ca.SX, value: ca.SX) -> ca.SX:
+    """simulate's _LowPass.step: the new output (the new last input is `value`)."""
+    c = cutoff * sample_time / 2.0
+    gain, pole = c / (1.0 + c), (1.0 - c) / (1.0 + c)
+    return pole * last_output + gain * (value + last_input)
+
+
+def _numdiff(plant: PlantSpec, design: Design) -> _Law:
+    """simulate's _NumericalDifferentiation: [started, filter inputs (r+1), filter outputs (r+1),
+    previous v_0 .. v_r-1, u_k-1 .. u_k-d, v_r,k-1 .. v_r,k-d]; estimates v_0 .. v_r."""
+    r_deg, d, ts = design.relative_degree, design.tdc_delay_samples, design.sample_time
+    cutoff = plant.design.numdiff_cutoff
+    size = 1 + 2 * (r_deg + 1) + r_deg + 2 * d
+    state, y, r = ca.SX.sym("s", size), ca.SX.sym("y"), ca.SX.sym("r")
+    started = state[0]
+    # before the first sample the filters start at rest at the first measurement
+    inputs = [ca.if_else(started, state[1 + i], y if i == 0 else 0.0) for i in range(r_deg + 1)]
+    outputs = [ca.if_else(started, state[2 + r_deg + i], y if i == 0 else 0.0) for i in range(r_deg + 1)]
+    first = 3 + 2 * r_deg
+    previous = [ca.if_else(started, state[first + i], y if i == 0 else 0.0) for i in range(r_deg)]
+    u_past, top_past = [state[first + r_deg + j] for j in range(d)], [state[first + r_deg + d + j] for j in range(d)]
+    fed = [y]
+    signals = [_low_pass(cutoff, ts, inputs[0], outputs[0], y)]
+    for i in range(1, r_deg + 1):
+        fed.append((signals[i - 1] - previous[i - 1]) / ts)
+        signals.append(_low_pass(cutoff, ts, inputs[i], outputs[i], fed[i]))
+    model = sum(a * v for a, v in zip(design.reference_coefficients, signals)) + design.reference_gain * r
+    u = _python_clip(u_past[d - 1] + (-top_past[d - 1] + model) / design.b_hat, design.input_limits)
+    next_state = ca.vertcat(1.0, *fed, *signals, *signals[:-1], u, *u_past[:-1], signals[-1], *top_past[:-1])
+    return _Law(ca.Function("numdiff", [state, y, r], [u, next_state, ca.vertcat(*signals)]), size, r_deg + 1)
+
+
+def _pid(plant: PlantSpec, design: Design) -> _Law:
+    """simulate's _Pid: [integral, last error, started, filter input, filter output]; no estimates."""
+    pid, ts = plant.design.pid, design.sample_time
+    state, y, r = ca.SX.sym("s", 5), ca.SX.sym("y"), ca.SX.sym("r")
+    integral, last_error, started, filter_input, filter_output = (state[i] for i in range(5))
+    error = r - y
+    previous = ca.if_else(started, last_error, error)
+    integral = integral + ts * error
+    fed = (error - previous) / ts
+    derivative = _low_pass(pid.cutoff, ts, filter_input, filter_output, fed)
+    u = _python_clip(pid.kp * error + pid.ki * integral + pid.kd * derivative, design.input_limits)
+    next_state = ca.vertcat(integral, error, 1.0, fed, derivative)
+    return _Law(ca.Function("pid", [state, y, r], [u, next_state, ca.DM(0, 1)]), 5, 0)
+
+
+LAWS = {"tdo": _tdo, "numdiff": _numdiff, "pid": _pid}
+
+
+def start_state(plant: PlantSpec, design: Design, controller: str, y0: float, u0: float) -> np.ndarray:
+    """The controller's state before the first sample, at rest at y0 with u0 held (simulate's start)."""
+    if controller == "tdo":
+        return law_initial_state(design, y0, u0)
+    if controller == "pid":
+        ki = plant.design.pid.ki
+        return np.array([u0 / ki if ki else 0.0, 0.0, 0.0, 0.0, 0.0])
+    r_deg, d = design.relative_degree, design.tdc_delay_samples
+    u_past = u0 if design.input_limits is None else min(max(u0, design.input_limits[0]), design.input_limits[1])
+    return np.concatenate([np.zeros(1 + 2 * (r_deg + 1) + r_deg), np.full(d, u_past), np.zeros(d)])
+
+
+def loop_program(plant: PlantSpec, design: Design, substeps: int, controller: str = "tdo") -> LoopProgram:
+    """The C of the loop of the simulated plant (simulation.plant where given) around a controller."""
     n = len(plant.states)
     parameters = parameter_values(plant, simulated=True)
     xdot = plant_function(plant, simulated=True, parametric=True)
     output = output_function(plant, simulated=True, parametric=True)
-    law = reference_law(design)
-    layout = law_state_layout(design)
+    law = LAWS[controller](plant, design)
     phi, gamma = discretize_zoh(*reference_model_matrices(design), design.sample_time)
     quantization = plant.simulation.plant.quantization if plant.simulation.plant is not None else None
 
     x, p = ca.SX.sym("x", n), ca.SX.sym("p", max(1, len(parameters)))
     p_used = p[:len(parameters)]
-    state, model = ca.SX.sym("s", layout.size), ca.SX.sym("m", design.relative_degree)
+    state, model = ca.SX.sym("s", law.size), ca.SX.sym("m", design.relative_degree)
     r, noise, u = ca.SX.sym("r"), ca.SX.sym("noise"), ca.SX.sym("u")
 
     y = output(x, p_used)
     measured = y + noise if quantization is None else _quantized(y + noise, quantization)
-    u_k, next_state = law(state, measured, r)
+    u_k, next_state, estimates = law.step(state, measured, r)
     next_model = ca.mtimes(ca.DM(phi), model) + ca.DM(gamma) * r
-    estimates = ca.vertcat(state[layout.zhat], next_state[layout.w_history][0])
     size = ca.fabs(x[0])                 # max |x_i|, NaN where one is NaN (for the divergence test)
     for i in range(1, n):
         size = ca.if_else(ca.logic_or(size > ca.fabs(x[i]), size != size), size, ca.fabs(x[i]))
@@ -125,7 +215,7 @@ def loop_program(plant: PlantSpec, design: Design, substeps: int) -> LoopProgram
     substep = ca.Function("substep", [x, u, p], [rk4_step(xdot, x, (u, p_used), h)], merged)
     stops = ca.Function("stops", [x], [end_stops(plant, x)], merged)
     program = LoopProgram(source="", parameter_names=tuple(s.name for s in parameters), states=n,
-                          law_size=layout.size, model_size=design.relative_degree,
+                          law_size=law.size, model_size=design.relative_degree,
                           estimates=estimates.numel(), substeps=substeps)
     return LoopProgram(**{**program.__dict__, "source": _c_source(program, sample, substep, stops)})
 
@@ -457,17 +547,19 @@ def run_loops(loop: CompiledLoop, x0: np.ndarray, law_states: np.ndarray, start_
 
 # ---------------------------------------------------------------- one simulation
 
-def closed_loop(plant: PlantSpec, design: Design, compiler: str | Sequence[str] | None = None) -> CompiledLoop:
+def closed_loop(plant: PlantSpec, design: Design, compiler: str | Sequence[str] | None = None,
+                controller: str = "tdo") -> CompiledLoop:
     """The compiled loop of simulate's run of `plant` under `design` (simulation.substeps RK4 steps)."""
-    return compile_loop(loop_program(plant, design, plant.simulation.substeps), compiler)
+    return compile_loop(loop_program(plant, design, plant.simulation.substeps, controller), compiler)
 
 
-def simulate_run(plant: PlantSpec, design: Design, parameter_overrides: dict | None, x0: np.ndarray, y0: float,
-                 law_state: np.ndarray, commands: np.ndarray, noise: np.ndarray, bound: float,
+def simulate_run(plant: PlantSpec, design: Design, controller: str, parameter_overrides: dict | None,
+                 x0: np.ndarray, y0: float, u0: float, commands: np.ndarray, noise: np.ndarray, bound: float,
                  progress: Callable[[float], None] | None = None):
-    """simulate's run through the compiled loop: (x, y, measured y, u, estimates, samples run, diverged),
-    the arrays cut where the run diverged, as simulate's own loop leaves them."""
-    loop = closed_loop(plant, design)
+    """simulate's run through the compiled loop, the controller started at rest at y0 with u0: (x, y,
+    measured y, u, estimates, samples run, diverged), cut where the run diverged, as simulate's loop."""
+    loop = closed_loop(plant, design, controller=controller)
+    law_state = start_state(plant, design, controller, y0, u0)
     values = list(parameter_values(plant, parameter_overrides, simulated=True).values())
     runs = run_loops(loop, x0[None], law_state[None], np.array([y0]), np.array([values]).reshape(1, len(values)),
                      commands[None], noise[None], progress)

@@ -370,8 +370,7 @@ def simulate(plant: PlantSpec, design: Design, controller: str = "tdo", noise_am
     quantize = _quantizer(simulation.plant.quantization if simulation.plant is not None else None)
     if compiled:
         xs, ys, measured, us, estimates, run, diverged = simulate_run(
-            plant, design, parameter_overrides, x, y, law_initial_state(design, y, start_input), r, noise, bound,
-            progress)
+            plant, design, controller, parameter_overrides, x, y, start_input, r, noise, bound, progress)
     else:
         xs = np.empty((samples, len(plant.states)))                # allocated once: the run's memory is known
         ys, measured, us = np.empty(samples), np.empty(samples), np.empty(samples)

@@ -1,0 +1,148 @@
+"""iol-gen sweep (toolchain/sweep.py): draws from (seed, run) only, the same numbers on every engine,
+the worst run reproduced by simulate, the statistics, the command line and its errors."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import toolchain
+from toolchain.api import EXAMPLE_PLANT
+from toolchain.cli import main
+from toolchain.errors import PlantError
+from toolchain.sweep import ParameterRange, parse_range, run_draws, run_sweep, sweep_job
+from toolchain.pipeline import design_for
+from toolchain.analysis import analyze
+
+REPRODUCED = 1e-9            # relative: simulate's y_m and the loop's differ in the last bits (docs/sweep.md)
+NOISY = {**EXAMPLE_PLANT, "simulation": {**EXAMPLE_PLANT["simulation"], "duration": 0.5,
+                                         "noise": {"kind": "uniform", "amplitude": 0.002, "seed": 0}}}
+
+
+@pytest.fixture(scope="module")
+def spring():
+    plant = toolchain.plant_from_dict(NOISY)
+    return plant, design_for(plant, analyze(plant), force=True)
+
+
+def job_of(spring, runs=40, seed=5):
+    plant, design = spring
+    return sweep_job(plant, design, runs, [ParameterRange("m", 1.0, 3.0), ParameterRange("k", 0.5, 1.5)], seed)
+
+
+def test_draws_depend_on_the_seed_and_the_run_only(spring):
+    small, large = job_of(spring, runs=3), job_of(spring, runs=300)
+    assert [run_draws(small, i) for i in range(3)] == [run_draws(large, i) for i in range(3)]
+    assert run_draws(small, 0) != run_draws(small, 1)
+    assert run_draws(job_of(spring, seed=6), 0) != run_draws(small, 0)
+    draws = [run_draws(large, i)[0] for i in range(300)]
+    m, k = (np.array([draw[name] for draw in draws]) for name in ("m", "k"))
+    assert np.all((m >= 1.0) & (m <= 3.0)) and np.all((k >= 0.5) & (k <= 1.5))
+    assert np.ptp(m) > 1.9 and np.ptp(k) > 0.95                    # spread over the ranges
+
+
+def fields(result):
+    return [result.parameters, result.noise_seeds, result.tracking_rms, result.tracking_max, result.diverged,
+            result.samples, result.settled, result.saturated_fraction, result.max_abs_input, result.envelope]
+
+
+def test_the_same_numbers_on_one_process_two_processes_and_dask(spring):
+    """Chunks of 64 runs: 70 runs are two chunks, on one process, on two, and on a Dask LocalCluster."""
+    from distributed import LocalCluster
+    job = job_of(spring, runs=70)
+    alone = run_sweep(job, workers=1)
+    pool = run_sweep(job, workers=2)
+    with LocalCluster(n_workers=2, processes=False, threads_per_worker=1, dashboard_address=None) as cluster:
+        dask = run_sweep(job, scheduler=cluster.scheduler_address)
+    assert (alone.engine, pool.engine, dask.engine[:4]) == ("in-process", "processes (2)", "dask")
+    for a, b, c in zip(fields(alone), fields(pool), fields(dask)):
+        assert np.array_equal(a, b, equal_nan=True) and np.array_equal(a, c, equal_nan=True)
+
+
+def test_the_worst_run_is_what_simulate_gives(spring):
+    result = run_sweep(job_of(spring), workers=1)
+    worst = result.worst
+    assert result.tracking_rms[worst] == np.max(result.tracking_rms) and not result.diverged.any()
+    again = toolchain.api.simulate_worst(result)
+    assert again.plant_parameters == result.worst_parameters()
+    assert abs(again.tracking_rms - result.tracking_rms[worst]) <= REPRODUCED * result.tracking_rms[worst]
+    assert again.samples == result.samples[worst] and again.settled == result.settled[worst]
+    # the envelope holds every run, the worst too
+    assert np.all(result.envelope[0, 0] <= again.y + 1e-12) and np.all(again.y <= result.envelope[0, 1] + 1e-12)
+    summary = result.to_json()
+    assert summary["worst"]["tracking_rms"] == result.tracking_rms[worst]
+    assert f"--noise-seed {summary['worst']['noise_seed']}" in summary["worst"]["command"]
+    rms = result.tracking_rms
+    assert summary["tracking_rms"] == {"median": float(np.median(rms)), "p95": float(np.percentile(rms, 95)),
+                                       "max": float(np.max(rms))}
+
+
+def test_diverged_runs_count_and_the_worst_is_the_first_to_blow_up():
+    """b_hat far too small: the loop blows up faster the lighter the mass (a larger b = 1/m)."""
+    plant = toolchain.with_values(toolchain.plant_from_dict(EXAMPLE_PLANT), tdc_b_hat=0.05, duration=1.0)
+    result = toolchain.api.sweep(plant, runs=16, parameters={"m": (1.0, 3.0)}, workers=1)
+    summary = result.to_json()
+    assert summary["diverged"] == int(result.diverged.sum()) > 0
+    assert summary["tracking_rms"]["max"] is None            # inf: a diverged run
+    worst = result.worst
+    assert result.diverged[worst] and result.samples[worst] == result.samples[result.diverged].min()
+
+
+def test_cli_sweep_json_and_plot(tmp_path, capsys):
+    path = tmp_path / "spring.yaml"
+    path.write_text(json.dumps(NOISY))
+    plot = tmp_path / "sweep.png"
+    assert main(["sweep", str(path), "--runs", "16", "--param", "m=1:3", "--workers", "1", "--json",
+                 "--plot", str(plot)]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert {"runs", "diverged", "tracking_rms", "worst"} <= set(summary) and summary["runs"] == 16
+    assert set(summary["tracking_rms"]) == {"median", "p95", "max"}
+    assert set(summary["worst"]["parameters"]) == {"m"}
+    assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # the worst run again, through the command line, as the summary says
+    words = summary["worst"]["command"].split()[2:]
+    assert main(["simulate", *words, "--json"]) == 0
+    again = json.loads(capsys.readouterr().out)
+    assert abs(again["tracking_rms"] - summary["worst"]["tracking_rms"]) <= REPRODUCED * again["tracking_rms"]
+
+
+@pytest.mark.parametrize("arguments, message", [
+    (["--runs", "4", "--param", "mass=1:2"], "--param: unknown parameter 'mass'"),
+    (["--runs", "4", "--param", "m=2:2"], "--param: m=2.0:2.0 is an empty range"),
+    (["--runs", "4", "--param", "m=3:1"], "--param: m=3.0:1.0 is an inverted range"),
+    (["--runs", "4", "--param", "m=1:2", "--param", "m=2:3"], "--param: m is given twice"),
+])
+def test_bad_sweep_arguments_are_one_line_errors(tmp_path, capsys, arguments, message):
+    path = tmp_path / "spring.yaml"
+    path.write_text(json.dumps(NOISY))
+    assert main(["sweep", str(path), *arguments]) == 2
+    error = capsys.readouterr().err
+    assert message in error and error.count("\n") == 1 and "Traceback" not in error
+
+
+@pytest.mark.parametrize("arguments, message", [
+    (["--runs", "0"], "--runs: must be a whole number >= 1"),
+    (["--runs", "4", "--param", "m"], "expected NAME=LOW:HIGH"),
+    (["--runs", "4", "--param", "m=a:2"], "'a' in 'm=a:2' is not a number"),
+    (["--runs", "4", "--workers", "2", "--scheduler", "tcp://127.0.0.1:1"], "not allowed with argument"),
+])
+def test_bad_sweep_options_are_usage_errors(tmp_path, capsys, arguments, message):
+    path = tmp_path / "spring.yaml"
+    path.write_text(json.dumps(NOISY))
+    with pytest.raises(SystemExit) as exit_:
+        main(["sweep", str(path), *arguments])
+    assert exit_.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_a_cvodes_plant_is_refused_with_the_key(spring):
+    plant = toolchain.with_values(spring[0], integrator="cvodes")
+    with pytest.raises(PlantError) as failure:
+        sweep_job(plant, spring[1], 4, [])
+    assert failure.value.key == "simulation.integrator" and "integrator: rk4" in str(failure.value)
+
+
+def test_parse_range():
+    assert parse_range(" Ps = 4e5:7e5") == ParameterRange("Ps", 4e5, 7e5)
+    with pytest.raises(ValueError, match="not a finite number"):
+        parse_range("m=1:inf")

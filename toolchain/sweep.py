@@ -1,0 +1,412 @@
+"""Monte Carlo sweeps: the closed loop run over sampled plant parameters (and noise seeds), the design fixed.
+
+Run i of a sweep with seed S draws its parameters and its noise seed from numpy's generator seeded
+with (S, i) only: each parameter uniform in its range, in the order of the names, then the noise
+seed. A run's numbers therefore do not depend on how the runs are split, on the number of workers,
+or on whether local processes or a Dask cluster run them; `iol-gen simulate --plant-param NAME=VALUE
+... --noise-seed SEED` runs any of them again (the worst case prints that command).
+
+Runs go in chunks of CHUNK_RUNS through the compiled loop (toolchain.fastloop): LANES runs side by
+side per call. Each chunk returns the runs' numbers and the envelope (min and max over the runs that
+did not diverge, per sample) of y, y - y_m and u; the envelopes of chunks merge by min and max.
+"""
+from __future__ import annotations
+
+import math
+import os
+import re
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import Callable, Iterator, Sequence
+
+import numpy as np
+
+from .design import Design, json_number
+from .errors import PlantError
+from .fastloop import LoopProgram, compile_loop, fits, loop_program, run_loops
+from .output import write_file
+from .reference import law_initial_state, output_function, parameter_values
+from .simulate import (DIVERGENCE_FACTOR, SETTLE_SWING, SETTLE_WINDOW, _noise, command, command_range,
+                       initial_state, sample_count, saturated_fraction, steady_input)
+from .spec import PlantSpec
+
+CHUNK_RUNS = 64                          # runs per task (a multiple of fastloop.LANES)
+MAX_RUNS = 10_000_000
+RANGE = re.compile(r"\s*([A-Za-z_][A-Za-z0-9_]*)\s*=\s*([^:]+):(.+)\Z")
+
+
+@dataclass(frozen=True)
+class ParameterRange:
+    name: str
+    low: float
+    high: float
+
+
+def parse_range(text: str) -> ParameterRange:
+    """NAME=LOW:HIGH (of --param); ValueError with what is wrong."""
+    match = RANGE.match(text)
+    if not match:
+        raise ValueError(f"expected NAME=LOW:HIGH, got {text!r}")
+    name, low, high = match.group(1), *(_finite(part, text) for part in match.group(2, 3))
+    return ParameterRange(name, low, high)
+
+
+def _finite(part: str, text: str) -> float:
+    try:
+        value = float(part)
+    except ValueError:
+        raise ValueError(f"{part.strip()!r} in {text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise ValueError(f"{part.strip()!r} in {text!r} is not a finite number")
+    return value
+
+
+@dataclass(frozen=True, eq=False)
+class SweepJob:
+    """What every worker needs to run any chunk of the sweep (picklable: sent to processes and Dask)."""
+    plant: PlantSpec
+    design: Design
+    program: LoopProgram
+    ranges: tuple[ParameterRange, ...]   # sorted by name: the order of the draws
+    seed: int
+    runs: int
+    samples: int
+    noise_kind: str
+    noise_amplitude: float
+
+
+@dataclass(frozen=True, eq=False)
+class Chunk:
+    """The runs first .. first + len - 1 of a sweep."""
+    first: int
+    parameters: np.ndarray               # (runs, swept) in job.ranges order
+    noise_seeds: np.ndarray
+    tracking_rms: np.ndarray
+    tracking_max: np.ndarray
+    diverged: np.ndarray
+    samples: np.ndarray
+    settled: np.ndarray
+    saturated_fraction: np.ndarray
+    max_abs_input: np.ndarray
+    envelope: np.ndarray                 # (3, 2, N): y, y - y_m, u; min, max (NaN where no run counts)
+
+
+def run_draws(job: SweepJob, index: int) -> tuple[dict[str, float], int]:
+    """Run `index`'s parameters and noise seed: from (seed, index) only."""
+    rng = np.random.default_rng([job.seed, index])
+    values = {span.name: float(rng.uniform(span.low, span.high)) for span in job.ranges}
+    return values, int(rng.integers(0, 2 ** 63 - 1))
+
+
+@dataclass(frozen=True, eq=False)
+class _Prepared:
+    """What every chunk of a job shares, made once per job and process."""
+    loop: object                         # fastloop.CompiledLoop
+    names: tuple[str, ...]               # the parameters input's order
+    nominal: dict[str, float]
+    x0: np.ndarray
+    u0: float
+    output: object                       # casadi Function y(x, p)
+
+
+@lru_cache(maxsize=4)
+def _prepared(job: SweepJob) -> _Prepared:
+    base = parameter_values(job.plant, simulated=True)
+    x0 = initial_state(job.plant)
+    u0 = steady_input(job.plant, x0)
+    return _Prepared(loop=compile_loop(job.program), names=tuple(s.name for s in base),
+                     nominal={s.name: float(v) for s, v in base.items()}, x0=x0, u0=0.0 if u0 is None else u0,
+                     output=output_function(job.plant, simulated=True, parametric=True))
+
+
+def run_chunk(job: SweepJob, first: int, last: int) -> Chunk:
+    """Runs first .. last - 1 of the sweep, through the compiled loop."""
+    design, simulation = job.design, job.plant.simulation
+    shared = _prepared(job)
+    names, x0 = list(shared.names), shared.x0
+    draws = [run_draws(job, i) for i in range(first, last)]
+    parameters = np.array([[values.get(name, shared.nominal[name]) for name in names]
+                           for values, _ in draws]).reshape(len(draws), len(names))
+    y0 = np.array([float(shared.output(x0, p)) for p in parameters])
+    law_states = np.array([law_initial_state(design, y, shared.u0) for y in y0])
+    commands = np.array([command(simulation, design.sample_time, job.samples, y) for y in y0])
+    noise = np.array([_noise(job.noise_kind, job.noise_amplitude, seed, job.samples) for _, seed in draws])
+    with np.errstate(invalid="ignore"):
+        bounds = DIVERGENCE_FACTOR * (1.0 + np.max(np.abs(commands), axis=1))
+    runs = run_loops(shared.loop, np.tile(x0, (len(draws), 1)), law_states, y0, parameters, commands, noise)
+    samples, diverged = runs.divergence(bounds)
+    kept = np.arange(job.samples)[None, :] < samples[:, None]
+    with np.errstate(over="ignore", invalid="ignore"):
+        error = runs.y - runs.y_m
+        squared = np.where(kept, error ** 2, 0.0)
+        tracking_rms = np.sqrt(squared.sum(axis=1) / samples)
+        tracking_max = np.where(kept, np.abs(error), 0.0).max(axis=1)
+        max_abs_input = np.where(kept, np.abs(runs.u), 0.0).max(axis=1)
+        tail = error[:, -max(2, math.ceil(SETTLE_WINDOW * job.samples)):]
+        swing = np.where(np.all(np.isfinite(tail), axis=1), np.ptp(tail, axis=1), np.inf)
+    tolerance = np.array([SETTLE_SWING * (command_range(simulation, y) or abs(y)) for y in y0])
+    limits = [pair for pair in (design.input_limits, simulation.plant.input_limits if simulation.plant else None)
+              if pair is not None]
+    saturated = np.array([saturated_fraction(runs.u[i, :samples[i]], limits) for i in range(len(draws))])
+    return Chunk(first=first, parameters=parameters[:, [names.index(span.name) for span in job.ranges]],
+                 noise_seeds=np.array([seed for _, seed in draws], dtype=np.int64),
+                 tracking_rms=tracking_rms, tracking_max=tracking_max, diverged=diverged, samples=samples,
+                 settled=~diverged & (swing <= tolerance), saturated_fraction=saturated, max_abs_input=max_abs_input,
+                 envelope=_envelope([runs.y, error, runs.u], ~diverged))
+
+
+def _envelope(signals: Sequence[np.ndarray], counted: np.ndarray) -> np.ndarray:
+    """(len(signals), 2, N): per sample the min and max over the counted runs (NaN where none counts)."""
+    if not counted.any():
+        return np.full((len(signals), 2, signals[0].shape[1]), np.nan)
+    return np.array([[s[counted].min(axis=0), s[counted].max(axis=0)] for s in signals])
+
+
+def _merged(envelopes: Sequence[np.ndarray]) -> np.ndarray:
+    """The chunks' envelopes as one: fmin and fmax pass over the NaN of a chunk where no run counted."""
+    stacked = np.array(envelopes)
+    return np.stack([np.fmin.reduce(stacked[:, :, 0], axis=0), np.fmax.reduce(stacked[:, :, 1], axis=0)], axis=1)
+
+
+# ---------------------------------------------------------------- the sweep
+
+@dataclass(frozen=True, eq=False)
+class SweepResult:
+    """A sweep's runs (one entry per run, in run order) and their statistics."""
+    plant: PlantSpec
+    design: Design
+    ranges: tuple[ParameterRange, ...]
+    seed: int
+    noise_amplitude: float
+    engine: str                          # "processes (W)", "in-process" or "dask (ADDRESS)"
+    parameters: np.ndarray               # (runs, swept)
+    noise_seeds: np.ndarray
+    tracking_rms: np.ndarray             # inf for a run that diverged
+    tracking_max: np.ndarray
+    diverged: np.ndarray
+    samples: np.ndarray
+    settled: np.ndarray
+    saturated_fraction: np.ndarray
+    max_abs_input: np.ndarray
+    envelope: np.ndarray                 # (3, 2, N): y, y - y_m, u; min, max over the runs that did not diverge
+    compile_seconds: float               # compiling the loop (0 when it was in the cache)
+    run_seconds: float                   # the runs, after compiling
+
+    @property
+    def runs(self) -> int:
+        return len(self.tracking_rms)
+
+    @property
+    def worst(self) -> int:
+        """The worst run: the first that diverged soonest, else the largest tracking rms (the first such)."""
+        if self.diverged.any():
+            return int(np.lexsort((np.arange(self.runs), self.samples, ~self.diverged))[0])
+        return int(np.argmax(self.tracking_rms))
+
+    def worst_parameters(self) -> dict[str, float]:
+        return {span.name: float(value) for span, value in zip(self.ranges, self.parameters[self.worst])}
+
+    def reproduce_command(self) -> str:
+        """The simulate command line of the worst run."""
+        worst = self.worst
+        words = ["iol-gen", "simulate", self.plant.file, *(f"--plant-param {name}={value!r}"
+                                                           for name, value in self.worst_parameters().items())]
+        if self.noise_amplitude:
+            words += [f"--noise {self.noise_amplitude!r}", f"--noise-seed {int(self.noise_seeds[worst])}"]
+        return " ".join(words)
+
+    def to_json(self) -> dict:
+        """What `iol-gen sweep --json` prints: the contract's keys, then how the sweep was made."""
+        rms = np.where(self.diverged, np.inf, self.tracking_rms)
+        worst = self.worst
+        return {
+            "runs": self.runs,
+            "diverged": int(self.diverged.sum()),
+            "tracking_rms": {"median": json_number(_percentile(rms, 50)), "p95": json_number(_percentile(rms, 95)),
+                             "max": json_number(float(np.max(rms)))},
+            "worst": {"parameters": self.worst_parameters(), "tracking_rms": json_number(float(rms[worst])),
+                      "run": worst, "noise_seed": int(self.noise_seeds[worst]), "diverged": bool(self.diverged[worst]),
+                      "command": self.reproduce_command()},
+            "settled": int(self.settled.sum()),
+            "saturated_fraction_max": float(np.max(self.saturated_fraction)),
+            "parameters": {span.name: [span.low, span.high] for span in self.ranges},
+            "seed": self.seed,
+            "noise_amplitude": self.noise_amplitude,
+            "samples": int(self.envelope.shape[2]),
+            "engine": self.engine,
+            "compile_seconds": round(self.compile_seconds, 3),
+            "run_seconds": round(self.run_seconds, 3),
+        }
+
+
+def _percentile(values: np.ndarray, q: float) -> float:
+    """numpy's (linear) percentile, inf where it falls between two diverged runs (inf - inf)."""
+    with np.errstate(invalid="ignore"):
+        value = float(np.percentile(values, q))
+    return math.inf if math.isnan(value) else value
+
+
+def sweep_job(plant: PlantSpec, design: Design, runs: int, ranges: Sequence[ParameterRange], seed: int = 0,
+              noise_amplitude: float | None = None) -> SweepJob:
+    """The checked sweep: PlantError for a bad count, an unknown parameter, an empty or inverted range,
+    a plant the compiled loop does not run."""
+    simulation = plant.simulation
+    if simulation is None:
+        raise plant.error("simulation", "a sweep simulates: the plant file needs the simulation block")
+    if not 1 <= runs <= MAX_RUNS:
+        raise PlantError(f"must be a whole number from 1 to {MAX_RUNS}, got {runs}", plant.file, "--runs")
+    if not fits(plant, "tdo", simulation.integrator):
+        what = ("simulation.integrator is cvodes, the per-sample reference; a sweep runs the compiled RK4 "
+                "(integrator: rk4)" if simulation.integrator != "rk4" else "a sweep runs single-input, single-output plants")
+        raise plant.error("simulation.integrator" if simulation.integrator != "rk4" else "inputs", what)
+    known = [symbol.name for symbol in parameter_values(plant, simulated=True)]
+    seen = set()
+    for span in ranges:
+        if span.name not in known:
+            raise PlantError(f"unknown parameter {span.name!r} (the simulated plant's parameters: "
+                             f"{', '.join(known) or 'none'})", plant.file, "--param")
+        if span.name in seen:
+            raise PlantError(f"{span.name} is given twice", plant.file, "--param")
+        if not span.low < span.high:
+            what = "an empty range" if span.low == span.high else "an inverted range"
+            raise PlantError(f"{span.name}={span.low!r}:{span.high!r} is {what}: give LOW < HIGH", plant.file, "--param")
+        seen.add(span.name)
+    samples = sample_count(plant, design.sample_time)
+    amplitude = simulation.noise_amplitude if noise_amplitude is None else float(noise_amplitude)
+    return SweepJob(plant=plant, design=design, program=loop_program(plant, design, simulation.substeps),
+                    ranges=tuple(sorted(ranges, key=lambda span: span.name)), seed=int(seed), runs=runs,
+                    samples=samples, noise_kind=simulation.noise_kind, noise_amplitude=amplitude)
+
+
+def run_sweep(job: SweepJob, workers: int | None = None, scheduler: str | None = None,
+              progress: Callable[[int, int], None] | None = None) -> SweepResult:
+    """All runs of `job`: on `workers` local processes (default: every core; 1 runs them here), or on
+    the Dask cluster at `scheduler`. `progress(done, runs)` after each chunk."""
+    loop = compile_loop(job.program)             # once, here: the workers find it in the cache
+    chunks = [(first, min(first + CHUNK_RUNS, job.runs)) for first in range(0, job.runs, CHUNK_RUNS)]
+    start = time.perf_counter()
+    if scheduler is not None:
+        engine, results = f"dask ({scheduler})", _dask(job, chunks, scheduler)
+    else:
+        count = min(workers or os.cpu_count() or 1, len(chunks))
+        engine = "in-process" if count == 1 else f"processes ({count})"
+        results = _local(job, chunks) if count == 1 else _processes(job, chunks, count)
+    done = {}
+    for chunk in results:
+        done[chunk.first] = chunk
+        if progress is not None:
+            progress(sum(len(c.tracking_rms) for c in done.values()), job.runs)
+    ordered = [done[first] for first, _ in chunks]
+
+    def joined(field: str) -> np.ndarray:
+        return np.concatenate([getattr(chunk, field) for chunk in ordered])
+    return SweepResult(plant=job.plant, design=job.design, ranges=job.ranges, seed=job.seed,
+                       noise_amplitude=job.noise_amplitude, engine=engine,
+                       parameters=joined("parameters"), noise_seeds=joined("noise_seeds"),
+                       tracking_rms=joined("tracking_rms"), tracking_max=joined("tracking_max"),
+                       diverged=joined("diverged"), samples=joined("samples"), settled=joined("settled"),
+                       saturated_fraction=joined("saturated_fraction"), max_abs_input=joined("max_abs_input"),
+                       envelope=_merged([chunk.envelope for chunk in ordered]),
+                       compile_seconds=loop.compile_seconds, run_seconds=time.perf_counter() - start)
+
+
+def _local(job: SweepJob, chunks: Sequence[tuple[int, int]]) -> Iterator[Chunk]:
+    for first, last in chunks:
+        yield run_chunk(job, first, last)
+
+
+_worker_job: SweepJob | None = None      # in a local worker process: the job it was started with
+
+
+def _start_worker(job: SweepJob) -> None:
+    global _worker_job
+    _worker_job = job
+
+
+def _worker_chunk(first: int, last: int) -> Chunk:
+    return run_chunk(_worker_job, first, last)
+
+
+def _processes(job: SweepJob, chunks: Sequence[tuple[int, int]], workers: int) -> Iterator[Chunk]:
+    """Local worker processes, each sent the job once (forked from a server that has this module
+    loaded, where the platform has one; else started afresh)."""
+    import multiprocessing
+    if "forkserver" in multiprocessing.get_all_start_methods():
+        context = multiprocessing.get_context("forkserver")
+        context.set_forkserver_preload([__name__])
+    else:
+        context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_start_worker,
+                             initargs=(job,)) as pool:
+        futures = [pool.submit(_worker_chunk, first, last) for first, last in chunks]
+        try:
+            for future in as_completed(futures):
+                yield future.result()
+        finally:
+            for future in futures:
+                future.cancel()
+
+
+def _dask(job: SweepJob, chunks: Sequence[tuple[int, int]], scheduler: str) -> Iterator[Chunk]:
+    from distributed import Client, as_completed as completed
+    with Client(scheduler) as client:
+        shared = client.scatter(job, broadcast=True)
+        futures = [client.submit(run_chunk, shared, first, last, pure=False) for first, last in chunks]
+        for future in completed(futures):
+            yield future.result()
+
+
+# ---------------------------------------------------------------- text and plot
+
+def sweep_text(result: SweepResult) -> str:
+    summary = result.to_json()
+    rms = summary["tracking_rms"]
+    ranges = ", ".join(f"{span.name} in [{span.low:g}, {span.high:g}]" for span in result.ranges) or "no parameters"
+
+    def number(value) -> str:
+        return "inf (diverged)" if value is None else f"{value:.4g}"
+    lines = [f"sweep {result.plant.name}: {result.runs} runs, {ranges}, seed {result.seed}, "
+             f"noise {result.noise_amplitude:g} ({result.engine})",
+             f"  diverged: {summary['diverged']}; settled: {summary['settled']}",
+             f"  tracking rms: median {number(rms['median'])}, p95 {number(rms['p95'])}, max {number(rms['max'])}",
+             f"  worst: run {summary['worst']['run']}, " + ", ".join(f"{k} = {v:.6g}" for k, v in
+                                                                    summary["worst"]["parameters"].items()),
+             f"    again: {summary['worst']['command']}",
+             f"  {result.run_seconds:.2f} s for the runs (compiling the loop: {result.compile_seconds:.2f} s)"]
+    return "\n".join(lines) + "\n"
+
+
+def plot_sweep(result: SweepResult, worst_run, path) -> None:
+    """PNG: the envelopes of y, y - y_m and u over the runs that did not diverge, with the worst run
+    (`worst_run`, a SimulationResult of it) and its reference model. Written atomically."""
+    import io
+
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    samples = result.envelope.shape[2]
+    t = np.arange(samples) * result.design.sample_time
+    figure = Figure(figsize=(8, 7.5))
+    FigureCanvasAgg(figure)
+    axes = figure.subplots(3, 1, sharex=True)
+    out = result.plant.outputs[0]
+    labels = [out, f"{out} - {out}_m", "u"]
+    worst = [worst_run.y, worst_run.y - worst_run.y_m, worst_run.u]
+    for axis, band, label, line in zip(axes, result.envelope, labels, worst):
+        axis.fill_between(t, band[0], band[1], color="tab:blue", alpha=0.3, linewidth=0,
+                          label=f"envelope of {result.runs - int(result.diverged.sum())} runs")
+        axis.plot(worst_run.t, line, color="tab:red", linewidth=0.9, label=f"worst (run {result.worst})")
+        axis.set_ylabel(label)
+        axis.grid(True, alpha=0.3)
+    axes[0].plot(worst_run.t, worst_run.y_m, "k--", linewidth=0.9, label=f"{out}_m of the worst run")
+    for axis in axes:
+        axis.legend(loc="best", fontsize="small")
+    axes[-1].set_xlabel("t [s]")
+    ranges = ", ".join(f"{span.name} in [{span.low:g}, {span.high:g}]" for span in result.ranges)
+    figure.suptitle(f"{result.plant.name}: {result.runs} runs, {ranges}")
+    figure.tight_layout()
+    image = io.BytesIO()
+    figure.savefig(image, format="png", dpi=100)
+    write_file(image.getvalue(), path)
