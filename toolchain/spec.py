@@ -174,7 +174,7 @@ def line_of(lines: Mapping[str, int], key: str) -> int | None:
 
 # ---------------------------------------------------------------- YAML with lines
 
-def _compose(text: str, file: str) -> tuple[Any, dict[str, int]]:
+def compose_plant(text: str, file: str) -> tuple[Any, dict[str, int]]:
     """YAML text -> (plain Python value, {key path: line}); aliases are counted as expanded."""
     try:
         node = yaml.compose(text, Loader=yaml.SafeLoader)
@@ -441,18 +441,24 @@ def read_bounded(path: str | Path, limit: int, file: str, what: str = "a plant f
 
 def parse_plant(text: str, file: str = "<plant>", limits: Limits = Limits()) -> PlantSpec:
     """Parse and validate plant-file text."""
-    data, lines = _compose(text, file)
+    data, lines = compose_plant(text, file)
     digest = hashlib.sha256(text.encode("utf-8", "surrogatepass")).hexdigest()   # the file's bytes, for load_plant
-    return replace(_validate(data, lines, file, limits), sha256=digest)
+    return replace(validate_plant(data, lines, file, limits), sha256=digest)
 
 
 def plant_from_dict(data: Mapping, file: str = "<plant>", limits: Limits = Limits()) -> PlantSpec:
     """Validate a plant given as a mapping with the keys of a plant file, as a file is validated
     (errors name the key; there is no line)."""
-    return _validate(_plain(data, "", file, [MAX_YAML_NODES], 0), {}, file, limits)
+    return validate_plant(plain_plant(data, file), {}, file, limits)
 
 
-def _validate(data: Any, lines: Mapping[str, int], file: str, limits: Limits) -> PlantSpec:
+def plain_plant(data: Mapping, file: str = "<plant>") -> Any:
+    """A mapping given in Python -> the plain values a plant file composes to (compose_plant), under the
+    same bounds; what validate_plant reads."""
+    return _plain(data, "", file, [MAX_YAML_NODES], 0)
+
+
+def validate_plant(data: Any, lines: Mapping[str, int], file: str, limits: Limits) -> PlantSpec:
     """The plain values of a plant file -> a PlantSpec; `lines` locates the keys (may be empty)."""
     rd = _Reader(file, lines, limits)
     if not isinstance(data, dict):

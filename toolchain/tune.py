@@ -49,9 +49,9 @@ from .loop import plant_linearization
 from .metrics import itae
 from .simulate import SimulationResult, simulate
 from .output import write_file
-from .spec import (MAX_FILE_BYTES, MAX_YAML_NODES, PidSpec, PlantSpec, design_block, read_bounded, simulation_block,
+from .spec import (MAX_FILE_BYTES, PidSpec, PlantSpec, design_block, read_bounded, simulation_block,
                    with_blocks)
-from .spec import _compose, _plain, _validate    # the reader's stages: tune completes a design block in between
+from .spec import compose_plant, plain_plant, validate_plant    # the reader's stages: tune completes a design block in between
 
 TDC_DELAYS = (1, 2, 3, 5)                  # d [samples]
 TDO_DELAYS = (1, 2, 4, 8)                  # ds [samples]
@@ -108,14 +108,14 @@ def read_source(source: str | Path | Mapping | PlantSpec, free: Iterable[str] = 
         given = _given_keys(design_block(source.design))
         return TuneSource(source, _released(given, free), None)
     if isinstance(source, Mapping):                     # checked as plant_from_dict checks a mapping
-        return _completed(_plain(source, "", "<plant>", [MAX_YAML_NODES], 0), {}, "<plant>", free, limits, None)
+        return _completed(plain_plant(source), {}, "<plant>", free, limits, None)
     file = str(source)
     return read_text(_decode(read_bounded(source, MAX_FILE_BYTES, file), file), file, free, limits)
 
 
 def read_text(text: str, file: str, free: Iterable[str] = (), limits: Limits = Limits()) -> TuneSource:
     """read_source of a plant file's text."""
-    data, lines = _compose(text, file)
+    data, lines = compose_plant(text, file)
     return _completed(data, lines, file, tuple(free), limits, text)
 
 
@@ -129,7 +129,7 @@ def _completed(data: Any, lines: Mapping[str, int], file: str, free: Sequence[st
         raise _missing(file, lines.get("design"), "design", missing)
     given = _given_keys(design)
     _complete(design)
-    return TuneSource(_validate(data, lines, file, limits), _released(given, free), text)
+    return TuneSource(validate_plant(data, lines, file, limits), _released(given, free), text)
 
 
 def _file_of(source: Any) -> str:
