@@ -14,7 +14,8 @@ Design:
 
 The algorithm of iol-gen's docs/algorithm.md, with the same operations in the same order as the
 generated C (motor_shaft.c), computed in double: it equals the C of this design in
-double precision bit for bit. Delay lines are ring buffers of HISTORY_LENGTH = max(d, ds) entries. When y or r
+double precision bit for bit where the C compiler does not fuse a * b + c into one instruction
+(see motor_shaft.h). Delay lines are ring buffers of HISTORY_LENGTH = max(d, ds) entries. When y or r
 is NaN or infinite, or any new value is not finite, the sample is dropped: the state is
 left untouched and step returns the last applied input (u0 after reset(y0, u0)).
 """
