@@ -13,6 +13,7 @@ import math
 
 import numpy as np
 import pytest
+import yaml
 
 import toolchain
 from toolchain.api import EXAMPLE_PLANT
@@ -359,3 +360,24 @@ def test_pid_default_grid_scales_with_the_plant(plant_file):
     s = 4j                                                   # the slowest pole of (s + 4)(s + 5)
     kp0 = abs(2.0 * s ** 2 + 1.0)
     assert sorted(t.pid.kp for t in tuning) == pytest.approx([kp0 * f for f in (0.25, 0.5, 1, 2, 4)], rel=1e-2)
+
+
+def test_a_design_whose_noise_cannot_be_predicted_is_not_within_the_noise_budget(monkeypatch):
+    """With input limits and measurement noise in the file, a design whose predicted std of u is NaN
+    (not computable) must not pass the noise budget: NaN > budget is False, which let it through."""
+    import dataclasses
+    import sys
+    tune_module = sys.modules["toolchain.tune"]
+    original = tune_module.make_design
+
+    def unpredictable(*args, **kwargs):
+        design = original(*args, **kwargs)
+        return dataclasses.replace(design, checks=dataclasses.replace(design.checks, input_noise_std=math.nan))
+    monkeypatch.setattr(tune_module, "make_design", unpredictable)
+    noisy = PAPER_UNTUNED.replace("    gain: 4\n", "    gain: 4\n  input_limits: [-100, 100]\n") \
+        + "  noise: {kind: uniform, amplitude: 0.001, seed: 0}\n"
+    monkeypatch.undo()
+    assert tune(yaml.safe_load(noisy), options=SMALL).designs       # predictable, it passes
+    monkeypatch.setattr(tune_module, "make_design", unpredictable)
+    with pytest.raises(PlantError, match="noise budget"):
+        tune(yaml.safe_load(noisy), options=SMALL)

@@ -401,12 +401,15 @@ def _kind(value: Any) -> str:
 def load_plant(path: str | Path, limits: Limits = Limits()) -> PlantSpec:
     """Read, parse and validate a plant file."""
     file = str(path)
-    raw = read_bounded(path, MAX_FILE_BYTES, file)
+    return parse_plant(decode_plant(read_bounded(path, MAX_FILE_BYTES, file), file), file, limits)
+
+
+def decode_plant(raw: bytes, file: str) -> str:
+    """The text of a plant file's bytes (UTF-8), or a PlantError naming the first byte that is not."""
     try:
-        text = raw.decode("utf-8")
+        return raw.decode("utf-8")
     except UnicodeDecodeError as exc:
         raise PlantError(f"the file is not UTF-8 text (byte {exc.start})", file) from None
-    return parse_plant(text, file, limits)
 
 
 def read_bounded(path: str | Path, limit: int, file: str, what: str = "a plant file",

@@ -42,7 +42,8 @@ from ruamel.yaml import YAML
 from ruamel.yaml.comments import CommentedMap, CommentedSeq
 
 from .analysis import Analysis, AnalysisLimits, analyze
-from .design import MARGIN_WARNING, RATIO_SCAN, Design, DesignChecks, make_design, stable_ratio_intervals
+from .design import (MARGIN_WARNING, RATIO_SCAN, Design, DesignChecks, make_design, measurement_noise_std,
+                     stable_ratio_intervals)
 from .errors import PlantError
 from .expr import Limits
 from .loop import plant_linearization
@@ -51,7 +52,7 @@ from .simulate import SimulationResult, simulate
 from .output import write_file
 from .spec import (MAX_FILE_BYTES, PidSpec, PlantSpec, design_block, read_bounded, simulation_block,
                    with_blocks)
-from .spec import compose_plant, plain_plant, validate_plant    # the reader's stages: tune completes a design block in between
+from .spec import compose_plant, decode_plant, plain_plant, validate_plant    # the reader's stages: tune completes a design block in between
 
 TDC_DELAYS = (1, 2, 3, 5)                  # d [samples]
 TDO_DELAYS = (1, 2, 4, 8)                  # ds [samples]
@@ -110,7 +111,7 @@ def read_source(source: str | Path | Mapping | PlantSpec, free: Iterable[str] = 
     if isinstance(source, Mapping):                     # checked as plant_from_dict checks a mapping
         return _completed(plain_plant(source), {}, "<plant>", free, limits, None)
     file = str(source)
-    return read_text(_decode(read_bounded(source, MAX_FILE_BYTES, file), file), file, free, limits)
+    return read_text(decode_plant(read_bounded(source, MAX_FILE_BYTES, file), file), file, free, limits)
 
 
 def read_text(text: str, file: str, free: Iterable[str] = (), limits: Limits = Limits()) -> TuneSource:
@@ -134,13 +135,6 @@ def _completed(data: Any, lines: Mapping[str, int], file: str, free: Sequence[st
 
 def _file_of(source: Any) -> str:
     return source.file if isinstance(source, PlantSpec) else "<plant>" if isinstance(source, Mapping) else str(source)
-
-
-def _decode(raw: bytes, file: str) -> str:
-    try:
-        return raw.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise PlantError(f"the file is not UTF-8 text (byte {exc.start})", file) from None
 
 
 def _missing(file: str, line: int | None, key: str, missing: Sequence[str]) -> PlantError:
@@ -546,7 +540,8 @@ def _evaluate(plant: PlantSpec, fixed: frozenset[str], r: int, candidate: Candid
     margins = [c.bound, *(ch.margin for ch in checks)]
     margin = min(margins) if all(math.isfinite(m) for m in margins) else math.nan
     noise = max(ch.noise_to_input for ch in checks)
-    noise_std = max(ch.input_noise_std for ch in checks)
+    stds = [ch.input_noise_std for ch in checks]        # NaN: the plant file names no measurement noise
+    noise_std = max(stds) if all(math.isfinite(v) for v in stds) else math.nan
     design = designs[0]
     rejected = None
     failures = [failure for ch in checks for failure in ch.failures]
@@ -556,7 +551,7 @@ def _evaluate(plant: PlantSpec, fixed: frozenset[str], r: int, candidate: Candid
         rejected = "fails its checks: " + failures[0]
     elif not margin >= options.min_margin:
         rejected = f"margin {margin:.4g} below {options.min_margin:g}"
-    elif noise_std > budget:
+    elif budget < math.inf and measurement_noise_std(tuned) is not None and not noise_std <= budget:
         rejected = f"predicted std of u {noise_std:.4g} above the noise budget {budget:.4g}"
     return TunedDesign(c, tuned, design, checks, margin, noise, noise_std, rejected)
 
@@ -824,9 +819,10 @@ def tuning_text(tuning: Tuning | PidTuning) -> str:
         poles = f"{c.observer_pole:g} x{design.relative_degree}" if c.observer_pole is not None else "the file's"
         interval = f"({c.stable_interval[0]:.4g}, {c.stable_interval[1]:.4g})"
         rms = f"{tuned.tracking_rms:.4g}" if tuned.runs else "-"
+        std = f"{tuned.input_noise_std:>8.3g}" if math.isfinite(tuned.input_noise_std) else f"{'-':>8}"
         row = (f"  {rank:>2} | {design.b_hat:>8.4g} | {design.tdc_delay_samples:>2} | {design.tdo_delay_samples:>2} | "
                f"{poles:>14} | {design.alpha:>5g} | {interval:<17} | {tuned.margin:>6.3g} | "
-               f"{tuned.noise_to_input:>8.3g} | {tuned.input_noise_std:>8.3g} | {rms}")
+               f"{tuned.noise_to_input:>8.3g} | {std} | {rms}")
         lines.append(row + (f"  ({tuned.rejected})" if tuned.rejected else ""))
     lines += ["", f"chosen: #1, {tuning.why}"]
     lines += [f"note: {note}" for note in tuning.notes]
