@@ -491,3 +491,26 @@ def test_an_os_error_outside_the_outputs_is_exit_2_with_the_path(monkeypatch, ca
     monkeypatch.chdir(ROOT)
     assert main(["verify", "plants/third_order.yaml"]) == 2
     assert capsys.readouterr().err == "iol-gen: error: /tmp/iol-gen-verify-x: No space left on device\n"
+
+
+def test_the_umask_is_read_without_being_changed(monkeypatch):
+    """Setting the umask to read it back applies, for a moment, to every thread's files: where the
+    kernel reports it (/proc/self/status), it is only read."""
+    import toolchain.output as output_module
+    if not Path("/proc/self/status").read_text(encoding="ascii").count("Umask:"):
+        pytest.skip("this kernel does not report the umask in /proc/self/status")
+    calls = []
+    monkeypatch.setattr(output_module.os, "umask", lambda mask: calls.append(mask) or 0o022)
+    assert output_module._umask() == int(
+        next(line for line in Path("/proc/self/status").read_text(encoding="ascii").splitlines()
+             if line.startswith("Umask:")).split()[1], 8)
+    assert calls == []
+
+
+def test_a_missing_folder_is_named_not_the_staging_file(tmp_path):
+    """The error names the folder that is missing, not the hidden staging name inside it."""
+    target = tmp_path / "nodir" / "run.csv"
+    with pytest.raises(output.OutputError) as info:
+        output.write_file("t\n", target)
+    message = str(info.value)
+    assert f"({tmp_path / 'nodir'})" in message and ".iol-gen-" not in message

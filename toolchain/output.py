@@ -396,6 +396,15 @@ def _locked(path: Path) -> Iterator[None]:
 # ---------------------------------------------------------------- small pieces
 
 def _umask() -> int:
+    """The process's umask, read without changing it where the kernel says it (Linux 4.7 on): setting
+    it to read it back would, for a moment, apply to every thread's files."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as status:
+            for line in status:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
     mask = os.umask(0o022)
     os.umask(mask)
     return mask
@@ -418,5 +427,10 @@ def _sync_folder(folder: Path) -> None:
 
 
 def _os_error(exc: OSError, shown: str) -> OutputError:
-    where = f" ({exc.filename})" if exc.filename and os.fspath(exc.filename) != shown else ""
+    """The OSError as exit 2, naming the path the user gave and, where it differs, the one that failed
+    (a staging name of ours is shown as its folder: that is what the user can fix)."""
+    failed = os.fspath(exc.filename) if exc.filename else ""
+    if STAGING in os.path.basename(failed):
+        failed = os.path.dirname(failed)
+    where = f" ({failed})" if failed and failed != shown else ""
     return OutputError(f"cannot write: {exc.strerror or exc}{where}", shown)
