@@ -632,3 +632,14 @@ def test_long_delays_cost_a_bounded_number_of_eigenvalue_solves(monkeypatch):
     # the edges are edges: the loop is stable just inside each and unstable just outside
     for edge, inward in ((low, 1 + 1e-6), (high, 1 - 1e-6)):
         assert spectral_radius(design, edge * inward) < 1 < spectral_radius(design, edge / inward)
+
+
+def test_the_radius_at_b_hat_is_that_of_the_full_loop_matrix_and_is_printed():
+    """The paper's design is unstable at b = b_hat: the checks carry the nominal loop's spectral radius
+    there, equal to that of closed_loop_matrix (the u and w histories written out), and print it."""
+    design = paper_design()
+    full = float(np.max(np.abs(np.linalg.eigvals(closed_loop_matrix(design, design.b_hat)))))
+    assert design.checks.spectral_radius_at_b_hat == pytest.approx(full, rel=1e-9)
+    assert full > 1
+    assert f"spectral radius {full:.6g}" in format_checks(design)
+    assert checks_json(design)["spectral_radius_at_b_hat"] == pytest.approx(full, rel=1e-9)

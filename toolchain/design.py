@@ -68,6 +68,7 @@ class DesignChecks:
     input_noise_std: float = math.nan              # predicted std of u for simulation.noise and quantization
     warnings: tuple[str, ...] = ()                 # passed, but close to an edge or not decided
     region_source: str = GIVEN                     # where `region` comes from (toolchain.region.Region.source)
+    spectral_radius_at_b_hat: float = math.nan     # of the nominal loop at b = b_hat
 
     @property
     def passed(self) -> bool:
@@ -392,6 +393,7 @@ def check_design(plant: PlantSpec, design: Design, b_function: BFunction, zero_d
     noise = _noise_to_input(plant, design, nominal, b_function, plant_loops)
     sigma = measurement_noise_std(plant)
     return DesignChecks(region=region.box, region_source=region.source, b_ratio_min=b_ratio_min, b_ratio_max=b_ratio_max,
+                        spectral_radius_at_b_hat=loop_spectrum(nominal, 1.0).spectral_radius,
                         stable_ratio_interval=next(((lo, hi) for lo, hi in intervals if lo <= 1 <= hi), None),
                         spectral_radius_max=float(spectral_radius_max), zero_dynamics=zero_dynamics,
                         failures=tuple(failures), stable_ratio_intervals=intervals, b_margin=b_margin,
@@ -983,6 +985,7 @@ def checks_json(design: Design) -> dict:
         "stable_ratio_intervals": [list(interval) for interval in checks.stable_ratio_intervals],
         "ratio_scan": list(RATIO_SCAN),
         "spectral_radius_max": json_number(checks.spectral_radius_max),
+        "spectral_radius_at_b_hat": json_number(checks.spectral_radius_at_b_hat),
         "b_margin": margin(checks.b_margin),
         "plant_loops": [{
             "point": loop.label, "state": dict(loop.state), "input": loop.input,
@@ -1014,7 +1017,8 @@ def format_checks(design: Design) -> str:
         f"    ({'the check region: ' if checks.region_source == GIVEN else 'the default check region: '}"
         f"{checks.region_source})",
         f"  exact discrete loop on y^(r) = b u: {_stability_text(checks.stable_ratio_intervals)}"
-        + ("" if checks.stable_ratio_interval else " (unstable at b = b_hat)"),
+        + ("" if checks.stable_ratio_interval
+           else f" (unstable at b = b_hat: spectral radius {checks.spectral_radius_at_b_hat:.6g})"),
         f"  worst spectral radius over that range: {checks.spectral_radius_max:.6g}",
     ]
     if checks.b_margin is not None:
