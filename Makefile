@@ -29,7 +29,8 @@ demo: $(STAMP)
 	$(BIN)/iol-gen tune plants/third_order.yaml --free tdc --free tdo \
 	    --write build/demo/third_order_tuned.yaml --name third_order_tuned
 	@echo "== the tuned design passes, without --force:"
-	$(BIN)/iol-gen build/demo/third_order_tuned.yaml
+	$(BIN)/iol-gen analyze build/demo/third_order_tuned.yaml
+	$(BIN)/iol-gen generate build/demo/third_order_tuned.yaml -o build/demo/third_order_tuned
 
 generate: $(STAMP)
 	@for plant in $(DESIGNED); do \
