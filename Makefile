@@ -64,7 +64,7 @@ firmware: $(STAMP)
 
 # the property-based tests with about 25 times more examples (tests/conftest.py, profile "fuzz")
 fuzz: $(STAMP)
-	IOL_GEN_FUZZ=1 $(BIN)/pytest -q tests/test_fuzz_reader.py tests/test_fuzz_analysis.py tests/test_fuzz_cli.py tests/test_injection.py
+	IOL_GEN_FUZZ=1 $(BIN)/pytest -q tests/test_fuzz_reader.py tests/test_fuzz_analysis.py tests/test_fuzz_cli.py tests/test_fuzz_templates.py tests/test_injection.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis build
