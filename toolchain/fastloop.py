@@ -1,9 +1,10 @@
 """The compiled closed loop: the simulated plant's RK4 and the controller in one C function over a run.
 
-`simulate` integrates the plant one sample at a time from Python; here the whole run is one call.
-The loop of one sample, as CasADi SX functions built from the same pieces as the reference
+`simulate` used to integrate the plant one sample at a time from Python; here the whole run is one
+call. The loop of one sample, as CasADi SX functions built from the same pieces as the reference
 (toolchain.reference: the plant with its parameters as an input, `rk4_step`, `end_stops`,
-`reference_law`), is written out as C and compiled once per content:
+`reference_law`; simulate's numdiff and pid controllers written out the same way), is emitted as C
+and compiled once per content:
 
     for each sample k:   y_k = h(x_k, p); measured = quantize(y_k + noise_k); u_k, law state = law(...)
                          reference model y_m one ZOH step on; x_k+1 = end_stops(RK4^substeps(x_k, u_k, p))
@@ -26,6 +27,7 @@ the vectorized math functions (pow, exp, tanh, ...) may round differently in the
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import hashlib
 import os
 import platform
@@ -34,7 +36,6 @@ import subprocess
 import tempfile
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -66,7 +67,7 @@ _loading = threading.Lock()
 
 # ---------------------------------------------------------------- what a loop computes
 
-@dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True)
 class LoopProgram:
     """The C of one closed loop and what its arrays hold."""
     source: str
@@ -98,7 +99,7 @@ def fits(plant: PlantSpec, controller: str, integrator: str) -> bool:
 
 # ---------------------------------------------------------------- the controllers, as CasADi
 
-@dataclass(frozen=True, eq=False)
+@dataclasses.dataclass(frozen=True, eq=False)
 class _Law:
     """One sample of a controller: step(state, y, r) -> (u, next state, estimates recorded)."""
     step: ca.Function
@@ -217,7 +218,7 @@ def loop_program(plant: PlantSpec, design: Design, substeps: int, controller: st
     program = LoopProgram(source="", parameter_names=tuple(s.name for s in parameters), states=n,
                           law_size=law.size, model_size=design.relative_degree,
                           estimates=estimates.numel(), substeps=substeps)
-    return LoopProgram(**{**program.__dict__, "source": _c_source(program, sample, substep, stops)})
+    return dataclasses.replace(program, source=_c_source(program, sample, substep, stops))
 
 
 def _quantized(value: ca.SX, step: float) -> ca.SX:
@@ -377,7 +378,7 @@ def _x86_flags() -> tuple[str, ...]:
     return next((flags for needed, flags in X86_LEVELS if needed <= set(cpu.split())), ())
 
 
-@dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True)
 class CompiledLoop:
     """A loaded loop library; `compile_seconds` is 0 where it came from the cache."""
     program: LoopProgram
@@ -455,7 +456,7 @@ def _load(program: LoopProgram, compiler: list[str], command: tuple[str, ...], k
 
 # ---------------------------------------------------------------- runs
 
-@dataclass(frozen=True, eq=False)
+@dataclasses.dataclass(frozen=True, eq=False)
 class LoopRuns:
     """The recorded samples of a batch of runs, one row per run: `records` (B, N, record); the fields
     x (B, N, n) at t_k, y, measured y, y_m, u (B, N), estimates (B, N, E); x_final (B, n) after the
