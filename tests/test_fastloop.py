@@ -9,6 +9,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 import pytest
+import yaml
 
 import toolchain
 from toolchain import fastloop
@@ -16,7 +17,7 @@ from toolchain.analysis import analyze
 from toolchain.api import EXAMPLE_PLANT
 from toolchain.errors import CompilerError
 from toolchain.pipeline import design_for
-from toolchain.reference import law_initial_state, output_function, parameter_values
+from toolchain.reference import law_initial_state, make_integrator, output_function, parameter_values
 from toolchain.simulate import command, initial_state, simulate, steady_input
 from toolchain.spec import load_plant
 
@@ -26,6 +27,7 @@ ROOT = Path(__file__).resolve().parent.parent
 # plants/ files that the loop can run: a design and a simulation block
 DESIGNED = sorted(path.name for path in (ROOT / "plants").glob("*.yaml")
                   if "\ndesign:" in path.read_text() and "\nsimulation:" in path.read_text())
+ALL_PLANTS = sorted(path.name for path in (ROOT / "plants").glob("*.yaml"))
 CVODES_TOLERANCE = 1e-5      # of the output's scale (ranges of r and y, largest |y|): docs/sweep.md (measured at most 1.2e-6, CVODES's own error)
 RK4_TOLERANCE = 1e-9         # relative: the interpreted RK4 and the compiled one differ by libmvec's last bits
 
@@ -64,6 +66,41 @@ def test_compiled_loop_against_cvodes(name):
     assert fast.samples == reference.samples and fast.diverged == reference.diverged
     span = max(np.ptp(reference.r), np.ptp(reference.y), np.max(np.abs(reference.y)))
     assert np.max(np.abs(fast.y - reference.y)) <= CVODES_TOLERANCE * span
+
+
+ONE_STEP_TOLERANCE = 1e-8    # of 1 + |x|, per sample: CVODES's own error (reltol 1e-10) and RK4's local error
+
+
+def with_a_loop(name: str) -> tuple:
+    """Every plant of plants/, closed for 300 samples: its own design and simulation block, or a cautious
+    one (b_hat ten times b(x0), 1 ms, a command step of 0.01)."""
+    data = yaml.safe_load((ROOT / "plants" / name).read_text())
+    plant = toolchain.plant_from_dict(data, file=name)
+    analysis = analyze(plant)
+    r = analysis.relative_degree
+    if "design" not in data:
+        b0 = abs(float(analysis.b_function()(np.array([plant.x0]))[0]))
+        data["design"] = {"sample_time": 0.001, "reference_model": {"poles": [-5.0 - i for i in range(r)]},
+                          "tdc": {"b_hat": 10 * b0 if b0 > 0 else 100.0, "delay": 0.002},
+                          "tdo": {"poles": [-200.0 - 10 * i for i in range(r)], "alpha": 0.8, "delay": 0.001}}
+    simulation = dict(data.get("simulation") or {"reference": {"kind": "step", "value": 0.01}})
+    simulation["duration"] = min(simulation.get("duration", 1.0), 300 * data["design"]["sample_time"])
+    data["simulation"] = {**simulation, "integrator": "rk4"}
+    plant = toolchain.plant_from_dict(data, file=name)
+    return plant, design_for(plant, analyze(plant), force=True)
+
+
+@pytest.mark.parametrize("name", ALL_PLANTS)
+def test_every_sample_of_the_compiled_loop_is_one_cvodes_sample(name):
+    """The compiled run's state at k + 1 against CVODES started from its state at k with its u_k, for
+    every sample of every plant of plants/: the plant's integration, whatever the loop does with it."""
+    plant, design = with_a_loop(name)
+    run = simulate(plant, design)
+    assert run.samples > 100 and not run.diverged
+    step = make_integrator(plant, design.sample_time, "cvodes", simulated=True)
+    for k in range(run.samples - 1):
+        reference = np.array(step(run.x[k], run.u[k])).ravel()
+        assert np.all(np.abs(run.x[k + 1] - reference) <= ONE_STEP_TOLERANCE * (1 + np.abs(reference))), k
 
 
 @pytest.mark.parametrize("name, controller", [("third_order.yaml", "tdo"), ("third_order.yaml", "numdiff"),
