@@ -5,6 +5,7 @@ The requirement: with the compiled C controller in the loop, the 10 s run costs 
 """
 from __future__ import annotations
 
+import dataclasses
 import tempfile
 import time
 from pathlib import Path
@@ -31,6 +32,9 @@ def _best_of(repeats: int, run: Callable[[], object]) -> tuple[float, float]:
 
 def simulate_section(repeats: int = 3) -> list[str]:
     plant, analysis = load_and_analyze(PLANT)
+    # CVODES, one call per sample, as the table says (rk4, the default, runs the reference law compiled:
+    # benchmarks/fastloop_bench.py)
+    plant = dataclasses.replace(plant, simulation=dataclasses.replace(plant.simulation, integrator="cvodes"))
     design = design_for(plant, analysis, force=True)
     samples = int(round(plant.simulation.duration / design.sample_time))
     lines = ["## Closed-loop simulation: 10 s at 1 kHz",
