@@ -14,9 +14,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import tempfile
-import time
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -26,21 +24,13 @@ from toolchain.pipeline import design_for, load_and_analyze
 from toolchain.reference import law_initial_state, output_function, parameter_values
 from toolchain.simulate import command, initial_state, simulate, steady_input
 
+from simulate_bench import best_of    # benchmarks/: the folder of this script
+
 ROOT = Path(__file__).resolve().parent.parent
 PAPER, PNEUMATIC = ROOT / "plants" / "third_order.yaml", ROOT / "plants" / "pneumatic_servo.yaml"
 TARGET_RATIO = 0.05            # the compiled run: at most this share of the per-sample CVODES loop
 PROTOTYPE_RATE = 36e6          # loop-samples per second of the issue's struct-of-arrays prototype (paper plant)
 TIGHT_CVODES = {"abstol": 1e-14, "reltol": 1e-13}
-
-
-def best_of(repeats: int, run: Callable[[], object]) -> tuple[float, float]:
-    """(wall, CPU) seconds of the fastest of `repeats` runs."""
-    best = (float("inf"), float("inf"))
-    for _ in range(repeats):
-        wall, cpu = time.perf_counter(), time.process_time()
-        run()
-        best = min(best, (time.perf_counter() - wall, time.process_time() - cpu))
-    return best
 
 
 def loaded(path: Path, **simulation):

@@ -20,7 +20,7 @@ PLANT = ROOT / "plants" / "third_order.yaml"
 BUDGET_SECONDS = 1.0
 
 
-def _best_of(repeats: int, run: Callable[[], object]) -> tuple[float, float]:
+def best_of(repeats: int, run: Callable[[], object]) -> tuple[float, float]:
     """(wall, CPU) seconds of the fastest of `repeats` runs."""
     best = (float("inf"), float("inf"))
     for _ in range(repeats):
@@ -58,7 +58,7 @@ def simulate_section(repeats: int = 3) -> list[str]:
                 ("zero input (the plant alone)", False,
                  lambda: simulate(plant, design, "tdo", step=lambda y, r: 0.0))]
         for label, budgeted, run in runs:
-            wall, cpu = _best_of(repeats, run)
+            wall, cpu = best_of(repeats, run)
             verdict = f" ({'within' if wall < BUDGET_SECONDS else 'OVER'} the 1 s budget)" if budgeted else ""
             lines.append(f"| {label}{verdict} | {wall:.3f} | {cpu:.3f} | {1e6 * wall / samples:.1f} |")
             print(lines[-1], flush=True)

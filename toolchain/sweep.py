@@ -17,7 +17,7 @@ import os
 import re
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from functools import lru_cache
 from typing import Callable, Iterator, Sequence
 
@@ -78,19 +78,29 @@ class SweepJob:
 
 
 @dataclass(frozen=True, eq=False)
-class Chunk:
-    """The runs first .. first + len - 1 of a sweep."""
-    first: int
+class Runs:
+    """The numbers of some runs of a sweep, one entry per run in run order (simulate's, per run), and
+    their envelope."""
     parameters: np.ndarray               # (runs, swept) in job.ranges order
     noise_seeds: np.ndarray
-    tracking_rms: np.ndarray
+    tracking_rms: np.ndarray             # over the samples run (a diverged run's too)
     tracking_max: np.ndarray
     diverged: np.ndarray
     samples: np.ndarray
     settled: np.ndarray
     saturated_fraction: np.ndarray
     max_abs_input: np.ndarray
-    envelope: np.ndarray                 # (3, 2, N): y, y - y_m, u; min, max (NaN where no run counts)
+    envelope: np.ndarray                 # (3, 2, N): y, y - y_m, u; min, max over the runs that did not
+                                         # diverge (NaN where none counts)
+
+
+PER_RUN = tuple(field.name for field in fields(Runs) if field.name != "envelope")
+
+
+@dataclass(frozen=True, eq=False)
+class Chunk(Runs):
+    """The runs first .. first + len - 1 of a sweep."""
+    first: int
 
 
 def run_draws(job: SweepJob, index: int) -> tuple[dict[str, float], int]:
@@ -173,24 +183,14 @@ def _merged(envelopes: Sequence[np.ndarray]) -> np.ndarray:
 # ---------------------------------------------------------------- the sweep
 
 @dataclass(frozen=True, eq=False)
-class SweepResult:
-    """A sweep's runs (one entry per run, in run order) and their statistics."""
+class SweepResult(Runs):
+    """A sweep: every run's numbers (Runs) and how the sweep was made; to_json has the statistics."""
     plant: PlantSpec
     design: Design
     ranges: tuple[ParameterRange, ...]
     seed: int
     noise_amplitude: float
     engine: str                          # "processes (W)", "in-process" or "dask (ADDRESS)"
-    parameters: np.ndarray               # (runs, swept)
-    noise_seeds: np.ndarray
-    tracking_rms: np.ndarray             # inf for a run that diverged
-    tracking_max: np.ndarray
-    diverged: np.ndarray
-    samples: np.ndarray
-    settled: np.ndarray
-    saturated_fraction: np.ndarray
-    max_abs_input: np.ndarray
-    envelope: np.ndarray                 # (3, 2, N): y, y - y_m, u; min, max over the runs that did not diverge
     compile_seconds: float               # compiling the loop (0 when it was in the cache)
     run_seconds: float                   # the runs, after compiling
 
@@ -300,14 +300,9 @@ def run_sweep(job: SweepJob, workers: int | None = None, scheduler: str | None =
             progress(sum(len(c.tracking_rms) for c in done.values()), job.runs)
     ordered = [done[first] for first, _ in chunks]
 
-    def joined(field: str) -> np.ndarray:
-        return np.concatenate([getattr(chunk, field) for chunk in ordered])
+    joined = {name: np.concatenate([getattr(chunk, name) for chunk in ordered]) for name in PER_RUN}
     return SweepResult(plant=job.plant, design=job.design, ranges=job.ranges, seed=job.seed,
-                       noise_amplitude=job.noise_amplitude, engine=engine,
-                       parameters=joined("parameters"), noise_seeds=joined("noise_seeds"),
-                       tracking_rms=joined("tracking_rms"), tracking_max=joined("tracking_max"),
-                       diverged=joined("diverged"), samples=joined("samples"), settled=joined("settled"),
-                       saturated_fraction=joined("saturated_fraction"), max_abs_input=joined("max_abs_input"),
+                       noise_amplitude=job.noise_amplitude, engine=engine, **joined,
                        envelope=_merged([chunk.envelope for chunk in ordered]),
                        compile_seconds=loop.compile_seconds, run_seconds=time.perf_counter() - start)
 
