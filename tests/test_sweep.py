@@ -89,9 +89,15 @@ def test_diverged_runs_count_and_the_worst_is_the_first_to_blow_up():
     assert result.diverged[worst] and result.samples[worst] == result.samples[result.diverged].min()
 
 
-def test_cli_sweep_json_and_plot(tmp_path, capsys):
+@pytest.fixture
+def spring_file(tmp_path):
     path = tmp_path / "spring.yaml"
     path.write_text(json.dumps(NOISY))
+    return path
+
+
+def test_cli_sweep_json_and_plot(tmp_path, spring_file, capsys):
+    path = spring_file
     plot = tmp_path / "sweep.png"
     assert main(["sweep", str(path), "--runs", "16", "--param", "m=1:3", "--workers", "1", "--json",
                  "--plot", str(plot)]) == 0
@@ -113,10 +119,8 @@ def test_cli_sweep_json_and_plot(tmp_path, capsys):
     (["--runs", "4", "--param", "m=3:1"], "--param: m=3.0:1.0 is an inverted range"),
     (["--runs", "4", "--param", "m=1:2", "--param", "m=2:3"], "--param: m is given twice"),
 ])
-def test_bad_sweep_arguments_are_one_line_errors(tmp_path, capsys, arguments, message):
-    path = tmp_path / "spring.yaml"
-    path.write_text(json.dumps(NOISY))
-    assert main(["sweep", str(path), *arguments]) == 2
+def test_bad_sweep_arguments_are_one_line_errors(spring_file, capsys, arguments, message):
+    assert main(["sweep", str(spring_file), *arguments]) == 2
     error = capsys.readouterr().err
     assert message in error and error.count("\n") == 1 and "Traceback" not in error
 
@@ -127,11 +131,9 @@ def test_bad_sweep_arguments_are_one_line_errors(tmp_path, capsys, arguments, me
     (["--runs", "4", "--param", "m=a:2"], "'a' in 'm=a:2' is not a number"),
     (["--runs", "4", "--workers", "2", "--scheduler", "tcp://127.0.0.1:1"], "not allowed with argument"),
 ])
-def test_bad_sweep_options_are_usage_errors(tmp_path, capsys, arguments, message):
-    path = tmp_path / "spring.yaml"
-    path.write_text(json.dumps(NOISY))
+def test_bad_sweep_options_are_usage_errors(spring_file, capsys, arguments, message):
     with pytest.raises(SystemExit) as exit_:
-        main(["sweep", str(path), *arguments])
+        main(["sweep", str(spring_file), *arguments])
     assert exit_.value.code == 2 and message in capsys.readouterr().err
 
 
