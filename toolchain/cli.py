@@ -83,7 +83,6 @@ def _add_limits(parser: argparse.ArgumentParser) -> None:
                             "(default %(default)s)")
 
 
-
 def _add_steps(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-steps", type=_count, default=MAX_STEPS, metavar="N",
                         help="integration steps of the closed-loop run: samples x simulation.substeps with rk4, "
