@@ -263,7 +263,7 @@ def firmware_size_rows() -> list[str]:
     """Section sizes of every plant's float step for a Cortex-M4F (arm-none-eabi-size)."""
     rows = ["## Cortex-M4F code size (float)", "",
             f"`arm-none-eabi-gcc {' '.join(CORTEX_M4F_FLAGS + STRICT_FLAGS)} -c NAME.c`, "
-            "then `arm-none-eabi-size`; NAME_init and NAME_step together.", "",
+            "then `arm-none-eabi-size`: the whole object (NAME_init, NAME_init_at, NAME_step).", "",
             "| plant | r | text [bytes] | data [bytes] | bss [bytes] |", "|---|---:|---:|---:|---:|"]
     if shutil.which("arm-none-eabi-gcc") is None:
         return rows + ["", "(arm-none-eabi-gcc not installed: not measured)", ""]
