@@ -187,6 +187,31 @@ def test_compiled_once_per_content(tmp_path, monkeypatch):
     assert [p.name for p in (tmp_path / "iol-gen" / "loops").iterdir() if p.name.startswith(".")] == []
 
 
+def test_a_cache_others_may_write_is_not_loaded_from(tmp_path, monkeypatch):
+    """ctypes runs a library's constructors when it loads it: a library in a cache folder that another user
+    can write (a shared XDG_CACHE_HOME) could be anyone's. Such a folder is passed over for this process's
+    own (0700, removed at exit), and a library that others may write is compiled again, never loaded."""
+    import os
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    monkeypatch.setattr(fastloop, "_loaded", {})
+    shared = tmp_path / "iol-gen" / "loops"
+    shared.mkdir(parents=True)
+    shared.chmod(0o777)
+    plant, design = loaded("third_order.yaml")
+    loop = fastloop.closed_loop(plant, design)
+    assert loop.library.parent != shared and not any(shared.iterdir())
+    assert oct(loop.library.parent.stat().st_mode & 0o777) == oct(0o700)
+    shared.chmod(0o700)                         # private again: the cache is used
+    monkeypatch.setattr(fastloop, "_loaded", {})
+    cached = fastloop.closed_loop(plant, design)
+    assert cached.library.parent == shared and not cached.library.stat().st_mode & 0o022
+    cached.library.chmod(0o777)                 # a library others may write: compiled again, not loaded
+    monkeypatch.setattr(fastloop, "_loaded", {})
+    again = fastloop.closed_loop(plant, design)
+    assert again.compile_seconds > 0 and not again.library.stat().st_mode & 0o022
+    assert os.stat(again.library).st_uid == os.getuid()
+
+
 def test_a_broken_compiler_is_a_compiler_error(tmp_path, monkeypatch):
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     monkeypatch.setattr(fastloop, "_loaded", {})

@@ -26,12 +26,14 @@ the vectorized math functions (pow, exp, tanh, ...) may round differently in the
 """
 from __future__ import annotations
 
+import atexit
 import ctypes
 import dataclasses
 import hashlib
 import os
 import platform
 import shlex
+import shutil
 import subprocess
 import tempfile
 import threading
@@ -414,7 +416,28 @@ def compile_loop(program: LoopProgram, compiler: str | Sequence[str] | None = No
                     continue
                 _loaded[key] = loop
             return _loaded[key]
-    raise CompilerError(f"{shlex.join(words)} cannot compile the closed loop (toolchain/fastloop.py)", key="CC")
+    raise CompilerError(f"{shlex.join(words)} cannot compile the closed loop that simulates rk4 runs "
+                        f"(simulation.integrator: cvodes runs without it)", key="CC")
+
+
+def _private(path: Path) -> bool:
+    """Whether `path` is this user's and nobody else may write it: a library is loaded from it only then."""
+    try:
+        info = path.stat()
+    except OSError:
+        return False
+    return info.st_uid == os.getuid() and not info.st_mode & 0o022
+
+
+_process_folders: list[Path] = []
+
+
+def _process_folder() -> Path:
+    """A folder of this process's own (mode 0700), removed at exit: the cache where the user's is not private."""
+    if not _process_folders:
+        _process_folders.append(Path(tempfile.mkdtemp(prefix="iol-gen-loops-")))
+        atexit.register(shutil.rmtree, _process_folders[0], True)
+    return _process_folders[0]
 
 
 def _load(program: LoopProgram, compiler: list[str], command: tuple[str, ...], key: str) -> CompiledLoop | None:
@@ -423,11 +446,15 @@ def _load(program: LoopProgram, compiler: list[str], command: tuple[str, ...], k
     from .verify import COMPILER_SECONDS, check_compiler
     folder = cache_folder()
     try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError:                              # no writable cache: this process's own folder
-        folder = Path(tempfile.mkdtemp(prefix="iol-gen-loops-"))
+        folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+    except OSError:
+        pass
+    if not _private(folder):                     # not ours alone (or not there): this process's own folder
+        folder = _process_folder()
     library = folder / f"loop-{key[:32]}.so"
     seconds = 0.0
+    if library.is_file() and not _private(library):
+        library.unlink()                         # a library someone else could have written is never loaded
     if not library.is_file():
         start = time.perf_counter()
         with tempfile.TemporaryDirectory(prefix="iol-gen-loop-") as scratch:
@@ -440,6 +467,7 @@ def _load(program: LoopProgram, compiler: list[str], command: tuple[str, ...], k
                                         capture_output=True, timeout=COMPILER_SECONDS)
                 if result.returncode != 0 or not staged.is_file():
                     return None
+                os.chmod(staged, 0o755)              # writable by its owner only, whatever the umask
                 os.replace(staged, library)          # atomic: a reader sees all of it or nothing
             except (OSError, subprocess.TimeoutExpired):
                 return None
