@@ -235,7 +235,7 @@ def _quantizer(step: float | None) -> Callable[[float], float]:
     return quantize if step else (lambda value: value)
 
 
-def _noise(kind: str, amplitude: float, seed: int, samples: int) -> np.ndarray:
+def measurement_noise(kind: str, amplitude: float, seed: int, samples: int) -> np.ndarray:
     if amplitude == 0:                   # -0.0 too, which numpy's uniform(0.0, -0.0) refuses
         return np.zeros(samples)
     rng = np.random.default_rng(seed)
@@ -292,6 +292,18 @@ def command_range(simulation: SimulationSpec, y0: float) -> float:
     if kind in ("sine", "square"):
         return 2.0 * abs(simulation.reference_amplitude)
     return float(np.ptp([r for _, r in simulation.reference_samples]))
+
+
+def settle_tolerance(simulation: SimulationSpec, y0: float) -> float:
+    """How far y - y_m may still swing over the last tenth of a settled run: SETTLE_SWING of the command's
+    range (of |y0| for a command that does not move, a step to y0)."""
+    return SETTLE_SWING * (command_range(simulation, y0) or abs(y0))
+
+
+def input_limits(design: Design, simulation: SimulationSpec) -> list[tuple[float, float]]:
+    """The limits the applied input meets: the controller's clipping and the simulated actuator's."""
+    return [pair for pair in (design.input_limits, simulation.plant.input_limits if simulation.plant else None)
+            if pair is not None]
 
 
 def tail_swing(error: np.ndarray) -> float:
@@ -355,7 +367,7 @@ def simulate(plant: PlantSpec, design: Design, controller: str = "tdo", noise_am
                                             parameter_overrides)
 
     amplitude = simulation.noise_amplitude if noise_amplitude is None else noise_amplitude
-    noise = _noise(simulation.noise_kind, amplitude, simulation.noise_seed, samples)
+    noise = measurement_noise(simulation.noise_kind, amplitude, simulation.noise_seed, samples)
 
     x = initial_state(plant)
     y = float(output_function(plant, parameter_overrides, simulated=True)(x))
@@ -411,9 +423,8 @@ def simulate(plant: PlantSpec, design: Design, controller: str = "tdo", noise_am
         error = y - y_m
         tracking_rms, tracking_max = float(np.sqrt(np.mean(error ** 2))), float(np.max(np.abs(error)))
         swing = tail_swing(error)
-    tolerance = SETTLE_SWING * (command_range(simulation, y[0]) or abs(y[0]))    # no range (a step to y0): of y0
-    limits = [pair for pair in (design.input_limits, simulation.plant.input_limits if simulation.plant else None)
-              if pair is not None]
+    tolerance = settle_tolerance(simulation, float(y[0]))
+    limits = input_limits(design, simulation)
     return SimulationResult(
         controller=controller, diverged=diverged,
         tracking_rms=tracking_rms, tracking_max=tracking_max,

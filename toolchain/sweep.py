@@ -28,8 +28,8 @@ from .errors import PlantError
 from .fastloop import LoopProgram, compile_loop, fits, loop_program, run_loops
 from .output import write_file
 from .reference import law_initial_state, output_function, parameter_values
-from .simulate import (DIVERGENCE_FACTOR, SETTLE_SWING, SETTLE_WINDOW, _noise, command, command_range,
-                       initial_state, sample_count, saturated_fraction, steady_input)
+from .simulate import (DIVERGENCE_FACTOR, command, initial_state, input_limits, measurement_noise, sample_count,
+                       saturated_fraction, settle_tolerance, steady_input, tail_swing)
 from .spec import PlantSpec
 
 CHUNK_RUNS = 64                          # runs per task (a multiple of fastloop.LANES)
@@ -142,7 +142,7 @@ def run_chunk(job: SweepJob, first: int, last: int) -> Chunk:
     y0 = np.array([float(shared.output(x0, p)) for p in parameters])
     law_states = np.array([law_initial_state(design, y, shared.u0) for y in y0])
     commands = np.array([command(simulation, design.sample_time, job.samples, y) for y in y0])
-    noise = np.array([_noise(job.noise_kind, job.noise_amplitude, seed, job.samples) for _, seed in draws])
+    noise = np.array([measurement_noise(job.noise_kind, job.noise_amplitude, seed, job.samples) for _, seed in draws])
     with np.errstate(invalid="ignore"):
         bounds = DIVERGENCE_FACTOR * (1.0 + np.max(np.abs(commands), axis=1))
     runs = run_loops(shared.loop, np.tile(x0, (len(draws), 1)), law_states, y0, parameters, commands, noise)
@@ -154,11 +154,9 @@ def run_chunk(job: SweepJob, first: int, last: int) -> Chunk:
         tracking_rms = np.sqrt(squared.sum(axis=1) / samples)
         tracking_max = np.where(kept, np.abs(error), 0.0).max(axis=1)
         max_abs_input = np.where(kept, np.abs(runs.u), 0.0).max(axis=1)
-        tail = error[:, -max(2, math.ceil(SETTLE_WINDOW * job.samples)):]
-        swing = np.where(np.all(np.isfinite(tail), axis=1), np.ptp(tail, axis=1), np.inf)
-    tolerance = np.array([SETTLE_SWING * (command_range(simulation, y) or abs(y)) for y in y0])
-    limits = [pair for pair in (design.input_limits, simulation.plant.input_limits if simulation.plant else None)
-              if pair is not None]
+        swing = np.array([tail_swing(row) for row in error])
+    tolerance = np.array([settle_tolerance(simulation, float(y)) for y in y0])
+    limits = input_limits(design, simulation)
     saturated = np.array([saturated_fraction(runs.u[i, :samples[i]], limits) for i in range(len(draws))])
     return Chunk(first=first, parameters=parameters[:, [names.index(span.name) for span in job.ranges]],
                  noise_seeds=np.array([seed for _, seed in draws], dtype=np.int64),
