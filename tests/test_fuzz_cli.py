@@ -23,6 +23,7 @@ from hypothesis import given, settings, strategies as st
 from toolchain.cli import main
 
 simulation_module = importlib.import_module("toolchain.simulate")     # toolchain.simulate is the API's function
+fastloop_module = importlib.import_module("toolchain.fastloop")
 
 BUDGET = max(8, settings().max_examples // 25)     # 8 in make test, 200 in make fuzz
 MEMORY_HEADROOM = 3 << 30                          # bytes of address space a command may add
@@ -104,9 +105,10 @@ def bounded_memory():
 
 @contextlib.contextmanager
 def counted_samples():
-    """Count the plant's samples: each is one call of the function simulate builds with _sampler."""
+    """Count the plant's integration steps: a run sample by sample is one call of the function simulate
+    builds with _sampler per sample; a compiled run (rk4) is runs x samples x substeps of run_loops."""
     calls = [0]
-    real = simulation_module._sampler
+    real, real_loops = simulation_module._sampler, fastloop_module.run_loops
 
     def sampler(*args, **kwargs):
         sample = real(*args, **kwargs)
@@ -115,11 +117,15 @@ def counted_samples():
             calls[0] += 1
             return sample(x, u)
         return counted
-    simulation_module._sampler = sampler
+
+    def loops(loop, x0, law_states, start_outputs, parameters, commands, noise, progress=None):
+        calls[0] += commands.shape[0] * commands.shape[1] * loop.program.substeps
+        return real_loops(loop, x0, law_states, start_outputs, parameters, commands, noise, progress)
+    simulation_module._sampler, fastloop_module.run_loops = sampler, loops
     try:
         yield calls
     finally:
-        simulation_module._sampler = real
+        simulation_module._sampler, fastloop_module.run_loops = real, real_loops
 
 
 def run(args: list[str]) -> tuple[int, str, str, int]:
@@ -148,7 +154,7 @@ def check(args: list[str], max_steps: int | None) -> None:
         else:
             assert out == "", out
     if max_steps is not None:
-        assert samples <= max_steps          # the runs sample by sample (CVODES, numdiff, pid, generated code)
+        assert samples <= max_steps          # integration steps, sample by sample or compiled
 
 
 # ----------------------------------------------------------------------------- the properties
@@ -215,10 +221,11 @@ def test_numeric_keys_end_in_exit_0_1_or_2(plant, max_steps):
 @pytest.mark.parametrize("integrator", ["rk4", "cvodes"])
 def test_the_template_plant_runs(integrator):
     """The values the properties start from work: the properties test the numbers, not a broken plant.
-    CVODES runs sample by sample, each sample one call of _sampler's function (rk4 runs compiled)."""
+    CVODES runs sample by sample, each sample one call of _sampler's function; rk4 runs compiled, each
+    sample `substeps` steps (the template's 2)."""
     with tempfile.TemporaryDirectory() as folder:
         path = Path(folder) / "demo.yaml"
         path.write_text(PLANT.substitute(VALUES, integrator=integrator), encoding="utf-8")
         status, out, err, samples = run(["simulate", str(path), "--json", "--max-steps", "100"])
     assert status == 0, err
-    assert json.loads(out)["samples"] == 50 and samples == (50 if integrator == "cvodes" else 0)
+    assert json.loads(out)["samples"] == 50 and samples == (50 if integrator == "cvodes" else 50 * 2)
