@@ -604,7 +604,7 @@ def test_extreme_numbers_bound_the_edge_search_and_fall_back_to_the_scan(monkeyp
     scans = []
     original_scan = design_module.scan_gain_intervals
     monkeypatch.setattr(design_module, "scan_gain_intervals",
-                        lambda loop, scan=RATIO_SCAN: scans.append(1) or original_scan(loop, scan))
+                        lambda *args: scans.append(1) or original_scan(*args))
     design = paper_design(tdc__b_hat=6.6e-301)
     assert not design.checks.passed
     assert scans, "the scan decides where the edge search gives up"
@@ -643,3 +643,16 @@ def test_the_radius_at_b_hat_is_that_of_the_full_loop_matrix_and_is_printed():
     assert full > 1
     assert f"spectral radius {full:.6g}" in format_checks(design)
     assert checks_json(design)["spectral_radius_at_b_hat"] == pytest.approx(full, rel=1e-9)
+
+
+def test_the_scan_fallback_counts_its_eigenvalue_solves(monkeypatch):
+    """Where the edge search gives up, gain_stability's count is the scan's own, solve by solve."""
+    loop = sampled_loop(paper_design(), integrator_chain(paper_design()))
+    monkeypatch.setattr(design_module, "_edge_gains", lambda loop, modes: None)
+    spectra = []
+    original = design_module.loop_spectrum
+    monkeypatch.setattr(design_module, "loop_spectrum",
+                        lambda loop, gain: spectra.append(gain) or original(loop, gain))
+    result = gain_stability(loop, [0.3])
+    assert result.eigenvalue_solves == len(spectra) + 1          # + 1: law_modes, not a loop_spectrum call
+    assert result.intervals == scan_gain_intervals(loop)

@@ -819,9 +819,10 @@ def gain_stability(loop: SampledLoop, at: Sequence[float] = (), scan: tuple[floa
     open_loop = np.concatenate((np.linalg.eigvals(loop.base[:loop.plant_order, :loop.plant_order]), law))
     gains = _edge_gains(loop, open_loop)
     if gains is None:                                 # the brute-force scan: bounded, about 1,300 solves
-        intervals = scan_gain_intervals(loop, scan)
+        scanned = [0]
+        intervals = scan_gain_intervals(loop, scan, scanned)
         return GainStability(intervals, {q: loop_spectrum(loop, q) for q in wanted},
-                             solves + RATIO_SCAN_POINTS + len(wanted))
+                             solves + scanned[0] + len(wanted))
     edges = sorted(set(q for q in gains if low < q < high))
     bounds = [low, *edges, high]
     spectra: dict[float, LoopSpectrum] = {}
@@ -899,11 +900,15 @@ def _edge_gains(loop: SampledLoop, open_loop_modes: np.ndarray) -> list[float] |
     return gains
 
 
-def scan_gain_intervals(loop: SampledLoop, scan: tuple[float, float] = RATIO_SCAN) -> tuple[tuple[float, float], ...]:
+def scan_gain_intervals(loop: SampledLoop, scan: tuple[float, float] = RATIO_SCAN,
+                        solves: list[int] | None = None) -> tuple[tuple[float, float], ...]:
     """The stable intervals of the gain by brute force: a log-spaced scan (RATIO_SCAN_POINTS, about 0.8 %
-    apart) with every edge bisected to 1e-9 relative: one eigenvalue solve per point, some 1,300 in all.
-    What gain_stability did before it found the edges; kept to test and benchmark it against."""
+    apart) with every edge bisected to 1e-9 relative: one eigenvalue solve per point, some 1,300 in all
+    (counted into solves[0] where given). What gain_stability did before it found the edges; kept to test
+    and benchmark it against, and for the loops whose G is too wild to follow."""
     def stable(gain: float) -> bool:
+        if solves is not None:
+            solves[0] += 1
         return loop_spectrum(loop, gain).stable
 
     def edge(good: float, bad: float) -> float:
