@@ -93,6 +93,27 @@ class DesignSpec:
 
 
 @dataclass(frozen=True)
+class ChannelSpec:
+    """One output's reference model and observer in a MIMO design (output i, in `outputs` order)."""
+    reference_model: ReferenceModelSpec
+    tdo: TdoSpec
+
+
+@dataclass(frozen=True)
+class MimoDesignSpec:
+    """The design block of a square MIMO plant (m inputs, m outputs); see docs/mimo.md."""
+    sample_time: float
+    channels: tuple[ChannelSpec, ...]                      # one per output (a single block in the file: repeated)
+    b_hat: tuple[tuple[float, ...], ...]                   # m x m, rows; a list of m numbers in the file: diagonal
+    tdc_delay: float                                       # L, shared by every channel
+    input_limits: tuple[tuple[float, float], ...] | None   # one [low, high] per input, in `inputs` order
+    precision: str
+    check_region: Mapping[str, tuple[float, float]] | None
+    numdiff_cutoff: float
+    pid: tuple[PidSpec, ...] | None                        # one per output i, acting on input i
+
+
+@dataclass(frozen=True)
 class EndStop:
     """A hard limit of one state (e.g. the stroke); on contact the state is held and its rate zeroed."""
     state: sp.Symbol
@@ -148,14 +169,21 @@ class PlantSpec:
     h: tuple[sp.Expr, ...]
     operating_point: Mapping[sp.Symbol, float]
     internal_coordinates: tuple[sp.Expr, ...] | None
-    design: DesignSpec | None
+    design: DesignSpec | MimoDesignSpec | None       # MimoDesignSpec exactly when is_mimo
     simulation: SimulationSpec | None
     lines: Mapping[str, int] = field(repr=False, compare=False)
     sha256: str | None = field(default=None, compare=False)   # of the text read; None for a mapping
+    g_columns: tuple[tuple[sp.Expr, ...], ...] = ()  # g_j(x) per input, n entries each; SISO: (g,). A MIMO
+                                                     # plant has g = () so that single-input code cannot use it
 
     def error(self, key: str, message: str) -> PlantError:
         """A PlantError at `key` of this file, with the key's line where known."""
         return PlantError(message, self.file, key, line_of(self.lines, key))
+
+    @property
+    def is_mimo(self) -> bool:
+        """A square plant with more than one input (and as many outputs)."""
+        return len(self.inputs) > 1
 
     @property
     def x0(self) -> tuple[float, ...]:
@@ -544,7 +572,7 @@ def validate_plant(data: Any, lines: Mapping[str, int], file: str, limits: Limit
         states=tuple(symbol[s] for s in states), inputs=input_symbols, outputs=outputs,
         parameters={symbol[p]: v for p, v in parameter_values.items()},
         f=f, g=g, h=h, operating_point=operating_point, internal_coordinates=internal,
-        design=design, simulation=simulation, lines=dict(lines),
+        design=design, simulation=simulation, lines=dict(lines), g_columns=(g,),
     )
 
 
