@@ -140,27 +140,35 @@ def _parameter_symbols(plant: PlantSpec, parameter_overrides: Mapping[str, float
 
 def plant_function(plant: PlantSpec, parameter_overrides: Mapping[str, float] | None = None,
                    simulated: bool = False, parametric: bool = False) -> ca.Function:
-    """casadi Function 'xdot'(x, u) -> f(x) + g(x) u, parameters at their (overridden) values.
+    """casadi Function 'xdot'(x, u) -> f(x) + sum_j g_j(x) u_j, parameters at their (overridden) values;
+    u has one entry per input (plant.g_columns: one column g_j per input; a scalar for one input).
 
     With `simulated`, the plant of simulation.plant where one is given: its own dynamics f(x, u)
-    (if any), its parameter values and its input limits (the actuator saturates the applied u).
-    With `parametric`, 'xdot'(x, u, p): the parameters are an input (one Function for any values).
+    (if any), its parameter values and its input limits (the actuator saturates the applied u, each
+    input at its own pair). With `parametric`, 'xdot'(x, u, p): the parameters are an input (one
+    Function for any values).
     """
     x = ca.SX.sym("x", len(plant.states))
-    u = ca.SX.sym("u")
+    u = ca.SX.sym("u", len(plant.inputs))
     true_plant = _true_plant(plant) if simulated else None
     symbols, extra = _parameter_symbols(plant, parameter_overrides, simulated, parametric)
     symbols.update({s: x[i] for i, s in enumerate(plant.states)})
     applied = u
     if true_plant is not None and true_plant.input_limits is not None:
-        applied = ca.fmin(ca.fmax(u, true_plant.input_limits[0]), true_plant.input_limits[1])
+        pairs = true_plant.input_limits if plant.is_mimo else (true_plant.input_limits,)
+        applied = ca.vertcat(*(ca.fmin(ca.fmax(u[j], low), high) for j, (low, high) in enumerate(pairs)))
     if true_plant is not None and true_plant.f:
-        symbols[plant.inputs[0]] = applied
+        symbols.update({name: applied[j] for j, name in enumerate(plant.inputs)})
         xdot = [_translate(plant, f"simulation.plant.f[{i}]", fi, symbols) for i, fi in enumerate(true_plant.f)]
     else:
-        g_key = f"g.{plant.inputs[0]}" if f"g.{plant.inputs[0]}" in plant.lines else "g"
-        xdot = [_translate(plant, f"f[{i}]", fi, symbols) + _translate(plant, f"{g_key}[{i}]", gi, symbols) * applied
-                for i, (fi, gi) in enumerate(zip(plant.f, plant.g))]
+        columns = plant.g_columns or (plant.g,)
+        g_keys = [f"g.{name}" if f"g.{name}" in plant.lines else "g" for name in plant.inputs]
+        xdot = []
+        for i, fi in enumerate(plant.f):
+            value = _translate(plant, f"f[{i}]", fi, symbols)
+            for j, column in enumerate(columns):
+                value = value + _translate(plant, f"{g_keys[j]}[{i}]", column[i], symbols) * applied[j]
+            xdot.append(value)
     return ca.Function("xdot", [x, u, *extra], [ca.vertcat(*xdot)], ["x", "u", *("p" for _ in extra)], ["xdot"])
 
 
@@ -192,25 +200,25 @@ def output_function(plant: PlantSpec, parameter_overrides: Mapping[str, float] |
 
 def make_integrator(plant: PlantSpec, sample_time: float, method: str = "cvodes", substeps: int = 10,
                     overrides: Mapping[str, float] | None = None, simulated: bool = False) -> ca.Function:
-    """casadi Function 'plant_step'(x_k, u_k) -> x_{k+1}: one sample with the input held (ZOH).
+    """casadi Function 'plant_step'(x_k, u_k) -> x_{k+1}: one sample with the input (vector) held (ZOH).
 
     method 'cvodes': CVODES with abstol 1e-12, reltol 1e-10 (raises RuntimeError where it fails,
     e.g. on a finite escape time); 'rk4': `substeps` classical Runge-Kutta steps. With `simulated`,
     the plant of simulation.plant (see plant_function), its end stops applied after each sample.
     """
     xdot = plant_function(plant, overrides, simulated)
-    n = len(plant.states)
+    n, m = len(plant.states), len(plant.inputs)
     if method == "cvodes":
         x = ca.SX.sym("x", n)
-        u = ca.SX.sym("u")
+        u = ca.SX.sym("u", m)
         dae = {"x": x, "p": u, "ode": xdot(x, u)}
         solver = ca.integrator("plant_cvodes", "cvodes", dae, 0.0, sample_time, CVODES_OPTIONS)
-        x_k, u_k = ca.MX.sym("x", n), ca.MX.sym("u")
+        x_k, u_k = ca.MX.sym("x", n), ca.MX.sym("u", m)
         x_next = solver(x0=x_k, p=u_k)["xf"]
     elif method == "rk4":
         if substeps < 1:
             raise ValueError(f"substeps must be >= 1, got {substeps}")
-        x_k, u_k = ca.SX.sym("x", n), ca.SX.sym("u")
+        x_k, u_k = ca.SX.sym("x", n), ca.SX.sym("u", m)
         h = sample_time / substeps
         x_next = x_k
         for _ in range(substeps):
@@ -363,13 +371,14 @@ def _expm(m: np.ndarray) -> np.ndarray:
     return result
 
 
-def reference_model_response(design: Design, r_sequence, y0: float) -> np.ndarray:
+def reference_model_response(design: Design, r_sequence, y0: float, sample_time: float | None = None) -> np.ndarray:
     """y_m(t_k) of y^(r) = sum a_mi y^(i-1) + b_m r for a piecewise-constant command r_k.
 
     Starts at y_m(0) = y0 with zero derivatives; exact ZOH discretisation at the sample time.
+    `design` may be one output's Channel of a MIMO design (same field names), with its `sample_time`.
     """
     a, b = reference_model_matrices(design)
-    phi, gamma = discretize_zoh(a, b, design.sample_time)
+    phi, gamma = discretize_zoh(a, b, design.sample_time if sample_time is None else sample_time)
     commands = np.asarray(r_sequence, dtype=float)
     z = np.zeros(design.relative_degree)
     z[0] = y0

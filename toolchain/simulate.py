@@ -123,20 +123,40 @@ class _LowPass:
         return self.last_output
 
 
-class _NumericalDifferentiation(_Controller):
-    """TDC (the u formula of ERRATA.md) fed with low-passed y and filtered backward differences.
+class FilteredDerivatives:
+    """y and its first `order` derivatives from low-passed y and filtered backward differences:
+    v_0 = LowPass(y); v_i = LowPass((v_{i-1,k} - v_{i-1,k-1}) / Ts) for i = 1 .. order: each order
+    differentiates the filtered signal of the previous one. The filters start at rest at the first
+    measurement (the plant is taken as at rest there)."""
 
-    v_0 = LowPass(y); v_i = LowPass((v_{i-1,k} - v_{i-1,k-1}) / Ts) for i = 1 .. r: each order
-    differentiates the filtered signal of the previous one; v_r,k-d plays the role of w_{k-d}.
-    The filters start at rest at the first measurement (the plant is taken as at rest there), the
-    delay line of u holding u0.
+    def __init__(self, order: int, cutoff: float, sample_time: float):
+        self.order = order
+        self.cutoff = cutoff
+        self.sample_time = sample_time
+        self.filters: list[_LowPass] = []
+        self.previous: list[float] = []                          # v_{i,k-1}, i = 0 .. order-1
+
+    def step(self, y: float) -> list[float]:
+        """(v_0, ..., v_order) at this sample."""
+        if not self.filters:
+            self.filters = [_LowPass(self.cutoff, self.sample_time, initial=y)]
+            self.filters += [_LowPass(self.cutoff, self.sample_time) for _ in range(self.order)]
+            self.previous = [y] + [0.0] * (self.order - 1)
+        signals = [self.filters[0].step(y)]
+        for i, lowpass in enumerate(self.filters[1:]):
+            signals.append(lowpass.step((signals[i] - self.previous[i]) / self.sample_time))
+        self.previous = signals[:-1]
+        return signals
+
+
+class _NumericalDifferentiation(_Controller):
+    """TDC (the u formula of ERRATA.md) fed with FilteredDerivatives of y (order r): v_r,k-d plays the
+    role of w_{k-d}. The delay line of u starts holding u0.
     """
 
     def __init__(self, design: Design, cutoff: float):
         self.design = design
-        self.cutoff = cutoff
-        self.filters: list[_LowPass] = []
-        self.previous: list[float] = []                          # v_{i,k-1}, i = 0 .. r-1
+        self.derivatives = FilteredDerivatives(design.relative_degree, cutoff, design.sample_time)
         self.u_past = [0.0] * design.tdc_delay_samples           # u_past[j] = u_{k-1-j}
         self.top_past = [0.0] * design.tdc_delay_samples         # v_r at k-1-j
 
@@ -145,14 +165,7 @@ class _NumericalDifferentiation(_Controller):
 
     def step(self, y: float, r: float) -> float:
         design = self.design
-        if not self.filters:
-            self.filters = [_LowPass(self.cutoff, design.sample_time, initial=y)]
-            self.filters += [_LowPass(self.cutoff, design.sample_time) for _ in range(design.relative_degree)]
-            self.previous = [y] + [0.0] * (design.relative_degree - 1)
-        signals = [self.filters[0].step(y)]
-        for i, lowpass in enumerate(self.filters[1:]):
-            signals.append(lowpass.step((signals[i] - self.previous[i]) / design.sample_time))
-        self.previous = signals[:-1]
+        signals = self.derivatives.step(y)
         d = design.tdc_delay_samples
         model = sum(a * v for a, v in zip(design.reference_coefficients, signals)) + design.reference_gain * r
         u = _clip(self.u_past[d - 1] + (-self.top_past[d - 1] + model) / design.b_hat, design.input_limits)
@@ -221,7 +234,7 @@ def _sampler(plant: PlantSpec, sample_time: float, method: str, substeps: int,
     """(x_k, u_k) -> (x_{k+1}, y_{k+1}): one sample of the plant and its output, in one call."""
     plant_step = make_integrator(plant, sample_time, method, substeps, parameter_overrides, simulated=True)
     output = output_function(plant, parameter_overrides, simulated=True)
-    x, u = ca.MX.sym("x", len(plant.states)), ca.MX.sym("u")
+    x, u = ca.MX.sym("x", len(plant.states)), ca.MX.sym("u", len(plant.inputs))
     x_next = plant_step(x, u)
     return ca.Function("sample", [x, u], [x_next, output(x_next)])
 
@@ -316,11 +329,16 @@ def tail_swing(error: np.ndarray) -> float:
 def saturated_fraction(u: np.ndarray, limits: Sequence[tuple[float, float]]) -> float:
     """The share of the samples where u is at (or beyond) one of the `limits`, within AT_LIMIT (a float
     build's rounded limit counts; beyond an actuator's limit the applied input is at it)."""
-    at_limit = np.zeros(len(u), dtype=bool)
+    return float(np.mean(at_limit(u, limits))) if len(u) else 0.0
+
+
+def at_limit(u: np.ndarray, limits: Sequence[tuple[float, float]]) -> np.ndarray:
+    """Per sample: u at (or beyond) one of the `limits`, within AT_LIMIT (see saturated_fraction)."""
+    at = np.zeros(len(u), dtype=bool)
     for low, high in limits:
         slack = AT_LIMIT * max(high - low, abs(low), abs(high))
-        at_limit |= (u <= low + slack) | (u >= high - slack)
-    return float(np.mean(at_limit)) if len(u) else 0.0
+        at |= (u <= low + slack) | (u >= high - slack)
+    return at
 
 
 def sample_count(plant: PlantSpec, sample_time: float, max_steps: int = MAX_STEPS) -> int:
@@ -355,6 +373,10 @@ def simulate(plant: PlantSpec, design: Design, controller: str = "tdo", noise_am
     `parameter_overrides` (name -> value) change the simulated plant only: model mismatch.
     `max_steps` bounds the work (`sample_count`); a longer run is a PlantError before it starts.
     """
+    if plant.is_mimo:                    # vectors of m: toolchain.mimo.simulate (its result has lists per output)
+        from .mimo.simulate import simulate_mimo
+        return simulate_mimo(plant, design, controller, noise_amplitude, parameter_overrides, step, progress,
+                             max_steps, start)
     if controller not in CONTROLLERS:
         raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}, got {controller!r}")
     simulation = plant.simulation
@@ -384,33 +406,8 @@ def simulate(plant: PlantSpec, design: Design, controller: str = "tdo", noise_am
         xs, ys, measured, us, estimates, run, diverged = simulate_run(
             plant, design, controller, parameter_overrides, x, y, start_input, r, noise, bound, progress)
     else:
-        xs = np.empty((samples, len(plant.states)))                # allocated once: the run's memory is known
-        ys, measured, us = np.empty(samples), np.empty(samples), np.empty(samples)
-        estimates = None                     # (samples, how many the law estimates), once its first step says
-        diverged = False
-        run = 0
-        report_every = max(1, samples // 10)
-        for k in range(samples):
-            if progress is not None and k % report_every == 0:
-                progress(k / samples)
-            y_measured = quantize(y + noise[k])
-            u = law.step(y_measured, float(r[k]))
-            if estimates is None:
-                estimates = np.empty((samples, len(law.estimates)))
-            xs[k], ys[k], measured[k], us[k], estimates[k] = x, y, y_measured, u, law.estimates
-            run = k + 1
-            if not (math.isfinite(u) and abs(u) <= bound):
-                diverged = True
-                break
-            try:
-                x_next, y_next = sample(x, u)
-            except RuntimeError:             # CVODES gives up, e.g. at a finite escape time
-                diverged = True
-                break
-            x, y = x_next.full().ravel(), float(y_next)
-            if not (np.all(np.isfinite(x)) and np.max(np.abs(x)) <= bound):
-                diverged = True
-                break
+        xs, ys, measured, us, estimates, run, diverged = sample_loop(law, sample, x, y, r, noise, quantize, bound,
+                                                                     progress)
     if progress is not None:
         progress(1.0)
 
@@ -437,6 +434,46 @@ def simulate(plant: PlantSpec, design: Design, controller: str = "tdo", noise_am
         state_names=tuple(s.name for s in plant.states), output_name=plant.outputs[0],
         output_state=plant.states.index(plant.h[0]) if plant.h[0] in plant.states else None,
     )
+
+
+def sample_loop(law: _Controller, sample: ca.Function, x: np.ndarray, y, r: np.ndarray, noise: np.ndarray,
+                quantize: Callable[[float], float], bound: float, progress: Callable[[float], None] | None):
+    """The closed loop one sample at a time from x(0) = x and y(0) = y (`sample`: _sampler's function).
+    One output: y a float, r and noise of shape (N,); m outputs (MIMO): y, the rows of r and of noise and
+    the law's u vectors of m. Returns (xs, ys, measured, us, estimates, samples run, diverged)."""
+    samples, vector = len(r), np.ndim(r) > 1
+    xs = np.empty((samples, len(x)))                       # allocated once: the run's memory is known
+    ys, measured, us = np.empty(r.shape), np.empty(r.shape), np.empty(r.shape)
+    estimates = None                     # (samples, how many the law estimates), once its first step says
+    diverged = False
+    run = 0
+    report_every = max(1, samples // 10)
+    for k in range(samples):
+        if progress is not None and k % report_every == 0:
+            progress(k / samples)
+        if vector:
+            y_measured = np.array([quantize(value) for value in y + noise[k]])
+            u = law.step(y_measured, r[k])
+        else:
+            y_measured = quantize(y + noise[k])
+            u = law.step(y_measured, float(r[k]))
+        if estimates is None:
+            estimates = np.empty((samples, len(law.estimates)))
+        xs[k], ys[k], measured[k], us[k], estimates[k] = x, y, y_measured, u, law.estimates
+        run = k + 1
+        if not (np.all(np.isfinite(u)) and np.max(np.abs(u)) <= bound):
+            diverged = True
+            break
+        try:
+            x_next, y_next = sample(x, u)
+        except RuntimeError:             # CVODES gives up, e.g. at a finite escape time
+            diverged = True
+            break
+        x, y = x_next.full().ravel(), (y_next.full().ravel() if vector else float(y_next))
+        if not (np.all(np.isfinite(x)) and np.max(np.abs(x)) <= bound):
+            diverged = True
+            break
+    return xs, ys, measured, us, estimates, run, diverged
 
 
 # ---------------------------------------------------------------- outputs
@@ -468,7 +505,11 @@ def write_csv(result: SimulationResult, path: str | Path) -> None:
     header = ["t", "r", out, f"{out}_measured", f"{out}_m", "u", *result.state_names, *_estimate_names(result)]
     columns = [result.t, result.r, result.y, result.y_measured, result.y_m, result.u,
                *result.x.T, *result.derivative_estimates.T]
+    write_columns(header, columns, path)
 
+
+def write_columns(header: Sequence[str], columns: Sequence[np.ndarray], path: str | Path) -> None:
+    """A CSV of one row per sample (`columns`, each of one number per sample), written atomically."""
     text = io.StringIO(newline="")
     writer = csv.writer(text)
     writer.writerow(header)
