@@ -91,7 +91,7 @@ BAD = [
     (MINIMAL + "operating_point: {x9: 1}\n", "operating_point.x9", 8, "unknown key"),
     (MINIMAL + "operating_point: {x1: one}\n", "operating_point.x1", 8, "must be a number"),
     (MINIMAL + "internal_coordinates: []\n", "internal_coordinates", 8, "n - r"),
-    (MINIMAL.replace("inputs: [u]", "inputs: [u, v]"), "inputs", 3, "single-input"),
+    (MINIMAL.replace("inputs: [u]", "inputs: [u, v]"), "outputs", 4, "a square plant: 2 inputs need 2 outputs, got 1"),
     ("name: demo\nname: other\n", "name", 2, "duplicate key"),
     ("a: &a [1, 1, 1, 1, 1, 1, 1, 1, 1, 1]\nb: &b [*a, *a, *a, *a, *a, *a, *a, *a, *a, *a]\n"
      "c: &c [*b, *b, *b, *b, *b, *b, *b, *b, *b, *b]\nd: &d [*c, *c, *c, *c, *c, *c, *c, *c, *c, *c]\n"

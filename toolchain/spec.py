@@ -18,6 +18,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Mapping
 
+import numpy as np
 import sympy as sp
 import yaml
 
@@ -34,6 +35,7 @@ MAX_FILE_BYTES = 1_000_000
 MAX_NOISE_AMPLITUDE = DOUBLE_MAX / 2   # uniform noise spans [-A, A]: 2 A must be a double
 MAX_SUBSTEPS = 1000              # RK4 steps per sample; they are written out in one CasADi expression
 MAX_REFERENCE_FILE_BYTES = 10_000_000   # the CSV of a samples reference (some 500,000 rows)
+MAX_B_HAT_CONDITION = 1e12       # a MIMO b_hat less well conditioned is singular for the law's B_hat^-1
 REFERENCE_KEYS = {               # simulation.reference: the keys of each kind, and those it requires
     "step": (("kind", "value", "time"), ()),
     "ramp": (("kind", "slope"), ("slope",)),
@@ -41,6 +43,8 @@ REFERENCE_KEYS = {               # simulation.reference: the keys of each kind, 
     "square": (("kind", "amplitude", "period"), ("amplitude", "period")),
     "samples": (("kind", "file"), ("file",)),
 }
+REFERENCE_NUMBERS = ("reference_value", "reference_time", "reference_slope", "reference_amplitude",
+                     "reference_frequency", "reference_period")   # SimulationSpec's numbers of the command
 MAX_YAML_INTEGER_DIGITS = 4000   # Python cannot print a whole number of more than 4300 digits
 _HUGE_INTEGER = 10 ** MAX_YAML_INTEGER_DIGITS
 TOP_KEYS = ("name", "description", "states", "inputs", "outputs", "parameters", "f", "g", "h",
@@ -127,7 +131,7 @@ class TruePlantSpec:
     """The plant that is simulated when it differs from the design model (`simulation.plant`)."""
     f: tuple[sp.Expr, ...]                 # x' = f(x, u), may contain the input (non-affine)
     parameters: Mapping[sp.Symbol, float]  # its own values; names not given keep the design's
-    input_limits: tuple[float, float] | None
+    input_limits: tuple[float, float] | tuple[tuple[float, float], ...] | None   # MIMO: one pair per input
     end_stops: tuple[EndStop, ...]
     quantization: float | None             # step of the measured output (an encoder count)
 
@@ -152,6 +156,8 @@ class SimulationSpec:
     reference_period: float = 0.0          # square [s]: + A for the first half of each period
     reference_file: str | None = None      # samples: the CSV as the plant file names it
     reference_samples: tuple[tuple[float, float], ...] = ()   # samples: its rows (t, r), t increasing
+    # A MIMO plant (m outputs): each reference number above is a tuple of m, one per output, and the rows
+    # are (t, r1, ..., rm); channel_simulation(simulation, i) is output i's view with scalars.
 
 
 @dataclass(frozen=True)
@@ -414,6 +420,11 @@ class _Reader:
         return tuple(out)
 
 
+def _count(n: int, noun: str) -> str:
+    """`1 input`, `2 inputs`."""
+    return f"{n} {noun}{'' if n == 1 else 's'}"
+
+
 def _kind(value: Any) -> str:
     if value is None:
         return "nothing"
@@ -525,10 +536,10 @@ def validate_plant(data: Any, lines: Mapping[str, int], file: str, limits: Limit
 
     symbol = {n: sp.Symbol(n, real=True) for n in (*states, *parameter_names)}
     input_symbols = tuple(sp.Symbol(u, real=True) for u in inputs)
-    if len(inputs) != 1:
-        raise rd.error("inputs", f"iol-gen handles single-input plants; {len(inputs)} inputs are declared")
-    if len(outputs) != 1:
-        raise rd.error("outputs", f"iol-gen handles single-output plants; {len(outputs)} outputs are declared")
+    m = len(inputs)
+    if len(outputs) != m:
+        raise rd.error("outputs", f"a square plant: {_count(m, 'input')} need{'s' if m == 1 else ''} "
+                                  f"{_count(m, 'output')}, got {len(outputs)}")
 
     def expressions(key: str, value: Any, length: int) -> tuple[sp.Expr, ...]:
         if not isinstance(value, list):
@@ -542,9 +553,13 @@ def validate_plant(data: Any, lines: Mapping[str, int], file: str, limits: Limit
     raw_g = data["g"]
     if isinstance(raw_g, dict):
         rd.mapping(raw_g, "g", inputs, inputs)
-        g = expressions(f"g.{inputs[0]}", raw_g[inputs[0]], len(states))
+        g_columns = tuple(expressions(f"g.{u}", raw_g[u], len(states)) for u in inputs)
+    elif m > 1:
+        raise rd.error("g", f"must be a mapping with one column of {len(states)} expressions per input "
+                            f"({', '.join(f'{u}: [...]' for u in inputs)}), got {_kind(raw_g)}")
     else:
-        g = expressions("g", raw_g, len(states))
+        g_columns = (expressions("g", raw_g, len(states)),)
+    g = g_columns[0] if m == 1 else ()
     h = expressions("h", data["h"], len(outputs))
 
     raw_op = data.get("operating_point") or {}
@@ -558,13 +573,13 @@ def validate_plant(data: Any, lines: Mapping[str, int], file: str, limits: Limit
         if not internal:
             raise rd.error("internal_coordinates", "must list n - r expressions; remove the key to have them found")
 
-    design = _design(rd, data["design"], states) if data.get("design") is not None else None
+    design = _design(rd, data["design"], states, m) if data.get("design") is not None else None
     simulation = None
     if data.get("simulation") is not None:
-        simulation = _simulation(rd, data["simulation"], states)
+        simulation = _simulation(rd, data["simulation"], states, m)
         raw_true = data["simulation"].get("plant")
         if raw_true is not None:
-            true_plant = _true_plant(rd, raw_true, states, inputs, symbol, input_symbols[0], taken, limits)
+            true_plant = _true_plant(rd, raw_true, states, inputs, symbol, input_symbols, taken, limits)
             simulation = replace(simulation, plant=true_plant)
 
     return PlantSpec(
@@ -572,7 +587,7 @@ def validate_plant(data: Any, lines: Mapping[str, int], file: str, limits: Limit
         states=tuple(symbol[s] for s in states), inputs=input_symbols, outputs=outputs,
         parameters={symbol[p]: v for p, v in parameter_values.items()},
         f=f, g=g, h=h, operating_point=operating_point, internal_coordinates=internal,
-        design=design, simulation=simulation, lines=dict(lines), g_columns=(g,),
+        design=design, simulation=simulation, lines=dict(lines), g_columns=g_columns,
     )
 
 
@@ -589,84 +604,172 @@ def _expression(rd: _Reader, key: str, value: Any, symbol: Mapping[str, sp.Symbo
         raise rd.error(key, exc.message) from None
 
 
-def _design(rd: _Reader, raw: Any, states: tuple[str, ...]) -> DesignSpec:
+def _design(rd: _Reader, raw: Any, states: tuple[str, ...], m: int = 1) -> DesignSpec | MimoDesignSpec:
+    """The design block; a plant of m > 1 inputs has a MimoDesignSpec (per-output blocks, B_hat m x m)."""
     keys = ("sample_time", "reference_model", "tdc", "tdo", "input_limits", "precision",
             "check_region", "numdiff", "pid")
     rd.mapping(raw, "design", keys, ("sample_time", "reference_model", "tdc", "tdo"))
     sample_time = rd.number(raw["sample_time"], "design.sample_time", positive=True)
-
-    rm = rd.mapping(raw["reference_model"], "design.reference_model", ("coefficients", "poles", "gain"))
-    if ("coefficients" in rm) == ("poles" in rm):
-        raise rd.error("design.reference_model", "give either coefficients or poles (exactly one of them)")
-    reference_model = ReferenceModelSpec(
-        coefficients=rd.numbers(rm["coefficients"], "design.reference_model.coefficients") if "coefficients" in rm else None,
-        poles=rd.complex_numbers(rm["poles"], "design.reference_model.poles") if "poles" in rm else None,
-        gain=rd.number(rm["gain"], "design.reference_model.gain") if "gain" in rm else None,
-    )
-
+    if m > 1:
+        return _mimo_design(rd, raw, states, m, sample_time)
+    reference_model = _reference_model(rd, raw["reference_model"], "design.reference_model")
     tdc_raw = rd.mapping(raw["tdc"], "design.tdc", ("b_hat", "delay"), ("b_hat", "delay"))
     tdc = TdcSpec(b_hat=rd.number(tdc_raw["b_hat"], "design.tdc.b_hat"),
                   delay=rd.number(tdc_raw["delay"], "design.tdc.delay", positive=True))
-
-    tdo_raw = rd.mapping(raw["tdo"], "design.tdo", ("gains", "poles", "alpha", "delay"), ("alpha", "delay"))
-    if ("gains" in tdo_raw) == ("poles" in tdo_raw):
-        raise rd.error("design.tdo", "give either gains or poles (exactly one of them)")
-    tdo = TdoSpec(
-        gains=rd.numbers(tdo_raw["gains"], "design.tdo.gains") if "gains" in tdo_raw else None,
-        poles=rd.complex_numbers(tdo_raw["poles"], "design.tdo.poles") if "poles" in tdo_raw else None,
-        alpha=rd.number(tdo_raw["alpha"], "design.tdo.alpha"),
-        delay=rd.number(tdo_raw["delay"], "design.tdo.delay", positive=True),
-    )
-
+    tdo = _tdo(rd, raw["tdo"], "design.tdo")
     input_limits = None
     if raw.get("input_limits") is not None:
-        low_high = rd.numbers(raw["input_limits"], "design.input_limits")
-        if len(low_high) != 2 or not low_high[0] < low_high[1]:
-            raise rd.error("design.input_limits", f"must be [low, high] with low < high, got {list(low_high)}")
-        input_limits = (low_high[0], low_high[1])
+        input_limits = _low_high(rd, raw["input_limits"], "design.input_limits")
+    return DesignSpec(sample_time=sample_time, reference_model=reference_model, tdc=tdc, tdo=tdo,
+                      input_limits=input_limits, precision=_precision(rd, raw), check_region=_check_region(rd, raw, states),
+                      numdiff_cutoff=_numdiff_cutoff(rd, raw),
+                      pid=None if raw.get("pid") is None else _pid(rd, raw["pid"], "design.pid"))
 
+
+def _mimo_design(rd: _Reader, raw: dict, states: tuple[str, ...], m: int, sample_time: float) -> MimoDesignSpec:
+    """The design block of a square plant with m inputs (docs/mimo.md)."""
+    models = _per_output(rd, raw["reference_model"], "design.reference_model", m, _reference_model)
+    tdc_raw = rd.mapping(raw["tdc"], "design.tdc", ("b_hat", "delay"), ("b_hat", "delay"))
+    b_hat = _b_hat(rd, tdc_raw["b_hat"], "design.tdc.b_hat", m)
+    tdc_delay = rd.number(tdc_raw["delay"], "design.tdc.delay", positive=True)
+    observers = _per_output(rd, raw["tdo"], "design.tdo", m, _tdo)
+    input_limits = None
+    if raw.get("input_limits") is not None:
+        input_limits = _low_high_per_input(rd, raw["input_limits"], "design.input_limits", m)
+    return MimoDesignSpec(sample_time=sample_time,
+                          channels=tuple(ChannelSpec(model, tdo) for model, tdo in zip(models, observers)),
+                          b_hat=b_hat, tdc_delay=tdc_delay, input_limits=input_limits, precision=_precision(rd, raw),
+                          check_region=_check_region(rd, raw, states), numdiff_cutoff=_numdiff_cutoff(rd, raw),
+                          pid=None if raw.get("pid") is None else _per_output(rd, raw["pid"], "design.pid", m, _pid))
+
+
+def _per_output(rd: _Reader, value: Any, key: str, m: int, read) -> tuple:
+    """One block for every output, or a list of m blocks (one per output, in `outputs` order)."""
+    if not isinstance(value, list):
+        return (read(rd, value, key),) * m
+    if len(value) != m:
+        raise rd.error(key, f"must be one block for every output or a list of {m} blocks (one per output), "
+                            f"got a list of {len(value)}")
+    return tuple(read(rd, block, f"{key}[{i}]") for i, block in enumerate(value))
+
+
+def _reference_model(rd: _Reader, raw: Any, key: str) -> ReferenceModelSpec:
+    rm = rd.mapping(raw, key, ("coefficients", "poles", "gain"))
+    if ("coefficients" in rm) == ("poles" in rm):
+        raise rd.error(key, "give either coefficients or poles (exactly one of them)")
+    return ReferenceModelSpec(
+        coefficients=rd.numbers(rm["coefficients"], f"{key}.coefficients") if "coefficients" in rm else None,
+        poles=rd.complex_numbers(rm["poles"], f"{key}.poles") if "poles" in rm else None,
+        gain=rd.number(rm["gain"], f"{key}.gain") if "gain" in rm else None,
+    )
+
+
+def _tdo(rd: _Reader, raw: Any, key: str) -> TdoSpec:
+    tdo_raw = rd.mapping(raw, key, ("gains", "poles", "alpha", "delay"), ("alpha", "delay"))
+    if ("gains" in tdo_raw) == ("poles" in tdo_raw):
+        raise rd.error(key, "give either gains or poles (exactly one of them)")
+    return TdoSpec(
+        gains=rd.numbers(tdo_raw["gains"], f"{key}.gains") if "gains" in tdo_raw else None,
+        poles=rd.complex_numbers(tdo_raw["poles"], f"{key}.poles") if "poles" in tdo_raw else None,
+        alpha=rd.number(tdo_raw["alpha"], f"{key}.alpha"),
+        delay=rd.number(tdo_raw["delay"], f"{key}.delay", positive=True),
+    )
+
+
+def _pid(rd: _Reader, raw: Any, key: str) -> PidSpec:
+    p = rd.mapping(raw, key, ("kp", "ki", "kd", "cutoff"), ("kp",))
+    return PidSpec(kp=rd.number(p["kp"], f"{key}.kp"), ki=rd.number(p.get("ki", 0.0), f"{key}.ki"),
+                   kd=rd.number(p.get("kd", 0.0), f"{key}.kd"),
+                   cutoff=rd.number(p.get("cutoff", 1000.0), f"{key}.cutoff", positive=True))
+
+
+def _b_hat(rd: _Reader, value: Any, key: str, m: int) -> tuple[tuple[float, ...], ...]:
+    """B_hat as m rows of m numbers: a list of rows, or a list of m numbers (its diagonal); it must be
+    invertible in double precision, since the law applies B_hat^-1."""
+    shape = f"{m} x {m}: a list of {m} rows of {m} numbers, or a list of {m} numbers (its diagonal)"
+    if not isinstance(value, list) or len(value) != m:
+        got = f"a list of {len(value)}" if isinstance(value, list) else _kind(value)
+        raise rd.error(key, f"must be {shape}; got {got}")
+    if not any(isinstance(row, list) for row in value):
+        diagonal = [rd.number(v, f"{key}[{i}]") for i, v in enumerate(value)]
+        rows = tuple(tuple(d if i == j else 0.0 for j in range(m)) for i, d in enumerate(diagonal))
+    elif all(isinstance(row, list) for row in value):
+        for i, row in enumerate(value):
+            if len(row) != m:
+                raise rd.error(f"{key}[{i}]", f"row {i + 1} of b_hat has {len(row)} numbers; b_hat is {m} x {m}")
+        rows = tuple(tuple(rd.number(v, f"{key}[{i}][{j}]") for j, v in enumerate(row)) for i, row in enumerate(value))
+    else:
+        raise rd.error(key, f"must be {shape}; not a mix of rows and numbers")
+    matrix = np.array(rows)
+    scale = np.max(np.abs(matrix))
+    condition = np.linalg.cond(matrix / scale) if scale > 0 else math.inf    # scaled: no overflow near 1e308
+    if not condition <= MAX_B_HAT_CONDITION:
+        how = "det = 0" if not condition < math.inf or np.linalg.det(matrix / scale) == 0 else \
+            f"condition number {condition:.3g} > {MAX_B_HAT_CONDITION:.0e}: singular in double precision"
+        raise rd.error(key, f"is singular ({how}); the controller needs B_hat^-1. Give b_hat near the decoupling "
+                            f"matrix b(x) at the operating point (iol-gen analyze shows it)")
+    with np.errstate(over="ignore"):
+        finite = np.all(np.isfinite(np.linalg.inv(matrix)))
+    if not finite:
+        raise rd.error(key, "B_hat^-1 has entries beyond the range of a double (b_hat is too small)")
+    return rows
+
+
+def _low_high(rd: _Reader, value: Any, key: str) -> tuple[float, float]:
+    """A [low, high] pair with low < high."""
+    pair = rd.numbers(value, key)
+    if len(pair) != 2 or not pair[0] < pair[1]:
+        raise rd.error(key, f"must be [low, high] with low < high, got {list(pair)}")
+    return pair[0], pair[1]
+
+
+def _low_high_per_input(rd: _Reader, value: Any, key: str, m: int) -> tuple[tuple[float, float], ...]:
+    """One [low, high] pair per input (m of them, in `inputs` order)."""
+    if not isinstance(value, list) or len(value) != m or not all(isinstance(pair, list) for pair in value):
+        got = f"a list of {len(value)}" if isinstance(value, list) else _kind(value)
+        if isinstance(value, list) and not any(isinstance(pair, list) for pair in value):
+            got += " numbers"
+        raise rd.error(key, f"must be one [low, high] pair per input, {m} of them ([[low, high], ...]); got {got}")
+    return tuple(_low_high(rd, pair, f"{key}[{i}]") for i, pair in enumerate(value))
+
+
+def _precision(rd: _Reader, raw: dict) -> str:
     precision = raw.get("precision", "double")
     if precision not in ("double", "float"):
         raise rd.error("design.precision", f"must be double or float, got {precision!r}")
-
-    check_region = None
-    if raw.get("check_region") is not None:
-        region = rd.mapping(raw["check_region"], "design.check_region", states)
-        check_region = {}
-        for s, bounds in region.items():
-            pair = rd.numbers(bounds, f"design.check_region.{s}")
-            if len(pair) != 2 or pair[0] > pair[1]:
-                raise rd.error(f"design.check_region.{s}", f"must be [low, high] with low <= high, got {list(pair)}")
-            if math.isinf(pair[1] - pair[0]):
-                raise rd.error(f"design.check_region.{s}", f"[{pair[0]:g}, {pair[1]:g}] is wider than the range of "
-                                                          f"a double (high - low must be at most about 1.8e308)")
-            check_region[s] = (pair[0], pair[1])
-
-    numdiff_cutoff = 100.0
-    if raw.get("numdiff") is not None:
-        nd = rd.mapping(raw["numdiff"], "design.numdiff", ("cutoff",))
-        if "cutoff" in nd:
-            numdiff_cutoff = rd.number(nd["cutoff"], "design.numdiff.cutoff", positive=True)
-
-    pid = None
-    if raw.get("pid") is not None:
-        p = rd.mapping(raw["pid"], "design.pid", ("kp", "ki", "kd", "cutoff"), ("kp",))
-        pid = PidSpec(kp=rd.number(p["kp"], "design.pid.kp"), ki=rd.number(p.get("ki", 0.0), "design.pid.ki"),
-                      kd=rd.number(p.get("kd", 0.0), "design.pid.kd"),
-                      cutoff=rd.number(p.get("cutoff", 1000.0), "design.pid.cutoff", positive=True))
-
-    return DesignSpec(sample_time=sample_time, reference_model=reference_model, tdc=tdc, tdo=tdo,
-                      input_limits=input_limits, precision=precision, check_region=check_region,
-                      numdiff_cutoff=numdiff_cutoff, pid=pid)
+    return precision
 
 
-def _simulation(rd: _Reader, raw: Any, states: tuple[str, ...]) -> SimulationSpec:
+def _check_region(rd: _Reader, raw: dict, states: tuple[str, ...]) -> dict[str, tuple[float, float]] | None:
+    if raw.get("check_region") is None:
+        return None
+    region = rd.mapping(raw["check_region"], "design.check_region", states)
+    check_region = {}
+    for s, bounds in region.items():
+        pair = rd.numbers(bounds, f"design.check_region.{s}")
+        if len(pair) != 2 or pair[0] > pair[1]:
+            raise rd.error(f"design.check_region.{s}", f"must be [low, high] with low <= high, got {list(pair)}")
+        if math.isinf(pair[1] - pair[0]):
+            raise rd.error(f"design.check_region.{s}", f"[{pair[0]:g}, {pair[1]:g}] is wider than the range of "
+                                                      f"a double (high - low must be at most about 1.8e308)")
+        check_region[s] = (pair[0], pair[1])
+    return check_region
+
+
+def _numdiff_cutoff(rd: _Reader, raw: dict) -> float:
+    if raw.get("numdiff") is None:
+        return 100.0
+    nd = rd.mapping(raw["numdiff"], "design.numdiff", ("cutoff",))
+    return rd.number(nd["cutoff"], "design.numdiff.cutoff", positive=True) if "cutoff" in nd else 100.0
+
+
+def _simulation(rd: _Reader, raw: Any, states: tuple[str, ...], m: int = 1) -> SimulationSpec:
     keys = ("duration", "initial_state", "reference", "noise", "integrator", "substeps", "plant")
     rd.mapping(raw, "simulation", keys, ("duration",))
     duration = rd.number(raw["duration"], "simulation.duration", positive=True)
     initial = rd.mapping(raw.get("initial_state") or {}, "simulation.initial_state", states)
     initial_state = {s: rd.number(v, f"simulation.initial_state.{s}") for s, v in initial.items()}
-    reference = _reference(rd, raw.get("reference") or {"kind": "step", "value": 1.0})
+    reference = _reference(rd, raw.get("reference") or {"kind": "step", "value": 1.0}, m)
     noise = rd.mapping(raw.get("noise") or {}, "simulation.noise", ("kind", "amplitude", "seed"))
     noise_kind = noise.get("kind", "uniform")
     if noise_kind not in ("uniform", "gaussian"):
@@ -685,8 +788,9 @@ def _simulation(rd: _Reader, raw: Any, states: tuple[str, ...]) -> SimulationSpe
                           **reference)
 
 
-def _reference(rd: _Reader, raw: Any) -> dict[str, Any]:
-    """simulation.reference -> the SimulationSpec fields of the command (reference_kind, ...)."""
+def _reference(rd: _Reader, raw: Any, m: int = 1) -> dict[str, Any]:
+    """simulation.reference -> the SimulationSpec fields of the command (reference_kind, ...); for m > 1
+    outputs each number is a tuple of m (one number in the file applies to every output)."""
     key = "simulation.reference"
     if not isinstance(raw, dict):
         raise rd.error(key, f"must be a mapping with keys kind, and the kind's own; got {_kind(raw)}")
@@ -703,32 +807,50 @@ def _reference(rd: _Reader, raw: Any) -> dict[str, Any]:
     for name in required:
         if name not in raw:
             raise rd.error(key, f"a {kind} reference needs {', '.join(required)}; {name!r} is missing")
-    out: dict[str, Any] = {"reference_kind": kind, "reference_value": 0.0}
+
+    def number(name: str, default: Any = None, positive: bool = False) -> float | tuple[float, ...]:
+        value, sub = raw.get(name, default), f"{key}.{name}"
+        if m == 1:
+            return rd.number(value, sub, positive)
+        if not isinstance(value, list):
+            return (rd.number(value, sub, positive),) * m
+        if len(value) != m:
+            raise rd.error(sub, f"must be one number for every output or a list of {m} (one per output), "
+                                f"got a list of {len(value)}")
+        return tuple(rd.number(v, f"{sub}[{i}]", positive) for i, v in enumerate(value))
+
+    zero = 0.0 if m == 1 else (0.0,) * m
+    out: dict[str, Any] = {"reference_kind": kind, **dict.fromkeys(REFERENCE_NUMBERS, zero)}
     if kind == "step":
-        out["reference_value"] = rd.number(raw.get("value", 1.0), f"{key}.value")
-        out["reference_time"] = rd.number(raw.get("time", 0.0), f"{key}.time")
-        if out["reference_time"] < 0:
-            raise rd.error(f"{key}.time", f"must be >= 0 (the run starts at t = 0), got {out['reference_time']:g}")
+        out["reference_value"] = number("value", 1.0)
+        out["reference_time"] = number("time", 0.0)
+        times = out["reference_time"] if m > 1 else (out["reference_time"],)
+        if min(times) < 0:
+            raise rd.error(f"{key}.time", f"must be >= 0 (the run starts at t = 0), got "
+                                          f"{', '.join(f'{t:g}' for t in times)}")
     elif kind == "ramp":
-        out["reference_slope"] = rd.number(raw["slope"], f"{key}.slope")
+        out["reference_slope"] = number("slope")
     elif kind == "sine":
-        out["reference_amplitude"] = rd.number(raw["amplitude"], f"{key}.amplitude")
-        out["reference_frequency"] = rd.number(raw["frequency"], f"{key}.frequency", positive=True)
+        out["reference_amplitude"] = number("amplitude")
+        out["reference_frequency"] = number("frequency", positive=True)
     elif kind == "square":
-        out["reference_amplitude"] = rd.number(raw["amplitude"], f"{key}.amplitude")
-        out["reference_period"] = rd.number(raw["period"], f"{key}.period", positive=True)
+        out["reference_amplitude"] = number("amplitude")
+        out["reference_period"] = number("period", positive=True)
     else:
         out["reference_file"] = raw["file"]
-        out["reference_samples"] = _reference_samples(rd, raw["file"], f"{key}.file")
+        out["reference_samples"] = _reference_samples(rd, raw["file"], f"{key}.file", m)
     return out
 
 
-def _reference_samples(rd: _Reader, name: Any, key: str) -> tuple[tuple[float, float], ...]:
+def _reference_samples(rd: _Reader, name: Any, key: str, m: int = 1) -> tuple[tuple[float, ...], ...]:
     """The rows (t, r) of the CSV `name` (relative to the plant file's folder): a regular file of at most
-    MAX_REFERENCE_FILE_BYTES, UTF-8, one `t, r` pair a line, optionally a header line first; every number
-    finite, t increasing, the first t at most 0. Errors are at `key`, naming the CSV's own line."""
+    MAX_REFERENCE_FILE_BYTES, UTF-8, one `t, r` pair a line (`t, r1, ..., rm` for m outputs), optionally a
+    header line first; every number finite, t increasing, the first t at most 0. Errors are at `key`,
+    naming the CSV's own line."""
+    labels = ("t", "r") if m == 1 else ("t", *(f"r{i + 1}" for i in range(m)))
+    columns = ", ".join(labels)
     if not isinstance(name, str) or not name.strip():
-        raise rd.error(key, f"must be the name of a CSV file of t, r rows, got {_kind(name)}")
+        raise rd.error(key, f"must be the name of a CSV file of {columns} rows, got {_kind(name)}")
     path = Path(rd.file).parent / name
     try:
         raw = read_bounded(path, MAX_REFERENCE_FILE_BYTES, name, "a reference file")
@@ -737,23 +859,23 @@ def _reference_samples(rd: _Reader, name: Any, key: str) -> tuple[tuple[float, f
         raise rd.error(key, f"{name}: {exc.message}") from None
     except UnicodeDecodeError as exc:
         raise rd.error(key, f"{name}: not UTF-8 text (byte {exc.start})") from None
-    rows: list[tuple[float, float]] = []
+    rows: list[tuple[float, ...]] = []
     for number, line in enumerate(text.splitlines(), start=1):
         fields = [part.strip() for part in line.split(",")]
         if fields == [""]:
             continue
         where = f"{name} line {number}"
-        if len(fields) != 2:
-            raise rd.error(key, f"{where}: {len(fields)} fields; each line is t, r")
+        if len(fields) != len(labels):
+            raise rd.error(key, f"{where}: {len(fields)} fields; each line is {columns}")
         if not rows and not any(DECIMAL.match(part) for part in fields):
             continue                                                # a header: t, r
-        t, r = (_csv_number(rd, key, where, label, part) for label, part in zip(("t", "r"), fields))
+        t, *r = (_csv_number(rd, key, where, label, part) for label, part in zip(labels, fields))
         if rows and not t > rows[-1][0]:
             raise rd.error(key, f"{where}: t = {t:g} does not come after the line before (t = {rows[-1][0]:g}); "
                                 f"t must increase")
-        rows.append((t, r))
+        rows.append((t, *r))
     if not rows:
-        raise rd.error(key, f"{name}: no t, r rows")
+        raise rd.error(key, f"{name}: no {columns} rows")
     if rows[0][0] > 0:
         raise rd.error(key, f"{name}: the first t is {rows[0][0]:g}; the command must be given from t = 0 on "
                             f"(a first row at t <= 0)")
@@ -773,7 +895,7 @@ def _csv_number(rd: _Reader, key: str, where: str, label: str, text: str) -> flo
 
 
 def _true_plant(rd: _Reader, raw: Any, states: tuple[str, ...], inputs: tuple[str, ...],
-                symbol: Mapping[str, sp.Symbol], input_symbol: sp.Symbol, taken: Mapping[str, str],
+                symbol: Mapping[str, sp.Symbol], input_symbols: tuple[sp.Symbol, ...], taken: Mapping[str, str],
                 limits: Limits) -> TruePlantSpec:
     key = "simulation.plant"
     rd.mapping(raw, key, ("f", "parameters", "input_limits", "end_stops", "quantization"))
@@ -791,7 +913,7 @@ def _true_plant(rd: _Reader, raw: Any, states: tuple[str, ...], inputs: tuple[st
             raise rd.error(sub, f"{name!r} is already declared in {taken[name]}")
         local.setdefault(name, sp.Symbol(name, real=True))
         parameters[local[name]] = rd.number(value, sub)
-    local[inputs[0]] = input_symbol
+    local.update(zip(inputs, input_symbols))           # f may use every input (non-affine)
     if "f" in raw:
         value = raw["f"]
         if not isinstance(value, list) or len(value) != len(states):
@@ -807,11 +929,10 @@ def _true_plant(rd: _Reader, raw: Any, states: tuple[str, ...], inputs: tuple[st
     else:
         f = ()
     input_limits = None
-    if raw.get("input_limits") is not None:
-        pair = rd.numbers(raw["input_limits"], f"{key}.input_limits")
-        if len(pair) != 2 or not pair[0] < pair[1]:
-            raise rd.error(f"{key}.input_limits", f"must be [low, high] with low < high, got {list(pair)}")
-        input_limits = (pair[0], pair[1])
+    if raw.get("input_limits") is not None and len(inputs) > 1:
+        input_limits = _low_high_per_input(rd, raw["input_limits"], f"{key}.input_limits", len(inputs))
+    elif raw.get("input_limits") is not None:
+        input_limits = _low_high(rd, raw["input_limits"], f"{key}.input_limits")
     stops = []
     state_names = set(states)
     for i, stop in enumerate(raw.get("end_stops") or []):
@@ -834,24 +955,55 @@ def _true_plant(rd: _Reader, raw: Any, states: tuple[str, ...], inputs: tuple[st
 
 # ---------------------------------------------------------------- blocks as a plant file writes them
 
-def design_block(design: DesignSpec) -> dict:
-    """The design block in the plant file's form (reading it back gives `design`)."""
-    model, tdo = design.reference_model, design.tdo
+def design_block(design: DesignSpec | MimoDesignSpec) -> dict:
+    """The design block in the plant file's form (reading it back gives `design`). A MIMO design writes one
+    reference_model, tdo and pid block where every output has the same, else a list of them."""
+    if isinstance(design, MimoDesignSpec):
+        block = {
+            "sample_time": design.sample_time,
+            "reference_model": _one_or_list([_reference_model_block(c.reference_model) for c in design.channels]),
+            "tdc": {"b_hat": [list(row) for row in design.b_hat], "delay": design.tdc_delay},
+            "tdo": _one_or_list([_tdo_block(c.tdo) for c in design.channels]),
+            "input_limits": None if design.input_limits is None else [list(pair) for pair in design.input_limits],
+            **_shared_design_block(design),
+            "pid": None if design.pid is None else _one_or_list([_pid_block(pid) for pid in design.pid]),
+        }
+        return _given(**block)
     block = {
         "sample_time": design.sample_time,
-        "reference_model": _given(coefficients=_listed(model.coefficients), poles=_pole_texts(model.poles),
-                                  gain=model.gain),
+        "reference_model": _reference_model_block(design.reference_model),
         "tdc": {"b_hat": design.tdc.b_hat, "delay": design.tdc.delay},
-        "tdo": _given(gains=_listed(tdo.gains), poles=_pole_texts(tdo.poles), alpha=tdo.alpha, delay=tdo.delay),
+        "tdo": _tdo_block(design.tdo),
         "input_limits": _listed(design.input_limits),
-        "precision": design.precision,
-        "check_region": None if design.check_region is None else
-        {state: list(bounds) for state, bounds in design.check_region.items()},
-        "numdiff": {"cutoff": design.numdiff_cutoff},
-        "pid": None if design.pid is None else
-        {"kp": design.pid.kp, "ki": design.pid.ki, "kd": design.pid.kd, "cutoff": design.pid.cutoff},
+        **_shared_design_block(design),
+        "pid": None if design.pid is None else _pid_block(design.pid),
     }
     return _given(**block)
+
+
+def _shared_design_block(design: DesignSpec | MimoDesignSpec) -> dict:
+    """precision, check_region and numdiff, the same for a SISO and a MIMO design."""
+    return {"precision": design.precision,
+            "check_region": None if design.check_region is None else
+            {state: list(bounds) for state, bounds in design.check_region.items()},
+            "numdiff": {"cutoff": design.numdiff_cutoff}}
+
+
+def _reference_model_block(model: ReferenceModelSpec) -> dict:
+    return _given(coefficients=_listed(model.coefficients), poles=_pole_texts(model.poles), gain=model.gain)
+
+
+def _tdo_block(tdo: TdoSpec) -> dict:
+    return _given(gains=_listed(tdo.gains), poles=_pole_texts(tdo.poles), alpha=tdo.alpha, delay=tdo.delay)
+
+
+def _pid_block(pid: PidSpec) -> dict:
+    return {"kp": pid.kp, "ki": pid.ki, "kd": pid.kd, "cutoff": pid.cutoff}
+
+
+def _one_or_list(blocks: list[dict]) -> dict | list[dict]:
+    """One block when every output has the same, else the list (one per output)."""
+    return blocks[0] if all(block == blocks[0] for block in blocks) else blocks
 
 
 def simulation_block(simulation: SimulationSpec) -> dict:
@@ -868,14 +1020,30 @@ def simulation_block(simulation: SimulationSpec) -> dict:
 
 
 def reference_block(simulation: SimulationSpec) -> dict:
-    """simulation.reference in the plant file's form: the kind and its own keys (a step's time when not 0)."""
+    """simulation.reference in the plant file's form: the kind and its own keys (a step's time when not 0);
+    a MIMO command's numbers as lists, one per output."""
     kind = simulation.reference_kind
-    keys = {"step": {"value": simulation.reference_value, "time": simulation.reference_time or None},
-            "ramp": {"slope": simulation.reference_slope},
-            "sine": {"amplitude": simulation.reference_amplitude, "frequency": simulation.reference_frequency},
-            "square": {"amplitude": simulation.reference_amplitude, "period": simulation.reference_period},
+    value = {name: list(v) if isinstance(v, tuple) else v
+             for name in REFERENCE_NUMBERS for v in [getattr(simulation, name)]}
+    keys = {"step": {"value": value["reference_value"],
+                     "time": value["reference_time"] if np.any(simulation.reference_time) else None},
+            "ramp": {"slope": value["reference_slope"]},
+            "sine": {"amplitude": value["reference_amplitude"], "frequency": value["reference_frequency"]},
+            "square": {"amplitude": value["reference_amplitude"], "period": value["reference_period"]},
             "samples": {"file": simulation.reference_file}}[kind]
     return _given(kind=kind, **keys)
+
+
+def channel_simulation(simulation: SimulationSpec, i: int) -> SimulationSpec:
+    """Output i's command as a SISO-shaped SimulationSpec: each reference number its i-th entry, the
+    samples' rows (t, r_i). The rest (duration, noise, simulation.plant) is the whole plant's, unchanged.
+    A SISO simulation is its own view of output 0."""
+    if not isinstance(simulation.reference_value, tuple):
+        if i != 0:
+            raise IndexError(f"a single-output simulation has output 0 only, not {i}")
+        return simulation
+    return replace(simulation, **{name: getattr(simulation, name)[i] for name in REFERENCE_NUMBERS},
+                   reference_samples=tuple((row[0], row[1 + i]) for row in simulation.reference_samples))
 
 
 def with_blocks(plant: PlantSpec, design: Mapping | None, simulation: Mapping | None,
@@ -888,12 +1056,12 @@ def with_blocks(plant: PlantSpec, design: Mapping | None, simulation: Mapping | 
     lines = {key: None if moved(key) else line for key, line in plant.lines.items()}
     lines.update(dict.fromkeys(changed))
     rd = _Reader(plant.file, lines)
-    names = tuple(s.name for s in plant.states)
+    names, m = tuple(s.name for s in plant.states), len(plant.inputs)
     budget = [MAX_YAML_NODES]
-    new_design = None if design is None else _design(rd, _plain(design, "design", plant.file, budget, 1), names)
+    new_design = None if design is None else _design(rd, _plain(design, "design", plant.file, budget, 1), names, m)
     new_simulation = None
     if simulation is not None:
-        new_simulation = _simulation(rd, _plain(simulation, "simulation", plant.file, budget, 1), names)
+        new_simulation = _simulation(rd, _plain(simulation, "simulation", plant.file, budget, 1), names, m)
         new_simulation = replace(new_simulation, plant=plant.simulation.plant if plant.simulation else None)
     return replace(plant, design=new_design, simulation=new_simulation, lines=lines,
                    sha256=None if changed else plant.sha256)     # changed: no longer the text read
