@@ -18,7 +18,7 @@ import types
 _EXPORTS = {
     "Analysis": "analysis", "AnalysisLimits": "analysis",
     "Simulation": "api", "analyze": "api", "generate": "api", "load_plant": "api", "plant_from_dict": "api",
-    "simulate": "api", "sweep": "api", "tune": "api", "verify": "api", "with_values": "api",
+    "report": "api", "simulate": "api", "sweep": "api", "tune": "api", "verify": "api", "with_values": "api",
     "CompilerError": "errors", "OutputError": "errors", "PlantError": "errors", "TemplateError": "errors",
     "Limits": "expr", "Generation": "pipeline", "plot_result": "simulate", "write_csv": "simulate",
     "PlantSpec": "spec", "SweepResult": "sweep", "PidOptions": "tune", "PidTuning": "tune", "TuneOptions": "tune", "Tuning": "tune",
@@ -49,7 +49,7 @@ def __dir__() -> list[str]:
 
 class _Package(types.ModuleType):
     """The package. Loading a submodule sets the package's attribute of that name; where an API function
-    has the name (simulate, verify, tune, sweep), the function stays: toolchain.simulate(plant) after any
+    has the name (simulate, verify, tune, sweep, report), the function stays: toolchain.simulate(plant) after any
     `import toolchain.simulate` (the modules stay in sys.modules: from toolchain.simulate import ...)."""
 
     def __setattr__(self, name: str, value) -> None:
@@ -72,6 +72,7 @@ def _version() -> str:
 
 __all__ = [
     "load_plant", "plant_from_dict", "with_values", "analyze", "generate", "simulate", "verify", "tune", "sweep",
+    "report",
     "plot_result", "write_csv",
     "PlantSpec", "Analysis", "Generation", "Simulation", "Verification", "Tuning", "PidTuning", "SweepResult",
     "TuneOptions", "PidOptions",

@@ -260,12 +260,10 @@ def sweep(plant: PlantSpec, *, runs: int, parameters: Mapping[str, tuple[float, 
     >>> result.runs, int(result.diverged.sum()), sorted(result.to_json()["worst"]["parameters"])
     (16, 0, ['m'])
     """
-    from .sweep import ParameterRange as Range, run_sweep, sweep_job
+    from .sweep import run_sweep, sweep_job
     plant = with_values(plant, **values)
-    ranges = [Range(name, *map(float, span)) for name, span in parameters.items()] \
-        if isinstance(parameters, Mapping) else list(parameters)
     design = design_for(plant, _analysis_for(plant, analysis, limits), force=True)
-    return run_sweep(sweep_job(plant, design, runs, ranges, seed, noise), workers, scheduler, progress)
+    return run_sweep(sweep_job(plant, design, runs, _ranges(parameters), seed, noise), workers, scheduler, progress)
 
 
 def simulate_worst(result: SweepResult, analysis: Analysis | None = None) -> Simulation:
@@ -273,6 +271,36 @@ def simulate_worst(result: SweepResult, analysis: Analysis | None = None) -> Sim
     worst = result.worst
     noise = {"noise_amplitude": result.noise_amplitude, "noise_seed": int(result.noise_seeds[worst])}
     return simulate(result.plant, plant_parameters=result.worst_parameters(), analysis=analysis, **noise)
+
+
+def report(plant: PlantSpec, path: str | Path | None = None, *, sweep_runs: int = 0,
+           sweep_parameters: Mapping[str, tuple[float, float]] | Sequence[ParameterRange] = (), sweep_seed: int = 0,
+           sweep_noise: float | None = None, workers: int | None = None, scheduler: str | None = None,
+           analysis: Analysis | None = None, limits: AnalysisLimits = AnalysisLimits(), max_steps: int = MAX_STEPS,
+           **values: Any):
+    """The design report (what `iol-gen report` writes): one self-contained HTML page, written atomically to
+    `path` when given; returns the Report (`.html`, `.sections`, `.missing`, `.failures`).
+
+    The analysis, the design and its checks (a design that fails them is reported, its failures first), one
+    closed-loop run per controller the plant file defines, the generated code and the provenance; with
+    `sweep_runs` > 0 also the envelope of a sweep over `sweep_parameters` (as `sweep`). A plant without a
+    design block gets the analysis and says what is missing. Keywords change design and simulation values.
+
+    >>> page = report(plant_from_dict(EXAMPLE_PLANT), duration=0.5)
+    >>> page.sections
+    ('plant', 'analysis', 'design', 'checks', 'simulation', 'code', 'provenance')
+    >>> page.failures, page.html.startswith("<!DOCTYPE html>")
+    ((), True)
+    """
+    from .design_report import SweepRequest, make_report
+    plant = with_values(plant, **values)
+    analysis = _analysis_for(plant, analysis, limits)
+    sweep = SweepRequest(sweep_runs, tuple(_ranges(sweep_parameters)), sweep_seed, sweep_noise, workers,
+                         scheduler) if sweep_runs else None
+    page = make_report(plant, analysis, sweep, max_steps, path)
+    if path is not None:
+        page.write(path)
+    return page
 
 
 def verify(plant: PlantSpec, *, generated: str | Path | None = None, compiler: str | None = None,
@@ -325,6 +353,13 @@ def tune(source: PlantSpec | str | Path | Mapping[str, Any], *, controller: str 
     return search(read, options=options or (PidOptions() if controller == "pid" else TuneOptions()),
                   analysis=None if analysis is None else _analysis_for(read.plant, analysis, limits),
                   analysis_limits=limits, progress=progress)
+
+
+def _ranges(parameters: Mapping[str, tuple[float, float]] | Sequence[ParameterRange]) -> list[ParameterRange]:
+    """The sweep's ranges, from name -> (low, high) or as given."""
+    if isinstance(parameters, Mapping):
+        return [ParameterRange(name, *map(float, span)) for name, span in parameters.items()]
+    return list(parameters)
 
 
 def _analysis_for(plant: PlantSpec, analysis: Analysis | None, limits: AnalysisLimits) -> Analysis:

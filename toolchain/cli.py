@@ -235,6 +235,28 @@ def _parser() -> argparse.ArgumentParser:
     swp.add_argument("--plot", type=Path, metavar="FILE.png",
                      help="plot the envelopes of y, y - y_m and u over the runs, with the worst run (PNG)")
     _add_limits(swp)
+    rep = commands.add_parser(
+        "report", help="the design report: one self-contained HTML page (equations, checks, responses, code)",
+        description="Write the design report of the plant to FILE.html, in the order a reviewer reads: the plant as\n"
+                    "equations, the analysis, the design and its discrete law, the checks with their figures and what\n"
+                    "each covers, the simulated responses, the sweep envelope (with --sweep-runs), the generated\n"
+                    "code and the provenance. A design that fails its checks is reported anyway, its failures\n"
+                    "first; a plant without a design block gets the analysis. The page fetches nothing and needs no\n"
+                    "script: open it in any browser, or print it to PDF (docs/report.md).",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="examples:\n  iol-gen report plants/third_order.yaml -o third_order.html\n"
+               "  iol-gen report plants/pneumatic_servo.yaml -o servo.html --sweep-runs 200 --sweep-param M=0.4:1.2")
+    rep.add_argument("plant", metavar="PLANT.yaml")
+    rep.add_argument("-o", "--output", metavar="FILE.html", type=Path, required=True,
+                     help="the page to write (replaced atomically)")
+    rep.add_argument("--sweep-runs", type=_count, metavar="N", help="show the envelope of a sweep of N runs (as iol-gen sweep)")
+    rep.add_argument("--sweep-param", action="append", type=_range, default=[], metavar="NAME=LOW:HIGH",
+                     help="a parameter of the sweep's simulated plant, uniform in [LOW, HIGH]; repeatable")
+    rep.add_argument("--sweep-seed", type=_seed, default=0, metavar="S", help="seed of the sweep's draws (default %(default)s)")
+    rep.add_argument("--sweep-noise", type=_noise, metavar="A", help="the sweep's measurement noise amplitude")
+    rep.add_argument("--workers", type=_count, metavar="W", help="the sweep's local processes (default: one per core)")
+    _add_limits(rep)
+    _add_steps(rep)
     fw = commands.add_parser(
         "firmware", help="per plant, a folder for a firmware project: NAME.h, NAME.c and an example main.c",
         description="For every plant file with a design block (default: plants/*.yaml), OUTDIR/NAME/ holds "
@@ -540,6 +562,26 @@ def _progress_bar(label: str, width: int = 30) -> Callable[[int, int], None]:
     return report
 
 
+def _report(args: argparse.Namespace) -> int:
+    check_not_input(args.output, [args.plant], "--output")
+    if args.sweep_runs is None and (args.sweep_param or args.sweep_noise is not None):
+        raise PlantError("--sweep-param and --sweep-noise describe a sweep; give --sweep-runs N too", args.plant,
+                         "--sweep-runs")
+    plant, analysis = _load(args)
+    try:
+        page = api.report(plant, args.output, sweep_runs=args.sweep_runs or 0, sweep_parameters=args.sweep_param,
+                          sweep_seed=args.sweep_seed, sweep_noise=args.sweep_noise, workers=args.workers,
+                          analysis=analysis, max_steps=args.max_steps)
+    except OutputError as exc:
+        raise exc.located("", "--output") from None
+    print(f"wrote {args.output}")
+    if page.failures:
+        print(f"  the design fails {len(page.failures)} check{'s' if len(page.failures) > 1 else ''} (shown first)")
+    for item in page.missing:
+        print(f"  not in the report: {item}")
+    return 0
+
+
 def _firmware(args: argparse.Namespace) -> int:
     if args.plants is None and not Path("plants").is_dir():
         raise PlantError("no plants/ folder here: run from the repository, or name the files with --plants",
@@ -551,7 +593,7 @@ def _firmware(args: argparse.Namespace) -> int:
 
 
 HANDLERS = {"run": _run, "analyze": _analyze, "generate": _generate, "simulate": _simulate, "verify": _verify,
-            "firmware": _firmware, "tune": _tune, "sweep": _sweep}
+            "firmware": _firmware, "tune": _tune, "sweep": _sweep, "report": _report}
 
 
 class Terminated(BaseException):

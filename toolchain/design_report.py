@@ -1,0 +1,892 @@
+"""The design report (`iol-gen report PLANT.yaml -o report.html`): one self-contained HTML page for a reviewer.
+
+In the order a reviewer reads: the plant as equations, the analysis (normal form, zero dynamics), the design
+numbers and the discrete law, the checks with their figures and what each covers, the simulated responses, the
+sweep envelope (when asked for), the generated code and the provenance (file, SHA-256, version, the commands
+that reproduce every number). Equations are MathML printed by SymPy, figures inline SVG from matplotlib, the
+style sheet inline: the page fetches nothing and needs no script (docs/report.md).
+
+Everything is computed once: the analysis, the generation (design and checks, with force semantics: a design
+that fails its checks is reported, its failures first), one run per controller, the sweep.
+"""
+from __future__ import annotations
+
+import html.entities
+import io
+import math
+import re
+import shlex
+import shutil
+import subprocess
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterable, Mapping, Sequence
+
+import jinja2
+import numpy as np
+import sympy as sp
+from markupsafe import Markup, escape
+from sympy.printing.mathml import mathml
+
+from .analysis import READABLE_TREE_SIZE, Analysis
+from .design import NOT_COVERED, RATIO_SCAN, Design, code_constants, integrator_chain, loop_spectrum, sampled_loop
+from .firmware import CORTEX_M4F_FLAGS, STRICT_FLAGS
+from .loop import plant_linearization
+from .output import write_file
+from .pipeline import Generation, generate
+from .region import region_text
+from .render import BUILT_IN
+from .report import readable
+from .simulate import MAX_STEPS, SimulationResult, simulate
+from .spec import PlantSpec
+from .sweep import ParameterRange, SweepResult, run_sweep, sweep_job
+
+TEMPLATE = ("report", "report.html.jinja")   # under templates/ (the package toolchain.templates)
+SPECTRUM_POINTS = 200          # b/b_hat values of the spectral-radius figure (log-spaced over RATIO_SCAN)
+PLOT_POINTS = 1500             # a trace longer than this is thinned to its extremes per bucket for the figure
+WRAP_CHARS = 72                # a sum longer than this (in SymPy text) is written over several rows
+SHARED_OPS = 40                # expressions of more operations than this get shared subexpressions (sympy.cse)
+MAX_DEFINITIONS = 300          # more shared subexpressions than this are not printed (the JSON has them)
+MAX_EIGENVALUE_PANELS = 4      # sampled loops whose eigenvalues are drawn
+M4F_SECONDS = 60               # the cross compiler's time for one file
+XML_ENTITIES = {"amp", "lt", "gt", "quot", "apos"}
+SECTIONS = (("plant", "The plant"), ("analysis", "Analysis"), ("design", "Design"), ("checks", "Checks"),
+            ("simulation", "Simulated responses"), ("sweep", "Sweep"), ("code", "Generated code"),
+            ("provenance", "Provenance"))
+
+
+@dataclass(frozen=True)
+class SweepRequest:
+    """A sweep to show: `runs` closed loops with the simulated plant's parameters drawn from `parameters`."""
+    runs: int
+    parameters: tuple[ParameterRange, ...]
+    seed: int = 0
+    noise: float | None = None
+    workers: int | None = None
+    scheduler: str | None = None
+
+
+@dataclass(frozen=True)
+class Report:
+    """The page and what it holds: `sections` (anchors, in order), what is `missing` and why, the `failures`."""
+    plant: PlantSpec
+    html: str
+    sections: tuple[str, ...]
+    missing: tuple[str, ...]
+    failures: tuple[str, ...]
+
+    def write(self, path: str | Path) -> None:
+        """Write the page to `path` atomically (a temporary sibling, then renamed)."""
+        write_file(self.html, path)
+
+
+def make_report(plant: PlantSpec, analysis: Analysis, sweep: SweepRequest | None = None,
+                max_steps: int = MAX_STEPS, output: str | Path | None = None,
+                progress: Callable[[str], None] | None = None) -> Report:
+    """The report of `plant` and its `analysis`, the sweep shown when asked for. `output`: where the page goes
+    (the provenance's report command names it); `progress(stage)` before each long stage."""
+    say = progress or (lambda stage: None)
+    missing: list[str] = []
+    context: dict = {"plant": plant_context(plant), "analysis": analysis_context(analysis)}
+    generation = _generation(plant, analysis, missing)
+    runs: list[SimulationResult] = []
+    swept = None
+    if generation is not None:
+        design = generation.design
+        say("checks")
+        context["design"] = design_context(plant, design)
+        context["checks"] = checks_context(plant, design)
+        if plant.simulation is None:
+            missing.append("Simulated responses: the plant file has no simulation block (duration, reference), so "
+                           "nothing was simulated; add one to see the closed loop.")
+        else:
+            for controller in controllers(plant):
+                say(f"simulating ({controller})")
+                runs.append(simulate(plant, design, controller, max_steps=max_steps))
+            context["simulation"] = simulation_context(analysis, runs)
+        if sweep is not None and plant.simulation is not None:
+            say("sweeping")
+            swept = run_sweep(sweep_job(plant, design, sweep.runs, sweep.parameters, sweep.seed, sweep.noise),
+                              sweep.workers, sweep.scheduler)
+            context["sweep"] = sweep_context(swept, runs[0])
+        elif sweep is None:
+            missing.append("Sweep: not run (give --sweep-runs N and --sweep-param NAME=LOW:HIGH to show the "
+                           "envelope of N runs over the plant's parameters).")
+        say("code")
+        context["code"] = code_context(generation)
+    context["provenance"] = provenance_context(plant, generation, runs, swept, sweep,
+                                               report_command(plant, output, sweep, max_steps))
+    sections = tuple((key, title) for key, title in SECTIONS if key in context)
+    failures = generation.design.checks.failures if generation is not None else ()
+    page = _render(title=f"{plant.name}: design report", name=plant.name, sections=sections, missing=missing,
+                   failures=failures, warnings=_all_warnings(analysis, generation), **context)
+    return Report(plant, page, tuple(key for key, _ in sections), tuple(missing), tuple(failures))
+
+
+def _generation(plant: PlantSpec, analysis: Analysis, missing: list[str]) -> Generation | None:
+    """The generation with force semantics, or None (and why in `missing`) where there is no design to show."""
+    absent = ("Design, checks, simulated responses and generated code: ")
+    if plant.design is None:
+        missing.append(absent + "the plant file has no design block (sample_time, reference_model, tdc, tdo); "
+                                "add one to have the controller designed, checked and generated.")
+        return None
+    if analysis.relative_degree is None:
+        missing.append(absent + "the input never reaches the output (no relative degree), so no controller "
+                                "can be designed.")
+        return None
+    return generate(plant, analysis, force=True)
+
+
+def _all_warnings(analysis: Analysis, generation: Generation | None) -> list[str]:
+    checks = generation.design.checks.warnings if generation is not None else ()
+    return [*analysis.warnings, *checks]
+
+
+def controllers(plant: PlantSpec) -> list[str]:
+    """tdo, and the comparison controllers the plant file defines (design.numdiff, design.pid)."""
+    listed = ["tdo"]
+    if plant.lines.get("design.numdiff") is not None or "design.numdiff" in plant.lines:
+        listed.append("numdiff")
+    if plant.design.pid is not None:
+        listed.append("pid")
+    return listed
+
+
+# ---------------------------------------------------------------- MathML
+
+def math_markup(expr: sp.Expr) -> str:
+    """An expression in presentation MathML (without the <math> element), named entities as numbers."""
+    return _numeric_entities(mathml(expr, printer="presentation"))
+
+
+def _numeric_entities(text: str) -> str:
+    def number(match: re.Match) -> str:
+        name = match.group(1)
+        if name in XML_ENTITIES:
+            return match.group(0)
+        return "".join(f"&#x{ord(c):X};" for c in html.entities.html5[f"{name};"])
+    return re.sub(r"&([A-Za-z][A-Za-z0-9]*);", number, text)
+
+
+def mi(name: str) -> str:
+    return f"<mi>{escape(name)}</mi>"
+
+
+def mo(symbol: str) -> str:
+    return f"<mo>{escape(symbol)}</mo>"
+
+
+def mn(value: float | int | str) -> str:
+    return f"<mn>{escape(value if isinstance(value, str) else number_text(value))}</mn>"
+
+
+def mrow(*parts: str) -> str:
+    return "<mrow>" + "".join(parts) + "</mrow>"
+
+
+def msub(base: str, sub: str) -> str:
+    return f"<msub>{base}{sub}</msub>"
+
+
+def dotted(symbol: sp.Symbol) -> str:
+    """x' written with a dot over it."""
+    return f'<mover accent="true">{math_markup(symbol)}<mo>&#x2D9;</mo></mover>'
+
+
+def derivative(base: str, order: int) -> str:
+    """y, y', y'', y^(3) ... of the MathML `base`."""
+    if order == 0:
+        return base
+    if order <= 3:
+        return f"<msup>{base}<mo>{'′' * order}</mo></msup>"
+    return f"<msup>{base}{mrow(mo('('), mn(order), mo(')'))}</msup>"
+
+
+def terms(expr: sp.Expr) -> list[tuple[bool, str, int]]:
+    """(negative, MathML of |term|, width in characters) of each term of a sum (one term otherwise)."""
+    parts = expr.as_ordered_terms() if isinstance(expr, sp.Add) else [expr]
+    out = []
+    for term in parts:
+        negative = bool(term.could_extract_minus_sign())
+        shown = -term if negative else term
+        out.append((negative, math_markup(shown), len(str(shown))))
+    return out
+
+
+def equation_rows(lhs: str, rhs: Sequence[tuple[bool, str, int]] | sp.Expr, label: str = "") -> list[str]:
+    """The mtr rows of `lhs = rhs`, a long sum broken after WRAP_CHARS characters, the label in the last column."""
+    parts = terms(rhs) if isinstance(rhs, sp.Basic) else list(rhs)
+    lines: list[list[tuple[bool, str, int]]] = [[]]
+    width = 0
+    for part in parts:
+        if lines[-1] and width + part[2] > WRAP_CHARS:
+            lines.append([])
+            width = 0
+        lines[-1].append(part)
+        width += part[2] + 3
+    rows = []
+    for i, line in enumerate(lines):
+        text = "".join((mo("−") if negative else (mo("+") if j or i else "")) + shown
+                       for j, (negative, shown, _) in enumerate(line))
+        rows.append("<mtr>" + f"<mtd>{lhs if i == 0 else ''}</mtd><mtd>{mo('=') if i == 0 else ''}</mtd>"
+                    f"<mtd>{mrow(text)}</mtd><mtd>{mtext(label) if i == len(lines) - 1 and label else ''}</mtd></mtr>")
+    return rows
+
+
+def mtext(text: str) -> str:
+    return f"<mtext>{escape(text)}</mtext>"
+
+
+def math_block(rows: Iterable[str], label: str) -> Markup:
+    """A block of aligned equations (an mtable of rows from equation_rows)."""
+    return Markup(f'<math display="block" aria-label="{escape(label)}"><mtable class="equations">'
+                  + "".join(rows) + "</mtable></math>")
+
+
+def inline_math(content: str) -> Markup:
+    return Markup(f"<math>{content}</math>")
+
+
+def number_text(value: float | int) -> str:
+    """A number for people: 6 significant digits; nan and inf spelt out."""
+    if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
+        return str(int(value))
+    value = float(value)
+    if math.isnan(value):
+        return "not defined"
+    if math.isinf(value):
+        return "infinite" if value > 0 else "minus infinite"
+    return f"{value:.6g}"
+
+
+def complex_text(value: complex) -> str:
+    if abs(value.imag) <= 1e-12 * max(1.0, abs(value)):
+        return number_text(value.real)
+    return f"{value.real:.6g} {'+' if value.imag >= 0 else '-'} {abs(value.imag):.6g}j"
+
+
+# ---------------------------------------------------------------- expressions people read
+
+@dataclass(frozen=True)
+class Readable:
+    """Expressions to print: `definitions` (tau_k = ...) shared by `expressions`, or none."""
+    definitions: tuple[tuple[sp.Symbol, sp.Expr], ...]
+    expressions: tuple[sp.Expr, ...]
+    omitted: int = 0           # definitions too many to print (then the expressions are not printed either)
+
+
+def readable_expressions(graph, roots: Sequence[int]) -> Readable:
+    """SymPy expressions of DAG nodes: written out where small, with shared subexpressions where large."""
+    if all(graph.tree_size(node) <= READABLE_TREE_SIZE for node in roots):
+        expressions = [readable(graph.to_sympy(node)) for node in roots]
+        if sum(sp.count_ops(e) for e in expressions) <= SHARED_OPS:
+            return Readable((), tuple(expressions))
+        definitions, reduced = sp.cse(expressions, symbols=sp.numbered_symbols("tau", start=1))
+        return Readable(tuple(definitions), tuple(reduced))
+    return _shared_nodes(graph, roots)
+
+
+def _shared_nodes(graph, roots: Sequence[int]) -> Readable:
+    """Each DAG node used more than once named tau_k once (topological order): linear in the DAG's size."""
+    order = graph.reachable(roots)
+    uses: dict[int, int] = {}
+    for n in order:
+        if graph.kind[n] not in ("sym", "const"):
+            for a in graph.args[n]:
+                uses[a] = uses.get(a, 0) + 1
+    shared = [n for n in order if uses.get(n, 0) > 1 and graph.kind[n] not in ("sym", "const")]
+    if len(shared) > MAX_DEFINITIONS:
+        return Readable((), (), omitted=len(shared))
+    names = dict(zip(shared, sp.numbered_symbols("tau", start=1)))
+    built: dict[int, sp.Expr] = {}
+    definitions = []
+    for n in order:
+        kind, args = graph.kind[n], graph.args[n]
+        if kind in ("sym", "const"):
+            built[n] = args[0]
+            continue
+        operands = [names.get(a, built[a]) for a in args]
+        built[n] = (sp.Add(*operands) if kind == "add" else sp.Mul(*operands) if kind == "mul" else
+                    sp.Pow(*operands) if kind == "pow" else graph_function(kind)(*operands))
+        if n in names:
+            definitions.append((names[n], built[n]))
+    return Readable(tuple(definitions), tuple(names.get(r, built[r]) for r in roots))
+
+
+def graph_function(kind: str):
+    from .dag import _SYMPY_FUNCTION
+    return _SYMPY_FUNCTION[kind]
+
+
+def definition_rows(readable_: Readable) -> list[str]:
+    return [row for symbol, expr in readable_.definitions for row in equation_rows(math_markup(symbol), expr)]
+
+
+# ---------------------------------------------------------------- the plant
+
+def plant_context(plant: PlantSpec) -> dict:
+    u = plant.inputs
+    rows = []
+    for i, x in enumerate(plant.states):
+        parts = terms(plant.f[i]) if plant.f[i] != 0 else []
+        for j, column in enumerate(plant.g_columns or (plant.g,)):
+            gain = column[i]
+            if gain == 0:
+                continue
+            negative = bool(gain.could_extract_minus_sign())
+            magnitude = -gain if negative else gain
+            factor = "" if magnitude == 1 else (mrow(mo("("), math_markup(magnitude), mo(")"))
+                                                if isinstance(magnitude, sp.Add) else math_markup(magnitude))
+            parts.append((negative, mrow(factor, mo("⁢") if factor else "", math_markup(u[j])),
+                          len(str(magnitude)) + 2))
+        rows += equation_rows(dotted(x), parts or [(False, mn(0), 1)])
+    for name, h in zip(plant.outputs, plant.h):
+        rows += equation_rows(mi(name), h)
+    operating = ", ".join(f"{x} = {number_text(plant.operating_point[x])}" for x in plant.states)
+    simulated = plant.simulation.plant if plant.simulation is not None else None
+    true_rows = []
+    if simulated is not None and simulated.f:
+        for x, f in zip(plant.states, simulated.f):
+            true_rows += equation_rows(dotted(x), f)
+    return {
+        "name": plant.name, "file": plant.file, "description": plant.description,
+        "states": [str(x) for x in plant.states], "inputs": [str(x) for x in plant.inputs],
+        "outputs": list(plant.outputs),
+        "equations": math_block(rows, "the plant equations"),
+        "parameters": [(inline_math(math_markup(p)), number_text(v)) for p, v in plant.parameters.items()],
+        "operating_point": [(inline_math(math_markup(x)), number_text(plant.operating_point[x])) for x in plant.states],
+        "operating_text": operating,
+        "simulated": None if simulated is None else {
+            "equations": math_block(true_rows, "the simulated plant") if true_rows else None,
+            "parameters": [(inline_math(math_markup(p)), number_text(v)) for p, v in simulated.parameters.items()],
+            "input_limits": simulated.input_limits, "quantization": simulated.quantization,
+            "end_stops": [f"{stop.state} in [{stop.low:g}, {stop.high:g}]" for stop in simulated.end_stops]},
+    }
+
+
+# ---------------------------------------------------------------- the analysis
+
+def analysis_context(analysis: Analysis) -> dict:
+    plant = analysis.plant
+    r = analysis.relative_degree
+    n = len(plant.states)
+    out: dict = {"relative_degree": r, "n": n, "well_defined": analysis.well_defined,
+                 "b_at_operating_point": None if analysis.b_at_operating_point is None
+                 else number_text(analysis.b_at_operating_point),
+                 "warnings": list(analysis.warnings), "not_found": [f"{key}: not found within {budget}"
+                                                                    for key, budget in analysis.not_found_within],
+                 "omitted": 0, "max_definitions": MAX_DEFINITIONS, "definitions": None, "normal_form": None,
+                 "chain": None, "internal": None, "internal_source": analysis.internal_coordinates_source,
+                 "zero_dynamics": None, "zero_output": None, "eigenvalues": [], "classification": None}
+    if r is None:
+        return out
+    y = plant.outputs[0]
+    roots = [*analysis.output_derivatives, analysis.a, analysis.b]
+    shown = readable_expressions(analysis.graph, roots)
+    out["omitted"] = shown.omitted
+    if not shown.omitted:
+        *z, a, b = shown.expressions
+        rows = definition_rows(shown)
+        out["definitions"] = math_block(rows, "shared subexpressions") if rows else None
+        normal = [row for k, zk in enumerate(z) for row in
+                  equation_rows(msub(mi("z"), mn(k + 1)), zk, f"{y}" + "'" * k if k < 4 else f"{y}^({k})")]
+        normal += equation_rows(mi("a") + mrow(mo("("), mi("x"), mo(")")), a, "(6)")
+        normal += equation_rows(mi("b") + mrow(mo("("), mi("x"), mo(")")), b, "(6)")
+        out["normal_form"] = math_block(normal, "normal form")
+    chain = [row for k in range(r - 1) for row in
+             equation_rows(f'<mover accent="true">{msub(mi("z"), mn(k + 1))}<mo>&#x2D9;</mo></mover>',
+                           [(False, msub(mi("z"), mn(k + 2)), 2)])]
+    chain += equation_rows(f'<mover accent="true">{msub(mi("z"), mn(r))}<mo>&#x2D9;</mo></mover>',
+                           [(False, derivative(mi(y), r), 2)])
+    chain += equation_rows(derivative(mi(y), r), [(False, mrow(mi("a"), mo("("), mi("x"), mo(")")), 4),
+                                              (False, mrow(mi("b"), mo("("), mi("x"), mo(")"), mo("⁢"),
+                                                           math_markup(plant.inputs[0])), 6)], "(2), (6)")
+    out["chain"] = math_block(chain, "the external dynamics")
+    if analysis.internal_coordinates is not None:
+        rows = [row for j, eta in enumerate(analysis.internal_coordinates)
+                for row in equation_rows(msub(mi("η"), mn(j + 1)), eta)]
+        if analysis.jacobian_det is not None:
+            rows += equation_rows(mtext("det ∂(z, η)/∂x"), analysis.jacobian_det)
+        out["internal"] = math_block(rows, "internal coordinates")
+    zd = analysis.zero_dynamics
+    if zd is not None and r < n:
+        if zd.equations is not None:
+            rows = [row for j, e in enumerate(zd.equations)
+                    for row in equation_rows(dotted(sp.Symbol(f"eta{j + 1}")), e)]
+            out["zero_dynamics"] = math_block(rows, "zero dynamics")
+        out["zero_output"] = number_text(zd.output_value_nominal)
+        out["eigenvalues"] = [complex_text(v) for v in zd.eigenvalues]
+        out["classification"] = zd.classification.replace("_", " ")
+    return out
+
+
+# ---------------------------------------------------------------- the design
+
+def design_context(plant: PlantSpec, design: Design) -> dict:
+    spec = plant.design
+    r = design.relative_degree
+    reference_poles = np.roots([1.0, *(-a for a in reversed(design.reference_coefficients))])
+    observer_poles = np.roots([1.0, *(-k for k in design.tdo_gains)])
+    numbers = [
+        ("sample time Ts", f"{design.sample_time:g} s", "design.sample_time"),
+        ("reference model a_m1 ... a_mr", ", ".join(map(number_text, design.reference_coefficients)),
+         "design.reference_model"),
+        ("reference model poles", ", ".join(map(complex_text, sorted(reference_poles, key=lambda p: (p.real, p.imag)))),
+         "design.reference_model"),
+        ("reference model gain b_m", number_text(design.reference_gain), "design.reference_model.gain"),
+        ("b_hat", number_text(design.b_hat), "design.tdc.b_hat"),
+        ("TDC delay L", _delay_text(design.tdc_delay_samples, design.sample_time, "d"),
+         "design.tdc.delay"),
+        ("observer gains K_1 ... K_r", ", ".join(map(number_text, design.tdo_gains)), "design.tdo"),
+        ("observer poles", ", ".join(map(complex_text, sorted(observer_poles, key=lambda p: (p.real, p.imag)))),
+         "design.tdo"),
+        ("alpha", number_text(design.alpha), "design.tdo.alpha"),
+        ("TDO delay L*", _delay_text(design.tdo_delay_samples, design.sample_time, "ds"), "design.tdo.delay"),
+        ("input limits", "none" if design.input_limits is None else
+         f"[{number_text(design.input_limits[0])}, {number_text(design.input_limits[1])}]", "design.input_limits"),
+        ("precision", design.precision, "design.precision"),
+        ("check region", "default" if spec.check_region is None else region_text(spec.check_region),
+         "design.check_region"),
+        ("numerical differentiation cutoff", f"{spec.numdiff_cutoff:g} rad/s", "design.numdiff.cutoff"),
+    ]
+    if spec.pid is not None:
+        numbers.append(("PID kp, ki, kd; derivative cutoff",
+                        f"{spec.pid.kp:g}, {spec.pid.ki:g}, {spec.pid.kd:g}; {spec.pid.cutoff:g} rad/s", "design.pid"))
+    return {"numbers": numbers, "constants": [(name, meaning, number_text(value), key)
+                                               for name, meaning, value, key in code_constants(design)],
+            "law": math_block(law_rows(design, plant), "the discrete law"), "r": r,
+            "reference_model": math_block(reference_rows(design, plant), "the reference model")}
+
+
+def _delay_text(samples: int, sample_time: float, name: str) -> str:
+    return f"{samples * sample_time:g} s = {name} = {samples} sample{'s' if samples > 1 else ''}"
+
+
+def _zhat(i: int | str, k: str = "k") -> str:
+    return msub('<mover accent="true"><mi>z</mi><mo>^</mo></mover>', mrow(mn(i) if isinstance(i, int) else mi(i),
+                                                                             mo(","), mi(k)))
+
+
+def _signal(name: str, index: str) -> str:
+    return msub(mi(name), mrow(*[mi(c) if c.isalpha() else mo(c) if c in "+-" else mn(c) for c in index.split()]))
+
+
+def law_rows(design: Design, plant: PlantSpec) -> list[str]:
+    """The discrete law of docs/algorithm.md for this r, with the paper's equation numbers (29), (30)."""
+    r = design.relative_degree
+    b_hat = '<mover accent="true"><mi>b</mi><mo>^</mo></mover>'
+    e, y = _signal("e", "k"), _signal("y", "k")
+    rows = equation_rows(e, [(False, _zhat(1), 4), (True, y, 2)], "observer error")
+    model = "".join((mo("+") if i else "") + mrow(msub(mi("a"), mrow(mi("m"), mn(i + 1))), mo("⁢"), _zhat(i + 1))
+                    for i in range(r))
+    correction = mrow(mfrac(mn(1), b_hat), mo("⁢"),
+                      mrow(mo("("), mo("−"), _signal("w", "k - d"), mo("+"), model, mo("+"),
+                           msub(mi("b"), mi("m")), mo("⁢"), _signal("r", "k"), mo(")")))
+    rows += equation_rows(_signal("u", "k"), [(False, _signal("u", "k - d"), 4), (False, correction, 40)], "(30)")
+    if design.input_limits is not None:
+        rows += equation_rows(_signal("u", "k"), [(False, mrow(mi("clip"), mo("("), _signal("u", "k"), mo(","),
+                                                               mn(design.input_limits[0]), mo(","),
+                                                               mn(design.input_limits[1]), mo(")")), 20)],
+                              "input_limits")
+    bracket = mrow(mo("("), _signal("w", "k - ds"), mo("−"), b_hat, mo("⁢"), _signal("u", "k - ds"),
+                   mo("+"), b_hat, mo("⁢"), _signal("u", "k"), mo(")"))
+    rows += equation_rows(_signal("w", "k"), [(False, mrow(mi("α"), mo("⁢"), bracket), 30),
+                                              (False, mrow(msub(mi("K"), mn(r)), mo("⁢"), e), 4)], "(29)")
+    ts = msub(mi("T"), mi("s"))
+    for i in range(1, r):
+        rows += equation_rows(_zhat(i, "k+1"), [(False, _zhat(i), 4), (False, mrow(ts, mo("⁢"), mo("("), _zhat(i + 1),
+                                                                              mo("+"), msub(mi("K"), mn(i)),
+                                                                              mo("⁢"), e, mo(")")), 20)], "(29)")
+    rows += equation_rows(_zhat(r, "k+1"), [(False, _zhat(r), 4), (False, mrow(ts, mo("⁢"), _signal("w", "k")), 6)],
+                          "(29)")
+    return rows
+
+
+def mfrac(top: str, bottom: str) -> str:
+    return f"<mfrac>{top}{bottom}</mfrac>"
+
+
+def reference_rows(design: Design, plant: PlantSpec) -> list[str]:
+    """y_m^(r) = sum_i a_mi y_m^(i-1) + b_m r with the design's numbers, (7)-(8)."""
+    name = msub(mi(plant.outputs[0]), mi("m"))
+    parts = [(a < 0, mrow(mn(abs(a)), mo("⁢"), derivative(name, i)), 8)
+             for i, a in enumerate(design.reference_coefficients) if a != 0]
+    parts.append((design.reference_gain < 0, mrow(mn(abs(design.reference_gain)), mo("⁢"), mi("r")), 8))
+    return equation_rows(derivative(name, design.relative_degree), parts, "(7), (8)")
+
+
+# ---------------------------------------------------------------- the checks
+
+CHECKS_COVER = {
+    "region": ("b(x)/b_hat over the check region",
+               "how the input gain b(x) varies over the check region, at the points sampled; b(x) finite and of "
+               "one sign there",
+               "a narrow bad spot between the samples; states outside the region; the simulated plant's own b"),
+    "nominal": ("the nominal loop y^(r) = b u",
+                "the sampled law exactly (delay lines, Euler observer, zero-order hold) on the chain of integrators "
+                "for every b/b_hat of the region",
+                "a(x): every dynamic of the plant besides the chain of integrators (check 3 is for that)"),
+    "plant": ("the loop around the plant's linearization",
+              "the plant's own dynamics, small signals around each point (exact for a linear plant)",
+              "input limits, large signals between the points, the simulated plant, other parameter values"),
+    "zero_dynamics": ("the zero dynamics",
+                      "the internal dynamics linearized at the operating point (not non-minimum-phase)",
+                      "their behaviour away from the operating point; inconclusive passes"),
+}
+
+
+def checks_context(plant: PlantSpec, design: Design) -> dict:
+    checks = design.checks
+    nominal = sampled_loop(design, integrator_chain(design))
+    failures = list(checks.failures)
+
+    def status(words: Sequence[str]) -> str:
+        return "failed" if any(any(w in f for w in words) for f in failures) else "passed"
+    region_status = status(["b(x) is not finite", "b(x) vanishes"])
+    nominal_status = status(["b(x)/b_hat ranges over"])
+    plant_status = status(["around the plant's linearization"])
+    verdicts = [
+        (*CHECKS_COVER["region"], region_status,
+         f"b(x)/b_hat in [{number_text(checks.b_ratio_min)}, {number_text(checks.b_ratio_max)}] over "
+         f"{region_text(checks.region)} ({checks.region_source})"),
+        (*CHECKS_COVER["nominal"], nominal_status,
+         "stable for b/b_hat in " + (" and ".join(f"({lo:.4g}, {hi:.4g})" for lo, hi in checks.stable_ratio_intervals)
+                                     or f"no part of [{RATIO_SCAN[0]:g}, {RATIO_SCAN[1]:g}]")
+         + f"; worst spectral radius over the region {number_text(checks.spectral_radius_max)}; at b = b_hat "
+           f"{number_text(checks.spectral_radius_at_b_hat)}"),
+        (*CHECKS_COVER["plant"], plant_status if checks.plant_loops else "not done",
+         "; ".join(f"{loop.label}: spectral radius {number_text(loop.spectral_radius)}, {loop.verdict}"
+                   for loop in checks.plant_loops) or "; ".join(checks.plant_notes)),
+        (*CHECKS_COVER["zero_dynamics"], "failed" if checks.zero_dynamics == "non_minimum_phase" else "passed",
+         checks.zero_dynamics.replace("_", " ")),
+    ]
+    margins = []
+    if checks.b_margin is not None:
+        margins.append(("the nominal loop over the check region", *_margin_texts(checks.b_margin)))
+    margins += [(f"the loop around the plant at the {loop.label}", *_margin_texts(loop.margin))
+                for loop in checks.plant_loops if loop.margin is not None]
+    loops = [(f"nominal, b/b_hat = {q:.4g} ({where})", nominal.matrix(q)) for q, where in
+             ((checks.b_ratio_min, "smallest of the region"), (checks.b_ratio_max, "largest of the region"))
+             if math.isfinite(q)]
+    linearization = plant_linearization(plant, design) if checks.plant_loops else None
+    for point in (linearization.points if linearization else ()):
+        loops.append((f"around the plant at the {point.label}", sampled_loop(design, point.sampled).matrix(1.0)))
+    return {
+        "passed": checks.passed, "failures": failures, "warnings": list(checks.warnings),
+        "verdicts": verdicts, "margins": margins, "margin": number_text(checks.margin),
+        "noise_to_input": number_text(checks.noise_to_input), "input_noise_std": number_text(checks.input_noise_std),
+        "plant_loops": [(loop.label, _point_text(loop.state, loop.input), number_text(loop.spectral_radius),
+                         f"{loop.frequency:.4g}" if math.isfinite(loop.frequency) else "", loop.verdict,
+                         ", ".join(f"({lo:.4g}, {hi:.4g})" for lo, hi in loop.stable_gain_intervals) or "none",
+                         number_text(loop.noise_to_input)) for loop in checks.plant_loops],
+        "plant_notes": list(checks.plant_notes), "not_covered": list(NOT_COVERED),
+        "spectrum_figure": spectral_radius_figure(design, nominal),
+        "eigenvalue_figure": eigenvalue_figure(loops[:MAX_EIGENVALUE_PANELS]),
+        "eigenvalue_panels": len(loops[:MAX_EIGENVALUE_PANELS]), "eigenvalue_loops": len(loops),
+    }
+
+
+def _margin_texts(margin) -> tuple[str, str]:
+    at_least = lambda limited: "at least " if limited else ""
+    return (f"{at_least(margin.down_to_scan_limit)}{margin.down:.4g}", f"{at_least(margin.up_to_scan_limit)}{margin.up:.4g}")
+
+
+def _point_text(state: Mapping[str, float], u: float) -> str:
+    floor = 1e-12 * max(1.0, *(abs(v) for v in state.values()), abs(u))
+    shown = lambda v: f"{v if abs(v) > floor else 0.0:.4g}"
+    return ", ".join(f"{x} = {shown(v)}" for x, v in state.items()) + f"; u = {shown(u)}"
+
+
+# ---------------------------------------------------------------- figures
+
+def svg_figure(figure, key: str, label: str) -> Markup:
+    """A matplotlib figure as inline SVG: no XML prolog or metadata, every id prefixed with `key` (unique)."""
+    import matplotlib
+    buffer = io.StringIO()
+    with matplotlib.rc_context({"svg.fonttype": "none", "svg.hashsalt": key}):
+        figure.savefig(buffer, format="svg", metadata={"Date": None, "Creator": None})
+    text = buffer.getvalue()
+    text = text[text.index("<svg"):]
+    text = re.sub(r"<metadata>.*?</metadata>\s*", "", text, flags=re.DOTALL)
+    text = re.sub(r'\bid="([^"]+)"', lambda m: f'id="{key}-{m[1]}"', text)
+    text = re.sub(r'(href="#|url\(#)([^")]+)', lambda m: f"{m[1]}{key}-{m[2]}", text)
+    text = re.sub(r'<svg ([^>]*?)width="([\d.]+)pt" height="([\d.]+)pt"',
+                  lambda m: f'<svg {m[1]}width="{m[2]}pt" height="{m[3]}pt" role="img" aria-label="{escape(label)}"',
+                  text, count=1)
+    return Markup(text.strip())
+
+
+def _figure(width: float, height: float):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    figure = Figure(figsize=(width, height))
+    FigureCanvasAgg(figure)
+    return figure
+
+
+def thinned(t: np.ndarray, *traces: np.ndarray) -> list[np.ndarray]:
+    """t and traces at most about 2 PLOT_POINTS samples: each bucket's smallest and largest value of the first trace
+    kept (its extremes, so that noise and spikes stay visible), the others at the same samples."""
+    n = len(t)
+    if n <= 2 * PLOT_POINTS:
+        return [t, *traces]
+    bucket = math.ceil(n / PLOT_POINTS)
+    keep = {0, n - 1}
+    for trace in traces:
+        values = np.asarray(trace, dtype=float)
+        for start in range(0, n, bucket):
+            part = values[start:start + bucket]
+            finite = np.where(np.isfinite(part), part, 0.0)
+            keep.update((start + int(np.argmin(finite)), start + int(np.argmax(finite))))
+        break
+    index = np.array(sorted(keep))
+    return [t[index], *(np.asarray(trace)[index] for trace in traces)]
+
+
+def spectral_radius_figure(design: Design, nominal) -> Markup:
+    """The spectral radius of the exact loop on y^(r) = b u against b/b_hat, the check region's range shaded."""
+    checks = design.checks
+    ratios = np.unique(np.concatenate((np.geomspace(*RATIO_SCAN, SPECTRUM_POINTS), [1.0],
+                                       [q for q in (checks.b_ratio_min, checks.b_ratio_max) if math.isfinite(q)],
+                                       [q for interval in checks.stable_ratio_intervals for q in interval])))
+    radius = np.array([loop_spectrum(nominal, q).spectral_radius for q in ratios])
+    figure = _figure(8, 3.6)
+    axis = figure.subplots()
+    for lo, hi in checks.stable_ratio_intervals:
+        axis.axvspan(lo, hi, color="tab:green", alpha=0.12, linewidth=0)
+    if math.isfinite(checks.b_ratio_min):
+        axis.axvspan(checks.b_ratio_min, max(checks.b_ratio_max, checks.b_ratio_min * 1.001), color="tab:orange",
+                     alpha=0.35, linewidth=0, label=f"check region: b/b_hat in [{checks.b_ratio_min:.4g}, "
+                                                    f"{checks.b_ratio_max:.4g}]")
+    axis.plot(ratios, radius, color="tab:blue", label="spectral radius of the exact sampled loop")
+    axis.axhline(1.0, color="tab:red", linewidth=0.9, linestyle="--", label="1 (the unit circle)")
+    axis.axvline(1.0, color="0.4", linewidth=0.8, linestyle=":", label="b = b_hat")
+    axis.plot([], [], color="tab:green", alpha=0.3, linewidth=8, label="stable")
+    axis.set_xscale("log")
+    finite = radius[np.isfinite(radius)]
+    top = min(float(finite.max()) if finite.size else 2.0, 1.5)
+    low = float(finite.min()) if finite.size else 0.0
+    axis.set_ylim(max(0.0, min(low, 1.0) - 0.02), max(top, 1.0) + 0.02)
+    axis.set_xlim(*RATIO_SCAN)
+    axis.set_xlabel("b / b_hat")
+    axis.set_ylabel("spectral radius")
+    axis.grid(True, which="both", alpha=0.25)
+    axis.legend(loc="best", fontsize="small")
+    figure.tight_layout()
+    return svg_figure(figure, "spectrum", "spectral radius of the sampled loop against b/b_hat")
+
+
+def eigenvalue_figure(loops: Sequence[tuple[str, np.ndarray]]) -> Markup | None:
+    """The eigenvalues of each sampled loop against the unit circle."""
+    if not loops:
+        return None
+    figure = _figure(3.3 * len(loops), 3.6)
+    axes = figure.subplots(1, len(loops), squeeze=False)[0]
+    circle = np.exp(1j * np.linspace(0, 2 * math.pi, 361))
+    for axis, (label, matrix) in zip(axes, loops):
+        with np.errstate(all="ignore"):
+            values = np.linalg.eigvals(matrix) if np.all(np.isfinite(matrix)) else np.array([])
+        radius = float(np.max(np.abs(values))) if values.size else math.inf
+        axis.plot(circle.real, circle.imag, color="0.5", linewidth=0.8)
+        outside = np.abs(values) >= 1
+        axis.plot(values.real[~outside], values.imag[~outside], "x", color="tab:blue", markersize=5)
+        axis.plot(values.real[outside], values.imag[outside], "x", color="tab:red", markersize=7)
+        reach = max(1.1, min(radius * 1.05, 3.0)) if math.isfinite(radius) else 1.1
+        axis.set_xlim(-reach, reach)
+        axis.set_ylim(-reach, reach)
+        axis.set_aspect("equal")
+        axis.grid(True, alpha=0.25)
+        axis.set_title(f"{label}\nspectral radius {radius:.6g}", fontsize="small")
+        axis.set_xlabel("Re z")
+    axes[0].set_ylabel("Im z")
+    figure.tight_layout()
+    return svg_figure(figure, "eigenvalues", "eigenvalues of the sampled loops against the unit circle")
+
+
+# ---------------------------------------------------------------- the simulated responses
+
+def simulation_context(analysis: Analysis, runs: Sequence[SimulationResult]) -> dict:
+    plant = analysis.plant
+    first = runs[0]
+    simulation = plant.simulation
+    table = [(run.controller, number_text(run.tracking_rms), number_text(run.tracking_max),
+              number_text(run.final_output), number_text(run.max_abs_input), f"{run.saturated_fraction:.1%}",
+              "diverged" if run.diverged else "settled" if run.settled else "not settled") for run in runs]
+    return {"table": table, "duration": f"{simulation.duration:g}", "samples": first.samples,
+            "reference": simulation.reference_kind, "noise": f"{simulation.noise_kind} {simulation.noise_amplitude:g}",
+            "simulated_plant": simulation.plant is not None,
+            "start": f"y0 = {first.start_output:.6g}, u0 = {first.start_input:.6g}" +
+                     (f" ({first.start_note})" if first.start_note else ""),
+            "figure": response_figure(analysis, runs)}
+
+
+def true_derivatives(analysis: Analysis, run: SimulationResult) -> np.ndarray:
+    """y, y', ..., y^(r) of the design model at the simulated states and inputs (nominal parameters)."""
+    plant = analysis.plant
+    roots = [*analysis.output_derivatives, analysis.a, analysis.b]
+    values = analysis.graph.numeric_function(roots, plant.states, plant.parameters)(run.x)
+    with np.errstate(all="ignore"):
+        top = values[:, -2] + values[:, -1] * run.u
+    return np.column_stack((values[:, :-2], top))
+
+
+def response_figure(analysis: Analysis, runs: Sequence[SimulationResult]) -> Markup:
+    """y against y_m and r, y - y_m, u, and each estimated derivative against the design model's."""
+    first = runs[0]
+    r = analysis.relative_degree
+    out = first.output_name
+    panels = 3 + r
+    figure = _figure(8, 1.9 * panels)
+    axes = figure.subplots(panels, 1, sharex=True)
+    axes[0].plot(*thinned(first.t, first.y_m), "k--", linewidth=0.9, label=f"{out}_m (reference model)")
+    axes[0].plot(*thinned(first.t, first.r), color="0.6", linewidth=0.8, label="r (command)")
+    for run in runs:
+        axes[0].plot(*thinned(run.t, run.y), linewidth=0.9, label=f"{out} ({run.controller})")
+        axes[1].plot(*thinned(run.t, run.y - run.y_m), linewidth=0.9, label=run.controller)
+        axes[2].plot(*thinned(run.t, run.u), linewidth=0.9, label=run.controller)
+    axes[0].set_ylabel(out)
+    axes[1].set_ylabel(f"{out} - {out}_m")
+    axes[2].set_ylabel("u")
+    truth = true_derivatives(analysis, first)
+    for order in range(1, r + 1):
+        axis = axes[2 + order]
+        axis.plot(*thinned(first.t, truth[:, order]), "k", linewidth=0.8, label="design model at the states")
+        for run in runs:
+            if run.derivative_estimates.shape[1] > order:
+                axis.plot(*thinned(run.t, run.derivative_estimates[:, order]), linewidth=0.8,
+                          label=f"estimate ({run.controller})")
+        axis.set_ylabel(f"{out}^({order})")
+    for axis in axes:
+        axis.grid(True, alpha=0.3)
+        axis.legend(loc="best", fontsize="x-small")
+    axes[-1].set_xlabel("t [s]")
+    figure.tight_layout()
+    return svg_figure(figure, "response", "simulated responses")
+
+
+# ---------------------------------------------------------------- the sweep
+
+def sweep_context(result: SweepResult, nominal: SimulationResult) -> dict:
+    summary = result.to_json()
+    rms = summary["tracking_rms"]
+    shown = lambda v: "infinite (diverged)" if v is None else f"{v:.4g}"
+    return {"runs": result.runs, "diverged": summary["diverged"], "settled": summary["settled"],
+            "ranges": [(span.name, f"{span.low:g}", f"{span.high:g}") for span in result.ranges],
+            "seed": result.seed, "noise": f"{result.noise_amplitude:g}",
+            "rms": (shown(rms["median"]), shown(rms["p95"]), shown(rms["max"])),
+            "worst": ", ".join(f"{k} = {v:.6g}" for k, v in summary["worst"]["parameters"].items()),
+            "worst_run": summary["worst"]["run"], "worst_command": summary["worst"]["command"],
+            "figure": sweep_figure(result, nominal)}
+
+
+def sweep_figure(result: SweepResult, nominal: SimulationResult) -> Markup:
+    """The envelopes of y, y - y_m and u over the runs that did not diverge, with the nominal run."""
+    samples = result.envelope.shape[2]
+    t = np.arange(samples) * result.design.sample_time
+    figure = _figure(8, 6)
+    axes = figure.subplots(3, 1, sharex=True)
+    out = result.plant.outputs[0]
+    counted = result.runs - int(result.diverged.sum())
+    for axis, band, label, line in zip(axes, result.envelope, (out, f"{out} - {out}_m", "u"),
+                                       (nominal.y, nominal.y - nominal.y_m, nominal.u)):
+        low_t, low = thinned(t, band[0])
+        high_t, high = thinned(t, band[1])
+        axis.fill_between(low_t, low, np.interp(low_t, high_t, high), color="tab:blue", alpha=0.3, linewidth=0,
+                          label=f"envelope of {counted} runs")
+        axis.plot(*thinned(nominal.t, line), color="k", linewidth=0.8, label="nominal parameters")
+        axis.set_ylabel(label)
+        axis.grid(True, alpha=0.3)
+        axis.legend(loc="best", fontsize="x-small")
+    axes[-1].set_xlabel("t [s]")
+    figure.tight_layout()
+    return svg_figure(figure, "sweep", "envelope of the sweep")
+
+
+# ---------------------------------------------------------------- the generated code
+
+def code_context(generation: Generation) -> dict:
+    summary = generation.summary
+    counts = summary["operations_per_step"]
+    r = generation.design.relative_degree
+    files = [(name, len(text.encode("utf-8")), text.count("\n"), text) for name, text in sorted(generation.files.items())]
+    return {"files": files, "counts": counts, "state_bytes": summary["state_bytes"], "precision": summary["precision"],
+            "paper_counts": (3 * r + 2, 2 * r + 3), "m4f": cortex_m4f_size(generation),
+            "start_note": generation.start_note}
+
+
+def cortex_m4f_size(generation: Generation) -> dict:
+    """Section sizes of NAME.c built for a Cortex-M4F (arm-none-eabi-gcc, -size), or why they are not known."""
+    name = generation.plant.name
+    flags = [*CORTEX_M4F_FLAGS, *STRICT_FLAGS]
+    command = f"arm-none-eabi-gcc {' '.join(flags)} -c {name}.c && arm-none-eabi-size {name}.o"
+    if shutil.which("arm-none-eabi-gcc") is None or shutil.which("arm-none-eabi-size") is None:
+        return {"command": command, "note": "not measured: arm-none-eabi-gcc (and -size) are not installed"}
+    with tempfile.TemporaryDirectory(prefix="iol-gen-report-") as scratch:
+        folder = Path(scratch)
+        for file in (f"{name}.c", f"{name}.h"):
+            (folder / file).write_text(generation.files[file], encoding="utf-8")
+        try:
+            subprocess.run(["arm-none-eabi-gcc", *flags, "-c", f"{name}.c", "-o", f"{name}.o"], cwd=folder,
+                           check=True, capture_output=True, text=True, timeout=M4F_SECONDS)
+            sizes = subprocess.run(["arm-none-eabi-size", f"{name}.o"], cwd=folder, check=True, capture_output=True,
+                                   text=True, timeout=M4F_SECONDS).stdout
+        except (subprocess.CalledProcessError, subprocess.TimeoutExpired, OSError) as exc:
+            detail = getattr(exc, "stderr", "") or str(exc)
+            return {"command": command, "note": f"not measured: the cross compiler failed ({detail.strip()[:300]})"}
+    text, data, bss = (int(v) for v in sizes.splitlines()[1].split()[:3])
+    return {"command": command, "text": text, "data": data, "bss": bss}
+
+
+# ---------------------------------------------------------------- provenance
+
+def provenance_context(plant: PlantSpec, generation: Generation | None, runs: Sequence[SimulationResult],
+                       swept: SweepResult | None, sweep: SweepRequest | None, command: str | None) -> dict:
+    from . import __version__
+    import casadi
+    import matplotlib
+    file = shlex.quote(plant.file)
+    commands = [("the analysis", f"iol-gen analyze {file} --json")]
+    if generation is not None:
+        force = "" if generation.design.checks.passed else " --force"
+        commands.append(("the design, its checks, the generated files and their counts (summary.json)",
+                         f"iol-gen generate {file} -o DIR{force} --json"))
+        commands += [(f"the simulated run ({run.controller})", f"iol-gen simulate {file} --controller {run.controller} --json")
+                     for run in runs]
+    if swept is not None:
+        words = [f"iol-gen sweep {file} --runs {swept.runs}", *(f"--param {s.name}={s.low!r}:{s.high!r}" for s in swept.ranges),
+                 f"--seed {swept.seed}"]
+        if sweep.noise is not None:
+            words.append(f"--noise {sweep.noise!r}")
+        commands.append(("the sweep", " ".join(words + ["--json"])))
+        commands.append(("the sweep's worst run", swept.reproduce_command()))
+    if command:
+        commands.append(("this report", command))
+    return {"file": plant.file, "sha256": plant.sha256, "version": __version__,
+            "libraries": f"SymPy {sp.__version__}, CasADi {casadi.__version__}, NumPy {np.__version__}, "
+                         f"matplotlib {matplotlib.__version__}, Jinja2 {jinja2.__version__}",
+            "changed": plant.sha256 is None,
+            "commands": commands}
+
+
+def report_command(plant: PlantSpec, output: str | Path | None, sweep: SweepRequest | None, max_steps: int) -> str:
+    """The `iol-gen report` command line that makes this report."""
+    words = ["iol-gen", "report", plant.file, "-o", str(output or "report.html")]
+    if sweep is not None:
+        words += ["--sweep-runs", str(sweep.runs), *(f"--sweep-param={s.name}={s.low!r}:{s.high!r}" for s in sweep.parameters),
+                  "--sweep-seed", str(sweep.seed)]
+        if sweep.noise is not None:
+            words += ["--sweep-noise", repr(sweep.noise)]
+    if max_steps != MAX_STEPS:
+        words += ["--max-steps", str(max_steps)]
+    return " ".join(map(shlex.quote, words))
+
+
+# ---------------------------------------------------------------- the page
+
+def _render(**context) -> str:
+    """The page from templates/report/report.html.jinja, every value autoescaped (Markup passes as it is)."""
+    environment = jinja2.Environment(autoescape=True, undefined=jinja2.StrictUndefined, trim_blocks=True,
+                                     lstrip_blocks=True, keep_trailing_newline=True)
+    text = (BUILT_IN / TEMPLATE[0] / TEMPLATE[1]).read_text(encoding="utf-8")
+    return environment.from_string(text).render(context)
