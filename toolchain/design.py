@@ -16,7 +16,7 @@ import numpy as np
 
 from .dag import DOUBLE_MAX, DOUBLE_MIN
 from .region import GIVEN, Region, check_region, held_dependence, region_text
-from .spec import PlantSpec
+from .spec import PlantSpec, ReferenceModelSpec, TdoSpec
 
 MAX_DELAY_SAMPLES = 250           # each eigenvalue solve of the loop check costs about (n + r + d)^3
 DELAY_TOLERANCE = 1e-9            # relative tolerance for "a whole multiple of sample_time"
@@ -39,6 +39,10 @@ EDGE_REAL_TOLERANCE = 1e-6        # |Im G| / |G| at an edge: G real there (else 
 NOISE_DOUBLINGS = 64              # noise gains: at most 2^64 samples summed ...
 NOISE_TOLERANCE = 1e-12           # ... stopping when the sum grows by less than this, relative
 ZERO_DYNAMICS = ("minimum_phase", "non_minimum_phase", "inconclusive", "none")
+NO_PLANT_POINT = ("The loop was not checked around the plant itself at any point (see the notes): only "
+                  "around y^(r) = b u, which leaves out every other dynamic of the plant.")
+NON_MINIMUM_PHASE = ("The zero dynamics are non-minimum-phase (an eigenvalue of the linearized zero dynamics "
+                     "has positive real part): input/output linearization would make the internal states diverge.")
 PRECISIONS = ("double", "float")
 NORMAL_RANGE = {"double": (DOUBLE_MIN, DOUBLE_MAX),                              # nonzero magnitudes the
                 "float": (float(np.finfo(np.float32).tiny), float(np.finfo(np.float32).max))}   # code can hold
@@ -167,27 +171,8 @@ def make_design(plant: PlantSpec, relative_degree: int, b_function: BFunction, z
         raise plant.error("design", f"a controller needs a relative degree r >= 1; "
                                     f"the analysis found {relative_degree!r}")
     r = relative_degree
-    model = spec.reference_model
-
-    if model.coefficients is not None:
-        coefficients = _check_length(plant, "design.reference_model.coefficients", model.coefficients, r,
-                                     "coefficients (a_m1 ... a_mr)")
-    else:
-        poles = _check_length(plant, "design.reference_model.poles", model.poles, r, "poles")
-        coefficients = _coefficients_from_poles(plant, "design.reference_model.poles", poles)
-    _check_hurwitz(plant, "design.reference_model", "reference model",
-                   _roots_of_monic(tuple(-a for a in reversed(coefficients))))
-    gain = model.gain if model.gain is not None else -coefficients[0]
-
-    if spec.tdo.gains is not None:
-        gains = _check_length(plant, "design.tdo.gains", spec.tdo.gains, r, "gains (K_1 ... K_r)")
-    else:
-        poles = _check_length(plant, "design.tdo.poles", spec.tdo.poles, r, "poles")
-        gains = tuple(-c for c in _monic_from_poles(plant, "design.tdo.poles", poles))
-    _check_hurwitz(plant, "design.tdo", "observer", _roots_of_monic(tuple(-k for k in gains)))
-
-    if not 0 < spec.tdo.alpha <= 1:
-        raise plant.error("design.tdo.alpha", f"must satisfy 0 < alpha <= 1, got {spec.tdo.alpha:g}")
+    coefficients, gain, gains = channel_numbers(plant, "design.reference_model", "design.tdo",
+                                                spec.reference_model, spec.tdo, r)
     if spec.tdc.b_hat == 0:
         raise plant.error("design.tdc.b_hat", "must not be 0: the controller divides by b_hat")
     if spec.precision not in PRECISIONS:
@@ -197,15 +182,15 @@ def make_design(plant: PlantSpec, relative_degree: int, b_function: BFunction, z
         name=plant.name, plant_file=plant.file, relative_degree=r, sample_time=spec.sample_time,
         reference_coefficients=tuple(float(a) for a in coefficients), reference_gain=float(gain),
         b_hat=spec.tdc.b_hat,
-        tdc_delay_samples=_delay_samples(plant, "design.tdc.delay", spec.tdc.delay, spec.sample_time),
+        tdc_delay_samples=delay_samples(plant, "design.tdc.delay", spec.tdc.delay, spec.sample_time),
         tdo_gains=tuple(float(k) for k in gains), alpha=spec.tdo.alpha,
-        tdo_delay_samples=_delay_samples(plant, "design.tdo.delay", spec.tdo.delay, spec.sample_time),
+        tdo_delay_samples=delay_samples(plant, "design.tdo.delay", spec.tdo.delay, spec.sample_time),
         input_limits=spec.input_limits, precision=spec.precision,
         checks=DesignChecks(region={}, b_ratio_min=math.nan, b_ratio_max=math.nan, stable_ratio_interval=None,
                             spectral_radius_max=math.nan, zero_dynamics=zero_dynamics,
                             failures=("not checked yet",)),
     )
-    _check_representable(plant, unchecked)
+    check_representable(plant, code_constants(unchecked), unchecked.precision)
     linearization = linearize(unchecked) if linearize is not None else None
     design = replace(unchecked, checks=check_design(plant, unchecked, b_function, zero_dynamics, linearization))
     if design.checks.failures and not force:
@@ -214,9 +199,38 @@ def make_design(plant: PlantSpec, relative_degree: int, b_function: BFunction, z
     return design
 
 
-def _check_length(plant: PlantSpec, key: str, values: Sequence, r: int, what: str) -> tuple:
+def channel_numbers(plant: PlantSpec, model_key: str, tdo_key: str, model: ReferenceModelSpec, tdo: TdoSpec,
+                    r: int, degree: str | None = None, of: str = "") -> tuple[tuple, float, tuple]:
+    """(a_m1 ... a_mr, b_m, K_1 ... K_r) of one output's reference model and observer, checked: the lengths
+    against r (`degree` says whose r, for a MIMO output), both stable, 0 < alpha <= 1. Errors at `model_key`
+    and `tdo_key` (design.reference_model and design.tdo, or a MIMO output's block); `of` names the output."""
+    if model.coefficients is not None:
+        coefficients = _check_length(plant, f"{model_key}.coefficients", model.coefficients, r,
+                                     "coefficients (a_m1 ... a_mr)", degree)
+    else:
+        poles = _check_length(plant, f"{model_key}.poles", model.poles, r, "poles", degree)
+        coefficients = _coefficients_from_poles(plant, f"{model_key}.poles", poles)
+    _check_hurwitz(plant, model_key, f"reference model{of}",
+                   _roots_of_monic(tuple(-a for a in reversed(coefficients))))
+    gain = model.gain if model.gain is not None else -coefficients[0]
+
+    if tdo.gains is not None:
+        gains = _check_length(plant, f"{tdo_key}.gains", tdo.gains, r, "gains (K_1 ... K_r)", degree)
+    else:
+        poles = _check_length(plant, f"{tdo_key}.poles", tdo.poles, r, "poles", degree)
+        gains = tuple(-c for c in _monic_from_poles(plant, f"{tdo_key}.poles", poles))
+    _check_hurwitz(plant, tdo_key, f"observer{of}", _roots_of_monic(tuple(-k for k in gains)))
+
+    if not 0 < tdo.alpha <= 1:
+        raise plant.error(f"{tdo_key}.alpha", f"must satisfy 0 < alpha <= 1, got {tdo.alpha:g}")
+    return coefficients, gain, gains
+
+
+def _check_length(plant: PlantSpec, key: str, values: Sequence, r: int, what: str,
+                  degree: str | None = None) -> tuple:
     if len(values) != r:
-        raise plant.error(key, f"has {len(values)} entries; the relative degree is r = {r}, so give {r} {what}")
+        degree = degree or f"the relative degree is r = {r}"
+        raise plant.error(key, f"has {len(values)} entries; {degree}, so give {r} {what}")
     return tuple(values)
 
 
@@ -229,8 +243,8 @@ def _monic_from_poles(plant: PlantSpec, key: str, poles: Sequence[complex]) -> t
             continue
         mates = [q for q in unmatched if abs(q - p.conjugate()) <= POLE_TOLERANCE * max(1.0, abs(p))]
         if not mates:
-            raise plant.error(key, f"the complex pole {_complex_text(p)} has no conjugate "
-                                   f"{_complex_text(p.conjugate())}: complex poles must come in conjugate pairs")
+            raise plant.error(key, f"the complex pole {complex_text(p)} has no conjugate "
+                                   f"{complex_text(p.conjugate())}: complex poles must come in conjugate pairs")
         unmatched.remove(mates[0])
     with np.errstate(over="ignore", invalid="ignore"):
         polynomial = np.poly(np.array(poles, dtype=complex))
@@ -253,8 +267,8 @@ def _roots_of_monic(tail: Sequence[float]) -> np.ndarray:
 def _check_hurwitz(plant: PlantSpec, key: str, what: str, roots: np.ndarray) -> None:
     bad = [p for p in roots if p.real >= 0]
     if bad:
-        raise plant.error(key, f"the {what} is not stable: its poles {', '.join(_complex_text(p) for p in bad)} "
-                               f"have real part >= 0 (all poles: {', '.join(_complex_text(p) for p in roots)})")
+        raise plant.error(key, f"the {what} is not stable: its poles {', '.join(complex_text(p) for p in bad)} "
+                               f"have real part >= 0 (all poles: {', '.join(complex_text(p) for p in roots)})")
 
 
 def code_constants(design: Design) -> tuple[tuple[str, str, float, str], ...]:
@@ -274,16 +288,18 @@ def code_constants(design: Design) -> tuple[tuple[str, str, float, str], ...]:
     return tuple(constants)
 
 
-def _check_representable(plant: PlantSpec, design: Design) -> None:
-    """Every constant of the generated code is finite and, unless 0, a normal number of its precision."""
-    low, high = NORMAL_RANGE[design.precision]
-    for _, meaning, value, key in code_constants(design):
+def check_representable(plant: PlantSpec, constants: Sequence[tuple[str, str, float, str]],
+                        precision: str) -> None:
+    """Every constant of the generated code (code_constants) is finite and, unless 0, a normal number of its
+    precision."""
+    low, high = NORMAL_RANGE[precision]
+    for _, meaning, value, key in constants:
         if not (value == 0 or low <= abs(value) <= high):
-            raise plant.error(key, f"gives {meaning} = {value:.6g}, which a {design.precision} cannot hold "
+            raise plant.error(key, f"gives {meaning} = {value:.6g}, which a {precision} cannot hold "
                                    f"(nonzero magnitudes {low:.4g} to {high:.4g}); rescale the design")
 
 
-def _delay_samples(plant: PlantSpec, key: str, delay: float, sample_time: float) -> int:
+def delay_samples(plant: PlantSpec, key: str, delay: float, sample_time: float) -> int:
     """The delay in whole samples; an error unless it is a whole multiple (>= 1) of the sample time."""
     samples = delay / sample_time
     if samples < 1 - DELAY_TOLERANCE:
@@ -302,7 +318,7 @@ def _delay_samples(plant: PlantSpec, key: str, delay: float, sample_time: float)
     return int(nearest)
 
 
-def _complex_text(value: complex) -> str:
+def complex_text(value: complex) -> str:
     if value.imag == 0:
         return f"{value.real:.4g}"
     return f"{value.real:.4g}{value.imag:+.4g}j"
@@ -341,7 +357,7 @@ def check_design(plant: PlantSpec, design: Design, b_function: BFunction, zero_d
     b_ratio_min = float(ratios.min()) if ratios.size else math.nan
     b_ratio_max = float(ratios.max()) if ratios.size else math.nan
     box_text = region_text(region.box)
-    failures, warnings = _region_failures(plant, region, b_function, points, b_values), []
+    failures, warnings = region_failures(plant, region, b_function, points, b_values), []
     if not region.given:
         warnings += [f"b(x) depends on {x}, which the default check region holds at 0 (neither the ideal run nor "
                      f"the operating point moves it): b(x) was checked at {x} = 0 only; give design.check_region.{x} "
@@ -369,25 +385,15 @@ def check_design(plant: PlantSpec, design: Design, b_function: BFunction, zero_d
     plant_loops = tuple(_plant_loop_check(design, point, law) for point in
                         (linearization.points if linearization else ()))
     for loop in plant_loops:
-        where = f"the {loop.label} ({_point_text(loop.state, loop.input)})"
-        if loop.verdict == "unstable":
-            failures.append(f"The sampled loop around the plant's linearization at {where} is unstable: spectral "
-                            f"radius {loop.spectral_radius:.6g} (a mode at {loop.frequency:.4g} rad/s)"
-                            f"{_plant_hint(design.b_hat, loop.stable_gain_intervals)}.")
-        if loop.verdict == "marginal":
-            modes = ", ".join(f"z = {_complex_text(mode)}" for mode in loop.fixed_modes)
-            warnings.append(f"At {where} the plant has modes on the unit circle that no controller moves ({modes}): "
-                            f"the loop is stable only in the linear sense; the check cannot decide those modes.")
-        if loop.margin is not None:
-            warnings += _margin_warning(f"the loop around the plant at {where}", loop.margin)
+        failed, warned = plant_loop_findings(loop, _plant_hint(design.b_hat, loop.stable_gain_intervals))
+        failures += failed
+        warnings += warned
 
     if linearization is not None and not linearization.points:
-        warnings.append("The loop was not checked around the plant itself at any point (see the notes): only "
-                        "around y^(r) = b u, which leaves out every other dynamic of the plant.")
+        warnings.append(NO_PLANT_POINT)
 
     if zero_dynamics == "non_minimum_phase":
-        failures.append("The zero dynamics are non-minimum-phase (an eigenvalue of the linearized zero dynamics "
-                        "has positive real part): input/output linearization would make the internal states diverge.")
+        failures.append(NON_MINIMUM_PHASE)
 
     margins = [b_margin, *(loop.margin for loop in plant_loops)]
     noise = _noise_to_input(plant, design, nominal, b_function, plant_loops)
@@ -403,6 +409,23 @@ def check_design(plant: PlantSpec, design: Design, b_function: BFunction, zero_d
                         noise_to_input=noise,
                         input_noise_std=noise * sigma if sigma is not None else math.nan,
                         warnings=tuple(warnings))
+
+
+def plant_loop_findings(loop: PlantLoopCheck, hint: str = "") -> tuple[list[str], list[str]]:
+    """The failure (unstable) and the warnings (marginal; close to an edge) of the loop around the plant at one
+    point; `hint` ends the failure (which b_hat would do)."""
+    failures, warnings = [], []
+    where = f"the {loop.label} ({point_text(loop.state, loop.input)})"
+    if loop.verdict == "unstable":
+        failures.append(f"The sampled loop around the plant's linearization at {where} is unstable: spectral "
+                        f"radius {loop.spectral_radius:.6g} (a mode at {loop.frequency:.4g} rad/s){hint}.")
+    if loop.verdict == "marginal":
+        modes = ", ".join(f"z = {complex_text(mode)}" for mode in loop.fixed_modes)
+        warnings.append(f"At {where} the plant has modes on the unit circle that no controller moves ({modes}): "
+                        f"the loop is stable only in the linear sense; the check cannot decide those modes.")
+    if loop.margin is not None:
+        warnings += _margin_warning(f"the loop around the plant at {where}", loop.margin)
+    return failures, warnings
 
 
 def _plant_loop_check(design: Design, point: PlantPoint, law: np.ndarray) -> PlantLoopCheck:
@@ -423,11 +446,15 @@ def _plant_loop_check(design: Design, point: PlantPoint, law: np.ndarray) -> Pla
         margin=_margin(interval, 1.0, 1.0) if interval and spectrum.stable else None, noise_to_input=noise)
 
 
-def _point_text(state: Mapping[str, float], u: float) -> str:
-    """x = ...; u = ..., with Newton's residues (1e-39 where the point has a zero) printed as 0."""
-    floor = 1e-12 * max(1.0, *(abs(v) for v in state.values()), abs(u))
+def point_text(state: Mapping[str, float], u: float | Sequence[float]) -> str:
+    """x = ...; u = ... (u = (u1, u2) for a MIMO input), with Newton's residues (1e-39 where the point has a
+    zero) printed as 0."""
+    several = isinstance(u, Sequence)
+    inputs = tuple(u) if several else (u,)
+    floor = 1e-12 * max(1.0, *(abs(v) for v in state.values()), *(abs(v) for v in inputs))
     shown = lambda v: f"{v if abs(v) > floor else 0.0:.4g}"
-    return ", ".join(f"{x} = {shown(v)}" for x, v in state.items()) + f"; u = {shown(u)}"
+    u_text = "(" + ", ".join(shown(v) for v in inputs) + ")" if several else shown(u)
+    return ", ".join(f"{x} = {shown(v)}" for x, v in state.items()) + f"; u = {u_text}"
 
 
 def _plant_hint(b_hat: float, intervals: Sequence[tuple[float, float]]) -> str:
@@ -493,19 +520,21 @@ def measurement_noise_std(plant: PlantSpec) -> float | None:
     return math.sqrt(sum(part ** 2 for part in parts)) if parts else None
 
 
-def _region_failures(plant: PlantSpec, region: Region, b_function: BFunction, points: np.ndarray,
-                     b_values: np.ndarray) -> list[str]:
+def region_failures(plant: PlantSpec, region: Region, b_function: BFunction, points: np.ndarray,
+                    b_values: np.ndarray, what: str = "b(x)",
+                    why: str = "so no b_hat fits and the law would divide by about 0") -> list[str]:
     """Check 1's own failures: b(x) not finite somewhere in the check region, or not of one sign there (then
-    no b_hat fits and the law divides by about 0). Each names the states whose range holds the bad point."""
+    no b_hat fits and the law divides by about 0). Each names the states whose range holds the bad point.
+    `what` names the function sampled (a MIMO design samples det b(x)) and `why` says why its sign matters."""
     finite = np.isfinite(b_values)
     failures = []
     if not finite.all():
         example = ", ".join(f"{x} = {v:.4g}" for x, v in zip(plant.states, points[np.argmin(finite)]))
         states = region.offending(b_function, lambda b: not np.all(np.isfinite(b)), points, finite,
                                   int(np.argmin(finite)))
-        failures.append(f"b(x) is not finite at {np.count_nonzero(~finite)} of {len(points)} sampled points of the "
+        failures.append(f"{what} is not finite at {np.count_nonzero(~finite)} of {len(points)} sampled points of the "
                         f"check region (for example at {example}): {_region_key(plant, region, states)} holds a "
-                        f"point where b(x) is singular; {_region_advice(region, states, 'finite')}.")
+                        f"point where {what} is singular; {_region_advice(region, states, 'finite', what)}.")
     values = b_values[finite]
     if values.size and values.min() <= 0 <= values.max():
         def mixed(b: np.ndarray) -> bool:
@@ -514,10 +543,9 @@ def _region_failures(plant: PlantSpec, region: Region, b_function: BFunction, po
         sign = np.sign(values[0]) or 1.0             # the points of b's first sign, and one of the other (or 0)
         first = finite & (b_values * sign > 0)
         states = region.offending(b_function, mixed, points, first, int(np.argmax(finite & ~first)))
-        failures.append(f"b(x) vanishes or changes sign in the check region (it ranges over [{values.min():.4g}, "
-                        f"{values.max():.4g}]): {_region_key(plant, region, states)} holds a point where b(x) = 0, "
-                        f"so no b_hat fits and the law would divide by about 0; "
-                        f"{_region_advice(region, states, 'of one sign')}.")
+        failures.append(f"{what} vanishes or changes sign in the check region (it ranges over [{values.min():.4g}, "
+                        f"{values.max():.4g}]): {_region_key(plant, region, states)} holds a point where {what} = 0, "
+                        f"{why}; {_region_advice(region, states, 'of one sign', what)}.")
     return failures
 
 
@@ -530,10 +558,10 @@ def _region_key(plant: PlantSpec, region: Region, states: Sequence[str]) -> str:
     return f"{' and '.join(ranges)} of the default check region ({region.source})"
 
 
-def _region_advice(region: Region, states: Sequence[str], kind: str) -> str:
+def _region_advice(region: Region, states: Sequence[str], kind: str, what: str = "b(x)") -> str:
     keys = " and ".join(f"design.check_region.{x}" for x in states)
-    return (f"narrow {keys} to a range where b(x) is {kind}" if region.given else
-            f"give {keys} a range where b(x) is {kind} (the states the loop must hold)")
+    return (f"narrow {keys} to a range where {what} is {kind}" if region.given else
+            f"give {keys} a range where {what} is {kind} (the states the loop must hold)")
 
 
 def _stability_text(intervals: Sequence[tuple[float, float]]) -> str:
@@ -612,8 +640,8 @@ def closed_loop_matrix(design: Design, b: float) -> np.ndarray:
 class SampledPlant:
     """x_{k+1} = ad x_k + bd u_k, y_k = c x_k: a linear plant under a zero-order hold."""
     ad: np.ndarray      # (n, n)
-    bd: np.ndarray      # (n,)
-    c: np.ndarray       # (n,)
+    bd: np.ndarray      # (n,); (n, m) for a MIMO plant
+    c: np.ndarray       # (n,); (m, n) for a MIMO plant
 
 
 def integrator_chain(design: Design) -> SampledPlant:
@@ -771,15 +799,17 @@ def hidden_modes_on_circle(plant: SampledPlant) -> tuple[complex, ...]:
     """The eigenvalues of plant.ad within STABILITY_TOLERANCE of the unit circle that its input cannot move
     or its output does not see (the PBH test: [mu I - ad, bd] or [mu I - ad; c] loses rank, relative to
     |ad| with bd and c scaled to it). No controller moves them: a loop around this plant has them too."""
+    n = len(plant.ad)
     eigenvalues = np.linalg.eigvals(plant.ad)
     scale = max(1.0, float(np.linalg.norm(plant.ad, 2)))
     unit = lambda v: v / np.linalg.norm(v) * scale if np.linalg.norm(v) > 0 else v
     smallest = lambda m: float(np.linalg.svd(m, compute_uv=False)[-1])
+    columns, rows = unit(plant.bd.reshape(n, -1)), unit(plant.c.reshape(-1, n))   # (n, m) and (m, n) for MIMO
     hidden = []
     for mode in eigenvalues[np.abs(np.abs(eigenvalues) - 1) <= STABILITY_TOLERANCE]:
-        shifted = mode * np.eye(len(plant.ad)) - plant.ad
-        if min(smallest(np.hstack((shifted, unit(plant.bd)[:, np.newaxis]))),
-               smallest(np.vstack((shifted, unit(plant.c)[np.newaxis, :])))) <= STABILITY_TOLERANCE * scale:
+        shifted = mode * np.eye(n) - plant.ad
+        if min(smallest(np.hstack((shifted, columns))),
+               smallest(np.vstack((shifted, rows)))) <= STABILITY_TOLERANCE * scale:
             hidden.append(complex(mode))
     return tuple(hidden)
 
@@ -1035,7 +1065,7 @@ def format_checks(design: Design) -> str:
             radius += f" (hidden modes of the plant; the others up to {loop.moved_radius:.6g})"
         elif loop.verdict == "unstable":
             radius += f" at {loop.frequency:.4g} rad/s"
-        text = f"    {loop.label} ({_point_text(loop.state, loop.input)}): {radius}, {loop.verdict}"
+        text = f"    {loop.label} ({point_text(loop.state, loop.input)}): {radius}, {loop.verdict}"
         lines.append(text + (f"; b may {_margin_text(loop.margin)}" if loop.margin else ""))
     lines += [f"    ({note})" for note in checks.plant_notes]
     lines.append(f"  zero dynamics: {checks.zero_dynamics}")

@@ -32,8 +32,16 @@ def steady_state(plant: PlantSpec, command: float, x_guess: np.ndarray, u_guess:
     xdot, output = plant_function(plant, simulated=simulated), output_function(plant, simulated=simulated)
     unknown = ca.SX.sym("unknown", n + 1)
     equations = ca.vertcat(xdot(unknown[:n], unknown[n]), output(unknown[:n]) - command)
+    point = newton_root(equations, unknown, np.concatenate((np.asarray(x_guess, dtype=float), [float(u_guess)])))
+    if point is None:
+        raise RuntimeError(f"Newton found no steady state with output {command:g} from the guess")
+    return point[:n], float(point[n])
+
+
+def newton_root(equations: ca.SX, unknown: ca.SX, point: np.ndarray) -> np.ndarray | None:
+    """A root of `equations` (in `unknown`) by Newton from `point`, each step the least-squares step of smallest
+    norm; None where it does not converge to one (residual within EQUILIBRIUM_TOLERANCE of the linear terms)."""
     newton = ca.Function("steady_state", [unknown], [equations, ca.jacobian(equations, unknown)])
-    point = np.concatenate((np.asarray(x_guess, dtype=float), [float(u_guess)]))
     for _ in range(NEWTON_ITERATIONS):
         residual, jacobian = (np.array(m, dtype=float) for m in newton(point))
         if not (np.all(np.isfinite(residual)) and np.all(np.isfinite(jacobian))):
@@ -44,9 +52,9 @@ def steady_state(plant: PlantSpec, command: float, x_guess: np.ndarray, u_guess:
             residual, jacobian = (np.array(m, dtype=float) for m in newton(point))
             scale = np.linalg.norm(jacobian) * (1.0 + np.linalg.norm(point))      # the size of the linear terms
             if np.linalg.norm(residual) <= EQUILIBRIUM_TOLERANCE * scale:
-                return point[:n], float(point[n])
+                return point
             break
-    raise RuntimeError(f"Newton found no steady state with output {command:g} from the guess")
+    return None
 
 
 def equilibrium_input(f: np.ndarray, g: np.ndarray) -> float | None:
@@ -109,7 +117,7 @@ def plant_linearization(plant: PlantSpec, design: Design) -> PlantLinearization:
         notes.append(f"no steady state of the command (y = {target:.6g}) was found: Newton from the simulation's "
                      f"initial state did not converge to one; it is not checked")
         return PlantLinearization(tuple(points), tuple(notes))
-    if any(_same(point, xs, us) for point in points):
+    if any(same_point(point, xs, us) for point in points):
         notes.append("the steady state of the command is the operating point")
     else:
         add("steady state of the command", xs, us)
@@ -127,9 +135,10 @@ def _steady_output(plant: PlantSpec, design: Design) -> tuple[float | None, str]
     return design.reference_gain / -design.reference_coefficients[0] * final_values[simulation.reference_kind](), ""
 
 
-def _same(point: PlantPoint, x: np.ndarray, u: float) -> bool:
-    here = np.array(list(point.state.values()) + [point.input])
-    there = np.concatenate((x, [u]))
+def same_point(point: PlantPoint, x: np.ndarray, u: float | np.ndarray) -> bool:
+    """Whether (x, u) is `point` (u: a vector for a MIMO point), to SAME_POINT_TOLERANCE."""
+    here = np.concatenate((list(point.state.values()), np.atleast_1d(point.input)))
+    there = np.concatenate((x, np.atleast_1d(u)))
     return bool(np.linalg.norm(here - there) <= SAME_POINT_TOLERANCE * (1.0 + np.linalg.norm(here)))
 
 

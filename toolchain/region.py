@@ -78,8 +78,10 @@ class Region:
         return bad_axes(self.box, b_function, bad, anchor)
 
 
-def check_region(plant: PlantSpec, design: Design) -> Region:
-    """The plant file's design.check_region (states not named held at the operating point), or the default."""
+def check_region(plant: PlantSpec, design: Design, run: Callable[..., np.ndarray | str] | None = None) -> Region:
+    """The plant file's design.check_region (states not named held at the operating point), or the default
+    around `run(plant, design)` (default ideal_run; a MIMO design passes its own), the states of the ideal run
+    (one row per step) or why there is none."""
     given = plant.design.check_region if plant.design else None
     if given is not None:
         box = {}
@@ -88,7 +90,7 @@ def check_region(plant: PlantSpec, design: Design) -> Region:
             low, high = given.get(str(x), (x0, x0))
             box[str(x)] = (float(low), float(high))
         return Region(box, GIVEN)
-    run = ideal_run(plant, design)
+    run = (run or ideal_run)(plant, design)
     if isinstance(run, np.ndarray):
         tube = _tube(run, plant.x0)
         if tube is not None:
@@ -179,12 +181,10 @@ def _run(plant: PlantSpec, design: Design) -> np.ndarray | str:
     from .simulate import command, initial_state
 
     simulation = plant.simulation
-    steps = min(max(1, round(min(simulation.duration / design.sample_time, RUN_STEPS))), RUN_STEPS)   # inf: no round
-    step = design.sample_time if steps < RUN_STEPS else simulation.duration / RUN_STEPS
-    poles = np.roots(np.concatenate(([1.0], [-a for a in reversed(design.reference_coefficients)])))
-    if not np.max(np.abs(poles)) * step <= RUN_RESOLUTION:
-        return (f"its steps of {step:.4g} s are too long for the reference model's pole at "
-                f"{np.max(np.abs(poles)):.4g} rad/s")
+    steps = run_steps(simulation, design.sample_time, [design.reference_coefficients])
+    if isinstance(steps, str):
+        return steps
+    steps, step = steps
     x, u, r = ca.SX.sym("x", len(plant.states)), ca.SX.sym("u"), ca.SX.sym("r")
     try:
         xdot = plant_function(plant)(x, u)
@@ -198,12 +198,7 @@ def _run(plant: PlantSpec, design: Design) -> np.ndarray | str:
             return f"the output's derivatives have more than {RUN_NODES} nodes"
     a, b = derivatives.pop(), ca.jtimes(derivatives[-1], x, g)
     v = sum(a_m * y for a_m, y in zip(design.reference_coefficients, derivatives)) + design.reference_gain * r
-    closed = ca.Function("ideal", [x, r], [f + g * (v - a) / b])
-    k1 = closed(x, r)
-    k2 = closed(x + step / 2 * k1, r)
-    k3 = closed(x + step / 2 * k2, r)
-    k4 = closed(x + step * k3, r)
-    rk4 = ca.Function("ideal_step", [x, r], [x + step / 6 * (k1 + 2 * k2 + 2 * k3 + k4)])
+    rk4 = rk4_function(ca.Function("ideal", [x, r], [f + g * (v - a) / b]), x, r, step)
     start = initial_state(plant)
     y0 = float(output_function(plant)(start))
     commands = command(simulation, step, steps, y0).reshape(1, -1)
@@ -211,6 +206,29 @@ def _run(plant: PlantSpec, design: Design) -> np.ndarray | str:
     if not np.all(np.isfinite(states)):
         return "it leaves the range of doubles (b(x) reaches 0 on the way, or the states diverge)"
     return states
+
+
+def run_steps(simulation, sample_time: float, coefficients: Sequence[Sequence[float]]) -> tuple[int, float] | str:
+    """(steps, step) of the ideal run: the sample time, or duration / RUN_STEPS where that is longer; or why
+    not, where a step is too long for the fastest pole of the reference models (`coefficients`: a_m1 ... a_mr
+    of each)."""
+    steps = min(max(1, round(min(simulation.duration / sample_time, RUN_STEPS))), RUN_STEPS)   # inf: no round
+    step = sample_time if steps < RUN_STEPS else simulation.duration / RUN_STEPS
+    fastest = max(np.max(np.abs(np.roots(np.concatenate(([1.0], [-a for a in reversed(model)])))))
+                  for model in coefficients)
+    if not fastest * step <= RUN_RESOLUTION:
+        return f"its steps of {step:.4g} s are too long for the reference model's pole at {fastest:.4g} rad/s"
+    return steps, step
+
+
+def rk4_function(closed, x, r, step: float):
+    """casadi Function 'ideal_step'(x, r): one classical RK4 step of x' = closed(x, r) with r held."""
+    import casadi as ca
+    k1 = closed(x, r)
+    k2 = closed(x + step / 2 * k1, r)
+    k3 = closed(x + step / 2 * k2, r)
+    k4 = closed(x + step * k3, r)
+    return ca.Function("ideal_step", [x, r], [x + step / 6 * (k1 + 2 * k2 + 2 * k3 + k4)])
 
 
 # ---------------------------------------------------------------- sampling b(x) over the box

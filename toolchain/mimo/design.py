@@ -1,11 +1,30 @@
-"""MIMO design: one reference model and observer per output, B_hat (m x m), and the checks of the exact loop."""
+"""MIMO design: one reference model and observer per output, B_hat (m x m), and the checks of the exact loop.
+
+`make_mimo_design` turns a square plant's design block (toolchain.spec.MimoDesignSpec) into the numbers of the
+MIMO law (docs/mimo.md, "The law"), checks each output's numbers as the single-input design does, and then the
+design: the exact sampled loop on the nominal plant y_i^(r_i) = sum_j b_ij(x) u_j at every sampled point of the
+check region, || I - b(x) B_hat^-1 ||_2 over the same points beside it (the textbook sufficient condition), and
+the same law around the plant's own linearization at the operating point and at the command's steady state.
+"""
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from typing import Mapping
+from dataclasses import dataclass, field, replace
+from typing import Callable, Mapping
 
-from ..design import PlantLoopCheck
+import numpy as np
+
+from ..design import (NO_PLANT_POINT, NON_MINIMUM_PHASE, NOT_COVERED, PRECISIONS, Design, DesignChecks,
+                      PlantLinearization, PlantLoopCheck, PlantPoint, SampledPlant, channel_numbers,
+                      check_representable, complex_text, delay_samples, hidden_modes_on_circle, integrator_chain,
+                      json_number, loop_spectrum, plant_loop_findings, point_text, region_failures, sampled_loop,
+                      zoh_integrator_chain)
+from ..region import GIVEN, check_region, held_dependence, region_text
+from ..spec import MAX_B_HAT_CONDITION, PlantSpec
+
+BATCH = 2048                   # loop matrices per batched eigenvalue solve
+
+BMatrixFunction = Callable[[np.ndarray], np.ndarray]     # points (k, n) -> b(x) (k, m, m)
 
 
 @dataclass(frozen=True)
@@ -35,6 +54,8 @@ class MimoDesignChecks:
     plant_loops: tuple[PlantLoopCheck, ...] = ()
     plant_notes: tuple[str, ...] = ()
     method: str = ""                           # how the loop was decided ("full loop matrix" | "decoupled ...")
+    worst_state: Mapping[str, float] = field(default_factory=dict)   # the sampled point of spectral_radius_max
+    sampled_points: int = 0                    # points of the region where b(x) was evaluated
 
     @property
     def passed(self) -> bool:
@@ -60,3 +81,400 @@ class MimoDesign:
     @property
     def num_outputs(self) -> int:
         return len(self.channels)
+
+    @property
+    def relative_degree(self) -> tuple[int, ...]:
+        return tuple(channel.relative_degree for channel in self.channels)
+
+
+# ---------------------------------------------------------------- the design
+
+def make_mimo_design(plant: PlantSpec, analysis, force: bool = False,
+                     linearize: Callable[[MimoDesign], PlantLinearization] | None = None) -> MimoDesign:
+    """The validated, checked design of a square MIMO plant from its design block and its MimoAnalysis
+    (relative_degree, well_defined, b_function(), zero_dynamics).
+
+    A design that cannot be built (a list of the wrong length for output i, an unstable reference model or
+    observer, alpha outside (0, 1], B_hat singular, delays that are not whole multiples of the sample time)
+    raises a PlantError at the offending key: design.reference_model[i].poles where the file gives a list
+    of blocks, design.reference_model.poles where one block serves every output. A design whose checks fail
+    (check_mimo_design) raises a PlantError at `design` listing the failures, unless `force`: then it is
+    returned with the failures in `design.checks`. `linearize(design)` gives the plant's linearizations
+    (default: toolchain.mimo.loop.mimo_plant_linearization).
+    """
+    spec = plant.design
+    if spec is None:
+        raise plant.error("design", "the plant file has no design block; it is needed to generate a controller")
+    degrees = analysis.relative_degree
+    if degrees is None:
+        raise plant.error("h", "some output never sees any input (no vector relative degree): no controller can "
+                               "be designed")
+    if not analysis.well_defined:
+        raise plant.error("h", "the decoupling matrix b(x) is singular at the operating point (det b(x0) = 0): "
+                               "the inputs cannot steer the outputs independently there, so no controller can be "
+                               "designed")
+    m = len(plant.outputs)
+    channels = tuple(_channel(plant, i, int(r), len(set(degrees)) > 1) for i, r in enumerate(degrees))
+    b_hat = np.array(spec.b_hat, dtype=float)
+    condition = np.linalg.cond(b_hat) if b_hat.shape == (m, m) and np.all(np.isfinite(b_hat)) else math.inf
+    if not condition <= MAX_B_HAT_CONDITION:
+        raise plant.error("design.tdc.b_hat", f"must be an invertible {m} x {m} matrix (its condition number is "
+                                              f"{condition:.3g}): the controller needs B_hat^-1")
+    if spec.precision not in PRECISIONS:
+        raise plant.error("design.precision", f"must be double or float, got {spec.precision!r}")
+    unchecked = MimoDesign(
+        name=plant.name, plant_file=plant.file, inputs=tuple(str(u) for u in plant.inputs),
+        outputs=tuple(plant.outputs), sample_time=spec.sample_time, channels=channels, b_hat=_rows(b_hat),
+        b_hat_inverse=_rows(np.linalg.inv(b_hat)),
+        tdc_delay_samples=delay_samples(plant, "design.tdc.delay", spec.tdc_delay, spec.sample_time),
+        input_limits=spec.input_limits, precision=spec.precision,
+        checks=MimoDesignChecks(region={}, region_source="", spectral_radius_max=math.nan,
+                                decoupling_norm_max=math.nan, zero_dynamics="none", failures=("not checked yet",)))
+    check_representable(plant, mimo_code_constants(plant, unchecked), unchecked.precision)
+    if linearize is None:
+        from .loop import mimo_plant_linearization     # loop.py reads MimoDesign: imported here
+        linearize = lambda design: mimo_plant_linearization(plant, design)
+    classification = analysis.zero_dynamics.classification if analysis.zero_dynamics else "none"
+    design = replace(unchecked, checks=check_mimo_design(plant, unchecked, analysis.b_function(), classification,
+                                                         linearize(unchecked)))
+    if design.checks.failures and not force:
+        raise plant.error("design", "the design fails its checks:\n  - " + "\n  - ".join(design.checks.failures))
+    return design
+
+
+def channel_key(plant: PlantSpec, block: str, i: int) -> str:
+    """The plant-file key of output i's `block` (design.reference_model or design.tdo): block[i] where the file
+    gives a list of blocks, `block` where one block serves every output (a plant without lines: the latter)."""
+    listed = f"{block}[{i}]"
+    return listed if listed in plant.lines else block
+
+
+def _channel(plant: PlantSpec, i: int, r: int, degrees_differ: bool) -> Channel:
+    """Output i's numbers, checked at its keys."""
+    spec = plant.design
+    block = spec.channels[i]
+    output = plant.outputs[i]
+    model_key, tdo_key = channel_key(plant, "design.reference_model", i), channel_key(plant, "design.tdo", i)
+    degree = f"output {output} has relative degree r_{i + 1} = {r}"
+    if degrees_differ and "[" not in model_key + tdo_key:
+        degree += (" (one block serves every output, whose relative degrees differ: give a list of one block "
+                   "per output)")
+    coefficients, gain, gains = channel_numbers(plant, model_key, tdo_key, block.reference_model, block.tdo, r,
+                                                degree, f" of output {output}")
+    return Channel(output=output, relative_degree=r, reference_coefficients=tuple(float(a) for a in coefficients),
+                   reference_gain=float(gain), tdo_gains=tuple(float(k) for k in gains), alpha=float(block.tdo.alpha),
+                   tdo_delay_samples=delay_samples(plant, f"{tdo_key}.delay", block.tdo.delay, spec.sample_time))
+
+
+def _rows(matrix: np.ndarray) -> tuple[tuple[float, ...], ...]:
+    return tuple(tuple(float(v) + 0.0 for v in row) for row in matrix)       # + 0.0: no -0
+
+
+def mimo_code_constants(plant: PlantSpec, design: MimoDesign) -> tuple[tuple[str, str, float, str], ...]:
+    """The numbers of the MIMO law: (name, meaning, value, the plant-file key they come from)."""
+    constants = [("SAMPLE_TIME", "Ts [s]", design.sample_time, "design.sample_time")]
+    for i, row in enumerate(design.b_hat):
+        constants += [(f"B_HAT_{i + 1}_{j + 1}", f"b_hat[{i}][{j}]", v, "design.tdc.b_hat")
+                      for j, v in enumerate(row)]
+    for i, row in enumerate(design.b_hat_inverse):
+        constants += [(f"INV_B_HAT_{i + 1}_{j + 1}", f"entry ({i + 1}, {j + 1}) of B_hat^-1", v, "design.tdc.b_hat")
+                      for j, v in enumerate(row)]
+    for i, channel in enumerate(design.channels, 1):
+        model_key = channel_key(plant, "design.reference_model", i - 1)
+        tdo_key = channel_key(plant, "design.tdo", i - 1)
+        constants += [(f"A_M{i}_{j}", f"a_m{i},{j}", a, model_key)
+                      for j, a in enumerate(channel.reference_coefficients, 1)]
+        constants += [(f"B_M{i}", f"b_m{i}", channel.reference_gain, model_key),
+                      (f"ALPHA{i}", f"alpha of output {channel.output}", channel.alpha, f"{tdo_key}.alpha")]
+        constants += [(f"K{i}_{j}", f"K_{i},{j}", k, tdo_key) for j, k in enumerate(channel.tdo_gains, 1)]
+    for j, (low, high) in enumerate(design.input_limits or ()):
+        key = f"design.input_limits[{j}]"
+        constants += [(f"U{j + 1}_MIN", f"lower limit of input {design.inputs[j]}", low, key),
+                      (f"U{j + 1}_MAX", f"upper limit of input {design.inputs[j]}", high, key)]
+    return tuple(constants)
+
+
+# ---------------------------------------------------------------- the exact sampled loop
+
+@dataclass(frozen=True, eq=False)
+class MimoLoop:
+    """The exact sampled loop of the MIMO law (command 0, no input limits) around a SampledPlant with m inputs
+    and m outputs whose input is multiplied by an m x m `gain`: X_{k+1} = matrix(gain) X_k, with
+        X = [x (N), zhat_1 (r_1) ... zhat_m (r_m), u_{k-1} ... u_{k-D} (m each), w_{k-1} ... w_{k-D} (m each)],
+    D = max(d, ds_1 ... ds_m). Around the integrator chains y_i^(r_i) = sum_j b_ij u_j the gain is b(x); around
+    a plant's linearization it is the identity."""
+    base: np.ndarray            # (S, S): the loop with the plant's input cut
+    input_column: np.ndarray    # (S, m): where gain @ u_k enters X_{k+1} (the plant's bd)
+    input_row: np.ndarray       # (m, S): u_k = input_row @ X_k
+    plant_order: int            # N
+    hidden_modes: tuple[complex, ...] = ()
+
+    def matrix(self, gain: np.ndarray) -> np.ndarray:
+        """The loop matrix at `gain` (m, m), or a stack of them at gains (k, m, m)."""
+        with np.errstate(all="ignore"):
+            return self.base + self.input_column @ np.asarray(gain) @ self.input_row
+
+
+def mimo_loop(design: MimoDesign, plant: SampledPlant) -> MimoLoop:
+    """The loop of the law (docs/mimo.md) around `plant` (ad (N, N), bd (N, m), c (m, N)), written out row by row:
+    each signal of sample k is a row vector over X_k, as in toolchain.design.closed_loop_matrix."""
+    m, ts, d = design.num_outputs, design.sample_time, design.tdc_delay_samples
+    degrees = design.relative_degree
+    history = max(d, *(channel.tdo_delay_samples for channel in design.channels))
+    n = len(plant.ad)
+    size = n + sum(degrees) + 2 * m * history
+    starts = n + np.concatenate(([0], np.cumsum(degrees)))           # zhat_i,1 is X[starts[i]]
+    u_past = lambda j: n + sum(degrees) + m * j + np.arange(m)       # u_{k-1-j}
+    w_past = lambda j: n + sum(degrees) + m * (history + j) + np.arange(m)
+    unit = np.eye(size)
+    b_hat, inverse = np.array(design.b_hat), np.array(design.b_hat_inverse)
+
+    y = plant.c @ unit[:n]                                            # (m, S)
+    e = np.array([unit[starts[i]] for i in range(m)]) - y
+    model = np.array([sum(a * unit[starts[i] + j] for j, a in enumerate(channel.reference_coefficients))
+                      for i, channel in enumerate(design.channels)])
+    u = unit[u_past(d - 1)] + inverse @ (-unit[w_past(d - 1)] + model)
+    w = np.array([channel.alpha * (unit[w_past(channel.tdo_delay_samples - 1)[i]]
+                                   - b_hat[i] @ unit[u_past(channel.tdo_delay_samples - 1)] + b_hat[i] @ u)
+                  + channel.tdo_gains[-1] * e[i] for i, channel in enumerate(design.channels)])
+
+    rows = np.zeros((size, size))
+    rows[:n, :n] = plant.ad
+    for i, channel in enumerate(design.channels):
+        zhat = starts[i] + np.arange(channel.relative_degree)
+        for j in range(channel.relative_degree - 1):
+            rows[zhat[j]] = unit[zhat[j]] + ts * (unit[zhat[j + 1]] + channel.tdo_gains[j] * e[i])
+        rows[zhat[-1]] = unit[zhat[-1]] + ts * w[i]
+    rows[u_past(0)], rows[w_past(0)] = u, w
+    for j in range(1, history):
+        rows[u_past(j)], rows[w_past(j)] = unit[u_past(j - 1)], unit[w_past(j - 1)]
+    column = np.zeros((size, m))
+    column[:n] = plant.bd.reshape(n, m)
+    return MimoLoop(rows, column, u, n, hidden_modes_on_circle(plant))
+
+
+def integrator_chains(design: MimoDesign) -> SampledPlant:
+    """The nominal plant y_i^(r_i) = (b u)_i under a zero-order hold, b left out (MimoLoop's gain):
+    each output's chain [y_i, ..., y_i^(r_i - 1)] (zoh_integrator_chain), one after the other."""
+    degrees = design.relative_degree
+    n, m = sum(degrees), design.num_outputs
+    ad, bd, c = np.zeros((n, n)), np.zeros((n, m)), np.zeros((m, n))
+    start = 0
+    for i, r in enumerate(degrees):
+        chain = slice(start, start + r)
+        ad[chain, chain], bd[chain, i] = zoh_integrator_chain(r, design.sample_time)
+        c[i, start] = 1.0
+        start += r
+    return SampledPlant(ad, bd, c)
+
+
+def spectral_radii(matrices: Callable[[np.ndarray], np.ndarray], gains: np.ndarray) -> np.ndarray:
+    """max |eigenvalue| of matrices(gains[k]) for each k, in batches; inf where a matrix is not finite."""
+    radii = np.full(len(gains), math.inf)
+    for start in range(0, len(gains), BATCH):
+        stack = matrices(gains[start:start + BATCH])
+        finite = np.all(np.isfinite(stack), axis=(1, 2))
+        if finite.any():
+            radii[start:start + BATCH][finite] = np.abs(np.linalg.eigvals(stack[finite])).max(axis=1)
+    return radii
+
+
+def shares_one_law(design: MimoDesign) -> bool:
+    """Every output has the same r, reference model, observer, alpha and ds: then the loop decouples."""
+    first = design.channels[0]
+    same = lambda c: (c.relative_degree, c.reference_coefficients, c.tdo_gains, c.alpha, c.tdo_delay_samples)
+    return all(same(channel) == same(first) for channel in design.channels)
+
+
+def channel_design(design: MimoDesign, i: int) -> Design:
+    """Output i's law as a single-input design with b_hat = 1 and the shared d (its loop gain is then b / b_hat)."""
+    channel = design.channels[i]
+    return Design(name=design.name, plant_file=design.plant_file, relative_degree=channel.relative_degree,
+                  sample_time=design.sample_time, reference_coefficients=channel.reference_coefficients,
+                  reference_gain=channel.reference_gain, b_hat=1.0, tdc_delay_samples=design.tdc_delay_samples,
+                  tdo_gains=channel.tdo_gains, alpha=channel.alpha, tdo_delay_samples=channel.tdo_delay_samples,
+                  input_limits=None, precision=design.precision,
+                  checks=DesignChecks(region={}, b_ratio_min=math.nan, b_ratio_max=math.nan,
+                                      stable_ratio_interval=None, spectral_radius_max=math.nan,
+                                      zero_dynamics="none", failures=()))
+
+
+def full_loop_radii(design: MimoDesign, b_values: np.ndarray) -> np.ndarray:
+    """The spectral radius of the full loop matrix (mimo_loop on integrator_chains) at each b(x) of b_values."""
+    return spectral_radii(mimo_loop(design, integrator_chains(design)).matrix, b_values)
+
+
+def decoupled_radii(design: MimoDesign, b_values: np.ndarray) -> np.ndarray:
+    """The same radii when every output shares one law (shares_one_law). With u~ = B_hat u the plant is
+    y^(r) = Q u~, Q = b B_hat^-1, and the law acts on u~ output by output with b_hat = 1; in a Schur basis of Q
+    the loop is block triangular, so its eigenvalues are those of the single-input loop at gain lambda for each
+    eigenvalue lambda of Q (complex ones included)."""
+    loop = sampled_loop(channel_design(design, 0), integrator_chain(channel_design(design, 0)))
+    ratios = np.linalg.eigvals(b_values @ np.array(design.b_hat_inverse))       # (k, m)
+    outer = np.outer(loop.input_column, loop.input_row)
+    matrices = lambda q: loop.base + q[:, np.newaxis, np.newaxis] * outer
+    return spectral_radii(matrices, ratios.ravel()).reshape(ratios.shape).max(axis=1)
+
+
+# ---------------------------------------------------------------- the checks
+
+def check_mimo_design(plant: PlantSpec, design: MimoDesign, b_function: BMatrixFunction, zero_dynamics: str,
+                      linearization: PlantLinearization | None = None) -> MimoDesignChecks:
+    """The checks of a MIMO design; each failure is one sentence in `failures` (docs/mimo.md, "MIMO design checks").
+
+    1. b(x) over the check region (toolchain.region: design.check_region, or the default tube around the ideal
+       run of toolchain.mimo.loop.mimo_ideal_run): finite, det b(x) of one sign.
+    2. The nominal loop: the exact sampled loop of the law around y_i^(r_i) = sum_j b_ij u_j (ZOH) with b = b(x)
+       at every sampled point: spectral radius < 1 at each. When every output shares one law, decided on the
+       eigenvalues of b(x) B_hat^-1 (decoupled_radii); otherwise on the full loop matrix (full_loop_radii).
+       Beside it, max || I - b(x) B_hat^-1 ||_2, the textbook sufficient condition (< 1), is reported.
+    3. The plant loop: the same law around the plant's own linearization at each point of `linearization`.
+    4. The zero dynamics must not be non-minimum-phase.
+    """
+    region = check_region(plant, design, _mimo_run)
+    points = region.sample()
+    m = design.num_outputs
+    with np.errstate(all="ignore"):
+        b_values = np.asarray(b_function(points), dtype=float).reshape(len(points), m, m)
+    finite = np.all(np.isfinite(b_values), axis=(1, 2))
+    box_text = region_text(region.box)
+    determinant = lambda p: _determinants(np.asarray(b_function(p), dtype=float).reshape(len(p), m, m))
+    failures = region_failures(plant, region, determinant, points, _determinants(b_values), "det b(x)",
+                               "so no B_hat fits: an eigenvalue of b(x) B_hat^-1 passes through 0, where the loop "
+                               "cannot be stable")
+    warnings = []
+    if not region.given:
+        warnings += [f"b(x) depends on {x}, which the default check region holds at 0 (neither the ideal run nor "
+                     f"the operating point moves it): b(x) was checked at {x} = 0 only; give design.check_region.{x} "
+                     f"a range" for x in held_dependence(region.box, determinant)]
+
+    inverse = np.array(design.b_hat_inverse)
+    distinct, where = np.unique(b_values[finite].reshape(-1, m * m), axis=0, return_inverse=True)
+    distinct = distinct.reshape(-1, m, m)
+    decoupled = shares_one_law(design)
+    radii_of = decoupled_radii if decoupled else full_loop_radii
+    method = ("decoupled: the shared single-input loop at each eigenvalue of b(x) B_hat^-1" if decoupled else
+              "full loop matrix")
+    radii = radii_of(design, distinct)
+    norms = np.linalg.norm(np.eye(m) - distinct @ inverse, 2, axis=(1, 2))
+    spectral_radius_max = decoupling_norm_max = math.nan
+    worst_state: dict[str, float] = {}
+    if len(distinct):
+        top = int(np.argmax(radii))
+        spectral_radius_max, decoupling_norm_max = float(radii[top]), float(norms.max())
+        worst = points[finite][np.flatnonzero(where.ravel() == top)[0]]
+        worst_state = {str(x): float(v) for x, v in zip(plant.states, worst)}
+        unstable = np.count_nonzero(radii[where.ravel()] >= 1)
+        if radii[top] >= 1:
+            eigenvalues = ", ".join(complex_text(q) for q in np.linalg.eigvals(distinct[top] @ inverse))
+            failures.append(f"The exact sampled loop on y_i^(r_i) = sum_j b_ij(x) u_j is unstable at {unstable} of "
+                            f"{np.count_nonzero(finite)} sampled points of the check region {box_text}: spectral "
+                            f"radius up to {radii[top]:.6g} at {_state_text(worst_state)} (b(x) B_hat^-1 has "
+                            f"eigenvalues {eigenvalues} there; || I - b(x) B_hat^-1 ||_2 = {norms[top]:.4g}).")
+
+    plant_loops = tuple(_plant_loop_check(design, point) for point in (linearization.points if linearization else ()))
+    for loop in plant_loops:
+        failed, warned = plant_loop_findings(loop)
+        failures += failed
+        warnings += warned
+    if linearization is not None and not linearization.points:
+        warnings.append(NO_PLANT_POINT)
+    if zero_dynamics == "non_minimum_phase":
+        failures.append(NON_MINIMUM_PHASE)
+    return MimoDesignChecks(
+        region=region.box, region_source=region.source, spectral_radius_max=spectral_radius_max,
+        decoupling_norm_max=decoupling_norm_max, zero_dynamics=zero_dynamics, failures=tuple(failures),
+        warnings=tuple(warnings),
+        spectral_radius_at_b_hat=float(radii_of(design, np.array(design.b_hat)[np.newaxis])[0]),
+        plant_loops=plant_loops, plant_notes=linearization.notes if linearization else
+        ("not checked: no linearization of the plant was given",), method=method, worst_state=worst_state,
+        sampled_points=len(points))
+
+
+def _determinants(b_values: np.ndarray) -> np.ndarray:
+    with np.errstate(all="ignore"):
+        return np.where(np.all(np.isfinite(b_values), axis=(1, 2)),
+                        np.linalg.det(np.where(np.isfinite(b_values), b_values, 0.0)), math.nan)
+
+
+def _state_text(state: Mapping[str, float]) -> str:
+    return ", ".join(f"{x} = {v:.4g}" for x, v in state.items())
+
+
+def _mimo_run(plant: PlantSpec, design: MimoDesign) -> np.ndarray | str:
+    from .loop import mimo_ideal_run      # loop.py reads MimoDesign: imported here
+    return mimo_ideal_run(plant, design)
+
+
+def _plant_loop_check(design: MimoDesign, point: PlantPoint) -> PlantLoopCheck:
+    """Check 3 at one point: the spectrum of the loop around point.sampled (ad, bd (n, m), c (m, n)). The gain
+    scans, margins and noise gains of the single-input check are not done for a MIMO loop."""
+    loop = mimo_loop(design, point.sampled)
+    spectrum = loop_spectrum(loop, np.eye(design.num_outputs))
+    finite = math.isfinite(spectrum.spectral_radius)
+    return PlantLoopCheck(
+        label=point.label, state=dict(point.state), input=tuple(float(u) + 0.0 for u in point.input),
+        spectral_radius=spectrum.spectral_radius, moved_radius=spectrum.moved_radius,
+        frequency=abs(float(np.angle(spectrum.dominant))) / design.sample_time if finite else math.nan,
+        verdict=spectrum.verdict, fixed_modes=spectrum.fixed_modes, stable_gain_intervals=(), margin=None,
+        noise_to_input=math.nan)
+
+
+# ---------------------------------------------------------------- reports
+
+def mimo_checks_json(design: MimoDesign) -> dict:
+    """The checks as a JSON-ready mapping (summary.json "checks"), keys as the single-input checks_json where
+    they mean the same; NaN becomes null."""
+    checks = design.checks
+    return {
+        "passed": checks.passed,
+        "region": {x: [lo, hi] for x, (lo, hi) in checks.region.items()},
+        "region_source": checks.region_source,
+        "sampled_points": checks.sampled_points,
+        "method": checks.method,
+        "spectral_radius_max": json_number(checks.spectral_radius_max),
+        "worst_state": dict(checks.worst_state),
+        "spectral_radius_at_b_hat": json_number(checks.spectral_radius_at_b_hat),
+        "decoupling_norm_max": json_number(checks.decoupling_norm_max),
+        "plant_loops": [{
+            "point": loop.label, "state": dict(loop.state), "input": list(loop.input),
+            "spectral_radius": json_number(loop.spectral_radius), "moved_radius": json_number(loop.moved_radius),
+            "frequency": json_number(loop.frequency), "verdict": loop.verdict,
+            "fixed_modes": [[mode.real, mode.imag] for mode in loop.fixed_modes],
+        } for loop in checks.plant_loops],
+        "plant_notes": list(checks.plant_notes),
+        "not_covered": list(NOT_COVERED),
+        "zero_dynamics": checks.zero_dynamics,
+        "warnings": list(checks.warnings),
+        "failures": list(checks.failures),
+    }
+
+
+def format_mimo_checks(design: MimoDesign) -> str:
+    """The checks as a few lines of text for people."""
+    checks = design.checks
+    laws = "; ".join(f"{c.output}: r = {c.relative_degree}, ds = {c.tdo_delay_samples}, alpha = {c.alpha:g}"
+                     for c in design.channels)
+    lines = [
+        f"design checks for {design.name} ({design.plant_file}):",
+        f"  discrete loop: Ts = {design.sample_time:g} s, d = {design.tdc_delay_samples}; {laws}",
+        f"  b(x) sampled at {checks.sampled_points} points of {region_text(checks.region)}",
+        f"    ({'the check region: ' if checks.region_source == GIVEN else 'the default check region: '}"
+        f"{checks.region_source})",
+        f"  exact discrete loop on y_i^(r_i) = sum_j b_ij(x) u_j ({checks.method}): worst spectral radius "
+        f"{checks.spectral_radius_max:.6g}" + (f" at {_state_text(checks.worst_state)}" if checks.worst_state
+                                               else ""),
+        f"    at b(x) = B_hat: {checks.spectral_radius_at_b_hat:.6g}",
+        f"  || I - b(x) B_hat^-1 ||_2 over the region: up to {checks.decoupling_norm_max:.4g} (the textbook sufficient "
+        f"condition asks < 1; the exact loop above decides)",
+        "  exact discrete loop around the plant's linearization (design model, nominal parameters):",
+    ]
+    for loop in checks.plant_loops:
+        lines.append(f"    {loop.label} ({point_text(loop.state, loop.input)}): spectral radius "
+                     f"{loop.spectral_radius:.6g}, {loop.verdict}")
+    lines += [f"    ({note})" for note in checks.plant_notes]
+    lines.append(f"  zero dynamics: {checks.zero_dynamics}")
+    lines.append(f"  these checks are linear, around the points above; not covered: {', '.join(NOT_COVERED)}")
+    lines += [f"  WARNING: {warning}" for warning in checks.warnings]
+    lines += [f"  FAILED: {failure}" for failure in checks.failures] or ["  passed"]
+    return "\n".join(lines)
