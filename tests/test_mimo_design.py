@@ -2,6 +2,7 @@
 against a hand-written simulation of the law, the decoupled fast path, and the single-input loop at m = 1."""
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import replace
 
@@ -262,3 +263,37 @@ def test_without_a_command_the_region_is_the_widened_operating_point():
     result = make_mimo_design(plant(simulation=False), Analysis(), force=True)
     assert "no ideal run" in result.checks.region_source
     assert [loop.label for loop in result.checks.plant_loops] == ["operating point"]
+
+
+def test_the_default_region_is_a_tube_around_the_ideal_run_of_both_outputs():
+    """The ideal run takes y1 to 0.5 and y2 to -0.3 (the step's values), so the tube's box reaches both."""
+    checks = make_mimo_design(plant(), Analysis()).checks
+    assert "ideal run" in checks.region_source
+    assert checks.region["p1"][0] < 0 and checks.region["p1"][1] > 0.5
+    assert checks.region["p2"][0] < -0.3 and checks.region["p2"][1] > 0
+
+
+def given_region(box) -> PlantSpec:
+    hand = plant(lines={"design": 10, "design.check_region.p2": 21})
+    return replace(hand, design=replace(hand.design, check_region=box))
+
+
+def test_a_decoupling_matrix_singular_in_the_region_fails_at_its_state():
+    analysis = Analysis()
+    analysis.b_function = lambda: (lambda points: np.stack([np.stack([np.cos(points[:, 1]), 0 * points[:, 1] + 0.3], 1),
+                                                            np.tile([0.3, 2.0], (len(points), 1))], 1))
+    checks = make_mimo_design(given_region({"p2": (0.0, 3.0)}), analysis, force=True).checks
+    sign = [f for f in checks.failures if "det b(x) vanishes or changes sign" in f]
+    assert len(sign) == 1 and "design.check_region.p2 = [0, 3] (line 21)" in sign[0]
+    assert "an eigenvalue of b(x) B_hat^-1 passes through 0" in sign[0]
+
+
+def test_a_decoupling_matrix_not_finite_in_the_region_fails_and_the_json_has_no_nan():
+    analysis = Analysis()
+    inner = analysis.b_function()
+    analysis.b_function = lambda: (lambda points: inner(points) / (points[:, 1:2, np.newaxis] > 0.5))
+    result = make_mimo_design(given_region({"p2": (0.0, 1.0)}), analysis, force=True)
+    assert any(f.startswith("det b(x) is not finite at") for f in result.checks.failures)
+    summary = mimo_checks_json(result)
+    assert summary["region"]["p2"] == [0.0, 1.0] and not summary["passed"]
+    assert "decoupling_norm_max" in json.dumps(summary, allow_nan=False)      # raises on a NaN or an infinity
