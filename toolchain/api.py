@@ -41,6 +41,8 @@ from .pipeline import Generation, design_for
 from .pipeline import generate as _generate
 from .reference import parameter_values
 from .simulate import CONTROLLERS, MAX_STEPS, SimulationResult, result_json, sample_count
+from .mimo.design import MimoDesign
+from .mimo.simulate import MimoSimulationResult, mimo_result_json
 from .simulate import simulate as _simulate
 from .spec import PlantSpec, design_block, simulation_block, with_blocks
 from .spec import load_plant as _load_plant
@@ -199,9 +201,27 @@ class Simulation(SimulationResult):
 
     def to_json(self) -> dict:
         """What `iol-gen simulate --json` prints: the contract's keys, then how the run was made."""
-        return {**result_json(self), "implementation": self.implementation,
-                "noise_amplitude": self.plant.simulation.noise_amplitude,
-                "plant_parameters": dict(self.plant_parameters), "checks_passed": self.design.checks.passed}
+        return {**result_json(self), **_run_json(self)}
+
+
+@dataclass(frozen=True, eq=False)
+class MimoSimulation(MimoSimulationResult):
+    """A MIMO plant's closed-loop run (MimoSimulationResult: a column per output and input) and what it ran with
+    (the fields of Simulation)."""
+    plant: PlantSpec
+    design: MimoDesign
+    implementation: str | None
+    plant_parameters: Mapping[str, float]
+
+    def to_json(self) -> dict:
+        """The contract's keys (tracking_rms the largest over the outputs), tracking_rms_per_output, then how the
+        run was made."""
+        return {**mimo_result_json(self), **_run_json(self)}
+
+
+def _run_json(run: Simulation | MimoSimulation) -> dict:
+    return {"implementation": run.implementation, "noise_amplitude": run.plant.simulation.noise_amplitude,
+            "plant_parameters": dict(run.plant_parameters), "checks_passed": run.design.checks.passed}
 
 
 def simulate(plant: PlantSpec, *, controller: str = "tdo", implementation: str = "reference",
@@ -240,9 +260,10 @@ def simulate(plant: PlantSpec, *, controller: str = "tdo", implementation: str =
             generated_controller(plant, analysis, implementation, Path(scratch))
         result = _simulate(plant, design, controller, None, overrides, step=None if code is None else code.step,
                            start=None if code is None else code.reset, progress=progress, max_steps=max_steps)
-    run = {field.name: getattr(result, field.name) for field in fields(SimulationResult)}
-    return Simulation(**run, plant=plant, design=design, plant_parameters=overrides,
-                      implementation=implementation if controller == "tdo" else None)
+    run = {field.name: getattr(result, field.name) for field in fields(result)}
+    return (MimoSimulation if plant.is_mimo else Simulation)(
+        **run, plant=plant, design=design, plant_parameters=overrides,
+        implementation=implementation if controller == "tdo" else None)
 
 
 def sweep(plant: PlantSpec, *, runs: int, parameters: Mapping[str, tuple[float, float]] | Sequence[ParameterRange] = (),

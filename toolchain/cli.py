@@ -22,6 +22,7 @@ from .output import check_not_input
 from .pipeline import Generation
 from .report import analysis_text
 from .simulate import CONTROLLERS, MAX_STEPS, plot_result, write_csv
+from .mimo.simulate import mimo_simulation_lines, plot_mimo_result, write_mimo_csv
 from .spec import MAX_NOISE_AMPLITUDE, underflows
 from .terminal import EscapingStream, WriteFailed, json_text
 from .tune import tune, tune_pid, tuning_text, write_tuned
@@ -457,7 +458,8 @@ def _simulate(args: argparse.Namespace) -> int:
                           plant_parameters=dict(args.plant_param), analysis=analysis, max_steps=args.max_steps,
                           progress=_progress(f"simulating {plant.name}"), **values)
     _note_failed_checks(result.design)
-    for option, path, write in (("--csv", args.csv, write_csv), ("--plot", args.plot, plot_result)):
+    writers = (write_mimo_csv, plot_mimo_result) if plant.is_mimo else (write_csv, plot_result)
+    for option, path, write in (("--csv", args.csv, writers[0]), ("--plot", args.plot, writers[1])):
         if path is not None:
             try:
                 write(result, path)
@@ -477,8 +479,10 @@ def _simulation_text(result: api.Simulation) -> str:
     law = {"reference": "the CasADi reference law", "c": "the generated C", "python": "the generated Python"}
     which = f"tdo ({law[result.implementation]})" if result.controller == "tdo" else result.controller
     simulation = result.plant.simulation
-    lines = [f"simulate {result.plant.name}: {which}, {result.samples} samples of {result.design.sample_time:g} s, "
-             f"{simulation.noise_kind} measurement noise {simulation.noise_amplitude:g}",
+    header = (f"simulate {result.plant.name}: {which}, {result.samples} samples of {result.design.sample_time:g} s, "
+              f"{simulation.noise_kind} measurement noise {simulation.noise_amplitude:g}")
+    lines = [header, *mimo_simulation_lines(result)] if result.plant.is_mimo else [
+             header,
              f"  tracking y - y_m: rms {result.tracking_rms:.4g}, max {result.tracking_max:.4g}",
              f"  final output {result.final_output:.6g}, largest |u| {result.max_abs_input:.4g}",
              f"  {'settled' if result.settled else 'NOT SETTLED'}: y - y_m swings by {result.settle_swing:.3g} over the "

@@ -197,8 +197,9 @@ class CompiledController:
 
 
 def compile_controller(source_dir: Path, name: str, precision: str, build_dir: Path,
-                       compiler: str | Sequence[str] | None = None) -> CompiledController:
-    """Compile source_dir/NAME.c with `$CC -std=c99 -O2 -ffp-contract=off -fPIC -shared` and load it.
+                       compiler: str | Sequence[str] | None = None, outputs: int = 1) -> CompiledController:
+    """Compile source_dir/NAME.c with `$CC -std=c99 -O2 -ffp-contract=off -fPIC -shared` and load it
+    (`outputs` > 1: the MIMO API, toolchain.mimo.verify.CompiledMimoController).
 
     The compiler is probed first (check_compiler): a broken toolchain is a CompilerError, code that
     does not compile or load a GeneratedCodeError."""
@@ -216,6 +217,9 @@ def compile_controller(source_dir: Path, name: str, precision: str, build_dir: P
     if built.returncode != 0:
         raise GeneratedCodeError(f"the C does not compile ({' '.join([shlex.join(words), *C_FLAGS])}):\n"
                                  + "\n".join(built.stderr.strip().splitlines()[:10]))
+    if outputs > 1:
+        from .mimo.verify import CompiledMimoController
+        return CompiledMimoController(library, name, precision, outputs)
     return CompiledController(library, name, precision)
 
 
@@ -241,13 +245,14 @@ def write_fresh(plant: PlantSpec, analysis: Analysis, folder: Path) -> Design:
 
 def generated_controller(plant: PlantSpec, analysis: Analysis, language: str, build_dir: Path,
                          compiler: str | Sequence[str] | None = None):
-    """Freshly generated code as a controller with `step(y, r) -> u` and `reset(y0, u0)`: 'c'
-    (compiled, loaded with ctypes) or 'python'."""
+    """Freshly generated code as a controller with `step(y, r) -> u` and `reset(y0, u0)` (MIMO: lists of m):
+    'c' (compiled, loaded with ctypes) or 'python'."""
     source_dir = Path(build_dir) / "generated"
     design = write_fresh(plant, analysis, source_dir)
     if language == "c":
         try:
-            return compile_controller(source_dir, plant.name, design.precision, Path(build_dir) / "build", compiler)
+            return compile_controller(source_dir, plant.name, design.precision, Path(build_dir) / "build", compiler,
+                                      outputs=len(plant.outputs))
         except CompilerError as exc:
             raise exc.located(plant.file) from None
     if language == "python":
@@ -408,8 +413,12 @@ def verify(plant: PlantSpec, analysis: Analysis, generated: Path | None = None,
     PlantError for what the user must fix (no simulation block, a missing file) and CompilerError
     when the C compiler ($CC, or `compiler`) fails the probe (check_compiler); code that does not
     compile, load or run is a failed verification, not an exception. `max_steps` bounds the closed-loop
-    run as in `simulate` (checked before anything is compiled).
+    run as in `simulate` (checked before anything is compiled). A MIMO plant: toolchain.mimo.verify
+    (every input compared; a MimoVerification).
     """
+    if plant.is_mimo:
+        from .mimo.verify import verify_mimo
+        return verify_mimo(plant, analysis, generated, compiler, max_steps)
     design = design_for(plant, analysis, force=True)
     if plant.simulation is None:
         raise plant.error("simulation", "verify runs the closed loop of the simulation block; the file has none")
@@ -519,7 +528,10 @@ def verification_json(verification: Verification) -> dict:
 
 
 def verification_text(verification: Verification) -> str:
-    """A few lines for people."""
+    """A few lines for people (a MIMO plant's: toolchain.mimo.verify.mimo_verification_text)."""
+    if not isinstance(verification, Verification):
+        from .mimo.verify import mimo_verification_text
+        return mimo_verification_text(verification)
     v = verification
     source = "freshly generated code" if v.generated == "fresh" else f"the code in {v.generated}/"
     c_rule = (f"float rounding model, {CONFIDENCE:g} sigma" if v.float_bound is not None
