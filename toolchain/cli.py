@@ -18,6 +18,7 @@ from .errors import OutputError, PlantError
 from .expr import Limits
 from .firmware import firmware_plants, package
 from .lower import PRECISIONS
+from .mimo.design import format_mimo_checks
 from .output import check_not_input
 from .pipeline import Generation
 from .report import analysis_text
@@ -373,8 +374,9 @@ def _load(args: argparse.Namespace):
 
 def _summary_text(generation: Generation, out_dir: Path) -> str:
     counts = generation.summary["operations_per_step"]
-    r = generation.design.relative_degree
-    checks = format_checks(generation.design)
+    mimo = generation.plant.is_mimo
+    paper = ("sum (3r_i+2)", "sum (2r_i+3)") if mimo else ("(3r+2)", "(2r+3)")
+    checks = format_mimo_checks(generation.design) if mimo else format_checks(generation.design)
     if not generation.design.checks.passed:
         checks += "\n  (generated anyway: --force)"
     return "\n".join([
@@ -382,7 +384,8 @@ def _summary_text(generation: Generation, out_dir: Path) -> str:
         f"generated {', '.join(sorted(generation.files))} in {out_dir}/",
         f"  one step: {counts['additions']} additions, {counts['multiplications']} multiplications, "
         f"{counts['divisions']} divisions (observer {counts['tdo_additions']} and {counts['tdo_multiplications']}; "
-        f"the paper counts (3r+2) = {3 * r + 2} and (2r+3) = {2 * r + 3})",
+        f"the paper counts {paper[0]} = {counts['paper_tdo_additions']} and "
+        f"{paper[1]} = {counts['paper_tdo_multiplications']})",
         f"  state: {generation.summary['state_bytes']} bytes ({generation.design.precision})",
         *([f"  note: {generation.start_note}"] if generation.start_note else []),
     ]) + "\n"

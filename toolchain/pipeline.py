@@ -1,4 +1,5 @@
-"""The main job: plant file -> analysis -> design and its checks -> generated code, written atomically."""
+"""The main job: plant file -> analysis -> design and its checks -> generated code, written atomically.
+A square MIMO plant takes the same path with its own analysis and design (toolchain.mimo)."""
 from __future__ import annotations
 
 import copy
@@ -12,6 +13,8 @@ from .design import Design, DesignChecks, checks_json, json_number, make_design
 from .expr import Limits
 from .loop import plant_linearization
 from .lower import lower, operation_counts, state_bytes
+from .mimo.analysis import MimoAnalysis
+from .mimo.design import MimoDesign, MimoDesignChecks, make_mimo_design, mimo_checks_json
 from .output import write_folder
 from .reference import output_function
 from .render import render
@@ -24,13 +27,13 @@ from .terminal import json_text
 class Generation:
     """What one generation produced: the files (name -> text) and the summary printed with them."""
     plant: PlantSpec
-    analysis: Analysis
-    design: Design
+    analysis: Analysis | MimoAnalysis
+    design: Design | MimoDesign
     files: dict[str, str]
     summary: dict
 
     @property
-    def checks(self) -> DesignChecks:
+    def checks(self) -> DesignChecks | MimoDesignChecks:
         """The design checks (`.passed`, `.failures`); failed ones were generated only with force."""
         return self.design.checks
 
@@ -46,6 +49,8 @@ class Generation:
     def start_note(self) -> str:
         """What firmware must do to start the controller, when the operating point's output is not 0."""
         start, name = self.summary["start"], self.plant.name
+        if self.plant.is_mimo:
+            return _mimo_start_note(start, name)
         if start["output"] == 0:
             return ""
         held = (f"{start['input']:.6g} at the operating point" if start["input"] is not None else
@@ -56,10 +61,31 @@ class Generation:
                 f"actuator")
 
 
+def _mimo_start_note(start: dict, name: str) -> str:
+    """Generation.start_note for a MIMO plant: the outputs and inputs are lists."""
+    if not any(start["output"]):
+        return ""
+    def listed(values) -> str:
+        return "(" + ", ".join(f"{v:.6g}" for v in values) + ")"
+    held = (f"u0 = {listed(start['input'])} at the operating point" if start["input"] is not None else
+            "the operating point is not an equilibrium of the design model: the inputs that hold it where it starts")
+    return (f"the outputs are {listed(start['output'])} at the operating point, not 0: firmware must start the "
+            f"controller with {name}_init_at(&state, y, u0) (Python: Controller.reset(y, u0)), y the measured outputs "
+            f"and u0 the inputs that hold the plant there ({held}); {name}_init starts it at y = 0, u = 0 and kicks "
+            f"the actuators")
+
+
 def operating_start(plant: PlantSpec) -> dict:
     """The bumpless start at the operating point (summary.json's "start"): the design model's output h(x0)
-    and its steady-state input there (None where no constant input holds x0)."""
+    and its steady-state input there (None where no constant input holds x0). MIMO: a list of outputs
+    h_i(x0) and a list of inputs (the least-squares steady state of toolchain.mimo.simulate, or None)."""
     x0 = np.array(plant.x0, dtype=float)
+    if plant.is_mimo:
+        from .mimo.simulate import steady_inputs        # mimo.simulate builds on simulate, as this module does
+        outputs = np.array(output_function(plant)(x0), dtype=float).ravel()
+        inputs = steady_inputs(plant, x0)
+        return {"output": [json_number(float(y)) for y in outputs],
+                "input": None if inputs is None else [json_number(float(u)) for u in inputs]}
     return {"output": json_number(float(output_function(plant)(x0))), "input": steady_input(plant, x0)}
 
 
@@ -69,20 +95,25 @@ def load_and_analyze(path: str | Path, limits: Limits = Limits(),
     return plant, analyze(plant, analysis_limits)
 
 
-def design_for(plant: PlantSpec, analysis: Analysis, force: bool = False) -> Design:
-    """The checked design; a plant without a well-defined relative degree gets no controller."""
-    if analysis.relative_degree is None:
-        raise plant.error("h", "the input never reaches the output (no relative degree): no controller can be designed")
-    classification = analysis.zero_dynamics.classification if analysis.zero_dynamics else "none"
-    design = make_design(plant, analysis.relative_degree, analysis.b_function(), classification, force=True,
-                         linearize=lambda unchecked: plant_linearization(plant, unchecked))
+def design_for(plant: PlantSpec, analysis: Analysis | MimoAnalysis, force: bool = False) -> Design | MimoDesign:
+    """The checked design; a plant without a well-defined relative degree (MIMO: vector relative degree and
+    an invertible decoupling matrix at the operating point) gets no controller, with the reason."""
+    if plant.is_mimo:
+        design = make_mimo_design(plant, analysis, force=True)
+    else:
+        if analysis.relative_degree is None:
+            raise plant.error("h", "the input never reaches the output (no relative degree): no controller can be "
+                                   "designed")
+        classification = analysis.zero_dynamics.classification if analysis.zero_dynamics else "none"
+        design = make_design(plant, analysis.relative_degree, analysis.b_function(), classification, force=True,
+                             linearize=lambda unchecked: plant_linearization(plant, unchecked))
     if design.checks.failures and not force:
         raise plant.error("design", "the design fails its checks (--force generates it anyway):\n  - "
                           + "\n  - ".join(design.checks.failures))
     return design
 
 
-def generate(plant: PlantSpec, analysis: Analysis, templates_dir: Path | None = None,
+def generate(plant: PlantSpec, analysis: Analysis | MimoAnalysis, templates_dir: Path | None = None,
              force: bool = False) -> Generation:
     """Design, lower and render; nothing is written (see Generation.write)."""
     from . import __version__        # the package's metadata; toolchain/__init__ imports this module
@@ -95,12 +126,12 @@ def generate(plant: PlantSpec, analysis: Analysis, templates_dir: Path | None = 
         "plant_file": spec.plant_file,          # the file's name, percent-encoded; no folder
         "plant_sha256": spec.plant_sha256,
         "iol_gen_version": __version__,         # here only: the generated files carry no version
-        "relative_degree": design.relative_degree,
+        "relative_degree": list(design.relative_degree) if plant.is_mimo else design.relative_degree,
         "precision": design.precision,
         "files": sorted(files),
         "operations_per_step": counts,
         "state_bytes": state_bytes(spec),
-        "checks": checks_json(design),
+        "checks": mimo_checks_json(design) if plant.is_mimo else checks_json(design),
         "start": operating_start(plant),
     }
     files = {**files, "summary.json": json_text(summary, sort_keys=True) + "\n"}     # strict JSON: no NaN
