@@ -190,6 +190,8 @@ def test_a_good_design_passes_with_its_numbers():
     np.testing.assert_allclose(np.array(result.b_hat_inverse) @ np.array(result.b_hat), np.eye(2), atol=1e-15)
     assert checks.method.startswith("decoupled") and 0 < checks.spectral_radius_max < 1
     assert checks.decoupling_norm_max == pytest.approx(0.8, abs=0.02)          # b(x) B_hat^-1 near I / 5
+    (low, high), = checks.shared_stable_intervals           # the eigenvalues (real here) lie inside it: stable
+    assert checks.ratio_imaginary_max == 0 and low < checks.ratio_moduli[0] < 0.2 <= checks.ratio_moduli[1] < high
     assert [loop.label for loop in checks.plant_loops] == ["operating point", "steady state of the command"]
     steady = checks.plant_loops[1]
     assert (steady.state["p1"], steady.state["p2"]) == pytest.approx((0.5, -0.3))

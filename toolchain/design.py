@@ -378,7 +378,7 @@ def check_design(plant: PlantSpec, design: Design, b_function: BFunction, zero_d
             warnings += _margin_warning("the nominal loop y^(r) = b u over the check region", b_margin)
         elif not changes_sign:                 # (that is a failure of the region, above)
             failures.append(f"b(x)/b_hat ranges over [{b_ratio_min:.4g}, {b_ratio_max:.4g}] in the check region "
-                            f"{box_text}, but the exact discrete loop is {_stability_text(intervals)} "
+                            f"{box_text}, but the exact discrete loop is {stability_text(intervals)} "
                             f"(spectral radius up to {spectral_radius_max:.6g})"
                             f"{_b_hat_hint(design.b_hat, b_ratio_min, b_ratio_max, intervals)}.")
 
@@ -564,7 +564,7 @@ def _region_advice(region: Region, states: Sequence[str], kind: str, what: str =
             f"give {keys} a range where {what} is {kind} (the states the loop must hold)")
 
 
-def _stability_text(intervals: Sequence[tuple[float, float]]) -> str:
+def stability_text(intervals: Sequence[tuple[float, float]]) -> str:
     if not intervals:
         return f"stable for no b/b_hat in [{RATIO_SCAN[0]:g}, {RATIO_SCAN[1]:g}]"
     return "stable only for b/b_hat in " + " and ".join(f"({lo:.4g}, {hi:.4g})" for lo, hi in intervals)
@@ -1051,7 +1051,7 @@ def format_checks(design: Design) -> str:
         f"  b(x)/b_hat over {region_text(checks.region)}: [{checks.b_ratio_min:.4g}, {checks.b_ratio_max:.4g}]",
         f"    ({'the check region: ' if checks.region_source == GIVEN else 'the default check region: '}"
         f"{checks.region_source})",
-        f"  exact discrete loop on y^(r) = b u: {_stability_text(checks.stable_ratio_intervals)}"
+        f"  exact discrete loop on y^(r) = b u: {stability_text(checks.stable_ratio_intervals)}"
         + ("" if checks.stable_ratio_interval
            else f" (unstable at b = b_hat: spectral radius {checks.spectral_radius_at_b_hat:.6g})"),
         f"  worst spectral radius over that range: {checks.spectral_radius_max:.6g}",

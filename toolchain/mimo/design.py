@@ -14,11 +14,11 @@ from typing import Callable, Mapping
 
 import numpy as np
 
-from ..design import (NO_PLANT_POINT, NON_MINIMUM_PHASE, NOT_COVERED, PRECISIONS, Design, DesignChecks,
-                      PlantLinearization, PlantLoopCheck, PlantPoint, SampledPlant, channel_numbers,
+from ..design import (NO_PLANT_POINT, NON_MINIMUM_PHASE, NOT_COVERED, PRECISIONS, RATIO_SCAN, Design,
+                      DesignChecks, PlantLinearization, PlantLoopCheck, PlantPoint, SampledPlant, channel_numbers,
                       check_representable, complex_text, delay_samples, hidden_modes_on_circle, integrator_chain,
                       json_number, loop_spectrum, plant_loop_findings, point_text, region_failures, sampled_loop,
-                      zoh_integrator_chain)
+                      stability_text, stable_ratio_intervals, zoh_integrator_chain)
 from ..region import GIVEN, check_region, held_dependence, region_text
 from ..spec import MAX_B_HAT_CONDITION, PlantSpec
 
@@ -56,6 +56,10 @@ class MimoDesignChecks:
     method: str = ""                           # how the loop was decided ("full loop matrix" | "decoupled ...")
     worst_state: Mapping[str, float] = field(default_factory=dict)   # the sampled point of spectral_radius_max
     sampled_points: int = 0                    # points of the region where b(x) was evaluated
+    ratio_moduli: tuple[float, float] = (math.nan, math.nan)   # min and max |eigenvalue| of b(x) B_hat^-1
+    ratio_imaginary_max: float = math.nan      # max |Im| of those eigenvalues (0: all real)
+    shared_stable_intervals: tuple[tuple[float, float], ...] = ()   # where every output shares one law: the b/b_hat
+                                               # intervals (in RATIO_SCAN) where that single-input loop is stable
 
     @property
     def passed(self) -> bool:
@@ -357,6 +361,7 @@ def check_mimo_design(plant: PlantSpec, design: MimoDesign, b_function: BMatrixF
               "full loop matrix")
     radii = radii_of(design, distinct)
     norms = np.linalg.norm(np.eye(m) - distinct @ inverse, 2, axis=(1, 2))
+    ratios = np.linalg.eigvals(distinct @ inverse)
     spectral_radius_max = decoupling_norm_max = math.nan
     worst_state: dict[str, float] = {}
     if len(distinct):
@@ -388,7 +393,11 @@ def check_mimo_design(plant: PlantSpec, design: MimoDesign, b_function: BMatrixF
         spectral_radius_at_b_hat=float(radii_of(design, np.array(design.b_hat)[np.newaxis])[0]),
         plant_loops=plant_loops, plant_notes=linearization.notes if linearization else
         ("not checked: no linearization of the plant was given",), method=method, worst_state=worst_state,
-        sampled_points=len(points))
+        sampled_points=len(points),
+        ratio_moduli=(float(np.abs(ratios).min()), float(np.abs(ratios).max())) if ratios.size else (math.nan,) * 2,
+        ratio_imaginary_max=float(np.abs(ratios.imag).max()) if ratios.size else math.nan,
+        shared_stable_intervals=tuple((float(lo), float(hi)) for lo, hi in
+                                     (stable_ratio_intervals(channel_design(design, 0)) if decoupled else ())))
 
 
 def _determinants(b_values: np.ndarray) -> np.ndarray:
@@ -436,6 +445,10 @@ def mimo_checks_json(design: MimoDesign) -> dict:
         "worst_state": dict(checks.worst_state),
         "spectral_radius_at_b_hat": json_number(checks.spectral_radius_at_b_hat),
         "decoupling_norm_max": json_number(checks.decoupling_norm_max),
+        "ratio_moduli": [json_number(v) for v in checks.ratio_moduli],
+        "ratio_imaginary_max": json_number(checks.ratio_imaginary_max),
+        "shared_stable_intervals": [list(interval) for interval in checks.shared_stable_intervals],
+        "ratio_scan": list(RATIO_SCAN),
         "plant_loops": [{
             "point": loop.label, "state": dict(loop.state), "input": list(loop.input),
             "spectral_radius": json_number(loop.spectral_radius), "moved_radius": json_number(loop.moved_radius),
@@ -465,8 +478,15 @@ def format_mimo_checks(design: MimoDesign) -> str:
         f"{checks.spectral_radius_max:.6g}" + (f" at {_state_text(checks.worst_state)}" if checks.worst_state
                                                else ""),
         f"    at b(x) = B_hat: {checks.spectral_radius_at_b_hat:.6g}",
-        f"  || I - b(x) B_hat^-1 ||_2 over the region: up to {checks.decoupling_norm_max:.4g} (the textbook sufficient "
-        f"condition asks < 1; the exact loop above decides)",
+        f"  || I - b(x) B_hat^-1 ||_2 over the region: up to {checks.decoupling_norm_max:.4g} (the textbook "
+        f"sufficient condition asks < 1; the exact loop above decides)",
+        f"  eigenvalues of b(x) B_hat^-1 over the region: moduli {checks.ratio_moduli[0]:.4g} to "
+        f"{checks.ratio_moduli[1]:.4g}, " + ("all real" if checks.ratio_imaginary_max == 0 else
+                                          f"imaginary parts up to {checks.ratio_imaginary_max:.4g}"),
+    ]
+    if checks.shared_stable_intervals:
+        lines.append(f"    the shared single-input loop is {stability_text(checks.shared_stable_intervals)}")
+    lines += [
         "  exact discrete loop around the plant's linearization (design model, nominal parameters):",
     ]
     for loop in checks.plant_loops:
