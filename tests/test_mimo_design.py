@@ -9,13 +9,16 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import sympy as sp
+import yaml
 
-from conftest import paper_design
+from conftest import PLANTS, paper_design
 from toolchain.design import closed_loop_matrix
 from toolchain.errors import PlantError
 from toolchain.mimo.design import (Channel, MimoDesign, MimoDesignChecks, decoupled_radii, full_loop_radii,
                                    integrator_chains, make_mimo_design, mimo_checks_json, mimo_loop)
-from toolchain.spec import (ChannelSpec, MimoDesignSpec, PlantSpec, ReferenceModelSpec, SimulationSpec, TdoSpec)
+from toolchain.mimo.analysis import analyze_mimo
+from toolchain.spec import (ChannelSpec, MimoDesignSpec, PlantSpec, ReferenceModelSpec, SimulationSpec, TdoSpec,
+                           parse_plant, plant_from_dict)
 
 TS = 0.001
 
@@ -299,3 +302,32 @@ def test_a_decoupling_matrix_not_finite_in_the_region_fails_and_the_json_has_no_
     summary = mimo_checks_json(result)
     assert summary["region"]["p2"] == [0.0, 1.0] and not summary["passed"]
     assert "decoupling_norm_max" in json.dumps(summary, allow_nan=False)      # raises on a NaN or an infinity
+
+
+@pytest.mark.parametrize("read", ["text", "mapping"])
+def test_the_key_of_an_output_in_a_real_plant_file(read):
+    """The arm's file with a list of reference models whose second is one pole short, read from text (lines) or
+    from a mapping (no lines): the error is at design.reference_model[1].poles either way."""
+    data = yaml.safe_load((PLANTS / "two_link_arm.yaml").read_text())
+    data["design"]["reference_model"] = [{"poles": [-10, -10]}, {"poles": [-10]}]
+    arm = parse_plant(yaml.safe_dump(data), "arm.yaml") if read == "text" else plant_from_dict(data, "arm.yaml")
+    with pytest.raises(PlantError) as error:
+        make_mimo_design(arm, analyze_mimo(arm))
+    assert error.value.key == "design.reference_model[1].poles"
+    assert "output angle2 has relative degree r_2 = 2, so give 2 poles" in error.value.message
+    assert (error.value.line is not None) == (read == "text")
+
+
+@pytest.mark.parametrize("name", ["two_link_arm", "quadruple_tank"])
+def test_the_mimo_plants_designs_pass_on_the_nominal_loop_and_around_the_plant(name):
+    arm = parse_plant((PLANTS / f"{name}.yaml").read_text(), f"{name}.yaml")
+    checks = make_mimo_design(arm, analyze_mimo(arm)).checks
+    assert checks.passed and checks.spectral_radius_max < 1
+    assert [loop.verdict for loop in checks.plant_loops] == ["stable", "stable"]
+
+
+def test_the_unicycle_gets_no_design():
+    unicycle = parse_plant((PLANTS / "unicycle.yaml").read_text(), "unicycle.yaml")
+    with pytest.raises(PlantError, match="singular at the operating point") as error:
+        make_mimo_design(unicycle, analyze_mimo(unicycle))
+    assert error.value.key == "h"

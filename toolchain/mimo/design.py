@@ -148,9 +148,14 @@ def make_mimo_design(plant: PlantSpec, analysis, force: bool = False,
 
 def channel_key(plant: PlantSpec, block: str, i: int) -> str:
     """The plant-file key of output i's `block` (design.reference_model or design.tdo): block[i] where the file
-    gives a list of blocks, `block` where one block serves every output (a plant without lines: the latter)."""
-    listed = f"{block}[{i}]"
-    return listed if listed in plant.lines else block
+    gives a list of blocks, `block` where one block serves every output. A plant read from a mapping has no
+    lines; there the reader's one block is the same object repeated, a list's blocks are not."""
+    if any(key.startswith(f"{block}[") for key in plant.lines):
+        return f"{block}[{i}]"
+    if block in plant.lines:
+        return block
+    blocks = [getattr(channel, block.rsplit(".", 1)[1]) for channel in plant.design.channels]
+    return f"{block}[{i}]" if any(other is not blocks[0] for other in blocks) else block
 
 
 def _channel(plant: PlantSpec, i: int, r: int, degrees_differ: bool) -> Channel:
@@ -160,7 +165,7 @@ def _channel(plant: PlantSpec, i: int, r: int, degrees_differ: bool) -> Channel:
     output = plant.outputs[i]
     model_key, tdo_key = channel_key(plant, "design.reference_model", i), channel_key(plant, "design.tdo", i)
     degree = f"output {output} has relative degree r_{i + 1} = {r}"
-    if degrees_differ and "[" not in model_key + tdo_key:
+    if degrees_differ and not ("[" in model_key and "[" in tdo_key):
         degree += (" (one block serves every output, whose relative degrees differ: give a list of one block "
                    "per output)")
     coefficients, gain, gains = channel_numbers(plant, model_key, tdo_key, block.reference_model, block.tdo, r,
