@@ -80,14 +80,9 @@ def package(paths: Sequence[Path], out_dir: Path, precision: str | None = None,
 def _note(generation: Generation) -> dict:
     """The printed pieces of the integration note (the template lays them out)."""
     design, plant = generation.design, generation.plant
+    if plant.is_mimo:
+        return {**_note_parts(generation), **_mimo_signals(generation)}
     output = f"{plant.outputs[0]} = {_comment_safe(str(plant.h[0]))} (h[0] of the plant file)"
-    if design.precision == "double":
-        precision = ("On an FPU with single precision only (Cortex-M4F, M33) double runs in "
-                     "software helpers (__aeabi_dadd ...): use design.precision: float, or "
-                     "iol-gen firmware --precision float.")
-    else:
-        precision = ("Single precision runs on the FPU of a Cortex-M4F or M33; nothing is "
-                     "promoted to double.")
     if design.input_limits is None:
         saturation = ("none in the controller. TDC needs the input that was really applied in "
                       "its delay line: where the actuator saturates, set design.input_limits "
@@ -97,6 +92,38 @@ def _note(generation: Generation) -> dict:
         saturation = (f"the returned u is clipped to [{float(low)!r}, {float(high)!r}] "
                       "(design.input_limits), and the clipped value is what the delay line holds: "
                       "apply it unchanged.")
+    return {**_note_parts(generation), "output": output, "input": str(plant.inputs[0]),
+            "saturation": _wrap(saturation, NOTE_WIDTH)}
+
+
+def _mimo_signals(generation: Generation) -> dict:
+    """The note's signals and saturation for a MIMO plant: one line per output, the inputs in order."""
+    design, plant = generation.design, generation.plant
+    outputs = [f"y[{i}]: {name} = {_comment_safe(str(h))} (h[{i}] of the plant file)"
+               for i, (name, h) in enumerate(zip(plant.outputs, plant.h))]
+    inputs = ", ".join(f"u[{j}] = {name}" for j, name in enumerate(plant.inputs))
+    if design.input_limits is None:
+        saturation = ("none in the controller. TDC needs the inputs that were really applied in its delay line: "
+                      "where an actuator saturates, set design.input_limits and regenerate, rather than clipping "
+                      "the returned values.")
+    else:
+        limits = ", ".join(f"{name} to [{float(low)!r}, {float(high)!r}]"
+                           for name, (low, high) in zip(plant.inputs, design.input_limits))
+        saturation = (f"each returned u[j] is clipped to its limits ({limits}; design.input_limits), and the "
+                      "clipped values are what the delay line holds: apply them unchanged.")
+    return {"output": outputs, "input": inputs, "saturation": _wrap(saturation, NOTE_WIDTH)}
+
+
+def _note_parts(generation: Generation) -> dict:
+    """The parts of the integration note that do not depend on the number of inputs."""
+    design = generation.design
+    if design.precision == "double":
+        precision = ("On an FPU with single precision only (Cortex-M4F, M33) double runs in "
+                     "software helpers (__aeabi_dadd ...): use design.precision: float, or "
+                     "iol-gen firmware --precision float.")
+    else:
+        precision = ("Single precision runs on the FPU of a Cortex-M4F or M33; nothing is "
+                     "promoted to double.")
     if design.checks.passed:
         checks = ["Design checks: passed (iol-gen checks the design before it generates code)."]
     else:
@@ -107,10 +134,7 @@ def _note(generation: Generation) -> dict:
     return {
         "sample_time": repr(float(design.sample_time)),
         "rate": f"{1.0 / design.sample_time:g}",
-        "output": output,
-        "input": str(plant.inputs[0]),
         "precision": _wrap(precision, NOTE_WIDTH),
-        "saturation": _wrap(saturation, NOTE_WIDTH),
         "required_flags": " ".join(REQUIRED_FLAGS),
         "cortex_m4f_flags": " ".join(CORTEX_M4F_FLAGS),
         "strict_flags": _wrap(" ".join(STRICT_FLAGS), NOTE_WIDTH - 6),
