@@ -224,6 +224,7 @@ def test_a_failing_design_is_refused_at_design_and_kept_with_force():
     assert error.value.key == "design" and "unstable" in error.value.message
     forced = make_mimo_design(fast, Analysis(), force=True)
     assert forced.checks.spectral_radius_max > 1 and not forced.checks.passed
+    assert forced.checks.decoupling_norm_max < 1         # the textbook condition holds: it is not enough
     assert "p1 = " in forced.checks.failures[0]               # names the worst point
 
 
@@ -331,3 +332,13 @@ def test_the_unicycle_gets_no_design():
     with pytest.raises(PlantError, match="singular at the operating point") as error:
         make_mimo_design(unicycle, analyze_mimo(unicycle))
     assert error.value.key == "h"
+
+
+def test_the_arm_passes_where_the_textbook_condition_fails():
+    """docs/mimo.md: || I - b(x) B_hat^-1 || < 1 is not needed either; the arm's eigenvalues of b(x) B_hat^-1 are
+    real and inside the shared law's stable interval."""
+    arm = parse_plant((PLANTS / "two_link_arm.yaml").read_text(), "two_link_arm.yaml")
+    checks = make_mimo_design(arm, analyze_mimo(arm)).checks
+    (low, high), = checks.shared_stable_intervals
+    assert checks.passed and checks.decoupling_norm_max > 1
+    assert checks.ratio_imaginary_max == 0 and low < checks.ratio_moduli[0] <= checks.ratio_moduli[1] < high
