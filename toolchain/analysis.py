@@ -11,7 +11,7 @@ import threading
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Callable, Iterable, Iterator, Sequence
+from typing import Callable, Iterable, Iterator, Mapping, Sequence
 
 import mpmath
 import numpy as np
@@ -33,8 +33,8 @@ class ZeroDynamics:
     equations: tuple[sp.Expr, ...] | None          # eta_dot on z = (y0, 0, ..., 0), in eta1 ... eta(n-r); None if unknown
     eigenvalues: tuple[complex, ...]               # of the linearized zero dynamics at the operating point
     classification: str                            # minimum_phase | non_minimum_phase | inconclusive | none
-    output_value: sp.Expr = sp.Integer(0)          # y0 = h(x0), exact, in the parameters (0: z = 0)
-    output_value_nominal: float = 0.0              # y0 with the parameters at their nominal values
+    output_value: sp.Expr = sp.Integer(0)          # y0 = h(x0), exact, in the parameters (0: z = 0); MIMO: a tuple
+    output_value_nominal: float = 0.0              # y0 with the parameters at their nominal values; MIMO: a tuple
 
 
 @dataclass(frozen=True)
@@ -132,11 +132,20 @@ def analyze(plant: PlantSpec, limits: AnalysisLimits = AnalysisLimits()) -> Anal
     """Analyse a validated plant (in any thread). Raises PlantError for internal coordinates that fail their
     checks, and when the work exceeds `limits` before the relative degree, a, b, well-definedness and the
     zero-dynamics eigenvalues are known; the symbolic zero dynamics come last, and what of them does not
-    fit the limits is reported as not found within them (Analysis.not_found_within)."""
+    fit the limits is reported as not found within them (Analysis.not_found_within). A MIMO plant gives
+    toolchain.mimo.analysis.analyze_mimo's MimoAnalysis."""
+    if plant.is_mimo:
+        from .mimo.analysis import analyze_mimo       # mimo.analysis builds on this module
+        return analyze_mimo(plant, limits)
+    return within_limits(plant, limits, _analyze)
+
+
+def within_limits(plant: PlantSpec, limits: AnalysisLimits, body: Callable):
+    """body(plant, graph, limits, deadline) on a fresh graph within `limits`; a PlantError when they run out."""
     try:
         with _time_limit(limits.max_seconds) as deadline:
             graph = Graph(max_nodes=limits.max_nodes, checkpoint=deadline.check)
-            return _analyze(plant, graph, limits, deadline)
+            return body(plant, graph, limits, deadline)
     except GraphTooLarge as exc:
         raise plant.error("f", f"the analysis stopped: {exc} (raise the bound with --max-nodes)") from None
     except _TimeUp:
@@ -154,26 +163,15 @@ def _analyze(plant: PlantSpec, graph: Graph, limits: AnalysisLimits, deadline: _
     g_field = graph.field(states, g_nodes)
     rng = np.random.default_rng(20261212)
     samples = _sample_points(plant, rng)
-    warnings: list[str] = []
-    derivatives = [graph.from_sympy(plant.h[0], cache)]
-    at_x0 = _at_operating_point(plant, graph, {"f": f_nodes, "g": g_nodes, "h": derivatives[:1]})
-    relative_degree = None
-    b = None
-    for k in range(n):
-        deadline.check()
-        candidate = graph.lie(derivatives[-1], g_field)
-        verdict = identically_zero(graph, candidate, samples)
-        if verdict == "unproven":
-            warnings.append(f"L_g L_f^{k} h looks zero at every sample point but could not be proven zero; "
-                            f"it is treated as nonzero")
-        if verdict != "zero":
-            relative_degree, b = k + 1, candidate
-            break
-        derivatives.append(graph.lie(derivatives[-1], f_field))
-
+    h = graph.from_sympy(plant.h[0], cache)
+    at_x0 = _at_operating_point(plant, graph, {"f": f_nodes, "g": g_nodes, "h": [h]})
+    derivatives, relative_degree, row, unproven = input_row(graph, h, f_field, [g_field], samples, n, deadline)
+    warnings = [f"L_g L_f^{k} h looks zero at every sample point but could not be proven zero; "
+                f"it is treated as nonzero" for k, _ in unproven]
     if relative_degree is None:
-        return Analysis(plant, graph, None, False, tuple(derivatives[:n]), None, None, None, None, "none",
+        return Analysis(plant, graph, None, False, tuple(derivatives), None, None, None, None, "none",
                         None, None, tuple(warnings))
+    (b,) = row
 
     a = graph.lie(derivatives[-1], f_field)
     output_derivatives = tuple(derivatives)
@@ -184,21 +182,21 @@ def _analyze(plant: PlantSpec, graph: Graph, limits: AnalysisLimits, deadline: _
         warnings.append(f"b = L_g L_f^{relative_degree - 1} h {how} at the operating point: the relative "
                         f"degree {relative_degree} is the generic one, not well defined there")
 
-    if not _is_equilibrium(at_x0["f"], at_x0["g"]):
-        warnings.append("the operating point is not an equilibrium (no constant u makes f + g u vanish there): "
-                        "the zero-dynamics eigenvalues are those of the linearization at that point only")
+    if not _is_equilibrium(at_x0["f"], at_x0["g"][:, None]):
+        warnings.append(NOT_AN_EQUILIBRIUM)
 
     internal, source, jacobian_det, equations = None, "none", None, None
     eigenvalues: tuple[complex, ...] = ()
     classification = "none"
     not_found: tuple[tuple[str, str], ...] = ()
-    output_value = _output_value(plant)
+    output_value = _output_value(plant, plant.h[0])
     if relative_degree < n:
         # first the numbers (fast, and all the design needs), then the symbolic equations within their budget
         deadline.check()
         found = None
         if well_defined:
-            found, kinks = _zero_dynamics_eigenvalues(plant, graph, output_derivatives, f_nodes, g_nodes, a, b)
+            found, kinks = _zero_dynamics_eigenvalues(plant, graph, output_derivatives, f_nodes, [g_nodes],
+                                                      [graph.neg(graph.div(a, b))])
             if kinks:
                 warnings.append(_kink_warning(graph, kinks))
         if found is None:
@@ -209,24 +207,56 @@ def _analyze(plant: PlantSpec, graph: Graph, limits: AnalysisLimits, deadline: _
                                 "not classified")
         else:
             eigenvalues, classification = found, classify(found)
-        internal, source = _internal_coordinates(plant, graph, output_derivatives, g_field, samples)
+        internal, source = _internal_coordinates(plant, graph, output_derivatives, [g_field], samples)
         if internal is not None:
+            held = [output_value] + [sp.Integer(0)] * (relative_degree - 1)
             jacobian_det, equations, not_found = _symbolic_normal_form(
-                plant, graph, output_derivatives, internal, f_field, output_value, limits, deadline)
+                plant, graph, output_derivatives, internal, f_field, held, limits, deadline)
             if not_found:
-                fields = " and ".join("the zero-dynamics equations" if key == "zero_dynamics.equations" else
-                                      "det d(z, eta)/dx" for key, _ in not_found)
-                warnings.append(f"{fields} {'were' if len(not_found) > 1 else 'was'} not found within "
-                                f"{not_found[0][1]}; the eigenvalues and the classification do not depend on "
-                                f"{'them' if len(not_found) > 1 else 'it'}")
+                warnings.append(not_found_warning(not_found))
     zero_dynamics = ZeroDynamics(equations, eigenvalues, classification, output_value, float(at_x0["h"][0]))
     return Analysis(plant, graph, relative_degree, well_defined, output_derivatives, a, b, b0,
                     internal, source, jacobian_det, zero_dynamics, tuple(warnings), not_found)
 
 
-def _output_value(plant: PlantSpec) -> sp.Expr:
+NOT_AN_EQUILIBRIUM = ("the operating point is not an equilibrium (no constant u makes f + g u vanish there): "
+                      "the zero-dynamics eigenvalues are those of the linearization at that point only")
+
+
+def input_row(graph: Graph, h: int, f_field: int, g_fields: Sequence[int], samples: Sequence[dict], n: int,
+              deadline: _Deadline) -> tuple[list[int], int | None, list[int] | None, list[tuple[int, int]]]:
+    """(L_f^k h for k = 0 ... r-1, r, the row L_gj L_f^(r-1) h, the (k, j) of entries that look zero but are not
+    proven zero): r is the first k + 1 <= n at which some L_gj L_f^k h is not identically zero (entries shown
+    zero are the graph's zero, unproven ones count as nonzero); r and the row are None where none is, with
+    the n derivatives L_f^k h, k < n."""
+    derivatives = [h]
+    unproven: list[tuple[int, int]] = []
+    for k in range(n):
+        deadline.check()
+        row = []
+        for j, g_field in enumerate(g_fields):
+            candidate = graph.lie(derivatives[-1], g_field)
+            verdict = identically_zero(graph, candidate, samples)
+            if verdict == "unproven":
+                unproven.append((k, j))
+            row.append(graph.zero if verdict == "zero" else candidate)
+        if any(entry != graph.zero for entry in row):
+            return derivatives, k + 1, row, unproven
+        derivatives.append(graph.lie(derivatives[-1], f_field))
+    return derivatives[:n], None, None, unproven
+
+
+def not_found_warning(not_found: Sequence[tuple[str, str]]) -> str:
+    """The warning for symbolic normal-form fields left out because a budget ran out."""
+    fields = " and ".join("the zero-dynamics equations" if key == "zero_dynamics.equations" else
+                          "det d(z, eta)/dx" for key, _ in not_found)
+    return (f"{fields} {'were' if len(not_found) > 1 else 'was'} not found within {not_found[0][1]}; the "
+            f"eigenvalues and the classification do not depend on {'them' if len(not_found) > 1 else 'it'}")
+
+
+def _output_value(plant: PlantSpec, h: sp.Expr) -> sp.Expr:
     """y0 = h(x0), exact (the operating point's numbers as written: 0.1 is 1/10), symbolic in the parameters."""
-    return plant.h[0].xreplace({x: sp.Rational(repr(v)) for x, v in plant.operating_point.items()})
+    return h.xreplace({x: sp.Rational(repr(v)) for x, v in plant.operating_point.items()})
 
 
 def _kink_warning(graph: Graph, kinks: Sequence[int]) -> str:
@@ -352,11 +382,14 @@ def _precise(graph: Graph, node: int, point: dict) -> tuple[mpmath.mpf, mpmath.m
         return None
 
 
-def _at_operating_point(plant: PlantSpec, graph: Graph, nodes: dict[str, list[int]]) -> dict[str, np.ndarray]:
-    """f, g and h at the operating point with nominal parameters; an error where one is undefined."""
+def _at_operating_point(plant: PlantSpec, graph: Graph, nodes: dict[str, list[int]],
+                        expressions: Mapping[str, Sequence[sp.Expr]] | None = None) -> dict[str, np.ndarray]:
+    """f, g and h at the operating point with nominal parameters; an error where one is undefined. Each key
+    of `nodes` is a plant-file key; its expressions are that field of the plant unless `expressions` has them."""
     point = _nominal_point(plant)
     values = {}
     for key, roots in nodes.items():
+        texts = expressions[key] if expressions is not None else getattr(plant, key)
         doubles, _ = graph.evaluate_at(roots, point)
         numbers = []
         for i, (node, value) in enumerate(zip(roots, doubles)):
@@ -366,7 +399,7 @@ def _at_operating_point(plant: PlantSpec, graph: Graph, nodes: dict[str, list[in
                     value = float(precise[0])
             if not np.isfinite(value):
                 where = ", ".join(f"{x} = {v:g}" for x, v in point.items())
-                raise plant.error(f"{key}[{i}]", f"{getattr(plant, key)[i]} is not defined, not real or not finite "
+                raise plant.error(f"{key}[{i}]", f"{texts[i]} is not defined, not real or not finite "
                                                  f"in double at the operating point ({where}); choose an "
                                                  f"operating_point (or parameters) where it is")
             numbers.append(value)
@@ -375,17 +408,18 @@ def _at_operating_point(plant: PlantSpec, graph: Graph, nodes: dict[str, list[in
 
 
 def _is_equilibrium(f0: np.ndarray, g0: np.ndarray) -> bool:
-    """Whether some constant u makes f(x0) + g(x0) u vanish (least squares, relative tolerance)."""
+    """Whether some constant u makes f(x0) + g(x0) u vanish (g0: n x m; least squares, relative tolerance)."""
     with np.errstate(all="ignore"):
-        u0 = -float(g0 @ f0 / (g0 @ g0)) if g0 @ g0 > 0 else 0.0
-        residual = np.linalg.norm(f0 + g0 * u0)
+        u0 = np.linalg.lstsq(g0, -f0, rcond=None)[0]
+        residual = np.linalg.norm(f0 + g0 @ u0)
         return bool(residual <= 1e-9 * max(1.0, float(np.linalg.norm(f0))))
 
 
 # ------------------------------------------------------------------ internal coordinates
 
-def _internal_coordinates(plant, graph, output_derivatives, g_field, samples):
-    """Check the given eta, or find eta with L_g eta = 0 from constant null-space directions of g."""
+def _internal_coordinates(plant, graph, output_derivatives, g_fields, samples):
+    """Check the given eta, or find eta with L_g eta = 0 from constant null-space directions of g (of every
+    input's column g_j, one field each in `g_fields`; output_derivatives: all of z)."""
     n, r = len(plant.states), len(output_derivatives)
     readable = all(graph.tree_size(node) <= READABLE_TREE_SIZE for node in output_derivatives)
     if plant.internal_coordinates is not None:
@@ -394,11 +428,13 @@ def _internal_coordinates(plant, graph, output_derivatives, g_field, samples):
             raise plant.error("internal_coordinates", f"needs n - r = {n} - {r} = {n - r} expressions, "
                                                       f"got {len(eta)}")
         for j, e in enumerate(eta):
-            lg = graph.lie(graph.from_sympy(e), g_field)
-            if identically_zero(graph, lg, samples) != "zero":
-                raise plant.error(f"internal_coordinates[{j}]",
-                                  f"L_g eta{j + 1} = {tidy(graph.to_sympy(lg))} is not identically zero: "
-                                  f"eta{j + 1} = {e} is not an internal coordinate (its derivative contains u)")
+            for u, g_field in zip(plant.inputs, g_fields):
+                lg = graph.lie(graph.from_sympy(e), g_field)
+                if identically_zero(graph, lg, samples) != "zero":
+                    name = "L_g" if len(g_fields) == 1 else f"L_g({u})"
+                    raise plant.error(f"internal_coordinates[{j}]",
+                                      f"{name} eta{j + 1} = {tidy(graph.to_sympy(lg))} is not identically zero: "
+                                      f"eta{j + 1} = {e} is not an internal coordinate (its derivative contains {u})")
         if readable and len(_independent_rows(plant, graph, output_derivatives, eta)) < n - r:
             raise plant.error("internal_coordinates", f"the Jacobian of (z, eta) is singular at the operating "
                                                       f"point: (z, eta) is not a change of coordinates there")
@@ -431,11 +467,12 @@ def _independent_rows(plant, graph, output_derivatives, candidates: Sequence[sp.
 
 
 def _null_space_directions(plant: PlantSpec) -> list[sp.Expr]:
-    """Linear functions c.x with c constant and c.g(x) = 0 for all x, with small integer coefficients."""
-    g = sp.Matrix(plant.g)
-    if any(e.has(*plant.states) for e in plant.g):
+    """Linear functions c.x with c constant and c.g_j(x) = 0 for every input j and all x, with small integer
+    coefficients."""
+    g = sp.Matrix.hstack(*(sp.Matrix(column) for column in input_columns(plant)))
+    if any(e.has(*plant.states) for e in g):
         vectors = [sp.Matrix([1 if i == j else 0 for i in range(len(plant.states))])
-                   for j, e in enumerate(plant.g) if e == 0]
+                   for j in range(g.rows) if all(e == 0 for e in g.row(j))]
     else:
         vectors = (g.T).nullspace()
     out = []
@@ -446,6 +483,11 @@ def _null_space_directions(plant: PlantSpec) -> list[sp.Expr]:
             v = v / (math.gcd(*nonzero) * (1 if nonzero[0] > 0 else -1))
         out.append(sp.expand(sum(sp.simplify(c) * x for c, x in zip(v, plant.states))))
     return out
+
+
+def input_columns(plant: PlantSpec) -> tuple[tuple[sp.Expr, ...], ...]:
+    """g_j(x), one column of n expressions per input."""
+    return plant.g_columns if plant.is_mimo else (plant.g,)
 
 
 def _jacobian_at(plant: PlantSpec, graph: Graph, nodes: Sequence[int]) -> np.ndarray | None:
@@ -475,15 +517,16 @@ class _Budget:
                     raise _OverBudget()
 
 
-def _symbolic_normal_form(plant, graph, output_derivatives, internal, f_field, output_value, limits, deadline):
-    """(det d(z, eta)/dx, eta_dot on z = (y0, 0, ..., 0), what was not found within which budget). Both are
-    optional: past the symbolic budget, the time limit or the graph's node bound they are left out and named."""
+def _symbolic_normal_form(plant, graph, output_derivatives, internal, f_field, held, limits, deadline):
+    """(det d(z, eta)/dx, eta_dot on z = held (the values of z: (y0, 0, ..., 0) per output), what was not found
+    within which budget). Both are optional: past the symbolic budget, the time limit or the graph's node
+    bound they are left out and named."""
     budget = _Budget(limits.max_symbolic_nodes, deadline)
     jacobian_det = None
     try:
         jacobian_det = _jacobian_det(plant, graph, output_derivatives, internal, budget)
         return jacobian_det, _zero_dynamics_equations(plant, graph, output_derivatives, internal, f_field,
-                                                      output_value, budget), ()
+                                                      held, budget), ()
     except (_OverBudget, _TimeUp, GraphTooLarge) as stop:
         deadline.stop()            # what follows is quick; the alarm must not stop it
         within = {_OverBudget: f"the symbolic budget of {limits.max_symbolic_nodes} expression nodes "
@@ -542,15 +585,16 @@ def _permutation_sign(order: Sequence[int]) -> int:
     return -1 if inversions % 2 else 1
 
 
-def _zero_dynamics_equations(plant, graph, output_derivatives, internal, f_field, output_value, budget):
-    """eta_dot with y held at y0 and its derivatives at 0, written in eta (None where it cannot be found)."""
+def _zero_dynamics_equations(plant, graph, output_derivatives, internal, f_field, held, budget):
+    """eta_dot with z held at `held` (y at y0, its derivatives at 0), written in eta (None where it cannot be
+    found)."""
     if any(graph.tree_size(node) > READABLE_TREE_SIZE for node in output_derivatives):
         return None
     z = [graph.to_sympy(node) for node in output_derivatives]
     eta_symbols = sp.symbols(f"eta1:{len(internal) + 1}", real=True)
     eta_dot = [expand_if_cheap(graph.to_sympy(graph.lie(graph.from_sympy(e), f_field))) for e in internal]
     budget.spend(eta_dot)
-    equations = [z[0] - output_value, *z[1:], *(e - s for e, s in zip(internal, eta_symbols))]
+    equations = [*(zi - value for zi, value in zip(z, held)), *(e - s for e, s in zip(internal, eta_symbols))]
     solved = _eliminate(eta_dot, equations, list(plant.states), budget)
     return tuple(tidy(e) for e in solved) if solved is not None else None
 
@@ -621,13 +665,15 @@ def _eliminate(targets, equations, unknowns, budget: _Budget):
 
 # ------------------------------------------------------------------ zero dynamics
 
-def _zero_dynamics_eigenvalues(plant, graph, output_derivatives, f_nodes, g_nodes, a, b):
+def _zero_dynamics_eigenvalues(plant, graph, output_derivatives, f_nodes, g_columns, u_star):
     """(eigenvalues of the linearized zero dynamics, sign and abs nodes at their kink there): the eta-block of
-    the closed loop f + g u*, u* = -a/b, in coordinates (z, N^T x) with N the null space of dz/dx at the
-    operating point. The eigenvalues are None where that linearization is not finite in double precision."""
+    the closed loop f + sum_j g_j u*_j (u* = -a/b; MIMO: -b^-1 a), in coordinates (z, N^T x) with N the null
+    space of dz/dx at the operating point. The eigenvalues are None where that linearization is not finite
+    in double precision."""
     r = len(output_derivatives)
-    u_star = graph.neg(graph.div(a, b))
-    closed_loop = [graph.add(fi, graph.mul(gi, u_star)) for fi, gi in zip(f_nodes, g_nodes)]
+    closed_loop = list(f_nodes)
+    for column, u in zip(g_columns, u_star):
+        closed_loop = [graph.add(fi, graph.mul(gi, u)) for fi, gi in zip(closed_loop, column)]
     kinks = graph.kinks([*closed_loop, *output_derivatives], _nominal_point(plant))
     jac_f = _jacobian_at(plant, graph, closed_loop)
     jac_z = _jacobian_at(plant, graph, output_derivatives)

@@ -41,6 +41,7 @@ from .pipeline import Generation, design_for
 from .pipeline import generate as _generate
 from .reference import parameter_values
 from .simulate import CONTROLLERS, MAX_STEPS, SimulationResult, result_json, sample_count
+from .mimo.analysis import MimoAnalysis
 from .mimo.design import MimoDesign
 from .mimo.simulate import MimoSimulationResult, mimo_result_json
 from .simulate import simulate as _simulate
@@ -159,8 +160,9 @@ def _unknown_keyword(keyword: str) -> str:
 
 # ---------------------------------------------------------------- the stages
 
-def analyze(plant: PlantSpec, limits: AnalysisLimits = AnalysisLimits()) -> Analysis:
-    """Relative degree, normal form and zero dynamics (what `iol-gen analyze` prints).
+def analyze(plant: PlantSpec, limits: AnalysisLimits = AnalysisLimits()) -> Analysis | MimoAnalysis:
+    """Relative degree, normal form and zero dynamics (what `iol-gen analyze` prints); a MIMO plant's is a
+    MimoAnalysis (vector relative degree, decoupling matrix b).
 
     >>> analysis = analyze(plant_from_dict(EXAMPLE_PLANT))
     >>> analysis.relative_degree, analysis.well_defined, analysis.zero_dynamics.classification

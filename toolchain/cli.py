@@ -19,6 +19,7 @@ from .expr import Limits
 from .firmware import firmware_plants, package
 from .lower import PRECISIONS
 from .mimo.design import format_mimo_checks
+from .mimo.report import mimo_analysis_text
 from .output import check_not_input
 from .pipeline import Generation
 from .report import analysis_text
@@ -393,7 +394,7 @@ def _summary_text(generation: Generation, out_dir: Path) -> str:
 
 def _run(args: argparse.Namespace) -> int:
     plant, analysis = _load(args)
-    print(analysis_text(analysis), end="")
+    print(_analysis_text(plant, analysis), end="")
     if plant.design is None:
         print("\n(no design block: nothing to generate)")
         return 0
@@ -422,12 +423,16 @@ def _generate(args: argparse.Namespace) -> int:
 
 
 def _analyze(args: argparse.Namespace) -> int:
-    _, analysis = _load(args)
+    plant, analysis = _load(args)
     if args.json:
         print(json_text(analysis.to_json()))
     else:
-        print(analysis_text(analysis), end="")
+        print(_analysis_text(plant, analysis), end="")
     return 0
+
+
+def _analysis_text(plant, analysis) -> str:
+    return mimo_analysis_text(analysis) if plant.is_mimo else analysis_text(analysis)
 
 
 def _progress(label: str) -> Callable[[float], None]:

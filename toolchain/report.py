@@ -3,11 +3,12 @@ from __future__ import annotations
 
 import textwrap
 from dataclasses import dataclass
+from typing import Sequence
 
 import sympy as sp
 
 from .analysis import READABLE_TREE_SIZE, Analysis, ZeroDynamics, expand_if_cheap
-from .dag import shared_form
+from .dag import Graph, shared_form
 
 
 PRINTED_VALUE_CHARS = 60       # a longer exact y(x0) (0.5**4096 has 1234 digits) is printed rounded
@@ -28,23 +29,26 @@ def readable(expr: sp.Expr) -> sp.Expr:
     return expanded if sp.count_ops(expanded) <= sp.count_ops(expr) else expr
 
 
+def expression_texts(graph: Graph, roots: list[int]) -> tuple[list[tuple[str, str]], list[str]]:
+    """(shared subexpressions, texts) of `roots`: each spelled out where all are small enough to read, else
+    with the subexpressions used more than once named (dag.shared_form)."""
+    if all(graph.tree_size(node) <= READABLE_TREE_SIZE for node in roots):
+        return [], [str(readable(graph.to_sympy(node))) for node in roots]
+    return shared_form(graph, roots)
+
+
 def print_expressions(analysis: Analysis) -> PrintedExpressions:
-    graph = analysis.graph
     roots = list(analysis.output_derivatives)
     if analysis.a is not None:
         roots += [analysis.a, analysis.b]
-    if all(graph.tree_size(node) <= READABLE_TREE_SIZE for node in roots):
-        texts = [str(readable(graph.to_sympy(node))) for node in roots]
-        temporaries: list[tuple[str, str]] = []
-    else:
-        temporaries, texts = shared_form(graph, roots)
+    temporaries, texts = expression_texts(analysis.graph, roots)
     r = len(analysis.output_derivatives)
     has_ab = analysis.a is not None
     return PrintedExpressions(tuple(texts[:r]), texts[r] if has_ab else None, texts[r + 1] if has_ab else None,
                               tuple(temporaries))
 
 
-def _pair(v: complex) -> list[float]:
+def eigenvalue_pair(v: complex) -> list[float]:
     return [float(v.real), float(v.imag)]
 
 
@@ -62,6 +66,22 @@ def analysis_json(analysis: Analysis) -> dict:
     }
     if printed.subexpressions:
         out["subexpressions"] = [list(pair) for pair in printed.subexpressions]
+    internal = analysis.relative_degree is not None and analysis.relative_degree < len(plant.states)
+    zd = analysis.zero_dynamics
+    out.update(normal_form_json(analysis, analysis.well_defined and internal,   # output_value absent: y held at 0
+                                zd.output_value_nominal if internal and zd.output_value != 0 else None))
+    out["b_at_operating_point"] = analysis.b_at_operating_point
+    out["warnings"] = list(analysis.warnings)
+    if analysis.not_found_within:                  # fields left out because a budget ran out
+        out["not_found_within"] = dict(analysis.not_found_within)
+    return out
+
+
+def normal_form_json(analysis, eigenvalues: bool, output_value) -> dict:
+    """The keys internal_coordinates, jacobian_det, zero_dynamics and internal_coordinates_source of the
+    `analyze --json` object (SISO and MIMO); zero_dynamics has eigenvalues where `eigenvalues`, output_value
+    where it is not None."""
+    out: dict = {}
     if analysis.internal_coordinates is not None:
         out["internal_coordinates"] = [str(e) for e in analysis.internal_coordinates]
         if analysis.jacobian_det is not None:
@@ -71,17 +91,13 @@ def analysis_json(analysis: Analysis) -> dict:
         block: dict = {}
         if zd.equations is not None:
             block["equations"] = [str(e) for e in zd.equations]
-        if analysis.well_defined and analysis.relative_degree < len(plant.states):
-            block["eigenvalues"] = [_pair(v) for v in zd.eigenvalues]
+        if eigenvalues:
+            block["eigenvalues"] = [eigenvalue_pair(v) for v in zd.eigenvalues]
         block["classification"] = zd.classification
-        if zd.output_value != 0 and analysis.relative_degree < len(plant.states):   # absent: y held at 0 (z = 0)
-            block["output_value"] = zd.output_value_nominal
+        if output_value is not None:
+            block["output_value"] = output_value
         out["zero_dynamics"] = block
     out["internal_coordinates_source"] = analysis.internal_coordinates_source
-    out["b_at_operating_point"] = analysis.b_at_operating_point
-    out["warnings"] = list(analysis.warnings)
-    if analysis.not_found_within:                  # fields left out because a budget ran out
-        out["not_found_within"] = dict(analysis.not_found_within)
     return out
 
 
@@ -99,7 +115,7 @@ def analysis_text(analysis: Analysis) -> str:
     lines.append("")
     if r is None:
         lines.append(f"Relative degree: none. L_g L_f^k h = 0 for k = 0 ... {n - 1}: the input never reaches the output.")
-        return "\n".join(lines + _warnings(analysis)) + "\n"
+        return "\n".join(lines + warning_lines(analysis.warnings)) + "\n"
     state = (f"well defined at the operating point, b(x0) = {analysis.b_at_operating_point:.6g}"
              if analysis.well_defined else "NOT well defined at the operating point: b(x0) = 0")
     lines += [f"Relative degree r = {r}  ({state})", ""]
@@ -114,7 +130,7 @@ def analysis_text(analysis: Analysis) -> str:
     if analysis.internal_coordinates is not None:
         source = {"given": "given; checked", "found": "found"}[analysis.internal_coordinates_source]
         lines += [f"  eta{j + 1} = {e}" for j, e in enumerate(analysis.internal_coordinates)]
-        lines.append(f"    ({source}: L_g eta = 0, {_jacobian_det_text(analysis)})")
+        lines.append(f"    ({source}: L_g eta = 0, {jacobian_det_text(analysis)})")
     elif r < n:
         lines.append("  eta: internal coordinates not known (give internal_coordinates to have them checked)")
     zd = analysis.zero_dynamics
@@ -123,21 +139,27 @@ def analysis_text(analysis: Analysis) -> str:
         lines.append("Zero dynamics: none (r = n, the system is fully linearizable).")
     else:
         lines.append(f"Zero dynamics ({_held_output(zd, r)}):")
-        not_found = dict(analysis.not_found_within)
-        if zd.equations is not None:
-            lines += [f"  eta{j + 1}' = {e}" for j, e in enumerate(zd.equations)]
-        elif "zero_dynamics.equations" in not_found:
-            lines.append(f"  equations not found within {not_found['zero_dynamics.equations']}")
-        else:
-            lines.append("  equations not found in closed form")
-        if analysis.well_defined:
-            values = ", ".join(_complex_text(v) for v in zd.eigenvalues)
-            lines.append(f"  linearized at the operating point: eigenvalues {values}")
-        lines.append(f"  => {zd.classification.replace('_', ' ')}")
-    return "\n".join(lines + _warnings(analysis)) + "\n"
+        lines += zero_dynamics_lines(analysis)
+    return "\n".join(lines + warning_lines(analysis.warnings)) + "\n"
 
 
-def _jacobian_det_text(analysis: Analysis) -> str:
+def zero_dynamics_lines(analysis) -> list[str]:
+    """The zero dynamics' equations, eigenvalues and classification as the whiteboard text shows them."""
+    zd = analysis.zero_dynamics
+    not_found = dict(analysis.not_found_within)
+    if zd.equations is not None:
+        lines = [f"  eta{j + 1}' = {e}" for j, e in enumerate(zd.equations)]
+    elif "zero_dynamics.equations" in not_found:
+        lines = [f"  equations not found within {not_found['zero_dynamics.equations']}"]
+    else:
+        lines = ["  equations not found in closed form"]
+    if analysis.well_defined:
+        values = ", ".join(complex_text(v) for v in zd.eigenvalues)
+        lines.append(f"  linearized at the operating point: eigenvalues {values}")
+    return [*lines, f"  => {zd.classification.replace('_', ' ')}"]
+
+
+def jacobian_det_text(analysis: Analysis) -> str:
     if analysis.jacobian_det is not None:
         return f"det d(z, eta)/dx = {analysis.jacobian_det}"
     not_found = dict(analysis.not_found_within)
@@ -151,19 +173,25 @@ def _held_output(zero_dynamics: ZeroDynamics, r: int) -> str:
     y0 = zero_dynamics.output_value
     if y0 == 0:
         return "z = 0"
-    exact = str(y0) if len(str(y0)) <= PRINTED_VALUE_CHARS else f"{zero_dynamics.output_value_nominal:.6g} (rounded)"
-    value = exact
-    if not y0.is_Rational:
-        value += f" = {zero_dynamics.output_value_nominal:.6g}" + ("" if y0.is_number else " at the nominal parameters")
+    exact, value = held_value_texts(y0, zero_dynamics.output_value_nominal)
     z = exact if r == 1 else f"({', '.join([exact] + ['0'] * (r - 1))})"
     return f"z = {z}: y held at its operating-point value y(x0) = {value}"
 
 
-def _complex_text(v: complex) -> str:
+def held_value_texts(y0: sp.Expr, nominal: float) -> tuple[str, str]:
+    """(y0 as printed in z, y0 with its nominal value where it is not a rational number)."""
+    exact = str(y0) if len(str(y0)) <= PRINTED_VALUE_CHARS else f"{nominal:.6g} (rounded)"
+    value = exact
+    if not y0.is_Rational:
+        value += f" = {nominal:.6g}" + ("" if y0.is_number else " at the nominal parameters")
+    return exact, value
+
+
+def complex_text(v: complex) -> str:
     if abs(v.imag) <= 1e-12 * max(1.0, abs(v)):
         return f"{v.real:.6g}"
     return f"{v.real:.6g}{v.imag:+.6g}j"
 
 
-def _warnings(analysis: Analysis) -> list[str]:
-    return ["", *[f"warning: {w}" for w in analysis.warnings]] if analysis.warnings else []
+def warning_lines(warnings: Sequence[str]) -> list[str]:
+    return ["", *[f"warning: {w}" for w in warnings]] if warnings else []

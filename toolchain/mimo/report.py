@@ -1,0 +1,127 @@
+"""The MIMO analysis as people read it (whiteboard equations) and as programs read it (the contract's JSON)."""
+from __future__ import annotations
+
+import textwrap
+
+from ..report import (expression_texts, held_value_texts, jacobian_det_text, normal_form_json, warning_lines,
+                      zero_dynamics_lines)
+from .analysis import MimoAnalysis
+
+
+def _printed(analysis: MimoAnalysis) -> tuple[list[tuple[str, str]], list[list[str]], list[str], list[list[str]]]:
+    """(shared subexpressions, output derivatives per output, a, b rows) as texts; a and b empty without a
+    relative degree."""
+    m = len(analysis.plant.outputs)
+    lengths = [len(d) for d in analysis.output_derivatives]
+    roots = [node for d in analysis.output_derivatives for node in d]
+    if analysis.a is not None:
+        roots += [*analysis.a, *(e for row in analysis.b for e in row)]
+    temporaries, texts = expression_texts(analysis.graph, roots)
+    derivatives, start = [], 0
+    for length in lengths:
+        derivatives.append(texts[start:start + length])
+        start += length
+    a, flat_b = texts[start:start + m], texts[start + m:]
+    return temporaries, derivatives, a, [flat_b[i * m:(i + 1) * m] for i in range(m)] if flat_b else []
+
+
+def mimo_analysis_json(analysis: MimoAnalysis) -> dict:
+    """The `analyze --json` object of a MIMO plant: the contract's keys, and SISO's other keys in list form."""
+    temporaries, derivatives, a, b = _printed(analysis)
+    plant = analysis.plant
+    degree = analysis.relative_degree
+    out: dict = {
+        "name": plant.name,
+        "relative_degree": list(degree) if degree else None,
+        "well_defined": analysis.well_defined,
+        "output_derivatives": derivatives if degree else [],
+        "a": a or None,
+        "b": b or None,
+    }
+    if temporaries:
+        out["subexpressions"] = [list(pair) for pair in temporaries]
+    zd = analysis.zero_dynamics
+    held = zd is not None and sum(degree) < len(plant.states) and any(v != 0 for v in zd.output_value)
+    out.update(normal_form_json(analysis, analysis.well_defined, list(zd.output_value_nominal) if held else None))
+    out["b_at_operating_point"] = [list(row) for row in analysis.b_at_operating_point] \
+        if analysis.b_at_operating_point is not None else None
+    out["det_b_at_operating_point"] = analysis.det_b_at_operating_point
+    out["warnings"] = list(analysis.warnings)
+    if analysis.not_found_within:
+        out["not_found_within"] = dict(analysis.not_found_within)
+    return out
+
+
+def mimo_analysis_text(analysis: MimoAnalysis) -> str:
+    """The MIMO normal form as a control engineer writes it on a whiteboard."""
+    plant = analysis.plant
+    temporaries, derivatives, a, b = _printed(analysis)
+    n, m = len(plant.states), len(plant.inputs)
+    outputs = ",  ".join(f"{y} = {h}" for y, h in zip(plant.outputs, plant.h))
+    lines = [f"{plant.name}  ({plant.file})",
+             f"  x = ({', '.join(map(str, plant.states))}),  inputs ({', '.join(map(str, plant.inputs))}),  "
+             f"outputs {outputs}"]
+    if plant.description:
+        lines += textwrap.wrap(plant.description, 96, initial_indent="  ", subsequent_indent="  ")[:4]
+    lines.append("")
+    degree = analysis.relative_degree
+    if degree is None:
+        found = ", ".join(f"r{i + 1} = {r if r is not None else 'none'}"
+                          for i, r in enumerate(analysis.output_relative_degrees))
+        lines.append(f"Vector relative degree: none ({found}). {analysis.reason}.")
+        return "\n".join(lines + _other_warnings(analysis)) + "\n"
+    det0 = analysis.det_b_at_operating_point
+    state = (f"well defined at the operating point, det b(x0) = {det0:.6g}" if analysis.well_defined
+             else f"NOT well defined: {analysis.reason}")
+    names = ", ".join(f"r{i + 1}" for i in range(m))
+    lines += [f"Vector relative degree ({names}) = ({', '.join(map(str, degree))}), sum {sum(degree)} of n = {n}",
+              f"  ({state})", ""]
+    if temporaries:
+        lines.append(f"Shared subexpressions ({len(temporaries)}; the expressions are too large to spell out):")
+        lines += [f"  {name} = {text}" for name, text in temporaries]
+        lines.append("")
+    lines.append("Decoupling matrix b_ij(x) = L_gj L_f^(r_i-1) h_i (row i: output, column j: input):")
+    lines += [f"  b{i + 1}{j + 1}(x) = {b[i][j]}" for i in range(m) for j in range(m)]
+    lines.append("  at the operating point (det b(x0) = "
+                 f"{'undefined' if det0 is None else f'{det0:.6g}'}):")
+    lines += ["    [" + ", ".join("undefined" if v is None else f"{v:.6g}" for v in row) + "]"
+              for row in analysis.b_at_operating_point]
+    lines += ["", "Normal form (z_i = y_i, y_i', ..., y_i^(r_i-1)):"]
+    for i, (texts, r) in enumerate(zip(derivatives, degree), start=1):
+        lines += [f"  z{i}_{k + 1} = {text}" for k, text in enumerate(texts)]
+        lines += [f"  z{i}_{k + 1}' = z{i}_{k + 2}" for k in range(r - 1)]
+        inputs = " + ".join(f"b{i}{j + 1}(x) {u}" for j, u in enumerate(plant.inputs))
+        lines += [f"  z{i}_{r}' = a{i}(x) + {inputs}", f"    a{i}(x) = {a[i - 1]}"]
+    if analysis.internal_coordinates is not None:
+        source = {"given": "given; checked", "found": "found"}[analysis.internal_coordinates_source]
+        lines += [f"  eta{j + 1} = {e}" for j, e in enumerate(analysis.internal_coordinates)]
+        lines.append(f"    ({source}: L_gj eta = 0 for every input, {jacobian_det_text(analysis)})")
+    elif sum(degree) < n:
+        lines.append("  eta: internal coordinates not known (give internal_coordinates to have them checked)")
+    lines += [""] + _zero_dynamics_section(analysis)
+    return "\n".join(lines + _other_warnings(analysis)) + "\n"
+
+
+def _zero_dynamics_section(analysis: MimoAnalysis) -> list[str]:
+    degree, n = analysis.relative_degree, len(analysis.plant.states)
+    if sum(degree) == n:
+        return ["Zero dynamics: none (sum r_i = n, the system is fully linearizable)."]
+    if sum(degree) > n:
+        return ["Zero dynamics: not defined (sum r_i > n)."]
+    states = f"{n - sum(degree)} state{'s' if n - sum(degree) > 1 else ''}"
+    return [f"Zero dynamics ({states}, {_held_outputs(analysis)}):", *zero_dynamics_lines(analysis)]
+
+
+def _held_outputs(analysis: MimoAnalysis) -> str:
+    """Where the zero dynamics are taken: z = 0, or each y_i held at y_i(x0) with its derivatives 0."""
+    zd = analysis.zero_dynamics
+    if all(v == 0 for v in zd.output_value):
+        return "z = 0"
+    held = [f"{name} = {held_value_texts(y0, nominal)[1]}"
+            for name, y0, nominal in zip(analysis.plant.outputs, zd.output_value, zd.output_value_nominal)]
+    return f"outputs held at their operating-point values {', '.join(held)}, their derivatives 0"
+
+
+def _other_warnings(analysis: MimoAnalysis) -> list[str]:
+    """The warnings, less the reason already printed above them."""
+    return warning_lines([w for w in analysis.warnings if w != analysis.reason])
