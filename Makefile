@@ -6,8 +6,10 @@ STAMP  := $(VENV)/.installed
 
 .PHONY: demo test bench generate verify paper firmware fuzz clean
 
-# plants with a design block get checked-in generated code
-DESIGNED := $(shell grep -l '^design:' plants/*.yaml)
+# plants with a design block get checked-in generated code, except those generate refuses by design
+# (unicycle: its decoupling matrix is singular; tests/test_generated.py checks the refusal)
+REFUSED  := plants/unicycle.yaml
+DESIGNED := $(filter-out $(REFUSED),$(shell grep -l '^design:' plants/*.yaml))
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)

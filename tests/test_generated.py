@@ -12,6 +12,7 @@ from importlib.metadata import version
 import pytest
 
 import toolchain
+from toolchain.errors import PlantError
 from toolchain.pipeline import generate, load_and_analyze
 
 from conftest import PLANTS, ROOT
@@ -22,8 +23,14 @@ DESIGNED = sorted(p for p in PLANTS.glob("*.yaml") if "\ndesign:" in p.read_text
 @pytest.mark.parametrize("plant_path", DESIGNED, ids=[p.stem for p in DESIGNED])
 def test_checked_in_generated_code_is_current(plant_path):
     plant, analysis = load_and_analyze(plant_path)
-    fresh = generate(plant, analysis, force=True).files
     folder = ROOT / "generated" / plant.name
+    if plant.is_mimo and not analysis.well_defined:     # the unicycle: generate refuses it, with the reason
+        with pytest.raises(PlantError, match="decoupling matrix b\\(x\\) is singular") as refusal:
+            generate(plant, analysis, force=True)
+        assert refusal.value.key == "h" and not folder.exists()
+        assert re.search(rf"^REFUSED *:=.*\bplants/{plant_path.name}\b", (ROOT / "Makefile").read_text(), re.M)
+        return
+    fresh = generate(plant, analysis, force=True).files
     # .iol-gen-manifest is the output folder's bookkeeping (toolchain.output), not generated code
     checked_in = {p.name: p.read_text() for p in folder.iterdir()
                   if not p.name.startswith(".")} if folder.is_dir() else {}
