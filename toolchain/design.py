@@ -98,7 +98,7 @@ class PlantPoint:
     """The design model linearized at one point (x*, u*) with exact Jacobians, and sampled (ZOH)."""
     label: str                          # "operating point", "steady state of the command"
     state: Mapping[str, float]          # x*
-    input: float                        # u*
+    input: float                        # u* (a MIMO point: a tuple of m)
     sampled: SampledPlant
 
 
@@ -114,7 +114,7 @@ class PlantLoopCheck:
     """The exact sampled loop of the law around the plant's linearization at one point."""
     label: str
     state: Mapping[str, float]
-    input: float
+    input: float                        # (a MIMO loop: a tuple of m)
     spectral_radius: float
     moved_radius: float                 # of the eigenvalues other than fixed_modes
     frequency: float                    # |arg lambda| / Ts of the dominant eigenvalue [rad/s]
