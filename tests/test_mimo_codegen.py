@@ -8,6 +8,7 @@ from __future__ import annotations
 import ast
 import ctypes
 import dataclasses
+import json
 import math
 import re
 import subprocess
@@ -15,12 +16,14 @@ import subprocess
 import numpy as np
 import pytest
 
+from toolchain.cli import main
 from toolchain.design import code_constants
 from toolchain.lower import _constants, Names, law_of, lower, operation_counts, state_bytes
-from toolchain.mimo.design import Channel, MimoDesign, MimoDesignChecks
+from toolchain.mimo.design import Channel, MimoDesign, MimoDesignChecks, mimo_checks_json
+from toolchain.pipeline import generate, load_and_analyze
 from toolchain.render import render
 
-from conftest import paper_design
+from conftest import PLANTS, paper_design
 from test_codegen import (C_FLAGS, CXX_FLAGS, FLOAT_BOUND_EPSILONS, FLOAT_EPSILON, GCC, GXX, LIBRARY_FLAGS, NM,
                           REGROUPING_BOUND, load_python, needs_gcc)
 
@@ -575,3 +578,64 @@ def test_lower_refuses_what_it_cannot_generate():
             design.channels[1], tdo_delay_samples=0))))
     with pytest.raises(ValueError, match="finite"):
         lower(dataclasses.replace(design, b_hat=((2.0, math.inf), (-0.4, 3.0))))
+
+
+# ----------------------------------------------------------------------------------------
+# generate for a MIMO plant file: the real design (make_mimo_design), summary.json, the CLI.
+
+@pytest.fixture(scope="module")
+def arm_generation():
+    plant, analysis = load_and_analyze(PLANTS / "two_link_arm.yaml")
+    return generate(plant, analysis, force=True)
+
+
+def test_summary_json_of_a_mimo_plant(arm_generation):
+    """relative_degree a list, the checks of mimo_checks_json, the counts and size of the generated step, and the
+    start: h_i(x0) per output and an input vector that holds x0 at rest (f(x0) + sum_j g_j(x0) u_j = 0, evaluated
+    here with SymPy)."""
+    plant, design = arm_generation.plant, arm_generation.design
+    summary = json.loads(arm_generation.files["summary.json"])
+    assert summary["relative_degree"] == [c.relative_degree for c in design.channels] == [2, 2]
+    assert summary["checks"] == json.loads(json.dumps(mimo_checks_json(design)))
+    spec = lower(design, plant.sha256)
+    assert summary["operations_per_step"] == operation_counts(spec) and summary["state_bytes"] == state_bytes(spec)
+    assert summary["files"] == ["two_link_arm.c", "two_link_arm.h", "two_link_arm.py"]
+    at_x0 = {**plant.parameters, **plant.operating_point}
+    assert summary["start"]["output"] == [float(h.subs(at_x0)) for h in plant.h]
+    u0 = summary["start"]["input"]
+    residual = [float((f + sum(g[k] * u for g, u in zip(plant.g_columns, u0))).subs(at_x0))
+                for k, f in enumerate(plant.f)]
+    assert max(abs(v) for v in residual) < 1e-9 * max(1.0, max(abs(u) for u in u0))
+    assert "two_link_arm_init_at(&state, y, u0)" in arm_generation.start_note
+
+
+@needs_gcc
+def test_the_arms_generated_code_equals_the_mimo_law_of_its_design(arm_generation, tmp_path):
+    """The checked-in plant's own design (make_mimo_design): C and Python from `generate` against the law here."""
+    design = arm_generation.design
+    folder = tmp_path / "arm"
+    folder.mkdir()
+    for name, text in arm_generation.files.items():
+        (folder / name).write_text(text)
+    ys, rs = drive_signals(2, 2000, seed=3)
+    start = (ys[0], [3.0, -1.0])
+    expected = mimo_law(design, ys, rs, start=start)
+    python = load_python(folder / "two_link_arm.py").Controller()
+    python.reset(*start)
+    assert run(python, ys, rs) == expected
+    assert run(CController(design, tmp_path / "c", start), ys, rs) == expected
+    assert any(u[j] in design.input_limits[j] for u in expected for j in range(2))     # the limits are hit
+
+
+def test_generate_cli_for_a_mimo_plant_and_the_refused_unicycle(tmp_path, capsys):
+    assert main(["generate", str(PLANTS / "two_link_arm.yaml"), "-o", str(tmp_path / "arm")]) == 0
+    text = capsys.readouterr().out
+    assert "generated summary.json, two_link_arm.c, two_link_arm.h, two_link_arm.py" in text
+    assert "the paper counts sum (3r_i+2) = 16 and sum (2r_i+3) = 14" in text
+    # the singular decoupling matrix: exit 2, one line with the file, line and key, no traceback, nothing written
+    assert main(["generate", str(PLANTS / "unicycle.yaml"), "-o", str(tmp_path / "unicycle")]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == "" and "Traceback" not in captured.err
+    assert re.fullmatch(r"iol-gen: error: \S*unicycle\.yaml:\d+: h: the decoupling matrix b\(x\) is singular .*\n",
+                        captured.err)
+    assert not (tmp_path / "unicycle").exists()
