@@ -73,7 +73,7 @@ simulation:
   initial_state: {y: 0.15, v: 0, pa: 3.5e5, pb: 3.5e5}   # y = home: the position output starts at 0
   reference: {kind: step, value: 0.3}
   integrator: rk4
-  substeps: 20
+  substeps: 10            # RK4 steps per sample: within 1.5e-8 m of 1000 steps over M 0.4-1.2 kg, Ps 4-7 bar (docs/sweep.md)
   plant:
     parameters:
       Patm: 1.013e5   # atmosphere [Pa abs]
@@ -81,13 +81,13 @@ simulation:
       Pcr: 0.528      # critical pressure ratio
       k: 1.4          # ratio of specific heats
     # Flow function phi(Pu, Pd) = Pu/sqrt(T) (c C1 + (1 - c) C2 q^(1/k) sqrt(1 - q^((k-1)/k))),
-    # q = min(Pd/Pu, 1) = (Pd/Pu + 1 - abs(Pd/Pu - 1))/2, c = (1 + sign(Pcr - q))/2 (choked).
+    # q = min(Pd/Pu, 1) = (Pd + Pu - abs(Pd - Pu))/(2 Pu) (one division), c = (1 + sign(Pcr - q))/2 (choked).
     # u+ = (u + abs(u))/2 opens supply->a and b->atmosphere; u- = (abs(u) - u)/2 the reverse.
     f:
       - v
       - (A*(pa - pb) - Fc*tanh(v/vs) - cv*v)/M
-      - "R*T/(V0 + A*y)*CfAv*(a_in*(u + abs(u))/2*Ps/sqrt(T)*((1 + sign(Pcr - (pa/Ps + 1 - abs(pa/Ps - 1))/2))/2*C1 + (1 - (1 + sign(Pcr - (pa/Ps + 1 - abs(pa/Ps - 1))/2))/2)*C2*((pa/Ps + 1 - abs(pa/Ps - 1))/2)**(1/k)*sqrt(abs(1 - ((pa/Ps + 1 - abs(pa/Ps - 1))/2)**((k - 1)/k)))) - a_out*(abs(u) - u)/2*pa/sqrt(T)*((1 + sign(Pcr - (Patm/pa + 1 - abs(Patm/pa - 1))/2))/2*C1 + (1 - (1 + sign(Pcr - (Patm/pa + 1 - abs(Patm/pa - 1))/2))/2)*C2*((Patm/pa + 1 - abs(Patm/pa - 1))/2)**(1/k)*sqrt(abs(1 - ((Patm/pa + 1 - abs(Patm/pa - 1))/2)**((k - 1)/k))))) - kh*pa*A*v/(V0 + A*y)"
-      - "R*T/(V0 + A*(S - y))*CfAv*(a_in*(abs(u) - u)/2*Ps/sqrt(T)*((1 + sign(Pcr - (pb/Ps + 1 - abs(pb/Ps - 1))/2))/2*C1 + (1 - (1 + sign(Pcr - (pb/Ps + 1 - abs(pb/Ps - 1))/2))/2)*C2*((pb/Ps + 1 - abs(pb/Ps - 1))/2)**(1/k)*sqrt(abs(1 - ((pb/Ps + 1 - abs(pb/Ps - 1))/2)**((k - 1)/k)))) - a_out*(u + abs(u))/2*pb/sqrt(T)*((1 + sign(Pcr - (Patm/pb + 1 - abs(Patm/pb - 1))/2))/2*C1 + (1 - (1 + sign(Pcr - (Patm/pb + 1 - abs(Patm/pb - 1))/2))/2)*C2*((Patm/pb + 1 - abs(Patm/pb - 1))/2)**(1/k)*sqrt(abs(1 - ((Patm/pb + 1 - abs(Patm/pb - 1))/2)**((k - 1)/k))))) + kh*pb*A*v/(V0 + A*(S - y))"
+      - "R*T/(V0 + A*y)*CfAv*(a_in*(u + abs(u))/2*Ps/sqrt(T)*((1 + sign(Pcr - (pa + Ps - abs(pa - Ps))/(2*Ps)))/2*C1 + (1 - (1 + sign(Pcr - (pa + Ps - abs(pa - Ps))/(2*Ps)))/2)*C2*((pa + Ps - abs(pa - Ps))/(2*Ps))**(1/k)*sqrt(abs(1 - ((pa + Ps - abs(pa - Ps))/(2*Ps))**((k - 1)/k)))) - a_out*(abs(u) - u)/2*pa/sqrt(T)*((1 + sign(Pcr - (Patm + pa - abs(Patm - pa))/(2*pa)))/2*C1 + (1 - (1 + sign(Pcr - (Patm + pa - abs(Patm - pa))/(2*pa)))/2)*C2*((Patm + pa - abs(Patm - pa))/(2*pa))**(1/k)*sqrt(abs(1 - ((Patm + pa - abs(Patm - pa))/(2*pa))**((k - 1)/k))))) - kh*pa*A*v/(V0 + A*y)"
+      - "R*T/(V0 + A*(S - y))*CfAv*(a_in*(abs(u) - u)/2*Ps/sqrt(T)*((1 + sign(Pcr - (pb + Ps - abs(pb - Ps))/(2*Ps)))/2*C1 + (1 - (1 + sign(Pcr - (pb + Ps - abs(pb - Ps))/(2*Ps)))/2)*C2*((pb + Ps - abs(pb - Ps))/(2*Ps))**(1/k)*sqrt(abs(1 - ((pb + Ps - abs(pb - Ps))/(2*Ps))**((k - 1)/k)))) - a_out*(u + abs(u))/2*pb/sqrt(T)*((1 + sign(Pcr - (Patm + pb - abs(Patm - pb))/(2*pb)))/2*C1 + (1 - (1 + sign(Pcr - (Patm + pb - abs(Patm - pb))/(2*pb)))/2)*C2*((Patm + pb - abs(Patm - pb))/(2*pb))**(1/k)*sqrt(abs(1 - ((Patm + pb - abs(Patm - pb))/(2*pb))**((k - 1)/k))))) + kh*pb*A*v/(V0 + A*(S - y))"
     input_limits: [-1, 1]
     end_stops:
       - {state: y, rate: v, limits: [0, 0.6]}

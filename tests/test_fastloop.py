@@ -148,6 +148,47 @@ def test_a_run_gives_the_same_numbers_alone_and_in_any_batch():
     assert not np.array_equal(batch.records[0], batch.records[1])       # the parameters do reach the plant
 
 
+# the spring-mass plant with a cubic spring whose exponent is a parameter: the compiled substep runs
+# p ** n as exp(n log p), which is not pow where p <= 0; the run starts at p = -0.5 and crosses 0
+POWER_PLANT = {**EXAMPLE_PLANT, "simulation": {
+    **EXAMPLE_PLANT["simulation"], "duration": 0.5, "integrator": "rk4", "initial_state": {"p": -0.5},
+    "plant": {"parameters": {"n": 3, "c": 0.5}, "f": ["v", "(u - k*p - c*p**n)/m"]}}}
+
+
+def test_a_power_of_a_negative_base_is_pow_itself():
+    """p ** n at p < 0 (n = 3, a parameter): the lanes where exp(n log p) is not pow run pow itself,
+    so the run is the interpreted RK4's (where exp-log alone gives NaN and the run diverges)."""
+    plant = toolchain.plant_from_dict(POWER_PLANT)
+    design = design_for(plant, analyze(plant), force=True)
+    assert "exp(" in fastloop.closed_loop(plant, design).program.source
+    slow, fast = interpreted(plant, design), simulate(plant, design)
+    assert np.min(slow.x[:, 0]) < 0 < np.max(slow.x[:, 0]) and not slow.diverged
+    assert fast.samples == slow.samples and not fast.diverged
+    assert np.max(np.abs(fast.x - slow.x) / (1 + np.abs(slow.x))) <= RK4_TOLERANCE
+    assert np.max(np.abs(fast.u - slow.u)) <= RK4_TOLERANCE * np.max(np.abs(slow.u))
+
+
+def test_a_lane_that_runs_pow_leaves_the_others_alone():
+    """A batch of the power plant where some runs start below 0 (pow) and others above (exp-log
+    throughout): each run alone gives the same numbers as in the batch, bit for bit."""
+    plant = toolchain.plant_from_dict(POWER_PLANT)
+    design = design_for(plant, analyze(plant), force=True)
+    loop = fastloop.closed_loop(plant, design)
+    starts = np.array([-0.5, 0.5, 0.25, -0.1, 0.75, 0.5, 0.3, 0.6, 0.1, -0.2])
+    x0 = np.stack([starts, np.zeros_like(starts)], axis=1)
+    values = np.array(list(parameter_values(plant, simulated=True).values()))
+    samples = 200
+    state = np.array([law_initial_state(design, p, 0.0) for p in starts])
+    commands, noise = np.ones((len(starts), samples)), np.zeros((len(starts), samples))
+
+    def runs(i):
+        return fastloop.run_loops(loop, x0[i], state[i], starts[i], np.tile(values, (len(i), 1)), commands[i], noise[i])
+    batch = runs(np.arange(len(starts)))
+    assert np.all(np.isfinite(batch.records))
+    for i in range(len(starts)):
+        assert np.array_equal(runs(np.array([i])).records[0], batch.records[i]), i
+
+
 def test_divergence_stops_where_simulate_stops():
     """A b_hat far too small blows the spring-mass loop up: the compiled run reports the same
     sample of divergence as the per-sample loop, and the same numbers up to it."""

@@ -21,8 +21,10 @@ process, and every run of iol-gen, compiles a loop once. Plant parameters, initi
 and noise are inputs, so one compilation serves a whole sweep.
 
 Accuracy: the arithmetic is that of the interpreted RK4 (`make_integrator(..., 'rk4')`), except that
-the vectorized math functions (pow, exp, tanh, ...) may round differently in the last bits
-(libmvec: within 4 ulp). docs/sweep.md gives the convergence study against CVODES.
+the vectorized math functions (exp, tanh, ...) may round differently in the last bits (libmvec:
+within 4 ulp), and that in the RK4 substeps a power x ** a of a positive finite base is computed
+as exp(a log x) (relative error a few ulp times 1 + |a log x|; pow itself elsewhere). docs/sweep.md
+gives the convergence study against CVODES.
 """
 from __future__ import annotations
 
@@ -253,6 +255,7 @@ _UNARY = {ca.OP_ASSIGN: "{0}", ca.OP_NEG: "-{0}", ca.OP_SQ: "{0} * {0}", ca.OP_T
              for name in ("exp", "log", "sin", "cos", "tan", "asin", "acos", "atan", "sinh", "cosh", "tanh",
                           "asinh", "acosh", "atanh", "erf", "log1p", "expm1")}}
 _SCALAR_MATH = ("sqrt", "fabs", "floor", "ceil", "fmod", "copysign")
+_POWERS = (ca.OP_POW, ca.OP_CONSTPOW)   # pow(x, a); CasADi writes whole-number constant exponents as products
 
 
 def _literal(value: float) -> str:
@@ -263,15 +266,26 @@ def _literal(value: float) -> str:
     return float(value).hex()
 
 
+def _has_powers(function: ca.Function) -> bool:
+    return any(function.instruction_id(k) in _POWERS for k in range(function.n_instructions()))
+
+
 def _body(function: ca.Function, inputs: Sequence[Sequence[str]], outputs: Sequence[Sequence[str]],
-          indent: str) -> list[str]:
+          indent: str, unsafe: str | None = None) -> list[str]:
     """C statements of one lane of an SX function: every input used is read first (an output may
-    overwrite an input), then the instructions in CasADi's order, on work variables w0, w1, ..."""
+    overwrite an input), then the instructions in CasADi's order, on work variables w0, w1, ...
+    With `unsafe` (a double lvalue), x ** a is exp(a * log(x)), and `unsafe` is set to 1 where a base is
+    not positive and finite or an exponent not finite (pow's own cases: the caller runs pow there)."""
     lines = [f"double {', '.join(f'w{i}' for i in range(function.sz_w()))};"] if function.sz_w() else []
-    reads, body = {}, []
+    reads, body = {}, ([f"{unsafe} = 0.0;"] if unsafe else [])
     for k in range(function.n_instructions()):
         op, args, result = function.instruction_id(k), function.instruction_input(k), function.instruction_output(k)
-        if op == ca.OP_INPUT:
+        if unsafe and op in _POWERS:
+            base, exponent = f"w{args[0]}", f"w{args[1]}"
+            body.append(f"{unsafe} = ({base} > 0) & ({base} < __builtin_inf()) & (fabs({exponent}) < __builtin_inf()) "
+                        f"? {unsafe} : 1.0;")
+            body.append(f"w{result[0]} = exp({exponent} * log({base}));")
+        elif op == ca.OP_INPUT:
             name = reads.setdefault((args[0], args[1]), f"in{args[0]}_{args[1]}")
             body.append(f"w{result[0]} = {name};")
         elif op == ca.OP_OUTPUT:
@@ -292,6 +306,38 @@ def _lanes(name: str, count: int) -> list[str]:
     return [f"{name}[{i}][j]" for i in range(count)]
 
 
+def _substeps(program: LoopProgram, substep: ca.Function, parameters: int) -> list[str]:
+    """The RK4 substeps of one sample. Where the plant has powers, every lane runs x ** a as
+    exp(a log x) (powers of one base share its log: on the pneumatic servo 0.7 of pow's time); where
+    that is not pow (a base not positive and finite, an exponent not finite) the substep runs again
+    with pow itself, and the lanes that needed it keep that: a run's numbers depend on its own lane only."""
+    n = program.states
+    inputs = [_lanes("x", n), ["u[j]"], _lanes("p", parameters)]
+    lanes = ["#pragma omp simd", "for (int j = 0; j < LANES; j++) {"]
+    if not _has_powers(substep):
+        return [f"            for (int step = 0; step < {program.substeps}; step++) {{",
+                *(" " * 16 + line for line in lanes), *_body(substep, inputs, [_lanes("x", n)], " " * 20),
+                "                }", "            }"]
+    return [
+        f"            for (int step = 0; step < {program.substeps}; step++) {{",
+        f"                double next[{n}][LANES];",
+        "                double unsafe[LANES];         /* double, as all else: the lanes stay one vector wide */",
+        "                int any = 0;",
+        *(" " * 16 + line for line in lanes),
+        *_body(substep, inputs, [_lanes("next", n)], " " * 20, unsafe="unsafe[j]"),
+        "                }",
+        "                for (int j = 0; j < LANES; j++) any |= unsafe[j] != 0;",
+        "                if (any) {                    /* pow itself, kept where exp-log is not pow */",
+        *(" " * 20 + line for line in lanes),
+        *_body(substep, inputs, [_lanes("x", n)], " " * 24),
+        "                    }",
+        "                }",
+        f"                for (int i = 0; i < {n}; i++) for (int j = 0; j < LANES; j++) "
+        "x[i][j] = unsafe[j] != 0 ? x[i][j] : next[i][j];",
+        "            }",
+    ]
+
+
 def _c_source(program: LoopProgram, sample: ca.Function, substep: ca.Function, stops: ca.Function) -> str:
     """The C of the loop: `iolgen_loop(samples, groups, carry, parameters, inputs, records)`."""
     n, law, model = program.states, program.law_size, program.model_size
@@ -301,7 +347,6 @@ def _c_source(program: LoopProgram, sample: ca.Function, substep: ca.Function, s
     step_body = _body(sample, [_lanes("x", n), _lanes("s", law), _lanes("m", model), _lanes("p", parameters),
                                sequence[:1], sequence[1:]],
                       [["u[j]"], _lanes("s", law), _lanes("m", model), record], " " * 16)
-    substep_body = _body(substep, [_lanes("x", n), ["u[j]"], _lanes("p", parameters)], [_lanes("x", n)], " " * 20)
     stops_body = _body(stops, [_lanes("x", n)], [_lanes("x", n)], " " * 16)
     declarations = [f"#pragma omp declare simd notinbranch\ndouble {name}(double);" for name in VECTOR_MATH
                     if name not in ("pow", "atan2", "hypot")]
@@ -338,12 +383,7 @@ def _c_source(program: LoopProgram, sample: ca.Function, substep: ca.Function, s
         "            for (int j = 0; j < LANES; j++) {",
         *step_body,
         "            }",
-        f"            for (int step = 0; step < {program.substeps}; step++) {{",
-        "                #pragma omp simd",
-        "                for (int j = 0; j < LANES; j++) {",
-        *substep_body,
-        "                }",
-        "            }",
+        *_substeps(program, substep, parameters),
         "            #pragma omp simd",
         "            for (int j = 0; j < LANES; j++) {",
         *stops_body,
