@@ -8,7 +8,8 @@ import random
 import mpmath
 import sympy as sp
 
-from toolchain.spec import load_plant
+from toolchain.analysis import analyze
+from toolchain.spec import load_plant, parse_plant
 
 from conftest import PLANTS
 
@@ -141,6 +142,28 @@ def test_the_arm_b_hat_is_the_inverse_inertia_at_the_operating_point():
     assert max(abs(float(v)) for v in (b_hat - at_x0)) <= 0.005 * max(abs(float(v)) for v in at_x0)
 
 
+def test_the_arm_analysis_finds_the_inverse_inertia_as_its_decoupling_matrix():
+    """The published answer for a rigid arm with joint-angle outputs: relative degree (2, 2) and b(x) = M(q)^-1
+    (each y_i'' = q_i''), here M from the Lagrangian above; b - M^-1 vanishes to 60 digits at random states
+    with random parameters, and det b(x0) != 0."""
+    plant = load_plant(PLANTS / "two_link_arm.yaml")
+    analysis = analyze(plant)
+    assert analysis.relative_degree == (2, 2) and analysis.well_defined and analysis.reason == ""
+    names, x = arm_symbols(plant)
+    inertia, rest, _ = lagrangian_arm(names)
+    inverse = inertia.adjugate() / inertia.det(method="berkowitz")
+    b = [[analysis.graph.to_sympy(node) for node in row] for row in analysis.b]
+    differences = [b[i][j] - inverse[i, j] for i in range(2) for j in range(2)]
+    a = [analysis.graph.to_sympy(node) for node in analysis.a]
+    differences += [a[i] - (-inverse * rest)[i] for i in range(2)]           # y'' = a(x) + b(x) tau
+    everything = numeric_points([*x, *plant.parameters], 4, seed=4, low=0.1, high=2.0)
+    assert_zero_at(differences, everything)
+    at_x0 = inertia.subs({**plant.operating_point, **exact(plant.parameters)}).inv()
+    assert all(abs(analysis.b_at_operating_point[i][j] - float(at_x0[i, j])) <= 1e-12 * float(abs(at_x0[i, j]))
+               for i in range(2) for j in range(2))
+    assert analysis.zero_dynamics.classification == "none"                # sum r_i = n: no internal dynamics
+
+
 # ------------------------------------------------------------------------ the quadruple tank
 
 def tank_symbols(plant):
@@ -181,6 +204,59 @@ def test_the_quadruple_tank_internal_coordinates_see_no_pump():
     assert jacobian.det().subs(plant.parameters) != 0
 
 
+def zero_dynamics_of_the_tanks(plant) -> list[complex]:
+    """Derived here: hold h1, h2 at the operating point, take the pump voltages that keep them there from
+    h1' = h2' = 0, and linearize what is left of h3', h4' at the operating point."""
+    h1, h2, h3, h4 = plant.states
+    v1, v2 = plant.inputs
+    rates = [plant.f[i] + plant.g_columns[0][i] * v1 + plant.g_columns[1][i] * v2 for i in range(4)]
+    holding = sp.solve(rates[:2], [v1, v2], dict=True)[0]
+    held = {h1: plant.operating_point[h1], h2: plant.operating_point[h2]}
+    upper = sp.Matrix([rates[2].subs(holding), rates[3].subs(holding)]).subs(held)
+    jacobian = upper.jacobian([h3, h4]).subs({**plant.operating_point, **plant.parameters})
+    return sorted((complex(e) for e in sp.Matrix(jacobian).evalf(30).eigenvals(multiple=True)), key=lambda e: (e.real, e.imag))
+
+
+def p_plus(plant_text: str) -> str:
+    """The quadruple tank at Johansson's non-minimum-phase point P-+ (gamma1, gamma2) = (0.43, 0.34),
+    k = (3.14, 3.29) cm^3/(V s), v = 3.15 V, with the operating point at that equilibrium."""
+    g0, a1, a2, a3, a4, k1, k2, g1, g2, v = 981, 0.071, 0.057, 0.071, 0.057, 3.14, 3.29, 0.43, 0.34, 3.15
+    h3 = ((1 - g2) * k2 * v / a3) ** 2 / (2 * g0)
+    h4 = ((1 - g1) * k1 * v / a4) ** 2 / (2 * g0)
+    h1 = ((g1 * k1 * v + (1 - g2) * k2 * v) / a1) ** 2 / (2 * g0)
+    h2 = ((g2 * k2 * v + (1 - g1) * k1 * v) / a2) ** 2 / (2 * g0)
+    text = plant_text.split("\noperating_point:")[0] + f"\noperating_point: {{h1: {h1!r}, h2: {h2!r}, h3: {h3!r}, h4: {h4!r}}}\n"
+    for name, value in (("k1", k1), ("k2", k2), ("gamma1", g1), ("gamma2", g2)):
+        text = text.replace(f"  {name}: ", f"  {name}: {value!r}  # ", 1)
+    return text
+
+
+def test_the_quadruple_tank_analysis_against_its_hand_derived_zero_dynamics():
+    """Relative degree (1, 1) < 4, b = diag(gamma1 k1 / A1, gamma2 k2 / A2), two internal states whose
+    linearized zero dynamics (derived above) are stable at P- (gamma1 + gamma2 = 1.3 > 1) and have one
+    unstable eigenvalue at P+ (0.43 + 0.34 < 1): Johansson's minimum- and non-minimum-phase settings."""
+    plant = load_plant(PLANTS / "quadruple_tank.yaml")
+    analysis = analyze(plant)
+    s = tank_symbols(plant)
+    assert analysis.relative_degree == (1, 1) and analysis.well_defined
+    b = [[sp.simplify(analysis.graph.to_sympy(node)) for node in row] for row in analysis.b]
+    assert b == [[s["gamma1"] * s["k1"] / s["A1"], 0], [0, s["gamma2"] * s["k2"] / s["A2"]]]
+    assert analysis.internal_coordinates_source == "given"
+    expected = zero_dynamics_of_the_tanks(plant)
+    assert all(e.real < 0 for e in expected)
+    found = sorted((complex(e) for e in analysis.zero_dynamics.eigenvalues), key=lambda e: (e.real, e.imag))
+    assert len(found) == 2 and all(abs(f - e) <= 1e-9 * abs(e) for f, e in zip(found, expected))
+    assert analysis.zero_dynamics.classification == "minimum_phase"
+
+    other = parse_plant(p_plus((PLANTS / "quadruple_tank.yaml").read_text()), "p_plus.yaml")
+    expected = zero_dynamics_of_the_tanks(other)
+    assert sum(e.real > 0 for e in expected) == 1
+    analysis = analyze(other)
+    found = sorted((complex(e) for e in analysis.zero_dynamics.eigenvalues), key=lambda e: (e.real, e.imag))
+    assert all(abs(f - e) <= 1e-9 * abs(e) for f, e in zip(found, expected))
+    assert analysis.zero_dynamics.classification == "non_minimum_phase"
+
+
 # ------------------------------------------------------------------------ the unicycle
 
 def test_the_unicycle_rolls_along_its_heading():
@@ -190,3 +266,14 @@ def test_the_unicycle_rolls_along_its_heading():
     field = [plant.f[i] + plant.g_columns[0][i] * v + plant.g_columns[1][i] * omega for i in range(3)]
     assert field == [v * sp.cos(theta), v * sp.sin(theta), omega]
     assert plant.h == (x, y)
+
+
+def test_the_unicycle_is_not_well_defined():
+    """b = [[cos theta, 0], [sin theta, 0]]: relative degree (1, 1) but det b = 0 for every heading."""
+    plant = load_plant(PLANTS / "unicycle.yaml")
+    analysis = analyze(plant)
+    theta = plant.states[2]
+    assert analysis.relative_degree == (1, 1) and not analysis.well_defined and analysis.reason
+    b = [[analysis.graph.to_sympy(node) for node in row] for row in analysis.b]
+    assert b == [[sp.cos(theta), 0], [sp.sin(theta), 0]]
+    assert analysis.det_b_at_operating_point == 0
