@@ -420,23 +420,12 @@ def verify(plant: PlantSpec, analysis: Analysis, generated: Path | None = None,
         from .mimo.verify import verify_mimo
         return verify_mimo(plant, analysis, generated, compiler, max_steps)
     design = design_for(plant, analysis, force=True)
-    if plant.simulation is None:
-        raise plant.error("simulation", "verify runs the closed loop of the simulation block; the file has none")
-    sample_count(plant, design.sample_time, max_steps)
+    check_verifiable(plant, design.sample_time, generated, max_steps)
     name = plant.name
-    if generated is not None:
-        for suffix in (".h", ".c", ".py"):
-            if not (Path(generated) / f"{name}{suffix}").is_file():
-                raise PlantError(f"{Path(generated) / (name + suffix)} does not exist (the folder should hold "
-                                 f"what `iol-gen generate {plant.file} -o DIR` writes)", plant.file, "--generated")
     errors: list[str] = []
     u_c = u_python = None
     with tempfile.TemporaryDirectory(prefix="iol-gen-verify-") as scratch:
-        compiler = compiler_words(compiler)
-        try:
-            check_compiler(compiler, Path(scratch) / "build")     # a broken toolchain stops here, before the run
-        except CompilerError as exc:
-            raise exc.located(plant.file) from None
+        compiler = probed_compiler(plant, compiler, Path(scratch) / "build")
         result = simulate(plant, design, "tdo", max_steps=max_steps)
         reference = result.u
         bound = float_tolerance(design, result) if design.precision == "float" else None
@@ -466,6 +455,30 @@ def verify(plant: PlantSpec, analysis: Analysis, generated: Path | None = None,
         float_bound=bound, float_noise_share=share, start_output=result.start_output,
         start_input=result.start_input, start_note=result.start_note, warnings=warnings,
         checks_passed=design.checks.passed, check_failures=design.checks.failures, errors=tuple(errors))
+
+
+def check_verifiable(plant: PlantSpec, sample_time: float, generated: Path | None, max_steps: int) -> None:
+    """What verify needs before anything runs: the simulation block, a run within `max_steps`, and in the folder
+    `generated` (when given) NAME.h, NAME.c and NAME.py; a PlantError otherwise."""
+    if plant.simulation is None:
+        raise plant.error("simulation", "verify runs the closed loop of the simulation block; the file has none")
+    sample_count(plant, sample_time, max_steps)
+    if generated is not None:
+        for suffix in (".h", ".c", ".py"):
+            if not (Path(generated) / f"{plant.name}{suffix}").is_file():
+                raise PlantError(f"{Path(generated) / (plant.name + suffix)} does not exist (the folder should hold "
+                                 f"what `iol-gen generate {plant.file} -o DIR` writes)", plant.file, "--generated")
+
+
+def probed_compiler(plant: PlantSpec, compiler: str | Sequence[str] | None, build_dir: Path) -> list[str]:
+    """The compiler's words, probed in `build_dir` (check_compiler): a broken toolchain stops here, before the
+    run, as a CompilerError located at the plant file."""
+    words = compiler_words(compiler)
+    try:
+        check_compiler(words, build_dir)
+    except CompilerError as exc:
+        raise exc.located(plant.file) from None
+    return words
 
 
 def input_range(design: Design, result: SimulationResult) -> float:

@@ -25,12 +25,11 @@ import casadi as ca
 import numpy as np
 
 from ..design import json_number
-from ..errors import CompilerError, PlantError
-from ..simulate import MAX_STEPS, sample_count
+from ..simulate import MAX_STEPS
 from ..spec import PlantSpec
 from ..verify import (CONFIDENCE, DOUBLE_RELATIVE_TOLERANCE, FLOAT_NOISE_REFUSED, FLOAT_NOISE_WARNING,
-                      FLOAT_UNIT_ROUNDOFF, CompiledController, FloatBound, GeneratedCodeError, check_compiler,
-                      compile_controller, compiler_words, load_python_controller, noise_gains, write_fresh)
+                      FLOAT_UNIT_ROUNDOFF, CompiledController, FloatBound, GeneratedCodeError, check_verifiable,
+                      compile_controller, load_python_controller, noise_gains, probed_compiler, write_fresh)
 from .design import MimoDesign, make_mimo_design
 from .reference import mimo_law_layout, mimo_reference_law
 from .simulate import MimoSimulationResult, simulate_mimo
@@ -262,23 +261,12 @@ def verify_mimo(plant: PlantSpec, analysis, generated: Path | None = None, compi
                 max_steps: int = MAX_STEPS) -> MimoVerification:
     """toolchain.verify.verify for a MIMO plant (the same arguments, errors and order of checks)."""
     design = make_mimo_design(plant, analysis, force=True)
-    if plant.simulation is None:
-        raise plant.error("simulation", "verify runs the closed loop of the simulation block; the file has none")
-    sample_count(plant, design.sample_time, max_steps)
+    check_verifiable(plant, design.sample_time, generated, max_steps)
     name, m = plant.name, design.num_outputs
-    if generated is not None:
-        for suffix in (".h", ".c", ".py"):
-            if not (Path(generated) / f"{name}{suffix}").is_file():
-                raise PlantError(f"{Path(generated) / (name + suffix)} does not exist (the folder should hold "
-                                 f"what `iol-gen generate {plant.file} -o DIR` writes)", plant.file, "--generated")
     errors: list[str] = []
     u_c = u_python = None
     with tempfile.TemporaryDirectory(prefix="iol-gen-verify-") as scratch:
-        compiler = compiler_words(compiler)
-        try:
-            check_compiler(compiler, Path(scratch) / "build")
-        except CompilerError as exc:
-            raise exc.located(plant.file) from None
+        compiler = probed_compiler(plant, compiler, Path(scratch) / "build")
         result = simulate_mimo(plant, design, "tdo", max_steps=max_steps)
         bounds = mimo_float_tolerance(design, result) if design.precision == "float" else None
         shares = float_noise_shares(design, result, bounds) if bounds else None
