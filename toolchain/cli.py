@@ -145,7 +145,10 @@ def _parser() -> argparse.ArgumentParser:
                "  noise_amplitude, plant_parameters, checks_passed. settled: not diverged, and y - y_m over the\n"
                "  last tenth of the run swings by at most 1 % of the command's range. Every controller starts at\n"
                "  rest at the initial output with the initial state's steady-state input. Runs longer than a\n"
-               "  few seconds report progress on stderr.")
+               "  few seconds report progress on stderr.\n"
+               "MIMO plants: tracking_rms and tracking_max are the largest over the outputs, final_output and\n"
+               "  max_abs_input lists, tracking_rms_per_output added; numdiff per output, pid: output i's PID\n"
+               "  drives input i; the loop runs sample by sample (docs/mimo.md).")
     sim.add_argument("plant", metavar="PLANT.yaml")
     sim.add_argument("--controller", choices=CONTROLLERS, default="tdo", help="default %(default)s")
     sim.add_argument("--implementation", choices=("reference", "c", "python"), default="reference",

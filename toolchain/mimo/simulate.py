@@ -23,13 +23,13 @@ import casadi as ca
 import numpy as np
 
 from ..design import json_number
-from ..loop import EQUILIBRIUM_TOLERANCE
 from ..reference import output_function, plant_function, reference_model_response
 from ..simulate import (CONTROLLERS, DIVERGENCE_FACTOR, MAX_STEPS, FilteredDerivatives, _clip, _Controller, _Pid,
                         _quantizer, _sampler, at_limit, command, initial_state, measurement_noise, sample_count,
                         sample_loop, settle_tolerance, tail_swing, write_columns)
 from ..spec import PlantSpec, channel_simulation
 from .design import MimoDesign
+from .loop import equilibrium_inputs
 from .reference import law_estimates, mimo_law_initial_state, mimo_law_layout, mimo_reference_law
 
 
@@ -166,20 +166,14 @@ def _mimo_controller(plant: PlantSpec, design: MimoDesign, controller: str) -> _
 # ---------------------------------------------------------------- the start and the verdicts
 
 def steady_inputs(plant: PlantSpec, x: np.ndarray) -> np.ndarray | None:
-    """The input vector u with f(x) + G(x) u = 0 on the design model (G: one column g_j per input), least squares,
-    where the residual vanishes to loop.EQUILIBRIUM_TOLERANCE of the size of its terms (|f| + |G| |u|, at
-    least 1); None where no constant input holds x at rest (as loop.equilibrium_input for one input)."""
+    """The input vector u with f(x) + G(x) u = 0 on the design model (G: one column g_j per input), least squares
+    (mimo.loop.equilibrium_inputs); None where no constant input holds x at rest."""
     xs, us = ca.SX.sym("x", len(plant.states)), ca.SX.sym("u", len(plant.inputs))
     xdot = plant_function(plant)(xs, us)
     f, g = (np.array(v, dtype=float) for v in
             ca.Function("affine", [xs], [ca.substitute(xdot, us, ca.DM.zeros(len(plant.inputs))),
                                          ca.jacobian(xdot, us)])(x))
-    f = f.ravel()
-    if not (np.all(np.isfinite(f)) and np.all(np.isfinite(g))):
-        return None
-    u = 0.0 - np.linalg.lstsq(g, f, rcond=None)[0]            # 0.0 - : no -0.0 at f = 0
-    scale = max(1.0, float(np.linalg.norm(f) + np.linalg.norm(g, 2) * np.linalg.norm(u)))
-    return u if np.linalg.norm(f + g @ u) <= EQUILIBRIUM_TOLERANCE * scale else None
+    return equilibrium_inputs(f.ravel(), g)
 
 
 def input_limits_per_input(design: MimoDesign, plant: PlantSpec) -> list[list[tuple[float, float]]]:
