@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench generate verify paper firmware fuzz clean
+.PHONY: demo test bench generate verify paper firmware fuzz clean report
 
 # plants with a design block get checked-in generated code, except those generate refuses by design
 # (unicycle: its decoupling matrix is singular; tests/test_generated.py checks the refusal)
@@ -54,6 +54,17 @@ verify: $(STAMP)
 	    $(BIN)/iol-gen verify $$plant || exit 1; \
 	    $(BIN)/iol-gen verify $$plant --generated generated/$$name || exit 1; \
 	done
+
+# the design report of every plant, one HTML page each, into reports/ (not checked in); a plant whose report
+# fails is named, the others are still written, and the target fails at the end
+report: $(STAMP)
+	@mkdir -p reports; failed=""; \
+	for plant in plants/*.yaml; do \
+	    name=$$(basename $$plant .yaml); \
+	    if $(BIN)/iol-gen report $$plant -o reports/$$name.html > /dev/null; then echo "reports/$$name.html"; \
+	    else echo "no report: $$plant (iol-gen report $$plant -o reports/$$name.html)"; failed="$$failed $$name"; fi; \
+	done; \
+	if [ -n "$$failed" ]; then echo "make report: failed for$$failed"; exit 1; fi
 
 # the paper's simulation study (Figs. 1-2) and the pneumatic experiment (Figs. 4-6): studies/, written to results/
 paper: $(STAMP)

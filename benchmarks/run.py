@@ -17,6 +17,7 @@ from fastloop_bench import fastloop_section  # noqa: E402
 from toolchain.output import write_file  # noqa: E402
 from step_bench import (firmware_size_rows, operation_count_rows, relative_degree_rows,  # noqa: E402
                         step_cost_rows)
+from report_bench import report_section  # noqa: E402
 from sweep_bench import sweep_section  # noqa: E402
 from tune_bench import tune_section  # noqa: E402
 
@@ -73,6 +74,7 @@ def main() -> int:
         ("bounded work", bounded_work_section),
         ("design check", design_check_section),
         ("tuning", tune_section),
+        ("design report", report_section),
     ]
     for title, section in sections:
         print(f"== {title}", flush=True)
