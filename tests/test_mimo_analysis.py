@@ -2,13 +2,17 @@
 (Lie derivatives from sympy.Matrix.jacobian, not the DAG), a textbook arm and derivations by hand."""
 from __future__ import annotations
 
+import dataclasses
+import json
+
 import mpmath
 import numpy as np
 import pytest
 import sympy as sp
 
 from toolchain.analysis import Analysis, AnalysisLimits, analyze, within_limits
-from toolchain.mimo.analysis import MimoAnalysis, _analyze_mimo, analyze_mimo
+from toolchain.cli import main
+from toolchain.mimo.analysis import MimoAnalysis, _analyze_mimo
 from toolchain.mimo.report import mimo_analysis_text
 from toolchain.report import analysis_json
 from toolchain.spec import PlantSpec, load_plant
@@ -270,3 +274,52 @@ def test_the_mimo_path_on_a_siso_plant_agrees_with_the_siso_analysis(name):
     assert mimo_out["zero_dynamics"].get("equations") == siso_out["zero_dynamics"].get("equations")
     assert mimo.zero_dynamics.eigenvalues == siso.zero_dynamics.eigenvalues
     assert mimo.zero_dynamics.classification == siso.zero_dynamics.classification
+
+
+# ------------------------------------------------------------------ the plant files of plants/
+
+def test_the_arm_file_decoupling_matrix_is_the_inverse_of_spongs_inertia_matrix():
+    plant = load_plant(PLANTS / "two_link_arm.yaml")
+    analysis = analyze(plant)
+    assert analysis.relative_degree == (2, 2) and analysis.well_defined
+    values = {str(p): v for p, v in plant.parameters.items()}
+    arguments = [values[k] for k in ARM_PARAMETERS]
+    points = np.random.default_rng(3).uniform(-3, 3, size=(20, 4))
+    for point, b_x in zip(points, analysis.b_function()(points)):
+        d, _ = arm_matrices(*point, *arguments, cos=np.cos, sin=np.sin)
+        assert np.allclose(b_x, np.linalg.inv(np.array(d, dtype=float)), rtol=1e-12, atol=0)
+
+
+def quadruple_tank_zeros(plant: PlantSpec) -> np.ndarray:
+    """Johansson (2000), Sec. III: det G(s) = 0 where (1 + s T3)(1 + s T4) = (1 - gamma1)(1 - gamma2)/(gamma1 gamma2),
+    T_i = A_i / a_i sqrt(2 h_i / g) at the operating point."""
+    p = {str(k): v for k, v in plant.parameters.items()}
+    x0 = {str(k): v for k, v in plant.operating_point.items()}
+    t3, t4 = (p[f"A{i}"] / p[f"a{i}"] * np.sqrt(2 * x0[f"h{i}"] / p["g0"]) for i in (3, 4))
+    ratio = (1 - p["gamma1"]) * (1 - p["gamma2"]) / (p["gamma1"] * p["gamma2"])
+    return np.sort(np.roots([t3 * t4, t3 + t4, 1 - ratio]))
+
+
+@pytest.mark.parametrize("gammas, classification", [((0.70, 0.60), "minimum_phase"),      # P- of the file
+                                                     ((0.43, 0.34), "non_minimum_phase")])  # Johansson's P+
+def test_quadruple_tank_zero_dynamics_are_johanssons_transmission_zeros(gammas, classification):
+    plant = load_plant(PLANTS / "quadruple_tank.yaml")
+    names = {str(p): p for p in plant.parameters}
+    plant = dataclasses.replace(plant, parameters={**plant.parameters, names["gamma1"]: gammas[0],
+                                                   names["gamma2"]: gammas[1]})
+    analysis = analyze(plant)
+    assert analysis.relative_degree == (1, 1) and analysis.well_defined
+    assert analysis.internal_coordinates_source == "given" and len(analysis.zero_dynamics.equations) == 2
+    eigenvalues = np.array([v.real for v in analysis.zero_dynamics.eigenvalues])
+    assert all(v.imag == 0 for v in analysis.zero_dynamics.eigenvalues)
+    assert np.allclose(eigenvalues, quadruple_tank_zeros(plant), rtol=1e-9, atol=0)
+    assert analysis.zero_dynamics.classification == classification
+
+
+def test_analyze_command_on_the_unicycle_reports_not_well_defined(capsys):
+    path = str(PLANTS / "unicycle.yaml")
+    assert main(["analyze", path, "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["relative_degree"] == [1, 1] and out["well_defined"] is False
+    assert main(["analyze", path]) == 0
+    assert capsys.readouterr().out == mimo_analysis_text(analyze(load_plant(path)))

@@ -117,9 +117,15 @@ def _held_outputs(analysis: MimoAnalysis) -> str:
     zd = analysis.zero_dynamics
     if all(v == 0 for v in zd.output_value):
         return "z = 0"
-    held = [f"{name} = {held_value_texts(y0, nominal)[1]}"
+    held = [f"{name} = {_held_value_text(y0, nominal)}"
             for name, y0, nominal in zip(analysis.plant.outputs, zd.output_value, zd.output_value_nominal)]
     return f"outputs held at their operating-point values {', '.join(held)}, their derivatives 0"
+
+
+def _held_value_text(y0, nominal: float) -> str:
+    """y_i(x0) exact, and rounded where the exact fraction is long (an operating point written as 12.26296...)."""
+    text = held_value_texts(y0, nominal)[1]
+    return f"{text} = {nominal:.6g}" if y0.is_Rational and not y0.is_Integer and len(text) > 12 else text
 
 
 def _other_warnings(analysis: MimoAnalysis) -> list[str]:
