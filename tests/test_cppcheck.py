@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from test_sanitizers import CASES, generated
+from test_sanitizers import CASES, MIMO_CASES, generated
 
 CPPCHECK = shutil.which("cppcheck")
 needs_cppcheck = pytest.mark.skipif(CPPCHECK is None, reason="cppcheck not installed (Debian: cppcheck)")
@@ -38,7 +38,7 @@ def cppcheck(c_file: Path, *extra: str) -> subprocess.CompletedProcess:
 
 @needs_cppcheck
 @pytest.mark.parametrize("platform", PLATFORMS)
-@pytest.mark.parametrize("case", list(CASES.values()), ids=list(CASES))
+@pytest.mark.parametrize("case", [*CASES.values(), *MIMO_CASES.values()], ids=[*CASES, *MIMO_CASES])
 def test_generated_c_is_clean(case, platform, tmp_path):
     name = generated(case, tmp_path).plant.name
     result = cppcheck(tmp_path / f"{name}.c", f"--platform={platform}")

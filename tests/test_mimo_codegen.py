@@ -10,6 +10,7 @@ import ctypes
 import dataclasses
 import json
 import math
+import os
 import re
 import subprocess
 
@@ -24,6 +25,9 @@ from toolchain.pipeline import generate, load_and_analyze
 from toolchain.render import render
 
 from conftest import PLANTS, paper_design
+from test_sanitizers import FLAGS as SANITIZER_FLAGS
+from test_sanitizers import MIMO_CASES, SANITIZE, SANITIZER_ENV, VALGRIND, hostile_sequence
+from test_sanitizers import generated as sanitizer_generation
 from test_codegen import (C_FLAGS, CXX_FLAGS, FLOAT_BOUND_EPSILONS, FLOAT_EPSILON, GCC, GXX, LIBRARY_FLAGS, NM,
                           REGROUPING_BOUND, load_python, needs_gcc)
 
@@ -639,3 +643,112 @@ def test_generate_cli_for_a_mimo_plant_and_the_refused_unicycle(tmp_path, capsys
     assert re.fullmatch(r"iol-gen: error: \S*unicycle\.yaml:\d+: h: the decoupling matrix b\(x\) is singular .*\n",
                         captured.err)
     assert not (tmp_path / "unicycle").exists()
+
+
+# ----------------------------------------------------------------------------------------
+# Under AddressSanitizer and UndefinedBehaviorSanitizer (and valgrind): hostile vectors, as tests/test_sanitizers.py
+# does for one input.
+
+SANITIZER_SAMPLES = 60_000
+MIMO_DRIVER = r"""
+/* Test driver: per sample MACRO_NUM_OUTPUTS y then MACRO_NUM_OUTPUTS r (NAME_real_t) from argv[1], u to argv[2]; the
+ * state on the heap, filled with 0xFF bytes (NaN patterns) before NAME_init. */
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include "NAME.h"
+
+#define CHUNK 4096u
+#define M MACRO_NUM_OUTPUTS
+
+int main(int argc, char **argv)
+{
+    static NAME_real_t in[2u * M * CHUNK];
+    static NAME_real_t out[M * CHUNK];
+    NAME_state_t *state;
+    FILE *source;
+    FILE *sink;
+    size_t samples;
+    size_t i;
+    if (argc != 3) { return 2; }
+    source = fopen(argv[1], "rb");
+    sink = fopen(argv[2], "wb");
+    state = (NAME_state_t *)malloc(sizeof *state);
+    if (source == NULL || sink == NULL || state == NULL) { return 2; }
+    memset(state, 0xFF, sizeof *state);
+    NAME_init(state);
+    while ((samples = fread(in, 2u * M * sizeof in[0], CHUNK, source)) > 0u) {
+        for (i = 0u; i < samples; ++i) { NAME_step(state, &in[2u * M * i], &in[2u * M * i + M], &out[M * i]); }
+        if (fwrite(out, M * sizeof out[0], samples, sink) != samples) { return 3; }
+    }
+    free(state);
+    if (fclose(source) != 0 || fclose(sink) != 0) { return 3; }
+    return 0;
+}
+"""
+
+
+def hostile_vectors(samples: int, precision: str, m: int, seed: int):
+    """(y, r), each (samples, m): test_sanitizers' hostile sequence for every output, each with its own seed."""
+    pairs = [hostile_sequence(samples, precision, seed=seed + i) for i in range(m)]
+    return np.column_stack([y for y, _ in pairs]), np.column_stack([r for _, r in pairs])
+
+
+def run_driver(command: list, folder, y: np.ndarray, r: np.ndarray) -> np.ndarray:
+    source, sink = folder / "in.bin", folder / "out.bin"
+    np.hstack([y, r]).astype(y.dtype).tofile(source)
+    result = subprocess.run([*command, str(source), str(sink)], capture_output=True, text=True, timeout=300,
+                            env={**os.environ, **SANITIZER_ENV})
+    report = result.stderr.strip()
+    assert result.returncode == 0 and not report, f"exit {result.returncode}\n{report[-4000:]}"
+    return np.fromfile(sink, dtype=y.dtype).reshape(y.shape)
+
+
+def build_driver(folder, name: str, flags: list[str]):
+    (folder / "main.c").write_text(MIMO_DRIVER.replace("NAME", name).replace("MACRO", name.upper()))
+    binary = folder / "driver"
+    command = [GCC, *SANITIZER_FLAGS, *flags, f"-I{folder}", str(folder / f"{name}.c"), str(folder / "main.c"),
+               "-o", str(binary)]
+    result = subprocess.run(command, capture_output=True, text=True)
+    assert result.returncode == 0, f"{' '.join(command)}\n{result.stderr}"
+    return binary
+
+
+def assert_vector_contract(u: np.ndarray, y: np.ndarray, r: np.ndarray, limits) -> None:
+    """Every u finite and inside its input's limits; a sample with any non-finite entry of y or r writes the last
+    applied input vector, bit for bit."""
+    bad = ~np.isfinite(u)
+    assert not bad.any(), f"{int(bad.sum())} non-finite inputs"
+    for j, (low, high) in enumerate(limits or ()):
+        assert u[:, j].min() >= np.asarray(low, u.dtype) and u[:, j].max() <= np.asarray(high, u.dtype)
+    dropped = ~(np.isfinite(y).all(axis=1) & np.isfinite(r).all(axis=1))
+    previous = np.vstack([np.zeros((1, u.shape[1]), u.dtype), u[:-1]])
+    assert np.array_equal(u[dropped].view(np.uint8), previous[dropped].view(np.uint8)), \
+        "a sample with a non-finite entry did not write the last applied input"
+    assert 0 < dropped.sum() < len(u) and all(np.ptp(u[~dropped][:, j]) > 0 for j in range(u.shape[1]))
+
+
+@needs_gcc
+@pytest.mark.parametrize("case", list(MIMO_CASES.values()), ids=list(MIMO_CASES))
+def test_generated_mimo_c_under_sanitizers(case, tmp_path):
+    generation = sanitizer_generation(case, tmp_path)
+    name, m = generation.plant.name, generation.design.num_outputs
+    binary = build_driver(tmp_path, name, SANITIZE)
+    y, r = hostile_vectors(SANITIZER_SAMPLES, case.precision, m, seed=len(case.text()))
+    u = run_driver([binary], tmp_path, y, r)
+    assert_vector_contract(u, y, r, case.input_limits)
+    if case.precision == "double":
+        controller = load_python(tmp_path / f"{name}.py").Controller()
+        reference = np.array([controller.step(a, b) for a, b in zip(y.tolist(), r.tolist())])
+        assert np.array_equal(u.view(np.uint64), reference.view(np.uint64))
+
+
+@pytest.mark.skipif(GCC is None or VALGRIND is None, reason="needs gcc and valgrind (Debian: valgrind)")
+def test_generated_mimo_c_under_valgrind(tmp_path):
+    case = MIMO_CASES["coupled_pair_float_limits"]
+    generation = sanitizer_generation(case, tmp_path)
+    binary = build_driver(tmp_path, generation.plant.name, [])
+    y, r = hostile_vectors(10_000, case.precision, generation.design.num_outputs, seed=1)
+    u = run_driver([VALGRIND, "-q", "--error-exitcode=1", "--track-origins=yes", "--leak-check=full", binary],
+                   tmp_path, y, r)
+    assert_vector_contract(u, y, r, case.input_limits)

@@ -106,13 +106,15 @@ class Case:
     """One generated controller: plant text, and the design keys changed for it."""
     plant: str
     precision: str
-    input_limits: tuple[float, float] | None = None
+    input_limits: tuple[float, float] | tuple[tuple[float, float], ...] | None = None   # MIMO: a pair per input
     delays: tuple[float, float] | None = None        # (tdc, tdo) [s]
 
     def text(self) -> str:
         text = re.sub(r"(?m)^ +precision: .*\n", "", self.plant)
         lines = [f"  precision: {self.precision}"]
-        if self.input_limits is not None:
+        if self.input_limits is not None and isinstance(self.input_limits[0], tuple):     # MIMO: a pair per input
+            lines.append(f"  input_limits: [{', '.join(f'[{low!r}, {high!r}]' for low, high in self.input_limits)}]")
+        elif self.input_limits is not None:
             lines.append(f"  input_limits: [{self.input_limits[0]!r}, {self.input_limits[1]!r}]")
         text = text.replace("design:\n", "design:\n" + "\n".join(lines) + "\n", 1)
         if self.delays is not None:
@@ -130,6 +132,27 @@ CASES = {
     "third_order_double_observer_delay_longer": Case(THIRD_ORDER, "double", delays=(0.002, 0.003)),
     "first_order_float": Case(FIRST_ORDER, "float", (-5.0, 5.0)),
     "chain3_double": Case(CHAIN_3, "double"),
+}
+
+# MIMO: two coupled double integrators, B_hat = b full, the checks passed (tests/test_mimo_codegen.py runs them under
+# the sanitizers)
+COUPLED_PAIR = """\
+name: coupled_pair
+states: [x1, x2, v1, v2]
+inputs: [u1, u2]
+outputs: [y1, y2]
+f: [v1, v2, -x1 - 0.1*v1, -x2 + 0.2*v1]
+g: {u1: [0, 0, 2, 0.3], u2: [0, 0, -0.2, 1.5]}
+h: [x1, x2]
+design:
+  sample_time: 0.001
+  reference_model: [{poles: [-4, -5]}, {poles: [-3, -3]}]
+  tdc: {b_hat: [[2, -0.2], [0.3, 1.5]], delay: 0.001}
+  tdo: [{poles: [-400, -400], alpha: 0.5, delay: 0.005}, {poles: [-300, -300], alpha: 0.6, delay: 0.004}]
+"""
+MIMO_CASES = {
+    "coupled_pair_double": Case(COUPLED_PAIR, "double"),
+    "coupled_pair_float_limits": Case(COUPLED_PAIR, "float", ((-10.0, 10.0), (-8.0, 8.0))),
 }
 
 
