@@ -162,7 +162,7 @@ BAD = [
      "must be 2 x 2: a list of 2 rows of 2 numbers, or a list of 2 numbers (its diagonal); got a list of 3"),
     (MIMO.replace("[[1.0, 0.5], [0.0, 2.0]]", "4.0"), "design.tdc.b_hat", DESIGN_LINE, "got 4.0"),
     (MIMO.replace("[[1.0, 0.5], [0.0, 2.0]]", "[[1.0, 0.5], [2.0]]"), "design.tdc.b_hat[1]", DESIGN_LINE,
-     "row 2 of b_hat has 1 numbers; b_hat is 2 x 2"),
+     "row 2 of b_hat has 1 number; b_hat is 2 x 2"),
     (MIMO.replace("[[1.0, 0.5], [0.0, 2.0]]", "[[1.0, 0.5], 2.0]"), "design.tdc.b_hat", DESIGN_LINE,
      "not a mix of rows and numbers"),
     (MIMO.replace("[[1.0, 0.5], [0.0, 2.0]]", "[[1.0, 0.5], [0.0, big]]"), "design.tdc.b_hat[1][1]", DESIGN_LINE,

@@ -696,7 +696,7 @@ def _b_hat(rd: _Reader, value: Any, key: str, m: int) -> tuple[tuple[float, ...]
     elif all(isinstance(row, list) for row in value):
         for i, row in enumerate(value):
             if len(row) != m:
-                raise rd.error(f"{key}[{i}]", f"row {i + 1} of b_hat has {len(row)} numbers; b_hat is {m} x {m}")
+                raise rd.error(f"{key}[{i}]", f"row {i + 1} of b_hat has {_count(len(row), 'number')}; b_hat is {m} x {m}")
         rows = tuple(tuple(rd.number(v, f"{key}[{i}][{j}]") for j, v in enumerate(row)) for i, row in enumerate(value))
     else:
         raise rd.error(key, f"must be {shape}; not a mix of rows and numbers")
