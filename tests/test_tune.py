@@ -381,3 +381,17 @@ def test_a_design_whose_noise_cannot_be_predicted_is_not_within_the_noise_budget
     monkeypatch.setattr(tune_module, "make_design", unpredictable)
     with pytest.raises(PlantError, match="noise budget"):
         tune(yaml.safe_load(noisy), options=SMALL)
+
+
+@pytest.mark.parametrize("controller", ["tdo", "pid"])
+def test_a_mimo_plant_is_refused_at_inputs(controller, capsys):
+    """tune searches single-input designs: a square MIMO plant gets one located error (exit 2), from the
+    command line and from the API (file and PlantSpec alike)."""
+    arm = PLANTS / "two_link_arm.yaml"
+    assert main(["tune", str(arm), "--controller", controller]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and ":16: inputs: tune searches single-input designs; this plant has 2 inputs" in err
+    for source in (arm, toolchain.load_plant(arm)):
+        with pytest.raises(PlantError) as caught:
+            toolchain.tune(source, controller=controller)
+        assert caught.value.key == "inputs" and caught.value.line == 16

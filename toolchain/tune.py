@@ -50,7 +50,7 @@ from .loop import plant_linearization
 from .metrics import itae
 from .simulate import SimulationResult, simulate
 from .output import write_file
-from .spec import (MAX_FILE_BYTES, PidSpec, PlantSpec, design_block, read_bounded, simulation_block,
+from .spec import (MAX_FILE_BYTES, PidSpec, PlantSpec, design_block, line_of, read_bounded, simulation_block,
                    with_blocks)
 from .spec import compose_plant, decode_plant, plain_plant, validate_plant    # the reader's stages: tune completes a design block in between
 
@@ -104,6 +104,8 @@ def read_source(source: str | Path | Mapping | PlantSpec, free: Iterable[str] = 
             raise PlantError(f"unknown key {name!r}; the keys tune can search: {', '.join(FREE_NAMES)}",
                              _file_of(source), "--free")
     if isinstance(source, PlantSpec):
+        if source.is_mimo:
+            raise _multi_input(source.file, line_of(source.lines, "inputs"), len(source.inputs))
         if source.design is None:
             raise _missing(source.file, None, "design", ("sample_time", "reference_model"))
         given = _given_keys(design_block(source.design))
@@ -122,6 +124,9 @@ def read_text(text: str, file: str, free: Iterable[str] = (), limits: Limits = L
 
 def _completed(data: Any, lines: Mapping[str, int], file: str, free: Sequence[str], limits: Limits,
                text: str | None) -> TuneSource:
+    inputs = data.get("inputs") if isinstance(data, dict) else None
+    if isinstance(inputs, list) and len(inputs) > 1:
+        raise _multi_input(file, lines.get("inputs"), len(inputs))
     design = data.get("design") if isinstance(data, dict) else None
     if not isinstance(design, dict):
         raise _missing(file, lines.get("design"), "design", ("sample_time", "reference_model"))
@@ -143,6 +148,11 @@ def _missing(file: str, line: int | None, key: str, missing: Sequence[str]) -> P
                       f"the engineer's to choose, the rest is searched; for example\n"
                       f"  design:\n    sample_time: 0.001\n    reference_model: {{poles: [-4, -5]}}   "
                       f"# one pole per order of the relative degree", file, key, line)
+
+
+def _multi_input(file: str, line: int | None, count: int) -> PlantError:
+    return PlantError(f"tune searches single-input designs; this plant has {count} inputs: give its MIMO design by "
+                      f"hand (docs/mimo.md) and check it with `iol-gen generate`", file, "inputs", line)
 
 
 def _given_keys(design: Mapping) -> set[str]:
