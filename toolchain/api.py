@@ -52,6 +52,7 @@ from .tune import PidOptions, PidTuning, TuneOptions, Tuning, read_source
 from .tune import tune as _tune
 from .tune import tune_pid as _tune_pid
 from .sweep import ParameterRange, SweepResult
+from .mimo.verify import MimoVerification
 from .verify import Verification, generated_controller
 from .verify import verify as _verify
 
@@ -237,7 +238,8 @@ def simulate(plant: PlantSpec, *, controller: str = "tdo", implementation: str =
     value) change the simulated plant only, not the design (model mismatch). A design whose
     checks fail is simulated anyway; a loop that blows up has `.diverged` set (no exception).
     `progress(fraction)` is called now and then; `max_steps` bounds the integration steps (and the
-    memory of the trajectory). Keywords change design and simulation values.
+    memory of the trajectory). Keywords change design and simulation values. A MIMO plant's run is a
+    MimoSimulation: a column per output and input, `tracking_rms` the largest of `tracking_rms_per_output`.
 
     >>> result = simulate(plant_from_dict(EXAMPLE_PLANT), duration=1.0, plant_parameters={"m": 2.4})
     >>> result.diverged, result.samples, result.tracking_rms < 0.01
@@ -328,13 +330,13 @@ def report(plant: PlantSpec, path: str | Path | None = None, *, sweep_runs: int 
 
 def verify(plant: PlantSpec, *, generated: str | Path | None = None, compiler: str | None = None,
            analysis: Analysis | None = None, limits: AnalysisLimits = AnalysisLimits(), max_steps: int = MAX_STEPS,
-           **values: Any) -> Verification:
+           **values: Any) -> Verification | MimoVerification:
     """The generated C and Python against the CasADi reference law, sample by sample (`iol-gen verify`).
 
     `generated`: a folder holding NAME.h, NAME.c, NAME.py to verify instead of fresh code;
     `compiler`: the C compiler (default $CC, else gcc). Code that does not compile or run is a
     failed verification (`.passed` false, `.errors` says why), not an exception. `max_steps`: as
-    for `simulate`.
+    for `simulate`. A MIMO plant's is a MimoVerification: every input compared, one entry each in `.channels`.
 
     >>> verification = verify(plant_from_dict(EXAMPLE_PLANT), duration=0.2)
     >>> verification.passed, verification.samples
