@@ -342,3 +342,16 @@ def test_the_arm_passes_where_the_textbook_condition_fails():
     (low, high), = checks.shared_stable_intervals
     assert checks.passed and checks.decoupling_norm_max > 1
     assert checks.ratio_imaginary_max == 0 and low < checks.ratio_moduli[0] <= checks.ratio_moduli[1] < high
+
+
+def test_the_margin_of_a_shared_law_is_where_scaling_b_makes_the_loop_unstable():
+    good = make_mimo_design(plant(), Analysis()).checks
+    margin = good.b_margin
+    assert margin is not None and 1 < margin.up < 4 and not margin.up_to_scan_limit
+    for factor, stable in ((0.98 * margin.up, True), (1.02 * margin.up, False),
+                           (1.02 / margin.down, True), (0.98 / margin.down, False)):
+        scaled = Analysis()
+        scaled.b_function = lambda factor=factor: (lambda points: factor * Analysis().b_function()(points))
+        checks = make_mimo_design(plant(), scaled, force=True).checks
+        assert (checks.spectral_radius_max < 1) == stable, factor
+    assert mimo_checks_json(make_mimo_design(plant(), Analysis()))["b_margin"]["up"] == margin.up

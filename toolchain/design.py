@@ -375,7 +375,7 @@ def check_design(plant: PlantSpec, design: Design, b_function: BFunction, zero_d
         around = [(lo, hi) for lo, hi in intervals if lo < b_ratio_min and b_ratio_max < hi]
         if around and all(spectrum.stable for spectrum in stability.spectra.values()):
             b_margin = _margin(around[0], b_ratio_min, b_ratio_max)
-            warnings += _margin_warning("the nominal loop y^(r) = b u over the check region", b_margin)
+            warnings += margin_warning("the nominal loop y^(r) = b u over the check region", b_margin)
         elif not changes_sign:                 # (that is a failure of the region, above)
             failures.append(f"b(x)/b_hat ranges over [{b_ratio_min:.4g}, {b_ratio_max:.4g}] in the check region "
                             f"{box_text}, but the exact discrete loop is {stability_text(intervals)} "
@@ -424,7 +424,7 @@ def plant_loop_findings(loop: PlantLoopCheck, hint: str = "") -> tuple[list[str]
         warnings.append(f"At {where} the plant has modes on the unit circle that no controller moves ({modes}): "
                         f"the loop is stable only in the linear sense; the check cannot decide those modes.")
     if loop.margin is not None:
-        warnings += _margin_warning(f"the loop around the plant at {where}", loop.margin)
+        warnings += margin_warning(f"the loop around the plant at {where}", loop.margin)
     return failures, warnings
 
 
@@ -481,7 +481,7 @@ def _margin(interval: tuple[float, float], low: float, high: float) -> Margin:
     return Margin(float(low / lo), float(hi / high), bool(lo <= RATIO_SCAN[0]), bool(hi >= RATIO_SCAN[1]))
 
 
-def _margin_warning(what: str, margin: Margin) -> list[str]:
+def margin_warning(what: str, margin: Margin) -> list[str]:
     """A warning where a loop is within MARGIN_WARNING of a stability edge."""
     close = [f"fall by a factor {margin.down:.4g}"
              if margin.down * (1 - MARGIN_WARNING) < 1 and not margin.down_to_scan_limit else "",
@@ -1002,14 +1002,15 @@ def json_number(value: float) -> float | None:
     return float(value) if math.isfinite(value) else None
 
 
+def margin_json(m: Margin | None) -> dict | None:
+    """A Margin for JSON (None: null)."""
+    return None if m is None else {"down": m.down, "up": m.up, "down_to_scan_limit": m.down_to_scan_limit,
+                                   "up_to_scan_limit": m.up_to_scan_limit}
+
+
 def checks_json(design: Design) -> dict:
     """The checks as a JSON-ready mapping (part of the generation summary); NaN becomes null."""
     checks = design.checks
-
-    def margin(m: Margin | None) -> dict | None:
-        return None if m is None else {"down": m.down, "up": m.up, "down_to_scan_limit": m.down_to_scan_limit,
-                                       "up_to_scan_limit": m.up_to_scan_limit}
-
     return {
         "passed": checks.passed,
         "region": {x: [lo, hi] for x, (lo, hi) in checks.region.items()},
@@ -1021,14 +1022,14 @@ def checks_json(design: Design) -> dict:
         "ratio_scan": list(RATIO_SCAN),
         "spectral_radius_max": json_number(checks.spectral_radius_max),
         "spectral_radius_at_b_hat": json_number(checks.spectral_radius_at_b_hat),
-        "b_margin": margin(checks.b_margin),
+        "b_margin": margin_json(checks.b_margin),
         "plant_loops": [{
             "point": loop.label, "state": dict(loop.state), "input": loop.input,
             "spectral_radius": json_number(loop.spectral_radius), "moved_radius": json_number(loop.moved_radius),
             "frequency": json_number(loop.frequency), "verdict": loop.verdict,
             "fixed_modes": [[mode.real, mode.imag] for mode in loop.fixed_modes],
             "stable_gain_intervals": [list(interval) for interval in loop.stable_gain_intervals],
-            "margin": margin(loop.margin), "noise_to_input": json_number(loop.noise_to_input),
+            "margin": margin_json(loop.margin), "noise_to_input": json_number(loop.noise_to_input),
         } for loop in checks.plant_loops],
         "plant_notes": list(checks.plant_notes),
         "margin": json_number(checks.margin),
@@ -1057,7 +1058,7 @@ def format_checks(design: Design) -> str:
         f"  worst spectral radius over that range: {checks.spectral_radius_max:.6g}",
     ]
     if checks.b_margin is not None:
-        lines.append(f"  margin: b may {_margin_text(checks.b_margin)} before that loop is unstable")
+        lines.append(f"  margin: b may {margin_text(checks.b_margin)} before that loop is unstable")
     lines.append("  exact discrete loop around the plant's linearization (design model, nominal parameters):")
     for loop in checks.plant_loops:
         radius = f"spectral radius {loop.spectral_radius:.6g}"
@@ -1066,7 +1067,7 @@ def format_checks(design: Design) -> str:
         elif loop.verdict == "unstable":
             radius += f" at {loop.frequency:.4g} rad/s"
         text = f"    {loop.label} ({point_text(loop.state, loop.input)}): {radius}, {loop.verdict}"
-        lines.append(text + (f"; b may {_margin_text(loop.margin)}" if loop.margin else ""))
+        lines.append(text + (f"; b may {margin_text(loop.margin)}" if loop.margin else ""))
     lines += [f"    ({note})" for note in checks.plant_notes]
     lines.append(f"  zero dynamics: {checks.zero_dynamics}")
     if math.isfinite(checks.noise_to_input):
@@ -1080,7 +1081,7 @@ def format_checks(design: Design) -> str:
     return "\n".join(lines)
 
 
-def _margin_text(margin: Margin) -> str:
+def margin_text(margin: Margin) -> str:
     at_least = lambda limited: "at least " if limited else ""
     return (f"fall by a factor {at_least(margin.down_to_scan_limit)}{margin.down:.4g} or rise by a factor "
             f"{at_least(margin.up_to_scan_limit)}{margin.up:.4g}")

@@ -14,11 +14,12 @@ from typing import Callable, Mapping
 
 import numpy as np
 
-from ..design import (NO_PLANT_POINT, NON_MINIMUM_PHASE, NOT_COVERED, PRECISIONS, RATIO_SCAN, Design,
-                      DesignChecks, PlantLinearization, PlantLoopCheck, PlantPoint, SampledPlant, channel_numbers,
+from ..design import (NO_PLANT_POINT, NON_MINIMUM_PHASE, NOT_COVERED, PRECISIONS, RATIO_SCAN, Design, DesignChecks,
+                      Margin, PlantLinearization, PlantLoopCheck, PlantPoint, SampledPlant, channel_numbers,
                       check_representable, complex_text, delay_samples, hidden_modes_on_circle, integrator_chain,
-                      json_number, loop_spectrum, plant_loop_findings, point_text, region_failures, sampled_loop,
-                      stability_text, stable_ratio_intervals, zoh_integrator_chain)
+                      json_number, loop_spectrum, margin_json, margin_text, margin_warning, plant_loop_findings,
+                      point_text, region_failures, sampled_loop, stability_text, stable_ratio_intervals,
+                      zoh_integrator_chain)
 from ..region import GIVEN, check_region, held_dependence, region_text
 from ..spec import MAX_B_HAT_CONDITION, PlantSpec
 
@@ -60,6 +61,8 @@ class MimoDesignChecks:
     ratio_imaginary_max: float = math.nan      # max |Im| of those eigenvalues (0: all real)
     shared_stable_intervals: tuple[tuple[float, float], ...] = ()   # where every output shares one law: the b/b_hat
                                                # intervals (in RATIO_SCAN) where that single-input loop is stable
+    b_margin: Margin | None = None             # shared law, real eigenvalues of b(x) B_hat^-1 in one of those
+                                               # intervals: the factors by which b(x) may fall and rise
 
     @property
     def passed(self) -> bool:
@@ -351,7 +354,7 @@ def check_mimo_design(plant: PlantSpec, design: MimoDesign, b_function: BMatrixF
     failures = region_failures(plant, region, determinant, points, _determinants(b_values), "det b(x)",
                                "so no B_hat fits: an eigenvalue of b(x) B_hat^-1 passes through 0, where the loop "
                                "cannot be stable")
-    warnings = []
+    warnings: list[str] = []
     if not region.given:
         warnings += [f"b(x) depends on {x}, which the default check region holds at 0 (neither the ideal run nor "
                      f"the operating point moves it): b(x) was checked at {x} = 0 only; give design.check_region.{x} "
@@ -391,6 +394,11 @@ def check_mimo_design(plant: PlantSpec, design: MimoDesign, b_function: BMatrixF
         warnings.append(NO_PLANT_POINT)
     if zero_dynamics == "non_minimum_phase":
         failures.append(NON_MINIMUM_PHASE)
+    shared = tuple((float(lo), float(hi)) for lo, hi in
+                   (stable_ratio_intervals(channel_design(design, 0)) if decoupled else ()))
+    b_margin = _shared_margin(shared, ratios)
+    if b_margin is not None:
+        warnings += margin_warning("the nominal loop over the check region", b_margin)
     return MimoDesignChecks(
         region=region.box, region_source=region.source, spectral_radius_max=spectral_radius_max,
         decoupling_norm_max=decoupling_norm_max, zero_dynamics=zero_dynamics, failures=tuple(failures),
@@ -401,8 +409,20 @@ def check_mimo_design(plant: PlantSpec, design: MimoDesign, b_function: BMatrixF
         sampled_points=len(points),
         ratio_moduli=(float(np.abs(ratios).min()), float(np.abs(ratios).max())) if ratios.size else (math.nan,) * 2,
         ratio_imaginary_max=float(np.abs(ratios.imag).max()) if ratios.size else math.nan,
-        shared_stable_intervals=tuple((float(lo), float(hi)) for lo, hi in
-                                     (stable_ratio_intervals(channel_design(design, 0)) if decoupled else ())))
+        shared_stable_intervals=shared, b_margin=b_margin)
+
+
+def _shared_margin(intervals: tuple[tuple[float, float], ...], ratios: np.ndarray) -> Margin | None:
+    """Scaling b(x) by q scales every eigenvalue of b(x) B_hat^-1 by q: where they are all real and inside one
+    stable interval of the shared law, the factors q may fall and rise by before one leaves it."""
+    if not ratios.size or np.any(ratios.imag != 0):
+        return None
+    low, high = float(ratios.real.min()), float(ratios.real.max())
+    around = [(lo, hi) for lo, hi in intervals if lo < low and high < hi]
+    if not around:
+        return None
+    lo, hi = around[0]
+    return Margin(low / lo, hi / high, lo <= RATIO_SCAN[0], hi >= RATIO_SCAN[1])
 
 
 def _determinants(b_values: np.ndarray) -> np.ndarray:
@@ -453,6 +473,7 @@ def mimo_checks_json(design: MimoDesign) -> dict:
         "ratio_moduli": [json_number(v) for v in checks.ratio_moduli],
         "ratio_imaginary_max": json_number(checks.ratio_imaginary_max),
         "shared_stable_intervals": [list(interval) for interval in checks.shared_stable_intervals],
+        "b_margin": margin_json(checks.b_margin),
         "ratio_scan": list(RATIO_SCAN),
         "plant_loops": [{
             "point": loop.label, "state": dict(loop.state), "input": list(loop.input),
@@ -491,6 +512,8 @@ def format_mimo_checks(design: MimoDesign) -> str:
     ]
     if checks.shared_stable_intervals:
         lines.append(f"    the shared single-input loop is {stability_text(checks.shared_stable_intervals)}")
+    if checks.b_margin is not None:
+        lines.append(f"  margin: b(x) may {margin_text(checks.b_margin)} before that loop is unstable")
     lines += [
         "  exact discrete loop around the plant's linearization (design model, nominal parameters):",
     ]
