@@ -355,3 +355,13 @@ def test_the_margin_of_a_shared_law_is_where_scaling_b_makes_the_loop_unstable()
         checks = make_mimo_design(plant(), scaled, force=True).checks
         assert (checks.spectral_radius_max < 1) == stable, factor
     assert mimo_checks_json(make_mimo_design(plant(), Analysis()))["b_margin"]["up"] == margin.up
+
+
+def test_outputs_with_their_own_laws_are_decided_on_the_full_loop_matrix():
+    listed = (block([-10, -10], [-200, -200]), block([-8, -8], [-150, -150], alpha=0.6, delay=2 * TS))
+    result = make_mimo_design(plant(listed, lines=LISTED), Analysis())
+    checks = result.checks
+    assert checks.method == "full loop matrix" and checks.shared_stable_intervals == () and checks.b_margin is None
+    assert result.channels[1].tdo_delay_samples == 2 and result.channels[1].reference_coefficients == (-64.0, -16.0)
+    assert checks.passed and checks.spectral_radius_max == pytest.approx(
+        full_loop_radii(result, Analysis().b_function()(np.array([list(checks.worst_state.values())])))[0], rel=1e-12)
