@@ -36,7 +36,15 @@ def loaded(name: str, duration: float | None = None):
     plant = load_plant(ROOT / "plants" / name)
     if duration is not None:
         plant = dataclasses.replace(plant, simulation=dataclasses.replace(plant.simulation, duration=duration))
-    return plant, design_for(plant, analyze(plant), force=True)
+    return plant, design_for(plant, without_a_controller_skipped(plant, analyze(plant)), force=True)
+
+
+def without_a_controller_skipped(plant, analysis):
+    """The analysis; a plant no controller can be designed for (the unicycle: its decoupling matrix is
+    singular) has no loop to run, and is skipped (test_generated and test_verify check the refusal)."""
+    if not analysis.well_defined:
+        pytest.skip(f"{plant.name}: not well defined, no controller and so no loop")
+    return analysis
 
 
 def with_integrator(plant, integrator: str):
@@ -76,7 +84,7 @@ def with_a_loop(name: str) -> tuple:
     one (b_hat ten times b(x0), 1 ms, a command step of 0.01)."""
     data = yaml.safe_load((ROOT / "plants" / name).read_text())
     plant = toolchain.plant_from_dict(data, file=name)
-    analysis = analyze(plant)
+    analysis = without_a_controller_skipped(plant, analyze(plant))
     r = analysis.relative_degree
     if "design" not in data:
         b0 = abs(float(analysis.b_function()(np.array([plant.x0]))[0]))

@@ -14,6 +14,7 @@ import pytest
 from toolchain.analysis import analyze
 from toolchain.cli import main
 from toolchain.design import closed_loop_matrix, zoh_integrator_chain
+from toolchain.errors import PlantError
 from toolchain.loop import loop_linearization, steady_state
 from toolchain.metrics import measured_growth, rise_time
 from toolchain.pipeline import design_for, load_and_analyze
@@ -45,6 +46,11 @@ def at_the_root(monkeypatch):
 def test_verify_passes_for_every_plant_with_a_design(plant_path, source):
     plant, analysis = load_and_analyze(plant_path.relative_to(ROOT))
     folder = None if source == "fresh" else Path("generated") / plant.name
+    if not analysis.well_defined:          # the unicycle: no controller can be designed, verify refuses with the reason
+        with pytest.raises(PlantError, match="decoupling matrix b\\(x\\) is singular") as refusal:
+            verify(plant, analysis, folder)
+        assert refusal.value.key == "h"
+        return
     result = verify(plant, analysis, folder)
     assert result.passed and not result.errors, result
     assert result.samples == round(plant.simulation.duration / plant.design.sample_time)

@@ -2,7 +2,8 @@
 
     iol-gen firmware [OUTDIR] [--plants FILE ...] [--precision float|double] [--force]
 
-For every plant file with a design block (default: plants/*.yaml), OUTDIR/NAME/ (default
+For every plant file with a design block and a controller (default: plants/*.yaml; not the
+unicycle, whose decoupling matrix is singular), OUTDIR/NAME/ (default
 firmware/NAME/) holds NAME.h and NAME.c, as `iol-gen generate` writes them, and main.c: a
 minimal example that calls NAME_step once per sample, whose header comment is the integration
 note (call rate, state size, units, precision, non-finite and saturation behaviour, compile
@@ -17,7 +18,7 @@ from pathlib import Path
 from typing import Sequence
 
 from .errors import PlantError
-from .api import generate, load_plant
+from .api import analyze, generate, load_plant
 from .lower import lower, operation_counts, state_bytes
 from .output import check_not_input, write_folder
 from .pipeline import Generation
@@ -33,9 +34,10 @@ NOTE_WIDTH = 90                          # characters of a wrapped line of the n
 
 
 def firmware_plants(folder: Path) -> list[Path]:
-    """The plant files in `folder` that have a design block, sorted by name."""
+    """The plant files in `folder` that have a design block, sorted by name, except those no controller can
+    be generated for (not well defined: the unicycle's decoupling matrix is singular)."""
     return [path for path in sorted(Path(folder).glob("*.yaml"))
-            if load_plant(path).design is not None]
+            if (plant := load_plant(path)).design is not None and analyze(plant).well_defined]
 
 
 def firmware_generation(path: Path, precision: str | None = None, force: bool = False) -> Generation:
