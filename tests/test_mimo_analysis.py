@@ -12,6 +12,7 @@ import sympy as sp
 
 from toolchain.analysis import Analysis, AnalysisLimits, analyze, within_limits
 from toolchain.cli import main
+from toolchain.errors import PlantError
 from toolchain.mimo.analysis import MimoAnalysis, _analyze_mimo
 from toolchain.mimo.report import mimo_analysis_text
 from toolchain.report import analysis_json
@@ -41,6 +42,12 @@ def lie(expr: sp.Expr, field: sp.Matrix, states) -> sp.Expr:
     return (sp.Matrix([expr]).jacobian(list(states)) * field)[0]
 
 
+def sympy_zero(expr: sp.Expr, plant: PlantSpec) -> bool:
+    """Zero by simplify, asked only where a random point does not already show a nonzero value."""
+    point = dict(zip([*plant.states, *plant.parameters], np.random.default_rng(5).uniform(0.5, 1.5, size=99)))
+    return abs(complex(sp.sympify(expr).evalf(subs=point))) < 1e-12 and sp.simplify(expr) == 0
+
+
 def sympy_normal_form(plant: PlantSpec):
     """(r_i, b rows, a) from SymPy alone: L_gj L_f^k h_i by Matrix.jacobian, zero by simplify."""
     f = sp.Matrix(plant.f)
@@ -49,8 +56,8 @@ def sympy_normal_form(plant: PlantSpec):
     for h in plant.h:
         d = h
         for k in range(len(plant.states)):
-            row = [sp.simplify(lie(d, g, plant.states)) for g in columns]
-            if any(e != 0 for e in row):
+            row = [lie(d, g, plant.states) for g in columns]
+            if not all(sympy_zero(e, plant) for e in row):
                 degrees.append(k + 1)
                 b.append(row)
                 a.append(lie(d, f, plant.states))
@@ -71,11 +78,18 @@ def nominal(plant: PlantSpec, expr: sp.Expr, point) -> float:
 
 
 def assert_matches_sympy(plant: PlantSpec, out: dict) -> None:
+    """The printed b and a equal SymPy's at 8 random states and parameter values (to 1e-11 of their size)."""
     degrees, b, a = sympy_normal_form(plant)
     assert out["relative_degree"] == degrees
-    for row_text, row in zip(out["b"], b):
-        assert [sp.simplify(read_back(t, plant) - e) for t, e in zip(row_text, row)] == [0] * len(row)
-    assert [sp.simplify(read_back(t, plant) - e) for t, e in zip(out["a"], a)] == [0] * len(a)
+    printed = [read_back(t, plant) for t in [*(t for row in out["b"] for t in row), *out["a"]]]
+    expected = [*(e for row in b for e in row), *a]
+    symbols = [*plant.states, *plant.parameters]
+    rng = np.random.default_rng(11)
+    for point in rng.uniform(0.5, 1.5, size=(8, len(symbols))):
+        values = dict(zip(symbols, point))
+        for text, value in zip(printed, expected):
+            x, y = float(text.evalf(subs=values)), float(sp.sympify(value).evalf(subs=values))
+            assert x == pytest.approx(y, rel=1e-11, abs=1e-11), (text, value)
 
 
 # ------------------------------------------------------------------ the two-link arm: b(x) = M(q)^-1
@@ -183,7 +197,7 @@ def test_zero_dynamics_without_coordinates_still_classified_and_unstable_for_neg
 
 
 def test_internal_coordinate_that_sees_an_input_is_an_error_at_the_key():
-    with pytest.raises(Exception) as caught:
+    with pytest.raises(PlantError) as caught:
         analyze(internal_plant(2.0, internal=["x3"]))            # L_g(u1) x3 = x1
     assert caught.value.key == "internal_coordinates[0]" and "L_g(u1) eta1 = x1" in str(caught.value)
 
@@ -323,3 +337,66 @@ def test_analyze_command_on_the_unicycle_reports_not_well_defined(capsys):
     assert out["relative_degree"] == [1, 1] and out["well_defined"] is False
     assert main(["analyze", path]) == 0
     assert capsys.readouterr().out == mimo_analysis_text(analyze(load_plant(path)))
+
+
+# ------------------------------------------------------------------ random plants against SymPy
+
+def random_plant(rng: np.random.Generator, index: int) -> PlantSpec:
+    """3 states, 2 inputs: polynomial and sine terms, many zero entries in g (so r_i > 1 and blind outputs occur)."""
+    terms = ["x1", "x2", "x3", "x1*x2", "x3**2", "sin(x1)", "cos(x2)*x3", "1"]
+
+    def expression(zero_share: float) -> str:
+        if rng.random() < zero_share:
+            return "0"
+        chosen = rng.choice(terms, size=rng.integers(1, 3), replace=False)
+        return " + ".join(f"{rng.integers(-3, 4) or 1}*{t}" for t in chosen)
+
+    f = [expression(0.2) for _ in range(3)]
+    g = {u: [expression(0.7) for _ in range(3)] for u in ("u1", "u2")}
+    h = [str(s) for s in rng.choice(["x1", "x2", "x3", "x1 + x2", "x2*x3"], size=2, replace=False)]
+    x0 = {f"x{i}": float(v) for i, v in enumerate(rng.uniform(-1, 1, size=3).round(2), start=1)}
+    return mimo_plant(f"random{index}", "x1 x2 x3", "u1 u2", f, g, h, x0=x0)
+
+
+def closed_loop_jacobian(plant: PlantSpec, b, a) -> np.ndarray:
+    """d/dx of f + sum_j g_j u*_j, u* = -b^-1 a (SymPy), at the operating point."""
+    u = -sp.Matrix(b).inv() * sp.Matrix(a)
+    closed = sp.Matrix(plant.f) + sum((sp.Matrix(c) * u[j] for j, c in enumerate(plant.g_columns)), sp.zeros(3, 1))
+    return np.array(closed.jacobian(list(plant.states)).subs(plant.operating_point), dtype=float)
+
+
+def test_random_plants_relative_degree_and_decoupling_matrix_against_sympy():
+    rng = np.random.default_rng(20261216)
+    kinds = set()
+    for index in range(12):
+        plant = random_plant(rng, index)
+        analysis = analyze(plant)
+        degrees, b, _ = sympy_normal_form(plant)
+        assert analysis.output_relative_degrees == tuple(degrees), plant
+        if None in degrees:
+            assert analysis.relative_degree is None and not analysis.well_defined
+            kinds.add("blind")
+            continue
+        assert_matches_sympy(plant, analysis.to_json())
+        at_x0 = sp.Matrix(b).subs({x: sp.Rational(repr(v)) for x, v in plant.operating_point.items()})   # exact
+        assert np.allclose(np.array(analysis.b_at_operating_point, dtype=float), np.array(at_x0, dtype=float),
+                           rtol=1e-12, atol=1e-15)
+        det0 = sp.simplify(at_x0.det())
+        assert analysis.well_defined == (det0 != 0)
+        assert analysis.det_b_at_operating_point == pytest.approx(float(det0), rel=1e-12, abs=0)
+        if analysis.well_defined and sum(degrees) < 3:
+            # the closed loop under u* = -b^-1 a keeps z' = (z2, ..., 0): its Jacobian has sum r_i zero eigenvalues
+            # on dz/dx, and the others are the zero dynamics' (same characteristic polynomial)
+            jacobian = closed_loop_jacobian(plant, b, sympy_normal_form(plant)[2])
+            expected = np.poly(np.linalg.eigvals(jacobian))
+            found = np.poly([*analysis.zero_dynamics.eigenvalues, *[0.0] * sum(degrees)])
+            assert np.allclose(found, expected, rtol=1e-9, atol=1e-9 * np.abs(expected).max())
+            kinds.add("zero dynamics")
+        kinds.add((tuple(degrees), analysis.well_defined))
+    assert {"blind", "zero dynamics", ((1, 1), False), ((2, 1), False)} <= kinds   # what the draws cover
+
+
+def test_the_analysis_bounds_hold_for_a_mimo_plant():
+    with pytest.raises(PlantError) as caught:
+        analyze(load_plant(PLANTS / "two_link_arm.yaml"), AnalysisLimits(max_nodes=50))
+    assert caught.value.key == "f" and "more than 50 expression nodes" in str(caught.value)
