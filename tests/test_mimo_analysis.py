@@ -255,6 +255,8 @@ def test_an_output_that_never_sees_an_input_has_no_relative_degree():
     assert analysis.output_relative_degrees == (1, None)
     assert "y2 = x3 never sees an input" in analysis.reason
     assert "Vector relative degree: none (r1 = 1, r2 = none)" in mimo_analysis_text(analysis)
+    with pytest.raises(ValueError, match="no decoupling matrix"):
+        analysis.b_function()
 
 
 def test_det_b_near_zero_is_decided_in_60_digits():

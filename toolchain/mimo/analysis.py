@@ -46,6 +46,8 @@ class MimoAnalysis:
 
     def b_function(self) -> Callable[[np.ndarray], np.ndarray]:
         """b(x) at states (k, n) -> (k, m, m), parameters at nominal values."""
+        if self.b is None:
+            raise ValueError(f"{self.plant.name} has no decoupling matrix: {self.reason}")
         m = len(self.b)
         evaluate = self.graph.numeric_function([e for row in self.b for e in row], self.plant.states,
                                                self.plant.parameters)

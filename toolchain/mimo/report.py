@@ -68,7 +68,7 @@ def mimo_analysis_text(analysis: MimoAnalysis) -> str:
     if degree is None:
         found = ", ".join(f"r{i + 1} = {r if r is not None else 'none'}"
                           for i, r in enumerate(analysis.output_relative_degrees))
-        lines.append(f"Vector relative degree: none ({found}). {analysis.reason}.")
+        lines += [f"Vector relative degree: none ({found})", f"  ({analysis.reason})"]
         return "\n".join(lines + _other_warnings(analysis)) + "\n"
     det0 = analysis.det_b_at_operating_point
     state = (f"well defined at the operating point, det b(x0) = {det0:.6g}" if analysis.well_defined
