@@ -19,6 +19,7 @@ import shlex
 import shutil
 import subprocess
 import tempfile
+import textwrap
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable, Mapping, Sequence
@@ -30,7 +31,14 @@ from markupsafe import Markup, escape
 from sympy.printing.mathml import mathml
 
 from .analysis import READABLE_TREE_SIZE, Analysis
-from .design import NOT_COVERED, RATIO_SCAN, Design, code_constants, integrator_chain, loop_spectrum, sampled_loop
+from .mimo.analysis import MimoAnalysis
+from .mimo.design import (Channel, MimoDesign, channel_design, channel_key, integrator_chains, mimo_code_constants,
+                          mimo_loop, shares_one_law)
+from .mimo.loop import mimo_plant_linearization
+from .mimo.simulate import MimoSimulationResult
+from .errors import PlantError
+from .design import (NON_MINIMUM_PHASE, NOT_COVERED, RATIO_SCAN, Design, code_constants, integrator_chain,
+                     loop_spectrum, point_text, sampled_loop, stability_text)
 from .firmware import CORTEX_M4F_FLAGS, STRICT_FLAGS
 from .loop import plant_linearization
 from .output import write_file
@@ -96,7 +104,7 @@ def make_report(plant: PlantSpec, analysis: Analysis, sweep: SweepRequest | None
         design = generation.design
         say("checks")
         context["design"] = design_context(plant, design)
-        context["checks"] = checks_context(plant, design)
+        context["checks"] = checks_context(plant, design, analysis)
         if plant.simulation is None:
             missing.append("Simulated responses: the plant file has no simulation block (duration, reference), so "
                            "nothing was simulated; add one to see the closed loop.")
@@ -120,27 +128,25 @@ def make_report(plant: PlantSpec, analysis: Analysis, sweep: SweepRequest | None
     sections = tuple((key, title) for key, title in SECTIONS if key in context)
     failures = generation.design.checks.failures if generation is not None else ()
     page = _render(title=f"{plant.name}: design report", name=plant.name, sections=sections, missing=missing,
-                   failures=failures, warnings=_all_warnings(analysis, generation), **context)
+                   failures=failures, **context)
     return Report(plant, page, tuple(key for key, _ in sections), tuple(missing), tuple(failures))
 
 
-def _generation(plant: PlantSpec, analysis: Analysis, missing: list[str]) -> Generation | None:
-    """The generation with force semantics, or None (and why in `missing`) where there is no design to show."""
-    absent = ("Design, checks, simulated responses and generated code: ")
+def _generation(plant: PlantSpec, analysis: Analysis | MimoAnalysis, missing: list[str]) -> Generation | None:
+    """The generation with force semantics, or None (and why in `missing`) where the analysis leaves no design to
+    show: no design block, no relative degree, a MIMO decoupling matrix singular at the operating point."""
+    absent = "Design, checks, simulated responses and generated code: "
     if plant.design is None:
         missing.append(absent + "the plant file has no design block (sample_time, reference_model, tdc, tdo); "
                                 "add one to have the controller designed, checked and generated.")
         return None
-    if analysis.relative_degree is None:
-        missing.append(absent + "the input never reaches the output (no relative degree), so no controller "
-                                "can be designed.")
+    try:
+        return generate(plant, analysis, force=True)
+    except PlantError as refusal:
+        if analysis.relative_degree is not None and (analysis.well_defined or not plant.is_mimo):
+            raise                               # a mistake in the design block: the user's to correct
+        missing.append(absent + refusal.message + ".")          # the design stage's own reason
         return None
-    return generate(plant, analysis, force=True)
-
-
-def _all_warnings(analysis: Analysis, generation: Generation | None) -> list[str]:
-    checks = generation.design.checks.warnings if generation is not None else ()
-    return [*analysis.warnings, *checks]
 
 
 def controllers(plant: PlantSpec) -> list[str]:
@@ -244,6 +250,12 @@ def math_block(rows: Iterable[str], label: str) -> Markup:
                   + "".join(rows) + "</mtable></math>")
 
 
+def matrix_math(rows: Sequence[Sequence[float]]) -> Markup:
+    """A matrix of numbers, in parentheses."""
+    cells = "".join("<mtr>" + "".join(f"<mtd>{mn(v)}</mtd>" for v in row) + "</mtr>" for row in rows)
+    return inline_math(mrow(mo("("), f"<mtable>{cells}</mtable>", mo(")")))
+
+
 def inline_math(content: str) -> Markup:
     return Markup(f"<math>{content}</math>")
 
@@ -276,19 +288,32 @@ class Readable:
     omitted: int = 0           # definitions too many to print (then the expressions are not printed either)
 
 
-def readable_expressions(graph, roots: Sequence[int]) -> Readable:
-    """SymPy expressions of DAG nodes: written out where small, with shared subexpressions where large."""
+def readable_expressions(graph, roots: Sequence[int], name: str = "tau") -> Readable:
+    """SymPy expressions of DAG nodes: written out where small, with shared subexpressions (name_1, name_2, ...)
+    where large."""
     if all(graph.tree_size(node) <= READABLE_TREE_SIZE for node in roots):
-        expressions = [readable(graph.to_sympy(node)) for node in roots]
-        if sum(sp.count_ops(e) for e in expressions) <= SHARED_OPS:
-            return Readable((), tuple(expressions))
-        definitions, reduced = sp.cse(expressions, symbols=sp.numbered_symbols("tau", start=1))
-        return Readable(tuple(definitions), tuple(reduced))
-    return _shared_nodes(graph, roots)
+        return shared_subexpressions([readable(graph.to_sympy(node)) for node in roots], name)
+    return _shared_nodes(graph, roots, name)
 
 
-def _shared_nodes(graph, roots: Sequence[int]) -> Readable:
-    """Each DAG node used more than once named tau_k once (topological order): linear in the DAG's size."""
+def shared_subexpressions(expressions: Sequence[sp.Expr], name: str) -> Readable:
+    """The expressions as they are, or, where they have more than SHARED_OPS operations, with the subexpressions
+    they share named once (sympy.cse)."""
+    if sum(sp.count_ops(e) for e in expressions) <= SHARED_OPS:
+        return Readable((), tuple(expressions))
+    definitions, reduced = sp.cse(list(expressions), symbols=sp.numbered_symbols(name, start=1))
+    return Readable(tuple(definitions), tuple(reduced))
+
+
+def unused_name(plant: PlantSpec, *candidates: str) -> str:
+    """The first candidate whose numbered names (tau1, tau_1 ...) no name of the plant takes."""
+    names = {str(s) for s in (*plant.states, *plant.inputs, *plant.parameters)} | set(plant.outputs)
+    taken = lambda base: any(re.fullmatch(rf"{base}_?\d*", other) for other in names)
+    return next((base for base in candidates if not taken(base)), candidates[-1] + "_")
+
+
+def _shared_nodes(graph, roots: Sequence[int], name: str) -> Readable:
+    """Each DAG node used more than once named name_k once (topological order): linear in the DAG's size."""
     order = graph.reachable(roots)
     uses: dict[int, int] = {}
     for n in order:
@@ -298,7 +323,7 @@ def _shared_nodes(graph, roots: Sequence[int]) -> Readable:
     shared = [n for n in order if uses.get(n, 0) > 1 and graph.kind[n] not in ("sym", "const")]
     if len(shared) > MAX_DEFINITIONS:
         return Readable((), (), omitted=len(shared))
-    names = dict(zip(shared, sp.numbered_symbols("tau", start=1)))
+    names = dict(zip(shared, sp.numbered_symbols(name, start=1)))
     built: dict[int, sp.Expr] = {}
     definitions = []
     for n in order:
@@ -325,24 +350,32 @@ def definition_rows(readable_: Readable) -> list[str]:
 
 # ---------------------------------------------------------------- the plant
 
+PLANT_NAMES = ("sigma", "kappa", "chi")     # the plant's shared subexpressions (the analysis's: ANALYSIS_NAMES)
+ANALYSIS_NAMES = ("tau", "psi", "omega")
+
+
 def plant_context(plant: PlantSpec) -> dict:
-    u = plant.inputs
+    columns = plant.g_columns or (plant.g,)
+    n, m = len(plant.states), len(columns)
+    shown = shared_subexpressions([*plant.f, *(column[i] for column in columns for i in range(n)), *plant.h],
+                                  unused_name(plant, *PLANT_NAMES))
+    f, gains, h = shown.expressions[:n], shown.expressions[n:n + n * m], shown.expressions[n + n * m:]
+    definitions = definition_rows(shown)
     rows = []
     for i, x in enumerate(plant.states):
-        parts = terms(plant.f[i]) if plant.f[i] != 0 else []
-        for j, column in enumerate(plant.g_columns or (plant.g,)):
-            gain = column[i]
+        parts = terms(f[i]) if f[i] != 0 else []
+        for j, u in enumerate(plant.inputs):
+            gain = gains[j * n + i]
             if gain == 0:
                 continue
             negative = bool(gain.could_extract_minus_sign())
             magnitude = -gain if negative else gain
             factor = "" if magnitude == 1 else (mrow(mo("("), math_markup(magnitude), mo(")"))
                                                 if isinstance(magnitude, sp.Add) else math_markup(magnitude))
-            parts.append((negative, mrow(factor, mo("⁢") if factor else "", math_markup(u[j])),
-                          len(str(magnitude)) + 2))
+            parts.append((negative, mrow(factor, mo("\u2062") if factor else "", math_markup(u)), len(str(magnitude)) + 2))
         rows += equation_rows(dotted(x), parts or [(False, mn(0), 1)])
-    for name, h in zip(plant.outputs, plant.h):
-        rows += equation_rows(mi(name), h)
+    for name, output in zip(plant.outputs, h):
+        rows += equation_rows(mi(name), output)
     operating = ", ".join(f"{x} = {number_text(plant.operating_point[x])}" for x in plant.states)
     simulated = plant.simulation.plant if plant.simulation is not None else None
     true_rows = []
@@ -354,6 +387,7 @@ def plant_context(plant: PlantSpec) -> dict:
         "states": [str(x) for x in plant.states], "inputs": [str(x) for x in plant.inputs],
         "outputs": list(plant.outputs),
         "equations": math_block(rows, "the plant equations"),
+        "definitions": math_block(definitions, "shared subexpressions of the plant") if definitions else None,
         "parameters": [(inline_math(math_markup(p)), number_text(v)) for p, v in plant.parameters.items()],
         "operating_point": [(inline_math(math_markup(x)), number_text(plant.operating_point[x])) for x in plant.states],
         "operating_text": operating,
@@ -367,13 +401,52 @@ def plant_context(plant: PlantSpec) -> dict:
 
 # ---------------------------------------------------------------- the analysis
 
-def analysis_context(analysis: Analysis) -> dict:
+@dataclass(frozen=True)
+class OutputRows:
+    """Output i of the analysis as DAG nodes: y_i, ..., y_i^(r_i - 1), a_i and the row b_i1 ... b_im."""
+    name: str
+    derivatives: tuple[int, ...]
+    a: int
+    b: tuple[int, ...]
+
+
+def output_rows(analysis: Analysis | MimoAnalysis) -> list[OutputRows]:
+    """Every output's nodes; a single-input plant is the case m = 1."""
     plant = analysis.plant
+    if isinstance(analysis, MimoAnalysis):
+        return [OutputRows(name, tuple(z), a, tuple(b))
+                for name, z, a, b in zip(plant.outputs, analysis.output_derivatives, analysis.a, analysis.b)]
+    return [OutputRows(plant.outputs[0], tuple(analysis.output_derivatives), analysis.a, (analysis.b,))]
+
+
+def degrees(analysis: Analysis | MimoAnalysis) -> tuple[int, ...] | None:
     r = analysis.relative_degree
+    return None if r is None else tuple(r) if isinstance(r, tuple) else (r,)
+
+
+def _indexed(name: str, *indices: int | str) -> str:
+    """name_i, name_i,j (MathML): the indices that are given."""
+    shown = [mn(i) if isinstance(i, int) else mi(i) for i in indices]
+    between = [part for k, index in enumerate(shown) for part in ((mo(","), index) if k else (index,))]
+    return msub(mi(name), mrow(*between)) if shown else mi(name)
+
+
+def _of_x(base: str) -> str:
+    return mrow(base, mo("("), mi("x"), mo(")"))
+
+
+def analysis_context(analysis: Analysis | MimoAnalysis) -> dict:
+    plant = analysis.plant
+    r = degrees(analysis)
     n = len(plant.states)
-    out: dict = {"relative_degree": r, "n": n, "well_defined": analysis.well_defined,
-                 "b_at_operating_point": None if analysis.b_at_operating_point is None
-                 else number_text(analysis.b_at_operating_point),
+    mimo = isinstance(analysis, MimoAnalysis)
+    at_x0 = analysis.b_at_operating_point
+    out: dict = {"relative_degree": None if r is None else ", ".join(map(str, r)), "n": n, "mimo": mimo,
+                 "well_defined": analysis.well_defined, "full": r is not None and sum(r) == n,
+                 "b_at_operating_point": None if at_x0 is None else
+                 matrix_math(at_x0) if mimo else number_text(at_x0),
+                 "det_b": number_text(analysis.det_b_at_operating_point)
+                 if mimo and analysis.det_b_at_operating_point is not None else None,
                  "warnings": list(analysis.warnings), "not_found": [f"{key}: not found within {budget}"
                                                                     for key, budget in analysis.not_found_within],
                  "omitted": 0, "max_definitions": MAX_DEFINITIONS, "definitions": None, "normal_form": None,
@@ -381,27 +454,35 @@ def analysis_context(analysis: Analysis) -> dict:
                  "zero_dynamics": None, "zero_output": None, "eigenvalues": [], "classification": None}
     if r is None:
         return out
-    y = plant.outputs[0]
-    roots = [*analysis.output_derivatives, analysis.a, analysis.b]
-    shown = readable_expressions(analysis.graph, roots)
+    rows_of = output_rows(analysis)
+    index = (lambda i: (i + 1,)) if mimo else (lambda i: ())
+    roots = [node for row in rows_of for node in (*row.derivatives, row.a, *row.b)]
+    shown = readable_expressions(analysis.graph, roots, unused_name(plant, *ANALYSIS_NAMES))
     out["omitted"] = shown.omitted
     if not shown.omitted:
-        *z, a, b = shown.expressions
+        expressions = iter(shown.expressions)
         rows = definition_rows(shown)
         out["definitions"] = math_block(rows, "shared subexpressions") if rows else None
-        normal = [row for k, zk in enumerate(z) for row in
-                  equation_rows(msub(mi("z"), mn(k + 1)), zk, f"{y}" + "'" * k if k < 4 else f"{y}^({k})")]
-        normal += equation_rows(mi("a") + mrow(mo("("), mi("x"), mo(")")), a, "(6)")
-        normal += equation_rows(mi("b") + mrow(mo("("), mi("x"), mo(")")), b, "(6)")
+        normal = []
+        for i, row in enumerate(rows_of):
+            for k in range(len(row.derivatives)):
+                normal += equation_rows(_indexed("z", *index(i), k + 1), next(expressions),
+                                        f"{row.name}" + "'" * k if k < 4 else f"{row.name}^({k})")
+            normal += equation_rows(_of_x(_indexed("a", *index(i))), next(expressions), "(6)")
+            for j in range(len(row.b)):
+                normal += equation_rows(_of_x(_indexed("b", *index(i), *((j + 1,) if mimo else ()))),
+                                        next(expressions), "(6)")
         out["normal_form"] = math_block(normal, "normal form")
-    chain = [row for k in range(r - 1) for row in
-             equation_rows(f'<mover accent="true">{msub(mi("z"), mn(k + 1))}<mo>&#x2D9;</mo></mover>',
-                           [(False, msub(mi("z"), mn(k + 2)), 2)])]
-    chain += equation_rows(f'<mover accent="true">{msub(mi("z"), mn(r))}<mo>&#x2D9;</mo></mover>',
-                           [(False, derivative(mi(y), r), 2)])
-    chain += equation_rows(derivative(mi(y), r), [(False, mrow(mi("a"), mo("("), mi("x"), mo(")")), 4),
-                                              (False, mrow(mi("b"), mo("("), mi("x"), mo(")"), mo("⁢"),
-                                                           math_markup(plant.inputs[0])), 6)], "(2), (6)")
+    chain = []
+    for i, (row, ri) in enumerate(zip(rows_of, r)):
+        dot = lambda k: f'<mover accent="true">{_indexed("z", *index(i), k)}<mo>&#x2D9;</mo></mover>'
+        for k in range(1, ri):
+            chain += equation_rows(dot(k), [(False, _indexed("z", *index(i), k + 1), 2)])
+        chain += equation_rows(dot(ri), [(False, derivative(mi(row.name), ri), 2)])
+        inputs = [(False, mrow(_of_x(_indexed("b", *index(i), *((j + 1,) if mimo else ()))), mo("\u2062"),
+                               math_markup(u)), 6) for j, u in enumerate(plant.inputs)]
+        chain += equation_rows(derivative(mi(row.name), ri), [(False, _of_x(_indexed("a", *index(i))), 4), *inputs],
+                               "(2), (6)")
     out["chain"] = math_block(chain, "the external dynamics")
     if analysis.internal_coordinates is not None:
         rows = [row for j, eta in enumerate(analysis.internal_coordinates)
@@ -410,12 +491,12 @@ def analysis_context(analysis: Analysis) -> dict:
             rows += equation_rows(mtext("det ∂(z, η)/∂x"), analysis.jacobian_det)
         out["internal"] = math_block(rows, "internal coordinates")
     zd = analysis.zero_dynamics
-    if zd is not None and r < n:
+    if zd is not None and sum(r) < n:
         if zd.equations is not None:
             rows = [row for j, e in enumerate(zd.equations)
                     for row in equation_rows(dotted(sp.Symbol(f"eta{j + 1}")), e)]
             out["zero_dynamics"] = math_block(rows, "zero dynamics")
-        out["zero_output"] = number_text(zd.output_value_nominal)
+        out["zero_output"] = ", ".join(number_text(v) for v in _each(zd.output_value_nominal))
         out["eigenvalues"] = [complex_text(v) for v in zd.eigenvalues]
         out["classification"] = zd.classification.replace("_", " ")
     return out
@@ -423,40 +504,66 @@ def analysis_context(analysis: Analysis) -> dict:
 
 # ---------------------------------------------------------------- the design
 
-def design_context(plant: PlantSpec, design: Design) -> dict:
+def channels_of(plant: PlantSpec, design: Design | MimoDesign) -> tuple[Channel, ...]:
+    """Each output's reference model and observer; a single-input design is the one channel."""
+    if isinstance(design, MimoDesign):
+        return design.channels
+    return (Channel(plant.outputs[0], design.relative_degree, design.reference_coefficients, design.reference_gain,
+                    design.tdo_gains, design.alpha, design.tdo_delay_samples),)
+
+
+def _poles_text(tail: Iterable[float]) -> str:
+    """The roots of s^r + tail[0] s^(r-1) + ... + tail[r-1], sorted."""
+    roots = np.roots([1.0, *tail])
+    return ", ".join(map(complex_text, sorted(roots, key=lambda p: (p.real, p.imag))))
+
+
+def _limits_text(pair: tuple[float, float] | None) -> str:
+    return "none" if pair is None else f"[{number_text(pair[0])}, {number_text(pair[1])}]"
+
+
+def design_context(plant: PlantSpec, design: Design | MimoDesign) -> dict:
     spec = plant.design
-    r = design.relative_degree
-    reference_poles = np.roots([1.0, *(-a for a in reversed(design.reference_coefficients))])
-    observer_poles = np.roots([1.0, *(-k for k in design.tdo_gains)])
-    numbers = [
-        ("sample time Ts", f"{design.sample_time:g} s", "design.sample_time"),
-        ("reference model a_m1 ... a_mr", ", ".join(map(number_text, design.reference_coefficients)),
-         "design.reference_model"),
-        ("reference model poles", ", ".join(map(complex_text, sorted(reference_poles, key=lambda p: (p.real, p.imag)))),
-         "design.reference_model"),
-        ("reference model gain b_m", number_text(design.reference_gain), "design.reference_model.gain"),
-        ("b_hat", number_text(design.b_hat), "design.tdc.b_hat"),
-        ("TDC delay L", _delay_text(design.tdc_delay_samples, design.sample_time, "d"),
-         "design.tdc.delay"),
-        ("observer gains K_1 ... K_r", ", ".join(map(number_text, design.tdo_gains)), "design.tdo"),
-        ("observer poles", ", ".join(map(complex_text, sorted(observer_poles, key=lambda p: (p.real, p.imag)))),
-         "design.tdo"),
-        ("alpha", number_text(design.alpha), "design.tdo.alpha"),
-        ("TDO delay L*", _delay_text(design.tdo_delay_samples, design.sample_time, "ds"), "design.tdo.delay"),
-        ("input limits", "none" if design.input_limits is None else
-         f"[{number_text(design.input_limits[0])}, {number_text(design.input_limits[1])}]", "design.input_limits"),
-        ("precision", design.precision, "design.precision"),
-        ("check region", "default" if spec.check_region is None else region_text(spec.check_region),
-         "design.check_region"),
-        ("numerical differentiation cutoff", f"{spec.numdiff_cutoff:g} rad/s", "design.numdiff.cutoff"),
-    ]
-    if spec.pid is not None:
-        numbers.append(("PID kp, ki, kd; derivative cutoff",
-                        f"{spec.pid.kp:g}, {spec.pid.ki:g}, {spec.pid.kd:g}; {spec.pid.cutoff:g} rad/s", "design.pid"))
-    return {"numbers": numbers, "constants": [(name, meaning, number_text(value), key)
-                                               for name, meaning, value, key in code_constants(design)],
-            "law": math_block(law_rows(design, plant), "the discrete law"), "r": r,
-            "reference_model": math_block(reference_rows(design, plant), "the reference model")}
+    mimo = isinstance(design, MimoDesign)
+    channels = channels_of(plant, design)
+    numbers = [("sample time Ts", f"{design.sample_time:g} s", "design.sample_time"),
+               ("B_hat" if mimo else "b_hat", matrix_math(design.b_hat) if mimo else number_text(design.b_hat),
+                "design.tdc.b_hat"),
+               ("TDC delay L", _delay_text(design.tdc_delay_samples, design.sample_time, "d"), "design.tdc.delay")]
+    for i, channel in enumerate(channels):
+        where = f"output {channel.output}: " if mimo else ""
+        model = channel_key(plant, "design.reference_model", i) if mimo else "design.reference_model"
+        tdo = channel_key(plant, "design.tdo", i) if mimo else "design.tdo"
+        ds = "ds" if not mimo else f"ds_{i + 1}"
+        numbers += [
+            (f"{where}reference model a_m1 ... a_mr", ", ".join(map(number_text, channel.reference_coefficients)), model),
+            (f"{where}reference model poles", _poles_text([-a for a in reversed(channel.reference_coefficients)]), model),
+            (f"{where}reference model gain b_m", number_text(channel.reference_gain), f"{model}.gain"),
+            (f"{where}observer gains K_1 ... K_r", ", ".join(map(number_text, channel.tdo_gains)), tdo),
+            (f"{where}observer poles", _poles_text([-k for k in channel.tdo_gains]), tdo),
+            (f"{where}alpha", number_text(channel.alpha), f"{tdo}.alpha"),
+            (f"{where}TDO delay L*", _delay_text(channel.tdo_delay_samples, design.sample_time, ds), f"{tdo}.delay")]
+    if mimo:
+        numbers += [(f"input limits of {u}", _limits_text(design.input_limits[j] if design.input_limits else None),
+                     f"design.input_limits[{j}]") for j, u in enumerate(design.inputs)]
+    else:
+        numbers.append(("input limits", _limits_text(design.input_limits), "design.input_limits"))
+    numbers += [("precision", design.precision, "design.precision"),
+                ("check region", "default" if spec.check_region is None else region_text(spec.check_region),
+                 "design.check_region"),
+                ("numerical differentiation cutoff", f"{spec.numdiff_cutoff:g} rad/s", "design.numdiff.cutoff")]
+    pids = spec.pid if mimo else (spec.pid,)
+    for output, pid in zip(plant.outputs, pids or ()):
+        if pid is not None:
+            numbers.append((f"PID{f' of {output}' if mimo else ''} kp, ki, kd; derivative cutoff",
+                            f"{pid.kp:g}, {pid.ki:g}, {pid.kd:g}; {pid.cutoff:g} rad/s", "design.pid"))
+    constants = mimo_code_constants(plant, design) if mimo else code_constants(design)
+    reference = [row for channel in channels for row in reference_rows(channel, mimo)]
+    return {"numbers": numbers, "mimo": mimo,
+            "constants": [(name, meaning, number_text(value), key) for name, meaning, value, key in constants],
+            "law": math_block(mimo_law_rows(design) if mimo else law_rows(design), "the discrete law"),
+            "r": ", ".join(str(channel.relative_degree) for channel in channels),
+            "reference_model": math_block(reference, "the reference model")}
 
 
 def _delay_text(samples: int, sample_time: float, name: str) -> str:
@@ -472,7 +579,7 @@ def _signal(name: str, index: str) -> str:
     return msub(mi(name), mrow(*[mi(c) if c.isalpha() else mo(c) if c in "+-" else mn(c) for c in index.split()]))
 
 
-def law_rows(design: Design, plant: PlantSpec) -> list[str]:
+def law_rows(design: Design) -> list[str]:
     """The discrete law of docs/algorithm.md for this r, with the paper's equation numbers (29), (30)."""
     r = design.relative_degree
     b_hat = '<mover accent="true"><mi>b</mi><mo>^</mo></mover>'
@@ -507,13 +614,52 @@ def mfrac(top: str, bottom: str) -> str:
     return f"<mfrac>{top}{bottom}</mfrac>"
 
 
-def reference_rows(design: Design, plant: PlantSpec) -> list[str]:
+def reference_rows(channel: Channel, indexed: bool) -> list[str]:
     """y_m^(r) = sum_i a_mi y_m^(i-1) + b_m r with the design's numbers, (7)-(8)."""
-    name = msub(mi(plant.outputs[0]), mi("m"))
-    parts = [(a < 0, mrow(mn(abs(a)), mo("⁢"), derivative(name, i)), 8)
-             for i, a in enumerate(design.reference_coefficients) if a != 0]
-    parts.append((design.reference_gain < 0, mrow(mn(abs(design.reference_gain)), mo("⁢"), mi("r")), 8))
-    return equation_rows(derivative(name, design.relative_degree), parts, "(7), (8)")
+    name = msub(mi(channel.output), mi("m"))
+    command = msub(mi("r"), mi(channel.output)) if indexed else mi("r")
+    parts = [(a < 0, mrow(mn(abs(a)), mo("\u2062"), derivative(name, i)), 8)
+             for i, a in enumerate(channel.reference_coefficients) if a != 0]
+    parts.append((channel.reference_gain < 0, mrow(mn(abs(channel.reference_gain)), mo("\u2062"), command), 8))
+    return equation_rows(derivative(name, channel.relative_degree), parts, "(7), (8)")
+
+
+def mimo_law_rows(design: MimoDesign) -> list[str]:
+    """The MIMO law (docs/mimo.md), vectors of m, output i's channel with its own r_i, K_i, alpha_i, ds_i."""
+    b_hat = '<mover accent="true"><mi>B</mi><mo>^</mo></mover>'
+    k = mi("k")
+    signal = lambda name, *index: msub(mi(name), mrow(*index))
+    comma = mo(",")
+    zhat = lambda j, at: msub('<mover accent="true"><mi>z</mi><mo>^</mo></mover>', mrow(mi("i"), comma, j, comma, at))
+    e = signal("e", mi("i"), comma, k)
+    later = mrow(mi("k"), mo("+"), mn(1))
+    ds = msub(mi("ds"), mi("i"))
+    rows = equation_rows(e, [(False, zhat(mn(1), k), 4), (True, signal("y", mi("i"), comma, k), 2)], "observer error")
+    rows += equation_rows(signal("v", mi("i"), comma, k), [
+        (False, mrow("<munderover><mo>&#x2211;</mo>" + mrow(mi("j"), mo("="), mn(1)) + msub(mi("r"), mi("i"))
+                     + "</munderover>", signal("a", mi("m"), mi("i"), comma, mi("j")), mo("\u2062"), zhat(mi("j"), k)), 12),
+        (False, mrow(signal("b", mi("m"), mi("i")), mo("\u2062"), signal("r", mi("i"), comma, k)), 6)])
+    rows += equation_rows(signal("u", k), [(False, signal("u", mi("k"), mo("−"), mi("d")), 4), (False, mrow(
+        f"<msup>{b_hat}{mrow(mo('−'), mn(1))}</msup>", mo("\u2062"),
+        mrow(mo("("), mo("−"), signal("w", mi("k"), mo("−"), mi("d")), mo("+"), signal("v", k), mo(")"))), 20)], "(30)")
+    if design.input_limits is not None:
+        rows += equation_rows(signal("u", mi("j"), comma, k), [(False, mrow(
+            mi("clip"), mo("("), signal("u", mi("j"), comma, k), mo(","), mtext("input_limits[j]"), mo(")")), 20)],
+            "input_limits")
+    bracket = mrow(mo("("), signal("w", mi("i"), comma, mi("k"), mo("−"), ds), mo("−"),
+                   msub(mrow(mo("("), b_hat, signal("u", mi("k"), mo("−"), ds), mo(")")), mi("i")), mo("+"),
+                   msub(mrow(mo("("), b_hat, signal("u", k), mo(")")), mi("i")), mo(")"))
+    rows += equation_rows(signal("w", mi("i"), comma, k), [
+        (False, mrow(msub(mi("α"), mi("i")), mo("\u2062"), bracket), 30),
+        (False, mrow(signal("K", mi("i"), comma, msub(mi("r"), mi("i"))), mo("\u2062"), e), 6)], "(29)")
+    ts = msub(mi("T"), mi("s"))
+    rows += equation_rows(zhat(mi("j"), later), [(False, zhat(mi("j"), k), 4), (False, mrow(
+        ts, mo("\u2062"), mo("("), zhat(mrow(mi("j"), mo("+"), mn(1)), k), mo("+"), signal("K", mi("i"), comma, mi("j")),
+        mo("\u2062"), e, mo(")")), 20)], "(29), j < r_i")
+    rows += equation_rows(zhat(msub(mi("r"), mi("i")), later), [
+        (False, zhat(msub(mi("r"), mi("i")), k), 4), (False, mrow(ts, mo("\u2062"), signal("w", mi("i"), comma, k)), 6)],
+        "(29)")
+    return rows
 
 
 # ---------------------------------------------------------------- the checks
@@ -530,37 +676,64 @@ CHECKS_COVER = {
     "plant": ("the loop around the plant's linearization",
               "the plant's own dynamics, small signals around each point (exact for a linear plant)",
               "input limits, large signals between the points, the simulated plant, other parameter values"),
+    "mimo_region": ("b(x) over the check region",
+                    "the decoupling matrix b(x) over the check region, at the points sampled: finite, det b(x) of "
+                    "one sign",
+                    "a narrow bad spot between the samples; states outside the region; the simulated plant's own b"),
+    "mimo_nominal": ("the nominal loop y_i^(r_i) = sum_j b_ij(x) u_j",
+                     "the sampled MIMO law exactly (delay lines, Euler observers, zero-order hold) on the chains of "
+                     "integrators, with b = b(x) at every sampled point of the region",
+                     "a(x): every dynamic of the plant besides the chains of integrators (check 3 is for that)"),
     "zero_dynamics": ("the zero dynamics",
                       "the internal dynamics linearized at the operating point (not non-minimum-phase)",
                       "their behaviour away from the operating point; inconclusive passes"),
 }
 
 
-def checks_context(plant: PlantSpec, design: Design) -> dict:
+def checks_context(plant: PlantSpec, design: Design | MimoDesign, analysis: Analysis | MimoAnalysis) -> dict:
+    checks = design.checks
+    mimo = isinstance(design, MimoDesign)
+    part = _mimo_checks(plant, design, analysis) if mimo else _siso_checks(plant, design)
+    loops = part.pop("loops")
+    return {
+        "mimo": mimo, "passed": checks.passed, "failures": list(checks.failures), "warnings": list(checks.warnings),
+        "plant_loops": [(loop.label, point_text(loop.state, loop.input), number_text(loop.spectral_radius),
+                         f"{loop.frequency:.4g}" if math.isfinite(loop.frequency) else "", loop.verdict,
+                         ", ".join(f"({lo:.4g}, {hi:.4g})" for lo, hi in loop.stable_gain_intervals) or "none",
+                         number_text(loop.noise_to_input)) for loop in checks.plant_loops],
+        "plant_notes": list(checks.plant_notes), "not_covered": list(NOT_COVERED),
+        "eigenvalue_figure": eigenvalue_figure(loops[:MAX_EIGENVALUE_PANELS]),
+        "eigenvalue_panels": len(loops[:MAX_EIGENVALUE_PANELS]), "eigenvalue_loops": len(loops), **part}
+
+
+def _status(failures: Sequence[str], *words: str) -> str:
+    """failed where a failure sentence holds one of `words` (each check's sentences have their own words)."""
+    return "failed" if any(word in failure for failure in failures for word in words) else "passed"
+
+
+def _plant_verdict(checks) -> tuple:
+    return (*CHECKS_COVER["plant"],
+            _status(checks.failures, "around the plant's linearization") if checks.plant_loops else "not done",
+            "; ".join(f"{loop.label}: spectral radius {number_text(loop.spectral_radius)}, {loop.verdict}"
+                      for loop in checks.plant_loops) or "; ".join(checks.plant_notes))
+
+
+def _zero_dynamics_verdict(checks) -> tuple:
+    return (*CHECKS_COVER["zero_dynamics"], _status(checks.failures, NON_MINIMUM_PHASE),
+            checks.zero_dynamics.replace("_", " "))
+
+
+def _siso_checks(plant: PlantSpec, design: Design) -> dict:
     checks = design.checks
     nominal = sampled_loop(design, integrator_chain(design))
-    failures = list(checks.failures)
-
-    def status(words: Sequence[str]) -> str:
-        return "failed" if any(any(w in f for w in words) for f in failures) else "passed"
-    region_status = status(["b(x) is not finite", "b(x) vanishes"])
-    nominal_status = status(["b(x)/b_hat ranges over"])
-    plant_status = status(["around the plant's linearization"])
     verdicts = [
-        (*CHECKS_COVER["region"], region_status,
+        (*CHECKS_COVER["region"], _status(checks.failures, "b(x) is not finite", "b(x) vanishes"),
          f"b(x)/b_hat in [{number_text(checks.b_ratio_min)}, {number_text(checks.b_ratio_max)}] over "
          f"{region_text(checks.region)} ({checks.region_source})"),
-        (*CHECKS_COVER["nominal"], nominal_status,
-         "stable for b/b_hat in " + (" and ".join(f"({lo:.4g}, {hi:.4g})" for lo, hi in checks.stable_ratio_intervals)
-                                     or f"no part of [{RATIO_SCAN[0]:g}, {RATIO_SCAN[1]:g}]")
-         + f"; worst spectral radius over the region {number_text(checks.spectral_radius_max)}; at b = b_hat "
-           f"{number_text(checks.spectral_radius_at_b_hat)}"),
-        (*CHECKS_COVER["plant"], plant_status if checks.plant_loops else "not done",
-         "; ".join(f"{loop.label}: spectral radius {number_text(loop.spectral_radius)}, {loop.verdict}"
-                   for loop in checks.plant_loops) or "; ".join(checks.plant_notes)),
-        (*CHECKS_COVER["zero_dynamics"], "failed" if checks.zero_dynamics == "non_minimum_phase" else "passed",
-         checks.zero_dynamics.replace("_", " ")),
-    ]
+        (*CHECKS_COVER["nominal"], _status(checks.failures, "b(x)/b_hat ranges over"),
+         f"{stability_text(checks.stable_ratio_intervals)}; worst spectral radius over the region "
+         f"{number_text(checks.spectral_radius_max)}; at b = b_hat {number_text(checks.spectral_radius_at_b_hat)}"),
+        _plant_verdict(checks), _zero_dynamics_verdict(checks)]
     margins = []
     if checks.b_margin is not None:
         margins.append(("the nominal loop over the check region", *_margin_texts(checks.b_margin)))
@@ -570,32 +743,58 @@ def checks_context(plant: PlantSpec, design: Design) -> dict:
              ((checks.b_ratio_min, "smallest of the region"), (checks.b_ratio_max, "largest of the region"))
              if math.isfinite(q)]
     linearization = plant_linearization(plant, design) if checks.plant_loops else None
-    for point in (linearization.points if linearization else ()):
-        loops.append((f"around the plant at the {point.label}", sampled_loop(design, point.sampled).matrix(1.0)))
-    return {
-        "passed": checks.passed, "failures": failures, "warnings": list(checks.warnings),
-        "verdicts": verdicts, "margins": margins, "margin": number_text(checks.margin),
-        "noise_to_input": number_text(checks.noise_to_input), "input_noise_std": number_text(checks.input_noise_std),
-        "plant_loops": [(loop.label, _point_text(loop.state, loop.input), number_text(loop.spectral_radius),
-                         f"{loop.frequency:.4g}" if math.isfinite(loop.frequency) else "", loop.verdict,
-                         ", ".join(f"({lo:.4g}, {hi:.4g})" for lo, hi in loop.stable_gain_intervals) or "none",
-                         number_text(loop.noise_to_input)) for loop in checks.plant_loops],
-        "plant_notes": list(checks.plant_notes), "not_covered": list(NOT_COVERED),
-        "spectrum_figure": spectral_radius_figure(design, nominal),
-        "eigenvalue_figure": eigenvalue_figure(loops[:MAX_EIGENVALUE_PANELS]),
-        "eigenvalue_panels": len(loops[:MAX_EIGENVALUE_PANELS]), "eigenvalue_loops": len(loops),
-    }
+    loops += [(f"around the plant at the {point.label}", sampled_loop(design, point.sampled).matrix(1.0))
+              for point in (linearization.points if linearization else ())]
+    shaded = (checks.b_ratio_min, checks.b_ratio_max) if math.isfinite(checks.b_ratio_min) else None
+    return {"verdicts": verdicts, "margins": margins, "margin": number_text(checks.margin),
+            "noise_to_input": number_text(checks.noise_to_input), "input_noise_std": number_text(checks.input_noise_std),
+            "spectrum_figure": spectral_radius_figure(nominal, checks.stable_ratio_intervals, shaded,
+                                                      "check region: b/b_hat in"),
+            "spectrum_note": "", "loops": loops}
+
+
+def _mimo_checks(plant: PlantSpec, design: MimoDesign, analysis: MimoAnalysis) -> dict:
+    checks = design.checks
+    m = design.num_outputs
+    low, high = checks.ratio_moduli
+    verdicts = [
+        (*CHECKS_COVER["mimo_region"], _status(checks.failures, "det b(x)"),
+         f"{checks.sampled_points} points of {region_text(checks.region)} ({checks.region_source}); the eigenvalues "
+         f"of b(x) B_hat^-1 have moduli in [{number_text(low)}, {number_text(high)}], imaginary parts up to "
+         f"{number_text(checks.ratio_imaginary_max)}"),
+        (*CHECKS_COVER["mimo_nominal"], _status(checks.failures, "exact sampled loop on y_i^(r_i)"),
+         f"{checks.method}: worst spectral radius {number_text(checks.spectral_radius_max)} at "
+         f"{', '.join(f'{x} = {v:.4g}' for x, v in checks.worst_state.items())}; at b(x) = B_hat "
+         f"{number_text(checks.spectral_radius_at_b_hat)}; beside it, max || I - b(x) B_hat^-1 ||_2 = "
+         f"{number_text(checks.decoupling_norm_max)} (the textbook condition, sufficient only, asks < 1)"),
+        _plant_verdict(checks), _zero_dynamics_verdict(checks)]
+    nominal = mimo_loop(design, integrator_chains(design))
+    loops = [("nominal, b(x) = B_hat", nominal.matrix(np.array(design.b_hat)))]
+    if checks.worst_state:
+        worst = np.array([[checks.worst_state[str(x)] for x in plant.states]])
+        loops.append(("nominal at the worst point of the region", nominal.matrix(analysis.b_function()(worst)[0])))
+    linearization = mimo_plant_linearization(plant, design) if checks.plant_loops else None
+    loops += [(f"around the plant at the {point.label}", mimo_loop(design, point.sampled).matrix(np.eye(m)))
+              for point in (linearization.points if linearization else ())]
+    figure, note = None, ("The outputs do not share one law, so the loop's gain is the matrix b(x) B_hat^-1, not one "
+                          "number: the eigenvalues below stand for the figure of the single-input report.")
+    if shares_one_law(design):
+        shared = channel_design(design, 0)
+        figure = spectral_radius_figure(sampled_loop(shared, integrator_chain(shared)), checks.shared_stable_intervals,
+                                        (low, high) if math.isfinite(low) else None, "moduli of eig b(x) B_hat^-1 in")
+        note = ("Every output shares one law, so the loop decouples: it is the single-input loop at each eigenvalue "
+                "of b(x) B_hat^-1. The shaded range holds their moduli"
+                + (" (all real)." if checks.ratio_imaginary_max == 0 else
+                   f"; some are complex (imaginary parts up to {checks.ratio_imaginary_max:.4g}), where the real "
+                   f"axis of this figure is only a guide."))
+    return {"verdicts": verdicts, "margins": [], "margin": "not computed for a MIMO loop",
+            "noise_to_input": "not computed for a MIMO loop", "input_noise_std": "not computed for a MIMO loop",
+            "spectrum_figure": figure, "spectrum_note": note, "loops": loops}
 
 
 def _margin_texts(margin) -> tuple[str, str]:
     at_least = lambda limited: "at least " if limited else ""
     return (f"{at_least(margin.down_to_scan_limit)}{margin.down:.4g}", f"{at_least(margin.up_to_scan_limit)}{margin.up:.4g}")
-
-
-def _point_text(state: Mapping[str, float], u: float) -> str:
-    floor = 1e-12 * max(1.0, *(abs(v) for v in state.values()), abs(u))
-    shown = lambda v: f"{v if abs(v) > floor else 0.0:.4g}"
-    return ", ".join(f"{x} = {shown(v)}" for x, v in state.items()) + f"; u = {shown(u)}"
 
 
 # ---------------------------------------------------------------- figures
@@ -615,6 +814,16 @@ def svg_figure(figure, key: str, label: str) -> Markup:
                   lambda m: f'<svg {m[1]}width="{m[2]}pt" height="{m[3]}pt" role="img" aria-label="{escape(label)}"',
                   text, count=1)
     return Markup(text.strip())
+
+
+def _plain_ticks():
+    from matplotlib.ticker import FuncFormatter
+    return FuncFormatter(lambda value, position: f"{value:g}")
+
+
+def _no_ticks():
+    from matplotlib.ticker import NullFormatter
+    return NullFormatter()
 
 
 def _figure(width: float, height: float):
@@ -644,26 +853,27 @@ def thinned(t: np.ndarray, *traces: np.ndarray) -> list[np.ndarray]:
     return [t[index], *(np.asarray(trace)[index] for trace in traces)]
 
 
-def spectral_radius_figure(design: Design, nominal) -> Markup:
-    """The spectral radius of the exact loop on y^(r) = b u against b/b_hat, the check region's range shaded."""
-    checks = design.checks
-    ratios = np.unique(np.concatenate((np.geomspace(*RATIO_SCAN, SPECTRUM_POINTS), [1.0],
-                                       [q for q in (checks.b_ratio_min, checks.b_ratio_max) if math.isfinite(q)],
-                                       [q for interval in checks.stable_ratio_intervals for q in interval])))
-    radius = np.array([loop_spectrum(nominal, q).spectral_radius for q in ratios])
+def spectral_radius_figure(loop, intervals: Sequence[tuple[float, float]], shaded: tuple[float, float] | None,
+                           label: str) -> Markup:
+    """The spectral radius of a sampled loop against its gain (b/b_hat), where it is stable, the `shaded` range."""
+    ends = [q for q in (shaded or ()) if math.isfinite(q)]
+    ratios = np.unique(np.concatenate((np.geomspace(*RATIO_SCAN, SPECTRUM_POINTS), [1.0], ends,
+                                       [q for interval in intervals for q in interval])))
+    radius = np.array([loop_spectrum(loop, q).spectral_radius for q in ratios])
     figure = _figure(8, 3.6)
     axis = figure.subplots()
-    for lo, hi in checks.stable_ratio_intervals:
+    for lo, hi in intervals:
         axis.axvspan(lo, hi, color="tab:green", alpha=0.12, linewidth=0)
-    if math.isfinite(checks.b_ratio_min):
-        axis.axvspan(checks.b_ratio_min, max(checks.b_ratio_max, checks.b_ratio_min * 1.001), color="tab:orange",
-                     alpha=0.35, linewidth=0, label=f"check region: b/b_hat in [{checks.b_ratio_min:.4g}, "
-                                                    f"{checks.b_ratio_max:.4g}]")
+    if shaded is not None:
+        axis.axvspan(shaded[0], max(shaded[1], shaded[0] * 1.001), color="tab:orange", alpha=0.35, linewidth=0,
+                     label=f"{label} [{shaded[0]:.4g}, {shaded[1]:.4g}]")
     axis.plot(ratios, radius, color="tab:blue", label="spectral radius of the exact sampled loop")
     axis.axhline(1.0, color="tab:red", linewidth=0.9, linestyle="--", label="1 (the unit circle)")
     axis.axvline(1.0, color="0.4", linewidth=0.8, linestyle=":", label="b = b_hat")
     axis.plot([], [], color="tab:green", alpha=0.3, linewidth=8, label="stable")
     axis.set_xscale("log")
+    axis.xaxis.set_major_formatter(_plain_ticks())
+    axis.xaxis.set_minor_formatter(_no_ticks())
     finite = radius[np.isfinite(radius)]
     top = min(float(finite.max()) if finite.size else 2.0, 1.5)
     low = float(finite.min()) if finite.size else 0.0
@@ -673,7 +883,7 @@ def spectral_radius_figure(design: Design, nominal) -> Markup:
     axis.set_ylabel("spectral radius")
     axis.grid(True, which="both", alpha=0.25)
     axis.legend(loc="best", fontsize="small")
-    figure.tight_layout()
+    figure.subplots_adjust(left=0.09, right=0.98, bottom=0.14, top=0.97)
     return svg_figure(figure, "spectrum", "spectral radius of the sampled loop against b/b_hat")
 
 
@@ -697,71 +907,108 @@ def eigenvalue_figure(loops: Sequence[tuple[str, np.ndarray]]) -> Markup | None:
         axis.set_ylim(-reach, reach)
         axis.set_aspect("equal")
         axis.grid(True, alpha=0.25)
-        axis.set_title(f"{label}\nspectral radius {radius:.6g}", fontsize="small")
+        axis.set_title("\n".join([*textwrap.wrap(label, 34), f"spectral radius {radius:.6g}"]), fontsize="small")
         axis.set_xlabel("Re z")
     axes[0].set_ylabel("Im z")
-    figure.tight_layout()
+    figure.subplots_adjust(left=0.06, right=0.99, bottom=0.14, top=0.8, wspace=0.3)
     return svg_figure(figure, "eigenvalues", "eigenvalues of the sampled loops against the unit circle")
 
 
 # ---------------------------------------------------------------- the simulated responses
 
-def simulation_context(analysis: Analysis, runs: Sequence[SimulationResult]) -> dict:
+def _columns(values) -> np.ndarray:
+    """A run's signal with one column per output or input ((N,) for a single one becomes (N, 1))."""
+    values = np.asarray(values, dtype=float)
+    return values.reshape(len(values), -1)
+
+
+def _each(values) -> tuple[float, ...]:
+    return tuple(values) if isinstance(values, tuple) else (values,)
+
+
+def simulation_context(analysis: Analysis | MimoAnalysis, runs: Sequence[SimulationResult | MimoSimulationResult]) -> dict:
     plant = analysis.plant
     first = runs[0]
     simulation = plant.simulation
-    table = [(run.controller, number_text(run.tracking_rms), number_text(run.tracking_max),
-              number_text(run.final_output), number_text(run.max_abs_input), f"{run.saturated_fraction:.1%}",
-              "diverged" if run.diverged else "settled" if run.settled else "not settled") for run in runs]
+    listed = lambda values: ", ".join(number_text(v) for v in _each(values))
+    rms = lambda run: listed(getattr(run, "tracking_rms_per_output", run.tracking_rms))
+    largest = lambda run: listed(getattr(run, "tracking_max_per_output", run.tracking_max))
+    table = [(run.controller, rms(run), largest(run), listed(run.final_output), listed(run.max_abs_input),
+              f"{run.saturated_fraction:.1%}", "diverged" if run.diverged else "settled" if run.settled else "not settled")
+             for run in runs]
+    start = f"y0 = ({listed(first.start_output)}), u0 = ({listed(first.start_input)})"
     return {"table": table, "duration": f"{simulation.duration:g}", "samples": first.samples,
             "reference": simulation.reference_kind, "noise": f"{simulation.noise_kind} {simulation.noise_amplitude:g}",
-            "simulated_plant": simulation.plant is not None,
-            "start": f"y0 = {first.start_output:.6g}, u0 = {first.start_input:.6g}" +
-                     (f" ({first.start_note})" if first.start_note else ""),
+            "simulated_plant": simulation.plant is not None, "per_output": plant.is_mimo,
+            "start": start + (f" ({first.start_note})" if first.start_note else ""),
             "figure": response_figure(analysis, runs)}
 
 
-def true_derivatives(analysis: Analysis, run: SimulationResult) -> np.ndarray:
-    """y, y', ..., y^(r) of the design model at the simulated states and inputs (nominal parameters)."""
+def true_derivatives(analysis: Analysis | MimoAnalysis, run) -> list[np.ndarray]:
+    """Per output, y_i, y_i', ..., y_i^(r_i) of the design model at the simulated states and inputs (nominal
+    parameters): the derivatives the observer estimates."""
     plant = analysis.plant
-    roots = [*analysis.output_derivatives, analysis.a, analysis.b]
-    values = analysis.graph.numeric_function(roots, plant.states, plant.parameters)(run.x)
-    with np.errstate(all="ignore"):
-        top = values[:, -2] + values[:, -1] * run.u
-    return np.column_stack((values[:, :-2], top))
+    u = _columns(run.u)
+    out = []
+    for row in output_rows(analysis):
+        values = analysis.graph.numeric_function([*row.derivatives, row.a, *row.b], plant.states,
+                                                 plant.parameters)(run.x)
+        r = len(row.derivatives)
+        with np.errstate(all="ignore"):
+            top = values[:, r] + np.sum(values[:, r + 1:] * u, axis=1)
+        out.append(np.column_stack((values[:, :r], top)))
+    return out
 
 
-def response_figure(analysis: Analysis, runs: Sequence[SimulationResult]) -> Markup:
-    """y against y_m and r, y - y_m, u, and each estimated derivative against the design model's."""
+def response_figure(analysis: Analysis | MimoAnalysis, runs: Sequence) -> Markup:
+    """Per output y against y_m and r and y - y_m, per input u, and each estimated derivative against the design
+    model's."""
+    plant = analysis.plant
     first = runs[0]
-    r = analysis.relative_degree
-    out = first.output_name
-    panels = 3 + r
-    figure = _figure(8, 1.9 * panels)
-    axes = figure.subplots(panels, 1, sharex=True)
-    axes[0].plot(*thinned(first.t, first.y_m), "k--", linewidth=0.9, label=f"{out}_m (reference model)")
-    axes[0].plot(*thinned(first.t, first.r), color="0.6", linewidth=0.8, label="r (command)")
-    for run in runs:
-        axes[0].plot(*thinned(run.t, run.y), linewidth=0.9, label=f"{out} ({run.controller})")
-        axes[1].plot(*thinned(run.t, run.y - run.y_m), linewidth=0.9, label=run.controller)
-        axes[2].plot(*thinned(run.t, run.u), linewidth=0.9, label=run.controller)
-    axes[0].set_ylabel(out)
-    axes[1].set_ylabel(f"{out} - {out}_m")
-    axes[2].set_ylabel("u")
-    truth = true_derivatives(analysis, first)
-    for order in range(1, r + 1):
-        axis = axes[2 + order]
-        axis.plot(*thinned(first.t, truth[:, order]), "k", linewidth=0.8, label="design model at the states")
+    outputs, inputs = list(plant.outputs), [str(u) for u in plant.inputs]
+    r = degrees(analysis)
+    offsets = np.concatenate(([0], np.cumsum([ri + 1 for ri in r])))         # each output's estimates: r_i + 1
+    panels = 2 * len(outputs) + len(inputs) + sum(r)
+    figure = _figure(8, 1.8 * panels)
+    axes = iter(figure.subplots(panels, 1, sharex=True, squeeze=False)[:, 0])
+    used = []
+
+    def panel(label: str):
+        axis = next(axes)
+        axis.set_ylabel(label, fontsize="small")
+        used.append(axis)
+        return axis
+
+    for i, out in enumerate(outputs):
+        axis = panel(out)
+        axis.plot(*thinned(first.t, _columns(first.y_m)[:, i]), "k--", linewidth=0.9, label=f"{out}_m (reference model)")
+        axis.plot(*thinned(first.t, _columns(first.r)[:, i]), color="0.6", linewidth=0.8, label="r (command)")
         for run in runs:
-            if run.derivative_estimates.shape[1] > order:
-                axis.plot(*thinned(run.t, run.derivative_estimates[:, order]), linewidth=0.8,
-                          label=f"estimate ({run.controller})")
-        axis.set_ylabel(f"{out}^({order})")
-    for axis in axes:
+            axis.plot(*thinned(run.t, _columns(run.y)[:, i]), linewidth=0.9, label=f"{out} ({run.controller})")
+        error = panel(f"{out} - {out}_m")
+        for run in runs:
+            error.plot(*thinned(run.t, _columns(run.y)[:, i] - _columns(run.y_m)[:, i]), linewidth=0.9,
+                       label=run.controller)
+    for j, name in enumerate(inputs):
+        axis = panel(name)
+        for run in runs:
+            axis.plot(*thinned(run.t, _columns(run.u)[:, j]), linewidth=0.9, label=run.controller)
+    truth = true_derivatives(analysis, first)
+    for i, out in enumerate(outputs):
+        for order in range(1, r[i] + 1):
+            axis = panel(f"{out}^({order})")
+            axis.plot(*thinned(first.t, truth[i][:, order]), "k", linewidth=0.8, label="design model at the states")
+            for run in runs:
+                estimates = run.derivative_estimates
+                if estimates.shape[1] > offsets[i] + order:
+                    axis.plot(*thinned(run.t, estimates[:, offsets[i] + order]), linewidth=0.8,
+                              label=f"estimate ({run.controller})")
+    for axis in used:
         axis.grid(True, alpha=0.3)
         axis.legend(loc="best", fontsize="x-small")
-    axes[-1].set_xlabel("t [s]")
-    figure.tight_layout()
+    used[-1].set_xlabel("t [s]")
+    height = figure.get_figheight()
+    figure.subplots_adjust(left=0.11, right=0.98, bottom=0.5 / height, top=1 - 0.1 / height, hspace=0.12)
     return svg_figure(figure, "response", "simulated responses")
 
 
@@ -799,7 +1046,7 @@ def sweep_figure(result: SweepResult, nominal: SimulationResult) -> Markup:
         axis.grid(True, alpha=0.3)
         axis.legend(loc="best", fontsize="x-small")
     axes[-1].set_xlabel("t [s]")
-    figure.tight_layout()
+    figure.subplots_adjust(left=0.11, right=0.98, bottom=0.09, top=0.98, hspace=0.12)
     return svg_figure(figure, "sweep", "envelope of the sweep")
 
 
@@ -808,10 +1055,10 @@ def sweep_figure(result: SweepResult, nominal: SimulationResult) -> Markup:
 def code_context(generation: Generation) -> dict:
     summary = generation.summary
     counts = summary["operations_per_step"]
-    r = generation.design.relative_degree
+    r = generation.design.relative_degree            # a tuple for a MIMO design: the paper counts one observer
     files = [(name, len(text.encode("utf-8")), text.count("\n"), text) for name, text in sorted(generation.files.items())]
     return {"files": files, "counts": counts, "state_bytes": summary["state_bytes"], "precision": summary["precision"],
-            "paper_counts": (3 * r + 2, 2 * r + 3), "m4f": cortex_m4f_size(generation),
+            "paper_counts": None if isinstance(r, tuple) else (3 * r + 2, 2 * r + 3), "m4f": cortex_m4f_size(generation),
             "start_note": generation.start_note}
 
 
