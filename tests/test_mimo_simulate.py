@@ -15,6 +15,7 @@ import pytest
 
 from conftest import paper_design
 from toolchain.analysis import analyze
+from toolchain.errors import PlantError
 from toolchain.mimo.design import Channel, MimoDesign, MimoDesignChecks
 from toolchain.mimo.reference import mimo_law_initial_state, mimo_law_layout, mimo_reference_law
 from toolchain.mimo.simulate import (mimo_result_json, plot_mimo_result, simulate_mimo, steady_inputs,
@@ -154,14 +155,17 @@ def test_a_non_finite_measurement_drops_the_whole_sample():
 # ---------------------------------------------------------------- two decoupled channels against two SISO runs
 
 MASSES = {"m1": 2.0, "m2": 0.5, "c1": 0.4, "c2": 1.0}
-CHANNELS = [  # (output, mass, damper, reference, b_hat, tdo block, pid)
-    ("y1", "m1", "c1", 1.0, 0.6, "{gains: [-220, -12000], alpha: 0.8, delay: 0.001}", "{kp: 40, ki: 10, kd: 8}"),
-    ("y2", "m2", "c2", -0.5, 1.5, "{poles: [-80, -90], alpha: 0.9, delay: 0.002}", "{kp: 10, ki: 2, kd: 2}"),
+CHANNELS = [  # (output, mass, damper, reference, b_hat, tdo block, pid, end stops of the position)
+    ("y1", "m1", "c1", 1.0, 0.6, "{gains: [-220, -12000], alpha: 0.8, delay: 0.001}", "{kp: 40, ki: 10, kd: 8}",
+     "[-1, 0.22]"),
+    ("y2", "m2", "c2", -0.5, 1.5, "{poles: [-80, -90], alpha: 0.9, delay: 0.002}", "{kp: 10, ki: 2, kd: 2}",
+     "[0.14, 1]"),
 ]
+QUANTIZATION = 0.0005
 
 
 def siso_text(i: int, noise: float) -> str:
-    out, mass, damper, value, b_hat, tdo, pid = CHANNELS[i]
+    out, mass, damper, value, b_hat, tdo, pid, stops = CHANNELS[i]
     return f"""\
 name: channel{i + 1}
 states: [p, v]
@@ -184,12 +188,12 @@ simulation:
   initial_state: {{p: 0.2}}
   reference: {{kind: step, value: {value}, time: 0.05}}
   noise: {{amplitude: {noise}, seed: {11 + i}}}
-  plant: {{input_limits: [-2.5, 2.5]}}
+  plant: {{input_limits: [-2.5, 2.5], quantization: {QUANTIZATION}, end_stops: [{{state: p, rate: v, limits: {stops}}}]}}
 """
 
 
 def mimo_text(noise: float) -> str:
-    (o1, _, _, v1, b1, t1, p1), (o2, _, _, v2, b2, t2, p2) = CHANNELS
+    (o1, _, _, v1, b1, t1, p1, s1), (o2, _, _, v2, b2, t2, p2, s2) = CHANNELS
     return f"""\
 name: two_masses
 states: [p1, v1, p2, v2]
@@ -212,7 +216,10 @@ simulation:
   initial_state: {{p1: 0.2, p2: 0.2}}
   reference: {{kind: step, value: [{v1}, {v2}], time: 0.05}}
   noise: {{amplitude: {noise}, seed: 11}}
-  plant: {{input_limits: [[-2.5, 2.5], [-2.5, 2.5]]}}
+  plant:
+    input_limits: [[-2.5, 2.5], [-2.5, 2.5]]
+    quantization: {QUANTIZATION}
+    end_stops: [{{state: p1, rate: v1, limits: {s1}}}, {{state: p2, rate: v2, limits: {s2}}}]
 """
 
 
@@ -250,7 +257,8 @@ def test_decoupled_channels_match_single_input_runs(two_masses, controller, over
     """b diagonal, the channels independent: each output and input of the MIMO run is the single-input run of its
     channel (noise of output i seeded noise.seed + i, which the SISO files use) within 1e-9 of 1 + |value|;
     with the plant's parameters changed (model mismatch) too. Both single-input files saturate (design -3..3,
-    actuator -2.5..2.5), so the limits of each input are exercised."""
+    actuator -2.5..2.5), quantize the measurement and stop the position short of some commands (end stops), so
+    each of those is exercised per channel."""
     plant, design, sisos = two_masses
     result = simulate_mimo(plant, design, controller, parameter_overrides=overrides)
     assert result.samples == 400 and not result.diverged
@@ -266,6 +274,8 @@ def test_decoupled_channels_match_single_input_runs(two_masses, controller, over
         assert result.settle_tolerance[i] == pytest.approx(single.settle_tolerance)
     assert result.tracking_rms == max(result.tracking_rms_per_output)
     assert result.saturated_fraction > 0
+    assert np.all(np.abs(result.y_measured / QUANTIZATION - np.round(result.y_measured / QUANTIZATION)) < 1e-6)
+    assert np.any(result.x[:, 0] == 0.22) and np.any(result.x[:, 2] == 0.14)        # both end stops reached
 
 
 def test_json_has_the_contract_keys_and_per_output_lists(two_masses):
@@ -350,3 +360,23 @@ def test_no_steady_input_starts_at_zero_and_says_so(plant_file):
     result = simulate_mimo(dataclasses.replace(plant, simulation=dataclasses.replace(plant.simulation, duration=0.01)),
                            design, "tdo")
     assert result.start_input == (0.0, 0.0) and "not an equilibrium" in result.start_note
+
+
+def test_a_wrong_sign_of_b_hat_diverges_and_the_run_stops_there(two_masses):
+    """B_hat_11 of the wrong sign: input 1 runs away; the run stops at the first u beyond 1e6 (1 + max |r|),
+    says so, and its arrays end there."""
+    plant, design, _ = two_masses
+    plant = dataclasses.replace(plant, simulation=dataclasses.replace(plant.simulation, plant=None, duration=2.0))
+    wrong = mimo_design(design.channels, np.diag([-design.b_hat[0][0], design.b_hat[1][1]]), d=3)
+    result = simulate_mimo(plant, wrong, "tdo")
+    assert result.diverged and not result.settled and result.samples < 2000
+    assert np.max(np.abs(result.u[-1])) > 1e6 * (1 + 1.0) and np.all(np.abs(result.u[:-1]) <= 2e6)
+    assert result.y.shape == result.y_m.shape == result.u.shape == (result.samples, 2)
+    assert mimo_result_json(result)["diverged"] is True
+
+
+def test_a_run_longer_than_the_bound_is_refused_before_it_starts(two_masses):
+    plant, design, _ = two_masses
+    with pytest.raises(PlantError, match="more than the bound of 100 integration steps") as error:
+        simulate_mimo(plant, design, "tdo", max_steps=100)
+    assert error.value.key == "simulation.duration"
