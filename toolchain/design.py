@@ -1024,10 +1024,7 @@ def checks_json(design: Design) -> dict:
         "spectral_radius_at_b_hat": json_number(checks.spectral_radius_at_b_hat),
         "b_margin": margin_json(checks.b_margin),
         "plant_loops": [{
-            "point": loop.label, "state": dict(loop.state), "input": loop.input,
-            "spectral_radius": json_number(loop.spectral_radius), "moved_radius": json_number(loop.moved_radius),
-            "frequency": json_number(loop.frequency), "verdict": loop.verdict,
-            "fixed_modes": [[mode.real, mode.imag] for mode in loop.fixed_modes],
+            **plant_loop_json(loop),
             "stable_gain_intervals": [list(interval) for interval in loop.stable_gain_intervals],
             "margin": margin_json(loop.margin), "noise_to_input": json_number(loop.noise_to_input),
         } for loop in checks.plant_loops],
@@ -1035,11 +1032,23 @@ def checks_json(design: Design) -> dict:
         "margin": json_number(checks.margin),
         "noise_to_input": json_number(checks.noise_to_input),
         "input_noise_std": json_number(checks.input_noise_std),
-        "not_covered": list(NOT_COVERED),
-        "zero_dynamics": checks.zero_dynamics,
-        "warnings": list(checks.warnings),
-        "failures": list(checks.failures),
+        **verdicts_json(checks),
     }
+
+
+def plant_loop_json(loop: PlantLoopCheck) -> dict:
+    """What the single-input and the MIMO checks say alike of the loop around the plant at one point."""
+    return {"point": loop.label, "state": dict(loop.state),
+            "input": list(loop.input) if isinstance(loop.input, tuple) else loop.input,
+            "spectral_radius": json_number(loop.spectral_radius), "moved_radius": json_number(loop.moved_radius),
+            "frequency": json_number(loop.frequency), "verdict": loop.verdict,
+            "fixed_modes": [[mode.real, mode.imag] for mode in loop.fixed_modes]}
+
+
+def verdicts_json(checks) -> dict:
+    """The last keys of the checks' JSON, single-input and MIMO alike."""
+    return {"not_covered": list(NOT_COVERED), "zero_dynamics": checks.zero_dynamics,
+            "warnings": list(checks.warnings), "failures": list(checks.failures)}
 
 
 def format_checks(design: Design) -> str:

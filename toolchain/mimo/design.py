@@ -14,12 +14,12 @@ from typing import Callable, Mapping
 
 import numpy as np
 
-from ..design import (NO_PLANT_POINT, NON_MINIMUM_PHASE, NOT_COVERED, PRECISIONS, RATIO_SCAN, Design, DesignChecks,
-                      Margin, PlantLinearization, PlantLoopCheck, PlantPoint, SampledPlant, channel_numbers,
-                      check_representable, complex_text, delay_samples, hidden_modes_on_circle, integrator_chain,
-                      json_number, loop_spectrum, margin_json, margin_text, margin_warning, plant_loop_findings,
-                      point_text, region_failures, sampled_loop, stability_text, stable_ratio_intervals,
-                      zoh_integrator_chain)
+from ..design import (Design, DesignChecks, Margin, NO_PLANT_POINT, NON_MINIMUM_PHASE, NOT_COVERED,
+                      PlantLinearization, PlantLoopCheck, PlantPoint, PRECISIONS, RATIO_SCAN, SampledPlant,
+                      channel_numbers, check_representable, complex_text, delay_samples, hidden_modes_on_circle,
+                      integrator_chain, json_number, loop_spectrum, margin_json, margin_text, margin_warning,
+                      plant_loop_findings, plant_loop_json, point_text, region_failures, sampled_loop,
+                      stability_text, stable_ratio_intervals, verdicts_json, zoh_integrator_chain)
 from ..region import GIVEN, check_region, held_dependence, region_text
 from ..spec import MAX_B_HAT_CONDITION, PlantSpec
 
@@ -475,17 +475,9 @@ def mimo_checks_json(design: MimoDesign) -> dict:
         "shared_stable_intervals": [list(interval) for interval in checks.shared_stable_intervals],
         "b_margin": margin_json(checks.b_margin),
         "ratio_scan": list(RATIO_SCAN),
-        "plant_loops": [{
-            "point": loop.label, "state": dict(loop.state), "input": list(loop.input),
-            "spectral_radius": json_number(loop.spectral_radius), "moved_radius": json_number(loop.moved_radius),
-            "frequency": json_number(loop.frequency), "verdict": loop.verdict,
-            "fixed_modes": [[mode.real, mode.imag] for mode in loop.fixed_modes],
-        } for loop in checks.plant_loops],
+        "plant_loops": [plant_loop_json(loop) for loop in checks.plant_loops],
         "plant_notes": list(checks.plant_notes),
-        "not_covered": list(NOT_COVERED),
-        "zero_dynamics": checks.zero_dynamics,
-        "warnings": list(checks.warnings),
-        "failures": list(checks.failures),
+        **verdicts_json(checks),
     }
 
 
