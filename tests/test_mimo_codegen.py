@@ -10,7 +10,6 @@ import ctypes
 import dataclasses
 import json
 import math
-import os
 import re
 import subprocess
 
@@ -26,8 +25,9 @@ from toolchain.render import render
 
 from conftest import PLANTS, paper_design
 from test_sanitizers import FLAGS as SANITIZER_FLAGS
-from test_sanitizers import MIMO_CASES, SANITIZE, SANITIZER_ENV, VALGRIND, hostile_sequence
+from test_sanitizers import DRIVER, MIMO_CASES, SANITIZE, VALGRIND, hostile_sequence
 from test_sanitizers import generated as sanitizer_generation
+from test_sanitizers import run as run_sanitized
 from test_codegen import (C_FLAGS, CXX_FLAGS, FLOAT_BOUND_EPSILONS, FLOAT_EPSILON, GCC, GXX, LIBRARY_FLAGS, NM,
                           REGROUPING_BOUND, load_python, needs_gcc)
 
@@ -650,42 +650,18 @@ def test_generate_cli_for_a_mimo_plant_and_the_refused_unicycle(tmp_path, capsys
 # does for one input.
 
 SANITIZER_SAMPLES = 60_000
-MIMO_DRIVER = r"""
-/* Test driver: per sample MACRO_NUM_OUTPUTS y then MACRO_NUM_OUTPUTS r (NAME_real_t) from argv[1], u to argv[2]; the
- * state on the heap, filled with 0xFF bytes (NaN patterns) before NAME_init. */
-#include <stdio.h>
-#include <stdlib.h>
-#include <string.h>
-#include "NAME.h"
-
-#define CHUNK 4096u
-#define M MACRO_NUM_OUTPUTS
-
-int main(int argc, char **argv)
-{
-    static NAME_real_t in[2u * M * CHUNK];
-    static NAME_real_t out[M * CHUNK];
-    NAME_state_t *state;
-    FILE *source;
-    FILE *sink;
-    size_t samples;
-    size_t i;
-    if (argc != 3) { return 2; }
-    source = fopen(argv[1], "rb");
-    sink = fopen(argv[2], "wb");
-    state = (NAME_state_t *)malloc(sizeof *state);
-    if (source == NULL || sink == NULL || state == NULL) { return 2; }
-    memset(state, 0xFF, sizeof *state);
-    NAME_init(state);
-    while ((samples = fread(in, 2u * M * sizeof in[0], CHUNK, source)) > 0u) {
-        for (i = 0u; i < samples; ++i) { NAME_step(state, &in[2u * M * i], &in[2u * M * i + M], &out[M * i]); }
-        if (fwrite(out, M * sizeof out[0], samples, sink) != samples) { return 3; }
-    }
-    free(state);
-    if (fclose(source) != 0 || fclose(sink) != 0) { return 3; }
-    return 0;
-}
-"""
+# test_sanitizers' driver with vectors: per sample MACRO_NUM_OUTPUTS y then as many r from argv[1], u to argv[2]
+MIMO_DRIVER = DRIVER
+for single, vector in (
+        ("/* Test driver: (y, r) pairs of NAME_real_t", "/* Test driver: MACRO_NUM_OUTPUTS y, then as many r, of NAME_real_t"),
+        ("#define CHUNK 4096u\n", "#define CHUNK 4096u\n#define M MACRO_NUM_OUTPUTS\n"),
+        ("in[2u * CHUNK]", "in[2u * M * CHUNK]"), ("out[CHUNK]", "out[M * CHUNK]"),
+        ("fread(in, 2u * sizeof in[0], CHUNK", "fread(in, 2u * M * sizeof in[0], CHUNK"),
+        ("out[i] = NAME_step(state, in[2u * i], in[2u * i + 1u]);",
+         "NAME_step(state, &in[2u * M * i], &in[2u * M * i + M], &out[M * i]);"),
+        ("fwrite(out, sizeof out[0], pairs", "fwrite(out, M * sizeof out[0], pairs")):
+    assert MIMO_DRIVER.count(single) == 1, single
+    MIMO_DRIVER = MIMO_DRIVER.replace(single, vector)
 
 
 def hostile_vectors(samples: int, precision: str, m: int, seed: int):
@@ -695,13 +671,8 @@ def hostile_vectors(samples: int, precision: str, m: int, seed: int):
 
 
 def run_driver(command: list, folder, y: np.ndarray, r: np.ndarray) -> np.ndarray:
-    source, sink = folder / "in.bin", folder / "out.bin"
-    np.hstack([y, r]).astype(y.dtype).tofile(source)
-    result = subprocess.run([*command, str(source), str(sink)], capture_output=True, text=True, timeout=300,
-                            env={**os.environ, **SANITIZER_ENV})
-    report = result.stderr.strip()
-    assert result.returncode == 0 and not report, f"exit {result.returncode}\n{report[-4000:]}"
-    return np.fromfile(sink, dtype=y.dtype).reshape(y.shape)
+    """test_sanitizers' run (its column_stack of (samples, m) arrays is the driver's y then r per sample)."""
+    return run_sanitized(command, folder, y, r).reshape(y.shape)
 
 
 def build_driver(folder, name: str, flags: list[str]):

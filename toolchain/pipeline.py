@@ -48,31 +48,25 @@ class Generation:
     @property
     def start_note(self) -> str:
         """What firmware must do to start the controller, when the operating point's output is not 0."""
-        start, name = self.summary["start"], self.plant.name
-        if self.plant.is_mimo:
-            return _mimo_start_note(start, name)
-        if start["output"] == 0:
-            return ""
-        held = (f"{start['input']:.6g} at the operating point" if start["input"] is not None else
-                "the operating point is not an equilibrium of the design model: the input that holds it where it starts")
-        return (f"the output is {start['output']:.6g} at the operating point, not 0: firmware must start the controller "
-                f"with {name}_init_at(&state, y, u0) (Python: Controller.reset(y, u0)), y the measured output and u0 "
-                f"the input that holds the plant there ({held}); {name}_init starts it at y = 0, u = 0 and kicks the "
-                f"actuator")
+        return _start_note(self.summary["start"], self.plant.name, self.plant.is_mimo)
 
 
-def _mimo_start_note(start: dict, name: str) -> str:
-    """Generation.start_note for a MIMO plant: the outputs and inputs are lists."""
-    if not any(start["output"]):
+def _start_note(start: dict, name: str, mimo: bool) -> str:
+    """Generation.start_note; for a MIMO plant the outputs and inputs are lists, and said in the plural."""
+    outputs = start["output"] if mimo else [start["output"]]
+    inputs = start["input"] if mimo or start["input"] is None else [start["input"]]
+    if not any(outputs):
         return ""
     def listed(values) -> str:
-        return "(" + ", ".join(f"{v:.6g}" for v in values) + ")"
-    held = (f"u0 = {listed(start['input'])} at the operating point" if start["input"] is not None else
-            "the operating point is not an equilibrium of the design model: the inputs that hold it where it starts")
-    return (f"the outputs are {listed(start['output'])} at the operating point, not 0: firmware must start the "
-            f"controller with {name}_init_at(&state, y, u0) (Python: Controller.reset(y, u0)), y the measured outputs "
-            f"and u0 the inputs that hold the plant there ({held}); {name}_init starts it at y = 0, u = 0 and kicks "
-            f"the actuators")
+        return "(" + ", ".join(f"{v:.6g}" for v in values) + ")" if mimo else f"{values[0]:.6g}"
+    s, holds, are = ("s", "hold", "are") if mimo else ("", "holds", "is")
+    held = (f"{'u0 = ' if mimo else ''}{listed(inputs)} at the operating point" if inputs is not None else
+            f"the operating point is not an equilibrium of the design model: the input{s} that {holds} it where it "
+            f"starts")
+    return (f"the output{s} {are} {listed(outputs)} at the operating point, not 0: firmware must start the controller "
+            f"with {name}_init_at(&state, y, u0) (Python: Controller.reset(y, u0)), y the measured output{s} and u0 "
+            f"the input{s} that {holds} the plant there ({held}); {name}_init starts it at y = 0, u = 0 and kicks the "
+            f"actuator{s}")
 
 
 def operating_start(plant: PlantSpec) -> dict:
