@@ -156,9 +156,9 @@ def test_a_non_finite_measurement_drops_the_whole_sample():
 
 MASSES = {"m1": 2.0, "m2": 0.5, "c1": 0.4, "c2": 1.0}
 CHANNELS = [  # (output, mass, damper, reference, b_hat, tdo block, pid, end stops of the position)
-    ("y1", "m1", "c1", 1.0, 0.6, "{gains: [-220, -12000], alpha: 0.8, delay: 0.001}", "{kp: 40, ki: 10, kd: 8}",
+    ("y1", "m1", "c1", 1.0, 2.0, "{gains: [-220, -12000], alpha: 0.8, delay: 0.001}", "{kp: 40, ki: 10, kd: 8}",
      "[-1, 0.22]"),
-    ("y2", "m2", "c2", -0.5, 1.5, "{poles: [-80, -90], alpha: 0.9, delay: 0.002}", "{kp: 10, ki: 2, kd: 2}",
+    ("y2", "m2", "c2", -0.5, 8.0, "{poles: [-80, -90], alpha: 0.9, delay: 0.002}", "{kp: 10, ki: 2, kd: 2}",
      "[0.14, 1]"),
 ]
 QUANTIZATION = 0.0005
@@ -230,14 +230,15 @@ def load(plant_file, text: str, name: str):
 
 @pytest.fixture(scope="module")
 def two_masses(tmp_path_factory):
-    """(MIMO plant, its hand-made MimoDesign, [(SISO plant, SISO design)] per channel), with noise 0.002."""
+    """(MIMO plant, its hand-made MimoDesign, [(SISO plant, SISO design)] per channel), with noise 0.002; each
+    channel's design passes generate's checks (b_hat 4 times b: inside the stable interval at d = 3)."""
     folder = tmp_path_factory.mktemp("two_masses")
     sisos = []
     for i in range(2):
         path = folder / f"channel{i + 1}.yaml"
         path.write_text(siso_text(i, 0.002))
         plant = load_plant(path)
-        sisos.append((plant, design_for(plant, analyze(plant), force=True)))
+        sisos.append((plant, design_for(plant, analyze(plant))))
     path = folder / "two_masses.yaml"
     path.write_text(mimo_text(0.002))
     plant = load_plant(path)
