@@ -384,16 +384,10 @@ def check_design(plant: PlantSpec, design: Design, b_function: BFunction, zero_d
 
     plant_loops = tuple(_plant_loop_check(design, point, law) for point in
                         (linearization.points if linearization else ()))
-    for loop in plant_loops:
-        failed, warned = plant_loop_findings(loop, _plant_hint(design.b_hat, loop.stable_gain_intervals))
-        failures += failed
-        warnings += warned
-
-    if linearization is not None and not linearization.points:
-        warnings.append(NO_PLANT_POINT)
-
-    if zero_dynamics == "non_minimum_phase":
-        failures.append(NON_MINIMUM_PHASE)
+    failed, warned = plant_findings(plant_loops, linearization, zero_dynamics,
+                                    lambda loop: _plant_hint(design.b_hat, loop.stable_gain_intervals))
+    failures += failed
+    warnings += warned
 
     margins = [b_margin, *(loop.margin for loop in plant_loops)]
     noise = _noise_to_input(plant, design, nominal, b_function, plant_loops)
@@ -409,6 +403,23 @@ def check_design(plant: PlantSpec, design: Design, b_function: BFunction, zero_d
                         noise_to_input=noise,
                         input_noise_std=noise * sigma if sigma is not None else math.nan,
                         warnings=tuple(warnings))
+
+
+def plant_findings(plant_loops: Sequence[PlantLoopCheck], linearization: PlantLinearization | None,
+                   zero_dynamics: str, hint: Callable[[PlantLoopCheck], str] = lambda loop: "",
+                   ) -> tuple[list[str], list[str]]:
+    """Checks 3 and 4: the failures and warnings of the loops around the plant (plant_loop_findings, each failure
+    ended by hint(loop)), of no point checked, and of non-minimum-phase zero dynamics."""
+    failures, warnings = [], []
+    for loop in plant_loops:
+        failed, warned = plant_loop_findings(loop, hint(loop))
+        failures += failed
+        warnings += warned
+    if linearization is not None and not linearization.points:
+        warnings.append(NO_PLANT_POINT)
+    if zero_dynamics == "non_minimum_phase":
+        failures.append(NON_MINIMUM_PHASE)
+    return failures, warnings
 
 
 def plant_loop_findings(loop: PlantLoopCheck, hint: str = "") -> tuple[list[str], list[str]]:

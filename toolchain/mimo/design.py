@@ -14,12 +14,12 @@ from typing import Callable, Mapping
 
 import numpy as np
 
-from ..design import (Design, DesignChecks, Margin, NO_PLANT_POINT, NON_MINIMUM_PHASE, NOT_COVERED,
-                      PlantLinearization, PlantLoopCheck, PlantPoint, PRECISIONS, RATIO_SCAN, SampledPlant,
-                      channel_numbers, check_representable, complex_text, delay_samples, hidden_modes_on_circle,
-                      integrator_chain, json_number, loop_spectrum, margin_json, margin_text, margin_warning,
-                      plant_loop_findings, plant_loop_json, point_text, region_failures, sampled_loop,
-                      stability_text, stable_ratio_intervals, verdicts_json, zoh_integrator_chain)
+from ..design import (Design, DesignChecks, Margin, NOT_COVERED, PlantLinearization, PlantLoopCheck, PlantPoint,
+                      PRECISIONS, RATIO_SCAN, SampledPlant, channel_numbers, check_representable, complex_text,
+                      delay_samples, hidden_modes_on_circle, integrator_chain, json_number, loop_spectrum,
+                      margin_json, margin_text, margin_warning, plant_findings, plant_loop_json, point_text,
+                      region_failures, sampled_loop, stability_text, stable_ratio_intervals, verdicts_json,
+                      zoh_integrator_chain)
 from ..region import GIVEN, check_region, held_dependence, region_text
 from ..spec import MAX_B_HAT_CONDITION, PlantSpec
 
@@ -386,14 +386,9 @@ def check_mimo_design(plant: PlantSpec, design: MimoDesign, b_function: BMatrixF
                             f"eigenvalues {eigenvalues} there; || I - b(x) B_hat^-1 ||_2 = {norms[top]:.4g}).")
 
     plant_loops = tuple(_plant_loop_check(design, point) for point in (linearization.points if linearization else ()))
-    for loop in plant_loops:
-        failed, warned = plant_loop_findings(loop)
-        failures += failed
-        warnings += warned
-    if linearization is not None and not linearization.points:
-        warnings.append(NO_PLANT_POINT)
-    if zero_dynamics == "non_minimum_phase":
-        failures.append(NON_MINIMUM_PHASE)
+    failed, warned = plant_findings(plant_loops, linearization, zero_dynamics)
+    failures += failed
+    warnings += warned
     shared = tuple((float(lo), float(hi)) for lo, hi in
                    (stable_ratio_intervals(channel_design(design, 0)) if decoupled else ()))
     b_margin = _shared_margin(shared, ratios)
