@@ -244,7 +244,7 @@ def test_shared_subexpressions_stand_for_the_expressions():
         node = graph.mul(graph.add(node, graph.symbol(x1)), graph.add(node, graph.symbol(x2)))
     points = np.random.default_rng(1).uniform(-0.5, 0.5, (5, 2))
     for roots in ([medium], [medium, node]):
-        shown = readable_expressions(graph, roots)
+        shown = readable_expressions(graph, roots, {"x1": x1, "x2": x2})
         assert shown.definitions and not shown.omitted
         exact = graph.numeric_function(roots, (x1, x2), {})(points)
         for point, values in zip(points, exact):

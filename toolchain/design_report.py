@@ -31,6 +31,7 @@ from markupsafe import Markup, escape
 from sympy.printing.mathml import mathml
 
 from .analysis import READABLE_TREE_SIZE, Analysis
+from .dag import shared_form
 from .mimo.analysis import MimoAnalysis
 from .mimo.design import (Channel, MimoDesign, channel_design, channel_key, integrator_chains, mimo_code_constants,
                           mimo_loop, shares_one_law)
@@ -39,6 +40,7 @@ from .mimo.simulate import MimoSimulationResult
 from .errors import PlantError
 from .design import (NON_MINIMUM_PHASE, NOT_COVERED, RATIO_SCAN, Design, code_constants, integrator_chain,
                      loop_spectrum, point_text, sampled_loop, stability_text)
+from .expr import Limits, parse_expression
 from .firmware import CORTEX_M4F_FLAGS, STRICT_FLAGS
 from .loop import plant_linearization
 from .output import write_file
@@ -59,6 +61,8 @@ MAX_DEFINITIONS = 300          # more shared subexpressions than this are not pr
 MAX_EIGENVALUE_PANELS = 4      # sampled loops whose eigenvalues are drawn
 M4F_SECONDS = 60               # the cross compiler's time for one file
 XML_ENTITIES = {"amp", "lt", "gt", "quot", "apos"}
+# shared_form's text is the tool's own, as large as the analysis's DAG: the bounds of a plant file's text do not apply
+GENERATED_TEXT = Limits(max_chars=10 ** 9, max_nodes=10 ** 9, max_depth=10 ** 6, max_exponent=10 ** 6)
 SECTIONS = (("plant", "The plant"), ("analysis", "Analysis"), ("design", "Design"), ("checks", "Checks"),
             ("simulation", "Simulated responses"), ("sweep", "Sweep"), ("code", "Generated code"),
             ("provenance", "Provenance"))
@@ -288,12 +292,12 @@ class Readable:
     omitted: int = 0           # definitions too many to print (then the expressions are not printed either)
 
 
-def readable_expressions(graph, roots: Sequence[int], name: str = "tau") -> Readable:
-    """SymPy expressions of DAG nodes: written out where small, with shared subexpressions (name_1, name_2, ...)
-    where large."""
+def readable_expressions(graph, roots: Sequence[int], symbols: Mapping[str, sp.Symbol], name: str = "tau") -> Readable:
+    """SymPy expressions of DAG nodes (in `symbols`, name -> Symbol): written out where small, with shared
+    subexpressions (name_1, name_2, ...) where large."""
     if all(graph.tree_size(node) <= READABLE_TREE_SIZE for node in roots):
         return shared_subexpressions([readable(graph.to_sympy(node)) for node in roots], name)
-    return _shared_nodes(graph, roots, name)
+    return _shared_nodes(graph, roots, name, symbols)
 
 
 def shared_subexpressions(expressions: Sequence[sp.Expr], name: str) -> Readable:
@@ -305,43 +309,29 @@ def shared_subexpressions(expressions: Sequence[sp.Expr], name: str) -> Readable
     return Readable(tuple(definitions), tuple(reduced))
 
 
+def plant_symbols(plant: PlantSpec) -> dict[str, sp.Symbol]:
+    return {str(s): s for s in (*plant.states, *plant.inputs, *plant.parameters)}
+
+
 def unused_name(plant: PlantSpec, *candidates: str) -> str:
     """The first candidate whose numbered names (tau1, tau_1 ...) no name of the plant takes."""
-    names = {str(s) for s in (*plant.states, *plant.inputs, *plant.parameters)} | set(plant.outputs)
+    names = set(plant_symbols(plant)) | set(plant.outputs)
     taken = lambda base: any(re.fullmatch(rf"{base}_?\d*", other) for other in names)
     return next((base for base in candidates if not taken(base)), candidates[-1] + "_")
 
 
-def _shared_nodes(graph, roots: Sequence[int], name: str) -> Readable:
-    """Each DAG node used more than once named name_k once (topological order): linear in the DAG's size."""
-    order = graph.reachable(roots)
-    uses: dict[int, int] = {}
-    for n in order:
-        if graph.kind[n] not in ("sym", "const"):
-            for a in graph.args[n]:
-                uses[a] = uses.get(a, 0) + 1
-    shared = [n for n in order if uses.get(n, 0) > 1 and graph.kind[n] not in ("sym", "const")]
-    if len(shared) > MAX_DEFINITIONS:
-        return Readable((), (), omitted=len(shared))
-    names = dict(zip(shared, sp.numbered_symbols(name, start=1)))
-    built: dict[int, sp.Expr] = {}
-    definitions = []
-    for n in order:
-        kind, args = graph.kind[n], graph.args[n]
-        if kind in ("sym", "const"):
-            built[n] = args[0]
-            continue
-        operands = [names.get(a, built[a]) for a in args]
-        built[n] = (sp.Add(*operands) if kind == "add" else sp.Mul(*operands) if kind == "mul" else
-                    sp.Pow(*operands) if kind == "pow" else graph_function(kind)(*operands))
-        if n in names:
-            definitions.append((names[n], built[n]))
-    return Readable(tuple(definitions), tuple(names.get(r, built[r]) for r in roots))
-
-
-def graph_function(kind: str):
-    from .dag import _SYMPY_FUNCTION
-    return _SYMPY_FUNCTION[kind]
+def _shared_nodes(graph, roots: Sequence[int], name: str, symbols: Mapping[str, sp.Symbol]) -> Readable:
+    """Each DAG node used more than once named name_k once, in order (the DAG's shared_form, linear in its size),
+    its text read back by the plant file's own expression reader."""
+    definitions, texts = shared_form(graph, roots, prefix=name)
+    if len(definitions) > MAX_DEFINITIONS:
+        return Readable((), (), omitted=len(definitions))
+    known = dict(symbols)
+    shared = []
+    for temporary, text in definitions:
+        shared.append((sp.Symbol(temporary), parse_expression(text, known, GENERATED_TEXT)))
+        known[temporary] = shared[-1][0]
+    return Readable(tuple(shared), tuple(parse_expression(text, known, GENERATED_TEXT) for text in texts))
 
 
 def definition_rows(readable_: Readable) -> list[str]:
@@ -457,7 +447,7 @@ def analysis_context(analysis: Analysis | MimoAnalysis) -> dict:
     rows_of = output_rows(analysis)
     index = (lambda i: (i + 1,)) if mimo else (lambda i: ())
     roots = [node for row in rows_of for node in (*row.derivatives, row.a, *row.b)]
-    shown = readable_expressions(analysis.graph, roots, unused_name(plant, *ANALYSIS_NAMES))
+    shown = readable_expressions(analysis.graph, roots, plant_symbols(plant), unused_name(plant, *ANALYSIS_NAMES))
     out["omitted"] = shown.omitted
     if not shown.omitted:
         expressions = iter(shown.expressions)
