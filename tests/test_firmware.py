@@ -108,13 +108,17 @@ def test_the_cortex_m4f_check_sees_double_arithmetic(tmp_path):
 # ----------------------------------------------------------------------------------------
 # ARM (qemu-arm) against x86-64: the same bits.
 
-def driver_source(name: str, precision: str) -> str:
+def driver_source(name: str, precision: str, num_outputs: int | None = None) -> str:
     """A main.c that runs NAME_step on SAMPLES fixed inputs and prints, per sample, the bit
-    patterns of u_k, the newest observer estimate w and the observer state zhat.
+    patterns of u_k, the newest observer estimate w and the observer state zhat (for a MIMO
+    plant, `num_outputs` = m: every entry of the vectors u and w, and all of zhat).
 
     y: a linear-congruential sequence scaled by powers of 2 (exact in float), with NaN, the
     infinities, a huge value, the largest finite, a subnormal and -0 mixed in; r: steps of
-    +-1, with the same special values now and then.
+    +-1, with the same special values now and then. Output i of a MIMO plant draws its own y from
+    the sequence, its command steps 100 i samples later, and its special values come 20 i
+    (y) and 30 i (r) samples after output 0's, so that one output's special value meets ordinary
+    values on the others.
     """
     if precision == "float":
         bits_type, print_format = "uint32_t", '"%08lx ", (unsigned long)bits'
@@ -126,7 +130,7 @@ def driver_source(name: str, precision: str) -> str:
                     "0x7e37e43c8800759cu", "0x7fefffffffffffffu", "0x0000000000000001u",
                     "0x8000000000000000u"]
     macro = name.upper()
-    return f"""\
+    preamble = f"""\
 #include <stdint.h>
 #include <stdio.h>
 #include <string.h>
@@ -139,27 +143,52 @@ static const {bits_type} specials[] = {{{", ".join(specials)}}};
 static real from_bits({bits_type} bits) {{ real v; memcpy(&v, &bits, sizeof v); return v; }}
 static void print_bits(real v) {{ {bits_type} bits; memcpy(&bits, &v, sizeof bits); printf({print_format}); }}
 
+static real measured(uint32_t *seed, uint32_t k)
+{{
+    *seed = 1103515245u * *seed + 12345u;
+    return (real)((int32_t)(*seed >> 8) - 8388608) / (real)8388608 * (real)(1u << (k % 5u)) / (real)4;
+}}
+
+static real command(uint32_t k) {{ return ((k / 400u) % 2u == 0u) ? (real)1 : (real)-1; }}
+
 int main(void)
 {{
     {name}_state_t state;
     uint32_t seed = 12345u, k;
     {name}_init(&state);
     for (k = 0u; k < {SAMPLES}u; ++k) {{
-        real y, r;
         uint32_t i, newest;
-        seed = 1103515245u * seed + 12345u;
-        y = (real)((int32_t)(seed >> 8) - 8388608) / (real)8388608 * (real)(1u << (k % 5u)) / (real)4;
-        r = ((k / 400u) % 2u == 0u) ? (real)1 : (real)-1;
+"""
+    if num_outputs is None:
+        body = f"""\
+        real y = measured(&seed, k), r = command(k);
         if (k % 61u == 7u) y = from_bits(specials[(k / 61u) % SPECIALS]);
         if (k % 89u == 11u) r = from_bits(specials[(k / 89u) % SPECIALS]);
         print_bits({name}_step(&state, y, r));
         newest = (state.head == 0u) ? {macro}_HISTORY_LENGTH - 1u : state.head - 1u;
         print_bits(state.w_history[newest]);
         for (i = 0u; i < {macro}_RELATIVE_DEGREE; ++i) print_bits(state.zhat[i]);
+"""
+    else:
+        body = f"""\
+        real y[{macro}_NUM_OUTPUTS], r[{macro}_NUM_OUTPUTS], u[{macro}_NUM_OUTPUTS];
+        for (i = 0u; i < {macro}_NUM_OUTPUTS; ++i) {{
+            y[i] = measured(&seed, k);
+            r[i] = (k < 100u * i) ? (real)0 : command(k - 100u * i);
+            if ((k + 61u - 20u * i % 61u) % 61u == 7u) y[i] = from_bits(specials[(k / 61u) % SPECIALS]);
+            if ((k + 89u - 30u * i % 89u) % 89u == 11u) r[i] = from_bits(specials[(k / 89u) % SPECIALS]);
+        }}
+        {name}_step(&state, y, r, u);
+        newest = (state.head == 0u) ? {macro}_HISTORY_LENGTH - 1u : state.head - 1u;
+        for (i = 0u; i < {macro}_NUM_OUTPUTS; ++i) print_bits(u[i]);
+        for (i = 0u; i < {macro}_NUM_OUTPUTS; ++i) print_bits(state.w_history[newest][i]);
+        for (i = 0u; i < {macro}_OBSERVER_STATES; ++i) print_bits(state.zhat[i]);
+"""
+    return preamble + body + """\
         printf("\\n");
-    }}
+    }
     return 0;
-}}
+}
 """
 
 
@@ -170,7 +199,8 @@ def test_arm_build_under_qemu_equals_x86_64_bit_for_bit(tmp_path, plant_file, pr
     generation = firmware_generation(plant_file, precision=precision, force=True)
     source = _write(generation, tmp_path)
     driver = tmp_path / "driver.c"
-    driver.write_text(driver_source(generation.plant.name, precision))
+    plant = generation.plant
+    driver.write_text(driver_source(plant.name, precision, len(plant.outputs) if plant.is_mimo else None))
     common = ["-std=c99", "-O2", "-ffp-contract=off", "-Wall", "-Werror", f"-I{tmp_path}",
               str(source), str(driver)]
     _run([GCC, *common, "-o", str(tmp_path / "x86_64")])
@@ -272,6 +302,12 @@ def test_the_note_says_what_the_plant_file_says(firmware_folder):
         assert f"{plant.name}_real_t is {plant.design.precision};" in note
         if plant.design.input_limits is None:
             assert "Saturation:\n *   none in the controller" in note
+        elif plant.is_mimo:             # one pair per input, named: "tau1 to [-25.0, 25.0]"
+            saturation = " ".join(line.lstrip(" *") for line in
+                                  note.split("Saturation:\n", 1)[1].split(" * Compile flags")[0].splitlines())
+            for name, limits in zip(plant.inputs, plant.design.input_limits):
+                low, high = (float(v) for v in _note_number(saturation, rf"\b{name} to \[([^\]]+)\]").split(","))
+                assert (low, high) == tuple(limits)
         else:
             low, high = (float(v) for v in _note_number(note, r"clipped to \[([^\]]+)\]").split(","))
             assert (low, high) == tuple(plant.design.input_limits)
