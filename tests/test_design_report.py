@@ -203,6 +203,16 @@ def test_a_passing_design_has_no_failure_banner_and_the_same_page_twice(spring):
     assert toolchain.report(toolchain.plant_from_dict(EXAMPLE_PLANT)).html == spring.html   # deterministic
 
 
+def test_a_loop_that_diverges_is_reported_as_diverged():
+    plant = toolchain.plant_from_dict(EXAMPLE_PLANT)
+    page = toolchain.report(plant, tdc_b_hat=0.05, duration=1.0)     # b/b_hat = 10: far outside the stable range
+    checked(page.html)
+    run = toolchain.simulate(plant, tdc_b_hat=0.05, duration=1.0)
+    assert run.diverged and page.failures
+    assert '<tr><td>tdo</td>' in page.html and '<td class="status-failed">diverged</td>' in page.html
+    assert page.html.index('id="failures"') < page.html.index('id="contents"')
+
+
 def test_a_sweep_adds_its_envelope():
     plant = toolchain.plant_from_dict(EXAMPLE_PLANT)
     page = toolchain.report(plant, sweep_runs=8, sweep_parameters={"m": (1.5, 2.5)}, workers=1, duration=0.5)

@@ -846,8 +846,9 @@ def thinned(t: np.ndarray, *traces: np.ndarray) -> list[np.ndarray]:
 def spectral_radius_figure(loop, intervals: Sequence[tuple[float, float]], shaded: tuple[float, float] | None,
                            label: str) -> Markup:
     """The spectral radius of a sampled loop against its gain (b/b_hat), where it is stable, the `shaded` range."""
-    ends = [q for q in (shaded or ()) if math.isfinite(q)]
-    ratios = np.unique(np.concatenate((np.geomspace(*RATIO_SCAN, SPECTRUM_POINTS), [1.0], ends,
+    ends = [q for q in (shaded or ()) if math.isfinite(q) and q > 0]
+    span = (min(RATIO_SCAN[0], *(q / 1.25 for q in ends)), max(RATIO_SCAN[1], *(q * 1.25 for q in ends)))
+    ratios = np.unique(np.concatenate((np.geomspace(*span, SPECTRUM_POINTS), [1.0], ends,
                                        [q for interval in intervals for q in interval])))
     radius = np.array([loop_spectrum(loop, q).spectral_radius for q in ratios])
     figure = _figure(8, 3.6)
@@ -868,7 +869,7 @@ def spectral_radius_figure(loop, intervals: Sequence[tuple[float, float]], shade
     top = min(float(finite.max()) if finite.size else 2.0, 1.5)
     low = float(finite.min()) if finite.size else 0.0
     axis.set_ylim(max(0.0, min(low, 1.0) - 0.02), max(top, 1.0) + 0.02)
-    axis.set_xlim(*RATIO_SCAN)
+    axis.set_xlim(*span)
     axis.set_xlabel("b / b_hat")
     axis.set_ylabel("spectral radius")
     axis.grid(True, which="both", alpha=0.25)
