@@ -52,11 +52,14 @@ def test_law_linearization_of_one_output_is_the_single_input_one(paper_runs):
         np.testing.assert_array_equal(mine, theirs)
 
 
-def test_float_model_of_one_output_is_the_single_input_model(paper_runs):
-    """m = 1 (started at u0 = 0, where both models start the delay lines alike): the same roundings, magnitudes,
-    noise gains and sigma as verify.float_tolerance."""
+@pytest.mark.parametrize("u0", [0.0, 50.0])
+def test_float_model_of_one_output_is_the_single_input_model(paper_runs, u0):
+    """m = 1: the same roundings, magnitudes, noise gains and sigma as verify.float_tolerance, also where the delay
+    lines start holding u0 != 0 (the bumpless start; both models once differed there)."""
     siso, single, design, mimo = paper_runs
+    single, mimo = dataclasses.replace(single, start_input=u0), dataclasses.replace(mimo, start_input=(u0,))
     theirs, (mine,) = float_tolerance(siso, single), mimo_float_tolerance(design, mimo)
+    assert theirs.magnitudes["u"] >= u0
     assert mine.roundings == theirs.roundings == siso.relative_degree + 7
     assert list(mine.magnitudes.values()) == pytest.approx(list(theirs.magnitudes.values()), rel=1e-9)
     assert list(mine.noise_gains.values()) == pytest.approx(list(theirs.noise_gains.values()), rel=1e-12)

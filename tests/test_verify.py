@@ -22,7 +22,7 @@ from toolchain.reference import law_initial_state, law_state_layout, reference_l
 from toolchain.spec import parse_plant
 from toolchain.simulate import simulate
 from toolchain.verify import (DOUBLE_RELATIVE_TOLERANCE, FLOAT_NOISE_REFUSED, FLOAT_NOISE_WARNING, compile_controller,
-                              law_linearization, load_python_controller, noise_gains, run_controller, verify,
+                              float_tolerance, law_linearization, load_python_controller, noise_gains, run_controller, verify,
                               write_fresh)
 
 from conftest import PLANTS, ROOT
@@ -246,6 +246,22 @@ def test_float_tolerance_grows_with_the_run():
     long = verify(plant, analysis)
     assert short.passed and long.passed
     assert 1.3 < long.float_bound.sigma / short.float_bound.sigma < 2.5
+
+
+def test_float_model_delay_lines_start_holding_u0():
+    """The runs start at rest with u0 held (NAME_init_at): before the start u_{k-d} and u_{k-ds} are u0, w is 0.
+    A run whose recorded values are all 0 but that starts holding u0 = -100 has, by the equations of u_k and
+    w_k, M_u = |u0| (u_{k-d} at k < d) and M_w = alpha b_hat (|u_{k-ds}| + M_u) = 2 alpha b_hat |u0|."""
+    plant, analysis = load_and_analyze("plants/third_order.yaml")
+    design = dataclasses.replace(design_for(plant, analysis, force=True), precision="float")
+    run = simulate(dataclasses.replace(plant, simulation=dataclasses.replace(plant.simulation, duration=0.1)),
+                   design, "tdo")
+    zero = dataclasses.replace(run, u=np.zeros_like(run.u), r=np.zeros_like(run.r),
+                               y_measured=np.zeros_like(run.y_measured),
+                               derivative_estimates=np.zeros_like(run.derivative_estimates), start_input=-100.0)
+    magnitudes = float_tolerance(design, zero).magnitudes
+    assert magnitudes["u"] == pytest.approx(100.0, rel=1e-12)
+    assert magnitudes["w"] == pytest.approx(2 * design.alpha * design.b_hat * 100.0, rel=1e-12)
 
 
 # ---------------------------------------------------------------- the float rounding noise against the input range

@@ -305,9 +305,10 @@ def noise_gains(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray, samp
     return np.sqrt(total)
 
 
-def _delayed(values: np.ndarray, delay: int) -> np.ndarray:
-    """values[k - delay], 0 before the start (the delay lines start at 0)."""
-    return np.concatenate((np.zeros(delay), values[:-delay])) if delay < len(values) else np.zeros(len(values))
+def delayed(values: np.ndarray, delay: int, before: np.ndarray | float) -> np.ndarray:
+    """values[k - delay] (rows), `before` before the start (the delay lines start holding it: u0 for u, 0 for w)."""
+    head = np.broadcast_to(before, (min(delay, len(values)),) + values.shape[1:])
+    return np.concatenate((head, values[:len(values) - delay])) if delay < len(values) else np.array(head)
 
 
 def float_tolerance(design: Design, result: SimulationResult) -> FloatBound:
@@ -320,7 +321,7 @@ def float_tolerance(design: Design, result: SimulationResult) -> FloatBound:
       r + 6), each bounded by M, the sum of the magnitudes of the terms of its equation
       (ERRATA.md), taken at its largest over the reference run; an error of u_k reaches w_k
       (alpha b_hat u_k) and an error of w_k reaches zhat_r,k+1 (Ts w_k) in the same step, so
-      those M include the other's M.
+      those M include the other's M. Before the start the delay lines hold u0 (w at 0), as the run does.
     - y_k and r_k are rounded once each, entering the law as its inputs.
     - The errors travel through the law's own linear dynamics (A, B, C, D of law_linearization:
       the observer, both delay lines; y is shared, so the plant is not in this loop). The TDC law
@@ -334,11 +335,12 @@ def float_tolerance(design: Design, result: SimulationResult) -> FloatBound:
     estimates = result.derivative_estimates
     e = np.abs(estimates[:, 0] - result.y_measured)        # e_k = zhat_1 - y: one subtraction of the two
     zhat, w = np.abs(estimates[:, :r_deg]), np.abs(estimates[:, r_deg])
-    u, r = np.abs(result.u), np.abs(result.r)
+    u, r, u0 = np.abs(result.u), np.abs(result.r), abs(result.start_input)
     ts, b_hat, alpha, k = design.sample_time, abs(design.b_hat), abs(design.alpha), np.abs(design.tdo_gains)
-    m_u = float(np.max(_delayed(u, d) + (_delayed(w, d) + zhat @ np.abs(design.reference_coefficients)
-                                         + abs(design.reference_gain) * r) / b_hat))
-    m_w = float(np.max(alpha * (_delayed(w, ds) + b_hat * (u + _delayed(u, ds))) + k[-1] * e)) + alpha * b_hat * m_u
+    m_u = float(np.max(delayed(u, d, u0) + (delayed(w, d, 0.0) + zhat @ np.abs(design.reference_coefficients)
+                                            + abs(design.reference_gain) * r) / b_hat))
+    m_w = (float(np.max(alpha * (delayed(w, ds, 0.0) + b_hat * (u + delayed(u, ds, u0))) + k[-1] * e))
+           + alpha * b_hat * m_u)
     m_zhat = [float(np.max(zhat[:, i] + ts * (zhat[:, i + 1] + k[i] * e))) for i in range(r_deg - 1)]
     m_zhat.append(float(np.max(zhat[:, -1])) + ts * m_w)
 

@@ -29,7 +29,7 @@ from ..simulate import MAX_STEPS
 from ..spec import PlantSpec
 from ..verify import (CONFIDENCE, DOUBLE_RELATIVE_TOLERANCE, FLOAT_NOISE_REFUSED, FLOAT_NOISE_WARNING,
                       FLOAT_UNIT_ROUNDOFF, CompiledController, FloatBound, GeneratedCodeError, check_verifiable,
-                      compile_controller, load_python_controller, noise_gains, probed_compiler, write_fresh)
+                      compile_controller, delayed, load_python_controller, noise_gains, probed_compiler, write_fresh)
 from .design import MimoDesign, make_mimo_design
 from .reference import mimo_law_layout, mimo_reference_law
 from .simulate import MimoSimulationResult, simulate_mimo
@@ -85,12 +85,6 @@ def mimo_law_linearization(design: MimoDesign) -> tuple[np.ndarray, np.ndarray, 
     return tuple(np.array(v, dtype=float) for v in jacobians(np.zeros(size), np.zeros(2 * m)))
 
 
-def _delayed(values: np.ndarray, delay: int, before: np.ndarray | float) -> np.ndarray:
-    """values[k - delay] (rows), `before` before the start (the delay lines start holding it)."""
-    head = np.broadcast_to(before, (min(delay, len(values)),) + values.shape[1:])
-    return np.concatenate((head, values[:len(values) - delay])) if delay < len(values) else np.array(head)
-
-
 def mimo_float_tolerance(design: MimoDesign, result: MimoSimulationResult) -> tuple[FloatBound, ...]:
     """How far each input of the float C may stray from the double reference law over the run `result`: one
     FloatBound per input.
@@ -115,11 +109,11 @@ def mimo_float_tolerance(design: MimoDesign, result: MimoSimulationResult) -> tu
     u0 = np.abs(np.array(result.start_input))
     model = np.column_stack([zhat[i] @ np.abs(c.reference_coefficients) + abs(c.reference_gain) * r[:, i]
                              for i, c in enumerate(channels)])
-    m_u = np.max(_delayed(u, d, u0) + (_delayed(w, d, 0.0) + model) @ b_inv.T, axis=0)
+    m_u = np.max(delayed(u, d, u0) + (delayed(w, d, 0.0) + model) @ b_inv.T, axis=0)
     m_w, m_zhat = [], []
     for i, c in enumerate(channels):
         ds, k = c.tdo_delay_samples, np.abs(c.tdo_gains)
-        terms = abs(c.alpha) * (_delayed(w, ds, 0.0)[:, i] + (u + _delayed(u, ds, u0)) @ b_hat[i]) + k[-1] * e[:, i]
+        terms = abs(c.alpha) * (delayed(w, ds, 0.0)[:, i] + (u + delayed(u, ds, u0)) @ b_hat[i]) + k[-1] * e[:, i]
         m_w.append(float(np.max(terms)) + abs(c.alpha) * float(b_hat[i] @ m_u))
         z = zhat[i]
         m_zhat += [float(np.max(z[:, j] + design.sample_time * (z[:, j + 1] + k[j] * e[:, i])))
