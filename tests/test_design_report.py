@@ -180,10 +180,11 @@ def test_the_numbers_are_those_of_the_stages(paper):
 
 def test_a_plant_without_a_design_gets_the_analysis_and_says_what_is_missing():
     data = {key: value for key, value in EXAMPLE_PLANT.items() if key != "design"}
-    page = toolchain.report(toolchain.plant_from_dict(data))
+    page = toolchain.report(toolchain.plant_from_dict(data), sweep_runs=4)
     checked(page.html)
     assert page.sections == ("plant", "analysis", "provenance") and page.failures == ()
     assert any("no design block" in item for item in page.missing)
+    assert any(item.startswith("Sweep: not run") for item in page.missing)
     assert 'id="missing"' in page.html and "no design block" in page.html
     assert "<strong>r = 2</strong>" in page.html
 
@@ -279,6 +280,7 @@ def test_command_line(tmp_path, capsys):
     ([str(PLANTS / "third_order.yaml"), "-o", "OUT", "--sweep-param", "x1=0:1"], "--sweep-runs"),
     ([str(PLANTS / "third_order.yaml"), "-o", "OUT", "--sweep-runs", "4", "--sweep-param", "nope=0:1"], "nope"),
     ([str(PLANTS / "third_order.yaml"), "-o", "NOFOLDER/deeper/OUT"], "NOFOLDER"),
+    ([str(PLANTS / "two_link_arm.yaml"), "-o", "OUT", "--sweep-runs", "4"], "single-input"),
 ])
 def test_user_errors_are_one_line_and_exit_2(tmp_path, monkeypatch, capsys, arguments, message):
     monkeypatch.chdir(tmp_path)

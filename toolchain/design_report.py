@@ -106,6 +106,7 @@ def make_report(plant: PlantSpec, analysis: Analysis, sweep: SweepRequest | None
     swept = None
     if generation is not None:
         design = generation.design
+        job = None if sweep is None else sweep_job(plant, design, sweep.runs, sweep.parameters, sweep.seed, sweep.noise)
         say("checks")
         context["design"] = design_context(plant, design)
         context["checks"] = checks_context(plant, design, analysis)
@@ -117,16 +118,17 @@ def make_report(plant: PlantSpec, analysis: Analysis, sweep: SweepRequest | None
                 say(f"simulating ({controller})")
                 runs.append(simulate(plant, design, controller, max_steps=max_steps))
             context["simulation"] = simulation_context(analysis, runs)
-        if sweep is not None and plant.simulation is not None:
+        if job is not None:                     # checked before anything ran: a sweep it cannot run stops here
             say("sweeping")
-            swept = run_sweep(sweep_job(plant, design, sweep.runs, sweep.parameters, sweep.seed, sweep.noise),
-                              sweep.workers, sweep.scheduler)
+            swept = run_sweep(job, sweep.workers, sweep.scheduler)
             context["sweep"] = sweep_context(swept, runs[0])
-        elif sweep is None:
+        else:
             missing.append("Sweep: not run (give --sweep-runs N and --sweep-param NAME=LOW:HIGH to show the "
                            "envelope of N runs over the plant's parameters).")
         say("code")
         context["code"] = code_context(generation)
+    elif sweep is not None:
+        missing.append("Sweep: not run: a sweep runs the designed controller, and there is none.")
     context["provenance"] = provenance_context(plant, generation, runs, swept, sweep,
                                                report_command(plant, output, sweep, max_steps))
     sections = tuple((key, title) for key, title in SECTIONS if key in context)
@@ -156,7 +158,7 @@ def _generation(plant: PlantSpec, analysis: Analysis | MimoAnalysis, missing: li
 def controllers(plant: PlantSpec) -> list[str]:
     """tdo, and the comparison controllers the plant file defines (design.numdiff, design.pid)."""
     listed = ["tdo"]
-    if plant.lines.get("design.numdiff") is not None or "design.numdiff" in plant.lines:
+    if "design.numdiff" in plant.lines:        # (a plant read from a mapping has no lines: numdiff is not run)
         listed.append("numdiff")
     if plant.design.pid is not None:
         listed.append("pid")
