@@ -929,7 +929,8 @@ def simulation_context(analysis: Analysis | MimoAnalysis, runs: Sequence[Simulat
     table = [(run.controller, rms(run), largest(run), listed(run.final_output), listed(run.max_abs_input),
               f"{run.saturated_fraction:.1%}", "diverged" if run.diverged else "settled" if run.settled else "not settled")
              for run in runs]
-    start = f"y0 = ({listed(first.start_output)}), u0 = ({listed(first.start_input)})"
+    vector = (lambda text: f"({text})") if plant.is_mimo else (lambda text: text)
+    start = f"y0 = {vector(listed(first.start_output))}, u0 = {vector(listed(first.start_input))}"
     return {"table": table, "duration": f"{simulation.duration:g}", "samples": first.samples,
             "reference": simulation.reference_kind, "noise": f"{simulation.noise_kind} {simulation.noise_amplitude:g}",
             "simulated_plant": simulation.plant is not None, "per_output": plant.is_mimo,
@@ -972,36 +973,41 @@ def response_figure(analysis: Analysis | MimoAnalysis, runs: Sequence) -> Markup
         used.append(axis)
         return axis
 
+    colour = {run.controller: f"C{k}" for k, run in enumerate(runs)}
     for i, out in enumerate(outputs):
         axis = panel(out)
-        axis.plot(*thinned(first.t, _columns(first.y_m)[:, i]), "k--", linewidth=0.9, label=f"{out}_m (reference model)")
-        axis.plot(*thinned(first.t, _columns(first.r)[:, i]), color="0.6", linewidth=0.8, label="r (command)")
-        for run in runs:
-            axis.plot(*thinned(run.t, _columns(run.y)[:, i]), linewidth=0.9, label=f"{out} ({run.controller})")
+        axis.plot(*thinned(first.t, _columns(first.y_m)[:, i]), "k--", linewidth=0.9, label="reference model")
+        axis.plot(*thinned(first.t, _columns(first.r)[:, i]), color="0.6", linewidth=0.8, label="command")
         error = panel(f"{out} - {out}_m")
         for run in runs:
-            error.plot(*thinned(run.t, _columns(run.y)[:, i] - _columns(run.y_m)[:, i]), linewidth=0.9,
-                       label=run.controller)
+            axis.plot(*thinned(run.t, _columns(run.y)[:, i]), color=colour[run.controller], linewidth=0.9,
+                      label=run.controller)
+            error.plot(*thinned(run.t, _columns(run.y)[:, i] - _columns(run.y_m)[:, i]), color=colour[run.controller],
+                       linewidth=0.9)
     for j, name in enumerate(inputs):
         axis = panel(name)
         for run in runs:
-            axis.plot(*thinned(run.t, _columns(run.u)[:, j]), linewidth=0.9, label=run.controller)
+            axis.plot(*thinned(run.t, _columns(run.u)[:, j]), color=colour[run.controller], linewidth=0.9)
     truth = true_derivatives(analysis, first)
     for i, out in enumerate(outputs):
         for order in range(1, r[i] + 1):
             axis = panel(f"{out}^({order})")
-            axis.plot(*thinned(first.t, truth[i][:, order]), "k", linewidth=0.8, label="design model at the states")
+            axis.plot(*thinned(first.t, truth[i][:, order]), "k", linewidth=0.8,
+                      label="design model's derivative at the states")
             for run in runs:
                 estimates = run.derivative_estimates
                 if estimates.shape[1] > offsets[i] + order:
-                    axis.plot(*thinned(run.t, estimates[:, offsets[i] + order]), linewidth=0.8,
-                              label=f"estimate ({run.controller})")
+                    axis.plot(*thinned(run.t, estimates[:, offsets[i] + order]), color=colour[run.controller],
+                              linewidth=0.8)
+    legend = {}
     for axis in used:
         axis.grid(True, alpha=0.3)
-        axis.legend(loc="best", fontsize="x-small")
+        legend.update(zip(*reversed(axis.get_legend_handles_labels())))
     used[-1].set_xlabel("t [s]")
     height = figure.get_figheight()
-    figure.subplots_adjust(left=0.11, right=0.98, bottom=0.5 / height, top=1 - 0.1 / height, hspace=0.12)
+    figure.legend(list(legend.values()), list(legend), loc="upper center", ncol=min(len(legend), 4), fontsize="small",
+                  frameon=False)
+    figure.subplots_adjust(left=0.11, right=0.98, bottom=0.5 / height, top=1 - 0.45 / height, hspace=0.12)
     return svg_figure(figure, "response", "simulated responses")
 
 
