@@ -54,6 +54,8 @@ examples:
                                              the closed loop (TDC + TDO) against the reference model
   iol-gen simulate plants/third_order.yaml --controller numdiff --noise 0.01 --json
   iol-gen verify plants/third_order.yaml     the generated C and Python against the CasADi reference
+  iol-gen report plants/third_order.yaml -o third_order.html
+                                             the design report: one self-contained HTML page to review
   iol-gen firmware                           firmware/NAME/ for every plants/*.yaml with a design block
 
 exit codes: 0 success (also when the relative degree is not well defined, or a simulated loop
