@@ -240,7 +240,8 @@ def test_unicycle_with_position_outputs_is_not_well_defined_with_the_reason():
     assert out["relative_degree"] == [1, 1] and out["well_defined"] is False
     assert out["b"] == [["cos(th)", "0"], ["sin(th)", "0"]]
     assert out["det_b_at_operating_point"] == 0.0
-    assert "singular at every x" in analysis.reason and analysis.reason in out["warnings"]
+    assert "singular at the operating point and at every other x" in analysis.reason
+    assert analysis.reason in out["warnings"]
     text = mimo_analysis_text(analysis)
     assert f"NOT well defined: {analysis.reason}" in text
     assert "eigenvalues" not in out["zero_dynamics"] and out["zero_dynamics"]["classification"] == "inconclusive"

@@ -149,8 +149,9 @@ B0 = np.array([[1.0, 0.3], [0.3, 2.0]])
 
 class Analysis:
     """What make_mimo_design reads of a MimoAnalysis, for g of the plant below."""
-    def __init__(self, relative_degree=(2, 2), well_defined=True):
+    def __init__(self, relative_degree=(2, 2), well_defined=True, reason=""):
         self.relative_degree, self.well_defined, self.zero_dynamics = relative_degree, well_defined, None
+        self.reason = reason
 
     def b_function(self):
         def b(points):
@@ -261,8 +262,11 @@ def test_one_block_for_outputs_of_different_relative_degree_says_so():
 def test_no_controller_without_a_vector_relative_degree_or_a_regular_decoupling_matrix():
     with pytest.raises(PlantError, match="no vector relative degree"):
         make_mimo_design(plant(), Analysis(relative_degree=None))
-    with pytest.raises(PlantError, match="singular at the operating point"):
-        make_mimo_design(plant(), Analysis(well_defined=False))
+    undefined = "det b(x0) is undefined, not resolved in 60 digits, or outside the double range"
+    with pytest.raises(PlantError) as error:        # the analysis's own reason, not a claim that det b(x0) = 0
+        make_mimo_design(plant(), Analysis(well_defined=False, reason=undefined))
+    assert error.value.key == "h"
+    assert error.value.message == f"{undefined}, so no controller can be designed"
 
 
 def test_without_a_command_the_region_is_the_widened_operating_point():
@@ -329,9 +333,9 @@ def test_the_mimo_plants_designs_pass_on_the_nominal_loop_and_around_the_plant(n
 
 def test_the_unicycle_gets_no_design():
     unicycle = parse_plant((PLANTS / "unicycle.yaml").read_text(), "unicycle.yaml")
-    with pytest.raises(PlantError, match="singular at the operating point") as error:
+    with pytest.raises(PlantError, match="singular at the operating point and at every other x") as error:
         make_mimo_design(unicycle, analyze_mimo(unicycle))
-    assert error.value.key == "h"
+    assert error.value.key == "h" and error.value.message.endswith(", so no controller can be designed")
 
 
 def test_the_arm_passes_where_the_textbook_condition_fails():

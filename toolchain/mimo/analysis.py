@@ -152,8 +152,9 @@ def _singularity(graph: Graph, det_b: int, det0: float | None, samples: Sequence
     if det0 != 0.0:
         return ""
     if identically_zero(graph, det_b, samples) == "zero":
-        return ("the decoupling matrix b(x) is singular at every x (det b = 0 identically): no static feedback "
-                "moves the outputs independently; the vector relative degree is not well defined")
+        return ("the decoupling matrix b(x) is singular at the operating point and at every other x (det b = 0 "
+                "identically): no static feedback moves the outputs independently; the vector relative degree is "
+                "not well defined")
     return ("det b(x0) = 0: the decoupling matrix is singular at the operating point, the vector relative degree "
             "is the generic one, not well defined there")
 

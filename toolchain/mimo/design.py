@@ -117,9 +117,7 @@ def make_mimo_design(plant: PlantSpec, analysis, force: bool = False,
         raise plant.error("h", "some output never sees any input (no vector relative degree): no controller can "
                                "be designed")
     if not analysis.well_defined:
-        raise plant.error("h", "the decoupling matrix b(x) is singular at the operating point (det b(x0) = 0): "
-                               "the inputs cannot steer the outputs independently there, so no controller can be "
-                               "designed")
+        raise plant.error("h", f"{analysis.reason}, so no controller can be designed")
     m = len(plant.outputs)
     channels = tuple(_channel(plant, i, int(r), len(set(degrees)) > 1) for i, r in enumerate(degrees))
     b_hat = np.array(spec.b_hat, dtype=float)
