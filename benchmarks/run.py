@@ -14,11 +14,13 @@ from bounded_work import bounded_work_section  # noqa: E402
 from dense_analysis import dense_analysis_section  # noqa: E402
 from design_check import design_check_section  # noqa: E402
 from fastloop_bench import fastloop_section  # noqa: E402
+from mimo_step_bench import mimo_step_rows  # noqa: E402
 from toolchain.output import write_file  # noqa: E402
 from step_bench import (firmware_size_rows, operation_count_rows, relative_degree_rows,  # noqa: E402
                         step_cost_rows)
 from report_bench import report_section  # noqa: E402
 from sweep_bench import sweep_section  # noqa: E402
+from three_link_arm import three_link_section  # noqa: E402
 from tune_bench import tune_section  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -66,11 +68,13 @@ def main() -> int:
     sections = [
         ("step cost", lambda: step_cost_rows() + operation_count_rows() + firmware_size_rows()
          + relative_degree_rows(ROOT / "benchmarks" / "step_cost.png")),
+        ("MIMO step cost", mimo_step_rows),
         ("simulation rate", lambda: _simulate_section()),
         ("compiled loop", fastloop_section),
         ("sweeps", sweep_section),
         ("symbolic analysis", lambda: analysis_section(range(2, 13), args.plain_timeout)),
         ("dense analysis", dense_analysis_section),
+        ("MIMO analysis", three_link_section),
         ("bounded work", bounded_work_section),
         ("design check", design_check_section),
         ("tuning", tune_section),

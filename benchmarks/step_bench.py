@@ -282,7 +282,9 @@ def firmware_size_rows() -> list[str]:
             _run(["arm-none-eabi-gcc", *CORTEX_M4F_FLAGS, *STRICT_FLAGS, "-c",
                   str(folder / f"{plant.name}.c"), "-o", str(obj)])
             text_size, data, bss = _run(["arm-none-eabi-size", str(obj)]).splitlines()[1].split()[:3]
-            rows.append(f"| {plant.name} | {generation.design.relative_degree} | {text_size} | "
+            degree = generation.design.relative_degree           # a tuple (r_1, ..., r_m) for a MIMO plant
+            degree_text = ", ".join(map(str, degree)) if isinstance(degree, tuple) else str(degree)
+            rows.append(f"| {plant.name} | {degree_text} | {text_size} | "
                         f"{data} | {bss} |")
     return rows + [""]
 

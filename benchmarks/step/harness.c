@@ -4,6 +4,8 @@
  *   -DSTEP_GENERATED  tdc.h / tdc.c from iol-gen
  *   -DSTEP_HAND       hand.h / hand.c, written by hand
  *   -DSTEP_CASADI     casadi_law.h / casadi_law.c from casadi.CodeGenerator (state ping-pong)
+ *   -DSTEP_MIMO       tdc.h / tdc.c from iol-gen for a plant with TDC_NUM_OUTPUTS = m outputs
+ *                     (benchmarks/mimo_step_bench.py): output i gets y and (i + 1) r; u[0] is returned
  * and -DREAL=float or double. Inputs: a fixed table of y (a linear-congruential sequence in
  * [-0.5, 0.5), exact in float) and r (a unit step at sample 100), cycled.
  *
@@ -49,8 +51,23 @@ static REAL step(REAL y, REAL r)
     current = 1 - current;
     return u;
 }
+#elif defined(STEP_MIMO)
+#include "tdc.h"
+static tdc_state_t state;
+static void reset(void) { tdc_init(&state); }
+static REAL step(REAL y, REAL r)
+{
+    REAL y_vector[TDC_NUM_OUTPUTS], r_vector[TDC_NUM_OUTPUTS], u[TDC_NUM_OUTPUTS];
+    unsigned i;
+    for (i = 0u; i < TDC_NUM_OUTPUTS; ++i) {
+        y_vector[i] = y;
+        r_vector[i] = (REAL)(i + 1u) * r;
+    }
+    tdc_step(&state, y_vector, r_vector, u);
+    return u[0];
+}
 #else
-#error "define STEP_GENERATED, STEP_HAND or STEP_CASADI"
+#error "define STEP_GENERATED, STEP_HAND, STEP_CASADI or STEP_MIMO"
 #endif
 
 static REAL ys[INPUTS], rs[INPUTS];
