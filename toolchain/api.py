@@ -19,6 +19,8 @@ Design and simulation values are changed by keyword: the key's path in the plant
 plant file's would be; None removes the key; giving poles where the file gives gains (or
 coefficients) replaces them. `with_values` returns the changed plant; `generate`, `simulate` and
 `verify` take the same keywords. An unknown keyword is a TypeError that lists the known ones.
+Where a MIMO plant gives one block per output (a list under `reference_model`, `tdo` or `pid`), the
+value is a list with one entry per output: `tdo_alpha=[0.5, 0.6]`.
 
 Every function works in any thread. The analysis's time limit (`limits.max_seconds`) is checked
 at the analysis's own steps in every thread; in the main thread SIGALRM also stops a long single
@@ -141,15 +143,30 @@ def with_values(plant: PlantSpec, **values: Any) -> PlantSpec:
         node = blocks[block]
         for parent in parents:
             node = node.setdefault(parent, {})
-        if value is None:
-            node.pop(leaf, None)
-        else:
-            node[leaf] = value
-            other = ALTERNATIVES.get(path)
-            if other is not None and other.replace(".", "_") not in values:
-                node.pop(other.split(".")[-1], None)
+        other = ALTERNATIVES.get(path)
+        replaced = None if other is None or other.replace(".", "_") in values else other.split(".")[-1]
+        for output_block, output_value in _per_output(plant, f"{block}.{'.'.join(parents)}", keyword, node, value):
+            if output_value is None:
+                output_block.pop(leaf, None)
+            else:
+                output_block[leaf] = output_value
+                output_block.pop(replaced, None)
         changed.append(f"{block}.{path}")
     return with_blocks(plant, blocks["design"], blocks["simulation"], tuple(changed))
+
+
+def _per_output(plant: PlantSpec, key: str, keyword: str, node: dict | list, value: Any) -> list[tuple[dict, Any]]:
+    """(block, value) pairs to set: the one block, or, where a MIMO plant gives one block per output (a list
+    under `key`), each output's block with its entry of `value`, a list of one value per output (None: all)."""
+    if not isinstance(node, list):
+        return [(node, value)]
+    if value is None:
+        return [(output_block, None) for output_block in node]
+    if not isinstance(value, (list, tuple)) or len(value) != len(node):
+        example = "" if isinstance(value, (list, tuple)) else f" (e.g. {keyword}={[value] * len(node)!r})"
+        raise plant.error(key, f"is one block per output (a list of {len(node)}), so {keyword} is per output: give "
+                               f"a list of {len(node)} values, output by output{example}; got {value!r}")
+    return list(zip(node, value))
 
 
 def _unknown_keyword(keyword: str) -> str:
