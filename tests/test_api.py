@@ -252,6 +252,42 @@ def test_a_changed_value_is_checked_and_located_without_the_files_line():
     assert changed.sha256 is None and plant.sha256 is not None
 
 
+ARM = PLANTS / "two_link_arm.yaml"
+ARM_ONE_TDO = "  tdo:\n    poles: [-400, -400]\n    alpha: 0.5\n    delay: 0.005\n"
+
+
+def arm_with_tdo(blocks: str):
+    """The two-link arm's file with its tdo block replaced by `blocks` (YAML under `  tdo:`), read as a file."""
+    text = ARM.read_text()
+    assert text.count(ARM_ONE_TDO) == 1
+    return parse_plant(text.replace(ARM_ONE_TDO, "  tdo:\n" + blocks), str(ARM))
+
+
+def test_a_per_output_block_takes_one_value_per_output():
+    per_output = ("    - {poles: [-400, -400], alpha: 0.5, delay: 0.005}\n"
+                  "    - {poles: [-300, -300], alpha: 0.6, delay: 0.005}\n")
+    plant = arm_with_tdo(per_output)
+    with pytest.raises(toolchain.PlantError) as info:
+        toolchain.with_values(plant, tdo_alpha=0.4)
+    tdo_line = ARM.read_text().splitlines().index("  tdo:") + 1
+    assert (info.value.key, info.value.line) == ("design.tdo", tdo_line)
+    assert "one block per output" in info.value.message and "tdo_alpha=[0.4, 0.4]" in info.value.message
+    with pytest.raises(toolchain.PlantError, match="a list of 2 values") as info:
+        toolchain.with_values(plant, tdo_alpha=[0.4, 0.5, 0.6])
+    assert info.value.key == "design.tdo"
+    # a list sets each output's block: the plant the file with those numbers gives
+    changed = toolchain.with_values(plant, tdo_alpha=[0.4, 0.7], tdo_gains=[[-800, -160000], [-600, -90000]])
+    assert changed == arm_with_tdo("    - {gains: [-800, -160000], alpha: 0.4, delay: 0.005}\n"
+                                   "    - {gains: [-600, -90000], alpha: 0.7, delay: 0.005}\n")
+    # None removes the key from every output's block (then each block misses it)
+    with pytest.raises(toolchain.PlantError, match="alpha") as info:
+        toolchain.with_values(plant, tdo_alpha=None)
+    assert info.value.key.startswith("design.tdo")
+    # the arm's own file shares one block: one value sets it for both outputs
+    shared = toolchain.with_values(toolchain.load_plant(ARM), tdo_alpha=0.4)
+    assert shared == arm_with_tdo("    poles: [-400, -400]\n    alpha: 0.4\n    delay: 0.005\n")
+
+
 def test_a_plant_without_the_block_has_no_value_to_change():
     plant = toolchain.load_plant(PLANTS / "cart_pole.yaml")
     with pytest.raises(toolchain.PlantError, match="no design block") as info:
