@@ -1,4 +1,5 @@
-"""How long `iol-gen report` takes beyond the simulations it shows, on three plants.
+"""How long `iol-gen report` takes beyond the simulations it shows: the tuned paper plant, the pneumatic servo
+(three controllers) and the two-link arm (MIMO).
 
 One report per plant (toolchain.report, the analysis done once before), its wall and CPU time split by timing
 the stages the report calls: the generation (design, checks, code), the closed-loop simulations (one per
@@ -22,7 +23,7 @@ sys.path.insert(0, str(ROOT))
 import toolchain  # noqa: E402
 import toolchain.design_report as design_report  # noqa: E402
 
-PLANT_FILES = ("third_order_tuned.yaml", "pneumatic_servo.yaml", "maglev.yaml")
+PLANT_FILES = ("third_order_tuned.yaml", "pneumatic_servo.yaml", "two_link_arm.yaml")   # SISO, 3 controllers, MIMO
 STAGES = ("generate", "simulate", "cortex_m4f_size")   # functions of toolchain.design_report, timed by name
 TARGET_SECONDS = 3.0
 REPEATS = 3
