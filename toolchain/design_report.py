@@ -368,7 +368,6 @@ def plant_context(plant: PlantSpec) -> dict:
         rows += equation_rows(dotted(x), parts or [(False, mn(0), 1)])
     for name, output in zip(plant.outputs, h):
         rows += equation_rows(mi(name), output)
-    operating = ", ".join(f"{x} = {number_text(plant.operating_point[x])}" for x in plant.states)
     simulated = plant.simulation.plant if plant.simulation is not None else None
     true_rows = []
     if simulated is not None and simulated.f:
@@ -382,7 +381,6 @@ def plant_context(plant: PlantSpec) -> dict:
         "definitions": math_block(definitions, "shared subexpressions of the plant") if definitions else None,
         "parameters": [(inline_math(math_markup(p)), number_text(v)) for p, v in plant.parameters.items()],
         "operating_point": [(inline_math(math_markup(x)), number_text(plant.operating_point[x])) for x in plant.states],
-        "operating_text": operating,
         "simulated": None if simulated is None else {
             "equations": math_block(true_rows, "the simulated plant") if true_rows else None,
             "parameters": [(inline_math(math_markup(p)), number_text(v)) for p, v in simulated.parameters.items()],
@@ -551,7 +549,7 @@ def design_context(plant: PlantSpec, design: Design | MimoDesign) -> dict:
                             f"{pid.kp:g}, {pid.ki:g}, {pid.kd:g}; {pid.cutoff:g} rad/s", "design.pid"))
     constants = mimo_code_constants(plant, design) if mimo else code_constants(design)
     reference = [row for channel in channels for row in reference_rows(channel, mimo)]
-    return {"numbers": numbers, "mimo": mimo,
+    return {"numbers": numbers,
             "constants": [(name, meaning, number_text(value), key) for name, meaning, value, key in constants],
             "law": math_block(mimo_law_rows(design) if mimo else law_rows(design), "the discrete law"),
             "r": ", ".join(str(channel.relative_degree) for channel in channels),
