@@ -139,10 +139,13 @@ class DevTools:
             raise RuntimeError(f"{method}: {reply['error']}")
         return reply["result"]
 
-    def wait_event(self, method: str, session: str, seconds: float = PAGE_SECONDS) -> dict:
-        seen = next((e for e in self.events if e.get("method") == method and e.get("sessionId") == session), None)
-        return seen or self._wait(lambda m: m.get("method") == method and m.get("sessionId") == session,
-                                  seconds, method)
+    def wait_event(self, method: str, session: str, seconds: float = PAGE_SECONDS, **params) -> dict:
+        """The first event `method` of `session` whose params hold `params` (one already received, or the next)."""
+        def wanted(message: dict) -> bool:
+            given = message.get("params", {})
+            return (message.get("method") == method and message.get("sessionId") == session
+                    and all(given.get(key) == value for key, value in params.items()))
+        return next((e for e in self.events if wanted(e)), None) or self._wait(wanted, seconds, method)
 
     def _wait(self, wanted, seconds: float, what: str) -> dict:
         deadline = time.monotonic() + seconds
@@ -192,11 +195,14 @@ def render(browser: DevTools, page: Path) -> Rendered:
     try:
         for method in ("Network.enable", "Page.enable"):
             browser.call(method, session=session)
+        browser.call("Page.setLifecycleEventsEnabled", {"enabled": True}, session)
         browser.call("Emulation.setDeviceMetricsOverride", {"width": VIEWPORT[0], "height": VIEWPORT[1],
                                                             "deviceScaleFactor": 1, "mobile": False}, session)
         browser.events.clear()
-        browser.call("Page.navigate", {"url": page.as_uri()}, session)
-        browser.wait_event("Page.loadEventFired", session)
+        navigation = browser.call("Page.navigate", {"url": page.as_uri()}, session)
+        if navigation.get("errorText"):
+            raise RuntimeError(f"Chromium could not open {page}: {navigation['errorText']}")
+        browser.wait_event("Page.lifecycleEvent", session, name="load", loaderId=navigation["loaderId"])
         shot = browser.call("Page.captureScreenshot", {"format": "png"}, session)["data"]
         facts = browser.call("Runtime.evaluate", {"expression": PAGE_FACTS, "awaitPromise": True,
                                                   "returnByValue": True}, session)
