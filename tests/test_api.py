@@ -88,6 +88,14 @@ def test_the_examples_of_docs_api_md(monkeypatch):
     assert result.attempted >= 15 and result.failed == 0
 
 
+@needs_cc
+def test_the_examples_of_docs_mimo_md(monkeypatch):
+    """The MIMO guide's API example on the two-link arm: analyze, generate, simulate with the C, verify."""
+    monkeypatch.chdir(ROOT)
+    result = doctest.testfile(str(ROOT / "docs" / "mimo.md"), module_relative=False, optionflags=doctest.ELLIPSIS)
+    assert result.attempted >= 10 and result.failed == 0
+
+
 # ---------------------------------------------------------------- plants from mappings
 
 def test_plant_from_dict_is_the_plant_its_yaml_gives():
