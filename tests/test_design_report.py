@@ -204,6 +204,15 @@ def test_a_passing_design_has_no_failure_banner_and_the_same_page_twice(spring):
     assert toolchain.report(toolchain.plant_from_dict(EXAMPLE_PLANT)).html == spring.html   # deterministic
 
 
+def test_text_from_the_plant_file_is_escaped(tmp_path):
+    description = '<script>alert("x") & <img src="http://example.com/a.png"> <style>'          # shown as text
+    page = toolchain.report(toolchain.plant_from_dict({**EXAMPLE_PLANT, "description": description}, file=str(
+        tmp_path / "a <b>.yaml")), duration=0.2)
+    checked(page.html)
+    assert description in html.unescape(page.html) and description not in page.html
+    assert "a <b>.yaml" in html.unescape(page.html) and "a <b>.yaml" not in page.html
+
+
 def test_a_loop_that_diverges_is_reported_as_diverged():
     plant = toolchain.plant_from_dict(EXAMPLE_PLANT)
     page = toolchain.report(plant, tdc_b_hat=0.05, duration=1.0)     # b/b_hat = 10: far outside the stable range
