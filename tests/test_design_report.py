@@ -158,6 +158,9 @@ def test_a_failing_design_shows_its_failures_first(paper):
     for failure in failures:
         assert failure in html.unescape(page.html[banner:page.html.index('id="contents"')])
     assert "--force" in page.html                     # the command that reproduces the design says so
+    checks = page.html[page.html.index('<section id="checks">'):page.html.index('<section id="simulation">')]
+    verdicts = re.findall(r'<tr><td>(\d)\. [^<]*</td><td class="status-(\w+)">', checks)
+    assert verdicts == [("1", "passed"), ("2", "failed"), ("3", "failed"), ("4", "passed")]   # the nominal and plant loops
 
 
 def test_the_numbers_are_those_of_the_stages(paper):

@@ -22,7 +22,7 @@ _EXPORTS = {
     "CompilerError": "errors", "OutputError": "errors", "PlantError": "errors", "TemplateError": "errors",
     "Limits": "expr", "Generation": "pipeline", "plot_result": "simulate", "write_csv": "simulate",
     "PlantSpec": "spec", "SweepResult": "sweep", "PidOptions": "tune", "PidTuning": "tune", "TuneOptions": "tune", "Tuning": "tune",
-    "Verification": "verify",
+    "Verification": "verify", "Report": "design_report",
 }
 
 
@@ -75,6 +75,7 @@ __all__ = [
     "report",
     "plot_result", "write_csv",
     "PlantSpec", "Analysis", "Generation", "Simulation", "Verification", "Tuning", "PidTuning", "SweepResult",
+    "Report",
     "TuneOptions", "PidOptions",
     "Limits", "AnalysisLimits",
     "PlantError", "TemplateError", "OutputError", "CompilerError",

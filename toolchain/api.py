@@ -33,7 +33,7 @@ import difflib
 import tempfile
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Mapping, Sequence
 
 from .analysis import Analysis, AnalysisLimits
 from .analysis import analyze as _analyze
@@ -57,6 +57,9 @@ from .sweep import ParameterRange, SweepResult
 from .mimo.verify import MimoVerification
 from .verify import Verification, generated_controller
 from .verify import verify as _verify
+
+if TYPE_CHECKING:                       # design_report imports firmware, which imports this module
+    from .design_report import Report
 
 IMPLEMENTATIONS = ("reference", "c", "python")
 
@@ -319,7 +322,7 @@ def report(plant: PlantSpec, path: str | Path | None = None, *, sweep_runs: int 
            sweep_parameters: Mapping[str, tuple[float, float]] | Sequence[ParameterRange] = (), sweep_seed: int = 0,
            sweep_noise: float | None = None, workers: int | None = None, scheduler: str | None = None,
            analysis: Analysis | None = None, limits: AnalysisLimits = AnalysisLimits(), max_steps: int = MAX_STEPS,
-           **values: Any):
+           **values: Any) -> Report:
     """The design report (what `iol-gen report` writes): one self-contained HTML page, written atomically to
     `path` when given; returns the Report (`.html`, `.sections`, `.missing`, `.failures`).
 
