@@ -1,7 +1,8 @@
 """The design report as a person sees it: every plant's report rendered by headless Chromium, driven over the
 DevTools protocol (one browser for the module). A page passes when its screenshot is not blank, every equation
 is laid out as MathML (no raw markup in the text a reader sees), every figure has drawn, no anchor dangles and
-nothing outside the file was requested. The HTML is checked by the Nu HTML checker (vnu.jar, run by Java).
+nothing outside the file was requested; printed, the folded parts show and each section starts a page. The
+HTML is checked by the Nu HTML checker (vnu.jar, run by Java).
 The checker itself is tried on hand-written pages: a good one passes, each fault in a bad one is named."""
 from __future__ import annotations
 
@@ -10,12 +11,15 @@ import fcntl
 import io
 import json
 import os
+import re
 import select
 import shutil
 import subprocess
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterator
 
 import pytest
 from PIL import Image  # matplotlib, a dependency, brings Pillow
@@ -188,8 +192,10 @@ class Rendered:
     requests: tuple[str, ...]
 
 
-def render(browser: DevTools, page: Path) -> Rendered:
-    """Open page in a fresh tab of VIEWPORT, record its requests, take the screenshot, then measure."""
+@contextmanager
+def opened(browser: DevTools, page: Path, media: str = "screen") -> Iterator[str]:
+    """page loaded in a fresh tab of VIEWPORT with CSS media `media`; yields the tab's session, closes it after.
+    Its requests are recorded from before the navigation on (browser.events)."""
     target = browser.call("Target.createTarget", {"url": "about:blank"})["targetId"]
     session = browser.call("Target.attachToTarget", {"targetId": target, "flatten": True})["sessionId"]
     try:
@@ -198,21 +204,47 @@ def render(browser: DevTools, page: Path) -> Rendered:
         browser.call("Page.setLifecycleEventsEnabled", {"enabled": True}, session)
         browser.call("Emulation.setDeviceMetricsOverride", {"width": VIEWPORT[0], "height": VIEWPORT[1],
                                                             "deviceScaleFactor": 1, "mobile": False}, session)
+        browser.call("Emulation.setEmulatedMedia", {"media": media}, session)
         browser.events.clear()
         navigation = browser.call("Page.navigate", {"url": page.as_uri()}, session)
         if navigation.get("errorText"):
             raise RuntimeError(f"Chromium could not open {page}: {navigation['errorText']}")
         browser.wait_event("Page.lifecycleEvent", session, name="load", loaderId=navigation["loaderId"])
-        shot = browser.call("Page.captureScreenshot", {"format": "png"}, session)["data"]
-        facts = browser.call("Runtime.evaluate", {"expression": PAGE_FACTS, "awaitPromise": True,
-                                                  "returnByValue": True}, session)
-        if "exceptionDetails" in facts:
-            raise RuntimeError(f"page facts: {facts['exceptionDetails']}")
-        requests = tuple(e["params"]["request"]["url"] for e in browser.events
-                         if e.get("method") == "Network.requestWillBeSent" and e.get("sessionId") == session)
+        yield session
     finally:
         browser.call("Target.closeTarget", {"targetId": target})
-    return Rendered(base64.b64decode(shot), facts["result"]["value"], requests)
+
+
+def evaluate(browser: DevTools, session: str, expression: str):
+    """The value of a JavaScript expression in the page (a promise awaited)."""
+    reply = browser.call("Runtime.evaluate", {"expression": expression, "awaitPromise": True,
+                                              "returnByValue": True}, session)
+    if "exceptionDetails" in reply:
+        raise RuntimeError(f"in the page: {reply['exceptionDetails']}")
+    return reply["result"]["value"]
+
+
+def render(browser: DevTools, page: Path) -> Rendered:
+    """Open page on screen, take the screenshot, then measure; every URL the page requested."""
+    with opened(browser, page) as session:
+        shot = browser.call("Page.captureScreenshot", {"format": "png"}, session)["data"]
+        facts = evaluate(browser, session, PAGE_FACTS)
+        requests = tuple(e["params"]["request"]["url"] for e in browser.events
+                         if e.get("method") == "Network.requestWillBeSent" and e.get("sessionId") == session)
+    return Rendered(base64.b64decode(shot), facts, requests)
+
+
+# In print, what a closed <details> folds away must be shown (the print style unfolds it).
+FOLDED_IN_PRINT = """[...document.querySelectorAll('details')].flatMap(d => [...d.children])
+  .filter(c => c.localName !== 'summary' && !c.checkVisibility()).length"""
+
+
+def printed(browser: DevTools, page: Path) -> tuple[int, int]:
+    """(parts of <details> hidden in print, pages of the PDF that Chromium prints with the page's own size)."""
+    with opened(browser, page, media="print") as session:
+        folded = evaluate(browser, session, FOLDED_IN_PRINT)
+        pdf = base64.b64decode(browser.call("Page.printToPDF", {"preferCSSPageSize": True}, session)["data"])
+    return folded, len(re.findall(rb"/Type\s*/Page\b(?!s)", pdf))
 
 
 def blank_problems(screenshot: bytes) -> list[str]:
@@ -421,3 +453,13 @@ def test_the_validator_names_invalid_html(validated):
 def test_every_report_is_valid_html(validated):
     messages = [m for plant_file in PLANT_FILES for m in validated[f"{plant_file.stem}.html"]]
     assert messages == [], "\n".join(messages)
+
+
+@pytest.mark.parametrize("name", ["third_order_tuned", "two_link_arm"])
+def test_the_report_prints_with_its_folded_parts(browser, report_of, name):
+    page, report = report_of(PLANTS / f"{name}.yaml")
+    with opened(browser, page) as session:
+        assert evaluate(browser, session, FOLDED_IN_PRINT) > 0       # on screen the code is folded away
+    folded, pages = printed(browser, page)
+    assert folded == 0, f"{folded} folded parts not printed"
+    assert pages >= len(report.sections), f"{pages} PDF pages: each of {report.sections} starts one"
