@@ -110,8 +110,8 @@ class DevTools:
         self._replies, reply_write = os.pipe()
 
         def child_pipes():
-            # above 10 first, so that neither lands on 3 or 4 before both are placed
-            high = [fcntl.fcntl(fd, fcntl.F_DUPFD, 10) for fd in (command_read, reply_write)]
+            # above 10 first (closed at exec), so that neither lands on 3 or 4 before both are placed
+            high = [fcntl.fcntl(fd, fcntl.F_DUPFD_CLOEXEC, 10) for fd in (command_read, reply_write)]
             os.dup2(high[0], 3)
             os.dup2(high[1], 4)
 
