@@ -93,7 +93,7 @@ class Report:
         write_file(self.html, path)
 
 
-def make_report(plant: PlantSpec, analysis: Analysis, sweep: SweepRequest | None = None,
+def make_report(plant: PlantSpec, analysis: Analysis | MimoAnalysis, sweep: SweepRequest | None = None,
                 max_steps: int = MAX_STEPS, output: str | Path | None = None,
                 progress: Callable[[str], None] | None = None) -> Report:
     """The report of `plant` and its `analysis`, the sweep shown when asked for. `output`: where the page goes
@@ -102,7 +102,7 @@ def make_report(plant: PlantSpec, analysis: Analysis, sweep: SweepRequest | None
     missing: list[str] = []
     context: dict = {"plant": plant_context(plant), "analysis": analysis_context(analysis)}
     generation = _generation(plant, analysis, missing)
-    runs: list[SimulationResult] = []
+    runs: list[SimulationResult | MimoSimulationResult] = []
     swept = None
     if generation is not None:
         design = generation.design
@@ -560,9 +560,10 @@ def _delay_text(samples: int, sample_time: float, name: str) -> str:
     return f"{samples * sample_time:g} s = {name} = {samples} sample{'s' if samples > 1 else ''}"
 
 
-def _zhat(i: int | str, k: str = "k") -> str:
-    return msub('<mover accent="true"><mi>z</mi><mo>^</mo></mover>', mrow(mn(i) if isinstance(i, int) else mi(i),
-                                                                             mo(","), mi(k)))
+def _zhat(i: int, later: bool = False) -> str:
+    """zhat_i,k (zhat_i,k+1 when `later`)."""
+    sample = mrow(mi("k"), mo("+"), mn(1)) if later else mi("k")
+    return msub('<mover accent="true"><mi>z</mi><mo>^</mo></mover>', mrow(mn(i), mo(","), sample))
 
 
 def _signal(name: str, index: str) -> str:
@@ -592,10 +593,10 @@ def law_rows(design: Design) -> list[str]:
                                               (False, mrow(msub(mi("K"), mn(r)), mo("⁢"), e), 4)], "(29)")
     ts = msub(mi("T"), mi("s"))
     for i in range(1, r):
-        rows += equation_rows(_zhat(i, "k+1"), [(False, _zhat(i), 4), (False, mrow(ts, mo("⁢"), mo("("), _zhat(i + 1),
+        rows += equation_rows(_zhat(i, later=True), [(False, _zhat(i), 4), (False, mrow(ts, mo("⁢"), mo("("), _zhat(i + 1),
                                                                               mo("+"), msub(mi("K"), mn(i)),
                                                                               mo("⁢"), e, mo(")")), 20)], "(29)")
-    rows += equation_rows(_zhat(r, "k+1"), [(False, _zhat(r), 4), (False, mrow(ts, mo("⁢"), _signal("w", "k")), 6)],
+    rows += equation_rows(_zhat(r, later=True), [(False, _zhat(r), 4), (False, mrow(ts, mo("⁢"), _signal("w", "k")), 6)],
                           "(29)")
     return rows
 
