@@ -128,3 +128,14 @@ def test_progress_goes_to_stderr_and_json_stays_clean(capsys, monkeypatch):
 def test_pid_needs_its_gains(capsys):
     assert main(["simulate", PAPER, "--controller", "pid"]) == 2
     assert "design.pid" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("plant", ["third_order", "two_link_arm"])
+def test_a_plant_without_a_simulation_block_is_a_located_error(plant, tmp_path, capsys):
+    """simulate of a file without the block: one line at `simulation`, exit 2 (it was an AttributeError, exit 3)."""
+    path = tmp_path / f"{plant}.yaml"
+    path.write_text((PLANTS / f"{plant}.yaml").read_text().split("\nsimulation:")[0] + "\n")
+    assert main(["simulate", str(path)]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == "" and captured.err == (f"iol-gen: error: {path}:1: simulation: simulating needs the "
+                                                   f"simulation block (duration, ...)\n")

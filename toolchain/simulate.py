@@ -344,8 +344,11 @@ def at_limit(u: np.ndarray, limits: Sequence[tuple[float, float]]) -> np.ndarray
 def sample_count(plant: PlantSpec, sample_time: float, max_steps: int = MAX_STEPS) -> int:
     """The samples of simulation.duration, N = round(duration / Ts), checked against the bound on the
     run's work: N x simulation.substeps RK4 steps (N CVODES calls) at most `max_steps`. The trajectory
-    is kept, so the bound also bounds the memory (about N x (n + r + 7) numbers)."""
+    is kept, so the bound also bounds the memory (about N x (n + r + 7) numbers). A PlantError at
+    `simulation` where the file has no simulation block."""
     simulation = plant.simulation
+    if simulation is None:
+        raise plant.error("simulation", "simulating needs the simulation block (duration, ...)")
     ratio = simulation.duration / sample_time                       # inf when Ts is tiny: int() only below the bound
     samples = int(round(ratio)) if ratio <= max_steps + 1 else None
     substeps = simulation.substeps if simulation.integrator == "rk4" else 1
@@ -380,8 +383,6 @@ def simulate(plant: PlantSpec, design: Design, controller: str = "tdo", noise_am
     if controller not in CONTROLLERS:
         raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}, got {controller!r}")
     simulation = plant.simulation
-    if simulation is None:
-        raise plant.error("simulation", "simulating needs the simulation block (duration, ...)")
     samples = sample_count(plant, design.sample_time, max_steps)
     law = _External(step, start) if step is not None else _controller(plant, design, controller)
     compiled = step is None and fits(plant, controller, simulation.integrator)    # the run in one compiled call

@@ -207,8 +207,6 @@ def simulate_mimo(plant: PlantSpec, design: MimoDesign, controller: str = "tdo",
     if controller not in CONTROLLERS:
         raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}, got {controller!r}")
     simulation = plant.simulation
-    if simulation is None:
-        raise plant.error("simulation", "simulating needs the simulation block (duration, ...)")
     samples = sample_count(plant, design.sample_time, max_steps)
     m = design.num_outputs
     law = _MimoExternal(step, start) if step is not None else _mimo_controller(plant, design, controller)
