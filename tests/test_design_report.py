@@ -18,6 +18,7 @@ from toolchain.api import EXAMPLE_PLANT
 from toolchain.cli import main
 from toolchain.design_report import (ANALYSIS_NAMES, MAX_DEFINITIONS, WRAP_CHARS, equation_rows, math_markup,
                                      readable_expressions, terms, unused_name)
+from toolchain.analysis import READABLE_TREE_SIZE
 from toolchain.dag import Graph
 
 from conftest import PLANTS
@@ -277,6 +278,21 @@ def test_shared_subexpressions_stand_for_the_expressions():
             mine = [float(e.evalf(subs=known)) for e in shown.expressions]
             assert mine == pytest.approx(list(values), rel=1e-12)
     assert MAX_DEFINITIONS >= 14
+
+
+def test_a_plant_whose_derivatives_are_too_large_to_write_out_gets_them_shared():
+    """A chain x_i' = x_(i+1) + sin(x_i) x_(i+1)^2: a(x) is a tree of some 900,000 nodes, printed from the DAG."""
+    n = 7
+    plant = toolchain.plant_from_dict({
+        "name": "chain", "states": [f"x{i}" for i in range(1, n + 1)], "inputs": ["u"], "outputs": ["y"],
+        "f": [f"x{i + 1} + sin(x{i})*x{i + 1}**2" for i in range(1, n)] + ["-x1"], "g": [0] * (n - 1) + [1],
+        "h": ["x1"]})
+    analysis = toolchain.analyze(plant)
+    assert analysis.graph.tree_size(analysis.a) > 100 * READABLE_TREE_SIZE
+    page = toolchain.report(plant, analysis=analysis)
+    checked(page.html)
+    definitions = re.findall(r"<mtr><mtd><msub><mi>&#964;</mi><mi>(\d+)</mi></msub></mtd><mtd><mo>=</mo>", page.html)
+    assert 0 < len(definitions) <= MAX_DEFINITIONS and definitions == [str(k) for k in range(1, len(definitions) + 1)]
 
 
 def test_command_line(tmp_path, capsys):
