@@ -343,6 +343,16 @@ def test_a_mimo_report_has_every_section_and_the_vector_numbers(arm):
     assert page.failures == generation.checks.failures
 
 
+def test_a_failing_mimo_design_names_the_checks_it_fails(arm):
+    plant, analysis, _ = arm
+    page = toolchain.report(plant, analysis=analysis, tdc_b_hat=[[0.5, 0.0], [0.0, 0.5]], duration=0.5)
+    checked(page.html)
+    assert page.failures and page.html.index('id="failures"') < page.html.index('id="contents"')
+    checks = page.html[page.html.index('<section id="checks">'):page.html.index('<section id="simulation">')]
+    verdicts = re.findall(r'<tr><td>(\d)\. [^<]*</td><td class="status-(\w+)">', checks)
+    assert verdicts == [("1", "passed"), ("2", "failed"), ("3", "failed"), ("4", "passed")]
+
+
 def test_shared_subexpressions_take_no_name_of_the_plant(arm):
     plant, _, page = arm
     assert {"tau1", "tau2"} <= {str(u) for u in plant.inputs}
