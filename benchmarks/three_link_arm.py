@@ -8,9 +8,9 @@ centre of mass of link i at p_i = sum_{a<i} l_a e^{j theta_a} + lc_i e^{j theta_
 numbers), M(q) = sum_i m_i Re(conj(dp_i/dq)^T dp_i/dq) + I_i (the rotation of link i is dtheta_i), the
 Coriolis and centrifugal terms from M's Christoffel symbols, G = dV/dq with V = g0 sum_i m_i Im(p_i),
 and q'' = M^-1 (tau - C q' - G - F q') written with M^-1 = adj(M) / det(M), so that the g columns are
-the columns of M(q)^-1 (the decoupling matrix; r = (2, 2, 2)). The same construction with two links is
-checked against plants/two_link_arm.yaml (Spong, Hutchinson and Vidyasagar's arm) at random states
-before anything is timed.
+the columns of M(q)^-1 (the decoupling matrix; r = (2, 2, 2)). Before anything is timed, the same
+construction with two links is checked against plants/two_link_arm.yaml (Spong, Hutchinson and
+Vidyasagar's arm) at random states, and the three-link arm's f and g against its energy balance.
 
 Timed per arm, in a new Python process: reading the plant file (parsing and validating the
 expressions), toolchain.analyze, and the report (to_json and the whiteboard text, what `iol-gen analyze`
@@ -44,8 +44,9 @@ PARAMETERS = {"m1": 1.5, "l1": 0.35, "lc1": 0.175, "I1": 0.0153125,
               "g0": 9.81, "b1": 0.08, "b2": 0.05, "b3": 0.03}
 
 
-def arm_equations(links: int) -> tuple[list[sp.Symbol], list[sp.Expr], list[list[sp.Expr]], sp.Matrix]:
-    """States (q, dq), f, the g columns (one list per torque) and M(q) of a planar arm of `links` links."""
+def arm_equations(links: int) -> tuple[list[sp.Symbol], list[sp.Expr], list[list[sp.Expr]], sp.Matrix, sp.Expr]:
+    """States (q, dq), f, the g columns (one list per torque), M(q) and the potential energy V(q) of a planar
+    arm of `links` links."""
     q = sp.symbols(f"q1:{links + 1}")
     dq = sp.symbols(f"dq1:{links + 1}")
     m, lc, inertia, b = (sp.symbols(f"{name}1:{links + 1}") for name in ("m", "lc", "I", "b"))
@@ -80,12 +81,12 @@ def arm_equations(links: int) -> tuple[list[sp.Symbol], list[sp.Expr], list[list
     det = sum(mass[0, j] * adjugate[j, 0] for j in range(links))       # Laplace along the first row
     f = [*dq, *(sum(-adjugate[i, j] * bias[j] for j in range(links)) / det for i in range(links))]
     columns = [[sp.Integer(0)] * links + [adjugate[i, j] / det for i in range(links)] for j in range(links)]
-    return [*q, *dq], f, columns, mass
+    return [*q, *dq], f, columns, mass, potential
 
 
 def arm_plant(links: int) -> dict:
     """The plant mapping of the arm (plant_from_dict reads it as it reads a file)."""
-    states, f, columns, _ = arm_equations(links)
+    states, f, columns, _, _ = arm_equations(links)
     names = {str(s) for expr in (*f, *(e for c in columns for e in c)) for s in expr.free_symbols}
     torques = [f"tau{i}" for i in range(1, links + 1)]
     return {"name": f"arm{links}", "states": [str(s) for s in states], "inputs": torques,
@@ -111,6 +112,27 @@ def check_against_the_two_link_file(points: int = 20, seed: int = 7) -> float:
         for a, b in pairs:
             va, vb = (float(e.subs({s: values[str(s)] for s in e.free_symbols})) for e in (a, b))
             worst = max(worst, abs(va - vb) / max(1.0, abs(vb)))
+    return worst
+
+
+def energy_residual(links: int = 3, points: int = 20, seed: int = 1) -> float:
+    """The largest relative residual of the energy balance dE/dt = dq . tau - sum_i b_i dq_i^2 along f + g tau
+    (E = dq^T M dq / 2 + V) at random states, torques and parameters: f and g are the Lagrangian's."""
+    states, f, columns, mass, potential = arm_equations(links)
+    q, dq = states[:links], states[links:]
+    tau, b = sp.symbols(f"tau1:{links + 1}"), sp.symbols(f"b1:{links + 1}")
+    energy = (sp.Matrix(dq).T * mass * sp.Matrix(dq))[0] / 2 + potential
+    acceleration = [f[links + i] + sum(columns[j][links + i] * tau[j] for j in range(links)) for i in range(links)]
+    rate = sum(sp.diff(energy, q[i]) * dq[i] + sp.diff(energy, dq[i]) * acceleration[i] for i in range(links))
+    supplied = sum(dq[i] * tau[i] - b[i] * dq[i] ** 2 for i in range(links))
+    symbols = sorted((rate - supplied).free_symbols, key=str)
+    residual, scale = sp.lambdify(symbols, rate - supplied), sp.lambdify(symbols, supplied)
+    rng = np.random.default_rng(seed)
+    worst = 0.0
+    for _ in range(points):
+        values = [PARAMETERS[str(s)] * rng.uniform(0.5, 1.5) if str(s) in PARAMETERS else rng.uniform(-3, 3)
+                  for s in symbols]
+        worst = max(worst, abs(residual(*values)) / max(1.0, abs(scale(*values))))
     return worst
 
 
@@ -166,6 +188,9 @@ def three_link_section() -> list[str]:
     difference = check_against_the_two_link_file()
     if difference > 1e-9:
         raise RuntimeError(f"the derived two-link arm differs from {TWO_LINK_FILE.name} by {difference:.3g}")
+    balance = energy_residual()
+    if balance > 1e-9:
+        raise RuntimeError(f"the three-link arm's energy balance is off by {balance:.3g}")
     three = arm_plant(3)
     size = sum(len(e) for e in three["f"]) + sum(len(e) for c in three["g"].values() for e in c)
     load_before = load_average()
@@ -183,7 +208,8 @@ def three_link_section() -> list[str]:
             f"M^-1 = adj(M) / det(M) written out (a {file_size / 1000:.0f} kB plant file, {size / 1000:.1f} k "
             "characters of f and g); links 1 and 2 as in plants/two_link_arm.yaml, link 3 a 0.20 m, 0.5 kg bar, "
             "b3 = 0.03 N m s/rad. The same derivation with two links equals plants/two_link_arm.yaml to "
-            f"{difference:.1e} (relative, 20 random states and parameters). Per plant, in a new Python process: "
+            f"{difference:.1e} (relative, 20 random states and parameters); the three-link arm's energy balance "
+            f"dE/dt = dq . tau - sum b_i dq_i^2 holds to {balance:.1e}. Per plant, in a new Python process: "
             "reading the file (load_plant), toolchain.analyze, and the report (to_json and the whiteboard text); "
             f"cold: the process's first run (SymPy's cache empty), warm: the best of the next {REPEATS - 1}. "
             f"CPU = time.process_time. `iol-gen analyze FILE`: the command's wall time, imports included, best of "
