@@ -15,6 +15,7 @@ from .loop import plant_linearization
 from .lower import lower, operation_counts, state_bytes
 from .mimo.analysis import MimoAnalysis
 from .mimo.design import MimoDesign, MimoDesignChecks, make_mimo_design, mimo_checks_json
+from .mimo.simulate import steady_inputs
 from .output import write_folder
 from .reference import output_function
 from .render import render
@@ -75,7 +76,6 @@ def operating_start(plant: PlantSpec) -> dict:
     h_i(x0) and a list of inputs (the least-squares steady state of toolchain.mimo.simulate, or None)."""
     x0 = np.array(plant.x0, dtype=float)
     if plant.is_mimo:
-        from .mimo.simulate import steady_inputs        # mimo.simulate builds on simulate, as this module does
         outputs = np.array(output_function(plant)(x0), dtype=float).ravel()
         inputs = steady_inputs(plant, x0)
         return {"output": [json_number(float(y)) for y in outputs],

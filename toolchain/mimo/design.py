@@ -22,6 +22,7 @@ from ..design import (Design, DesignChecks, Margin, NOT_COVERED, PlantLinearizat
                       zoh_integrator_chain)
 from ..region import GIVEN, check_region, held_dependence, region_text
 from ..spec import MAX_B_HAT_CONDITION, PlantSpec
+from .loop import mimo_ideal_run, mimo_plant_linearization
 
 BATCH = 2048                   # loop matrices per batched eigenvalue solve
 
@@ -137,7 +138,6 @@ def make_mimo_design(plant: PlantSpec, analysis, force: bool = False,
                                 decoupling_norm_max=math.nan, zero_dynamics="none", failures=("not checked yet",)))
     check_representable(plant, mimo_code_constants(plant, unchecked), unchecked.precision)
     if linearize is None:
-        from .loop import mimo_plant_linearization     # loop.py reads MimoDesign: imported here
         linearize = lambda design: mimo_plant_linearization(plant, design)
     classification = analysis.zero_dynamics.classification if analysis.zero_dynamics else "none"
     design = replace(unchecked, checks=check_mimo_design(plant, unchecked, analysis.b_function(), classification,
@@ -341,7 +341,7 @@ def check_mimo_design(plant: PlantSpec, design: MimoDesign, b_function: BMatrixF
     3. The plant loop: the same law around the plant's own linearization at each point of `linearization`.
     4. The zero dynamics must not be non-minimum-phase.
     """
-    region = check_region(plant, design, _mimo_run)
+    region = check_region(plant, design, mimo_ideal_run)
     points = region.sample()
     m = design.num_outputs
     with np.errstate(all="ignore"):
@@ -426,11 +426,6 @@ def _determinants(b_values: np.ndarray) -> np.ndarray:
 
 def _state_text(state: Mapping[str, float]) -> str:
     return ", ".join(f"{x} = {v:.4g}" for x, v in state.items())
-
-
-def _mimo_run(plant: PlantSpec, design: MimoDesign) -> np.ndarray | str:
-    from .loop import mimo_ideal_run      # loop.py reads MimoDesign: imported here
-    return mimo_ideal_run(plant, design)
 
 
 def _plant_loop_check(design: MimoDesign, point: PlantPoint) -> PlantLoopCheck:

@@ -16,6 +16,7 @@ from ..errors import PlantError
 from ..loop import EQUILIBRIUM_TOLERANCE, newton_root, same_point
 from ..reference import discretize_zoh, output_function, plant_function
 from ..region import RUN_NODES, rk4_function, run_steps
+from ..simulate import command, initial_state
 from ..spec import PlantSpec, channel_simulation
 
 if TYPE_CHECKING:
@@ -93,7 +94,6 @@ def mimo_plant_linearization(plant: PlantSpec, design: MimoDesign) -> PlantLinea
     steps = [channel_simulation(simulation, i).reference_value for i in range(m)]
     targets = np.array([c.reference_gain / -c.reference_coefficients[0] * step
                         for c, step in zip(design.channels, steps)])
-    from ..simulate import initial_state        # simulate reaches the MIMO stages: imported here
     found = mimo_steady_state(plant, targets, initial_state(plant), u0)
     if found is None:
         notes.append(f"no steady state of the command (y = ({', '.join(f'{t:.6g}' for t in targets)})) was found: "
@@ -109,7 +109,6 @@ def mimo_ideal_run(plant: PlantSpec, design: MimoDesign) -> np.ndarray | str:
     """The states of the ideal run (one row per step, the initial state first), or why there is none: the design
     model under u = b(x)^-1 (v - a(x)), v_i = sum_j a_mi,j y_i^(j-1) + b_mi r_i, so that every output obeys its
     reference model; the simulation block's command per output, RK4 as toolchain.region.ideal_run."""
-    from ..simulate import command, initial_state        # simulate reaches the MIMO stages: imported here
     simulation = plant.simulation
     if simulation is None:
         return "no simulation block, so no command to run"

@@ -14,6 +14,7 @@ a MIMO run is the per-sample loop (CVODES or RK4 as simulation.integrator says).
 """
 from __future__ import annotations
 
+import io
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +24,7 @@ import casadi as ca
 import numpy as np
 
 from ..design import json_number
+from ..output import write_file
 from ..reference import output_function, plant_function, reference_model_response
 from ..simulate import (CONTROLLERS, DIVERGENCE_FACTOR, MAX_STEPS, FilteredDerivatives, _clip, _Controller, _Pid,
                         _quantizer, _sampler, at_limit, command, initial_state, measurement_noise, sample_count,
@@ -298,12 +300,8 @@ def write_mimo_csv(result: MimoSimulationResult, path: str | Path) -> None:
 
 def plot_mimo_result(results: MimoSimulationResult | Sequence[MimoSimulationResult], path: str | Path) -> None:
     """PNG with one row per output (y_i against y_m,i and r_i) and one per input (u_j). Written atomically."""
-    import io
-
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.backends.backend_agg import FigureCanvasAgg     # matplotlib is slow to import: only to plot
     from matplotlib.figure import Figure
-
-    from ..output import write_file
 
     runs = [results] if isinstance(results, MimoSimulationResult) else list(results)
     first = runs[0]
