@@ -517,14 +517,7 @@ def verification_json(verification: Verification) -> dict:
     non-finite numbers (code that could not run) as null."""
     v = verification
     out = {
-        "passed": v.passed,
-        "max_abs_u_error_c": json_number(v.max_abs_u_error_c),
-        "max_abs_u_error_python": json_number(v.max_abs_u_error_python),
-        "samples": v.samples,
-        "name": v.name,
-        "generated": v.generated,
-        "precision": v.precision,
-        "max_abs_u": json_number(v.max_abs_u),
+        **head_json(v),
         "tolerance_c": json_number(v.tolerance_c),
         "tolerance_python": json_number(v.tolerance_python),
         "diverged": v.diverged,
@@ -535,11 +528,21 @@ def verification_json(verification: Verification) -> dict:
         "warnings": list(v.warnings),
     }
     if v.float_bound is not None:
-        out["float_model"] = {"sigma": v.float_bound.sigma, "confidence": CONFIDENCE,
-                              "share_of_input_range": v.float_noise_share,
-                              "roundings_per_value": v.float_bound.roundings,
-                              "magnitudes": v.float_bound.magnitudes, "noise_gains": v.float_bound.noise_gains}
+        out["float_model"] = float_model_json(v.float_bound, v.float_noise_share)
     return out
+
+
+def head_json(v) -> dict:
+    """The keys a verification's JSON (one input or MIMO: the largest over the inputs) opens with."""
+    return {"passed": v.passed, "max_abs_u_error_c": json_number(v.max_abs_u_error_c),
+            "max_abs_u_error_python": json_number(v.max_abs_u_error_python), "samples": v.samples, "name": v.name,
+            "generated": v.generated, "precision": v.precision, "max_abs_u": json_number(v.max_abs_u)}
+
+
+def float_model_json(bound: FloatBound, share: float | None) -> dict:
+    """The float rounding model behind a float C's tolerance."""
+    return {"sigma": bound.sigma, "confidence": CONFIDENCE, "share_of_input_range": share,
+            "roundings_per_value": bound.roundings, "magnitudes": bound.magnitudes, "noise_gains": bound.noise_gains}
 
 
 def verification_text(verification: Verification) -> str:
@@ -551,12 +554,7 @@ def verification_text(verification: Verification) -> str:
     source = "freshly generated code" if v.generated == "fresh" else f"the code in {v.generated}/"
     c_rule = (f"float rounding model, {CONFIDENCE:g} sigma" if v.float_bound is not None
               else f"{DOUBLE_RELATIVE_TOLERANCE:g} max|u|")
-
-    def line(label: str, error: float, tolerance: float, rule: str) -> str:
-        verdict = "ok" if error <= tolerance else "FAILED"
-        shown = f"{error:.3g}" if math.isfinite(error) else "not run"
-        return f"  {label:<7} max |u - u_ref| = {shown:<9}  tolerance {tolerance:.3g} ({rule})  {verdict}"
-
+    line = comparison_line
     lines = [f"verify {v.name} ({v.plant_file}): {source}, C in {v.precision}, against the CasADi reference law",
              f"  closed loop through the reference law: {v.samples} samples"
              + (" (the loop diverged; compared up to there)" if v.diverged else "")
@@ -565,7 +563,19 @@ def verification_text(verification: Verification) -> str:
              line("Python:", v.max_abs_u_error_python, v.tolerance_python, f"{DOUBLE_RELATIVE_TOLERANCE:g} max|u|")]
     lines.insert(2, f"  every implementation started at rest at y0 = {v.start_output:.6g} with u0 = {v.start_input:.6g}"
                     + (f" ({v.start_note})" if v.start_note else ""))
-    lines += [f"  warning: {warning}" for warning in v.warnings]
+    return "\n".join(lines + closing_lines(v)) + "\n"
+
+
+def comparison_line(label: str, error: float, tolerance: float, rule: str, indent: str = "  ") -> str:
+    """One implementation's largest error against its tolerance, and the verdict."""
+    verdict = "ok" if error <= tolerance else "FAILED"
+    shown = f"{error:.3g}" if math.isfinite(error) else "not run"
+    return f"{indent}{label:<7} max |u - u_ref| = {shown:<9}  tolerance {tolerance:.3g} ({rule})  {verdict}"
+
+
+def closing_lines(v) -> list[str]:
+    """The end of a verification's text (one input or MIMO): warnings, errors, failed checks, PASSED or FAILED."""
+    lines = [f"  warning: {warning}" for warning in v.warnings]
     lines += [f"  error: {error}" for error in v.errors]
     if not v.checks_passed:
         lines.append("  note: the design fails its checks (verified anyway):")
@@ -574,4 +584,4 @@ def verification_text(verification: Verification) -> str:
         lines.append(f"  (if {v.plant_file} changed since {v.generated}/ was generated, regenerate it: "
                      f"iol-gen generate {v.plant_file} -o {v.generated} --force)")
     lines.append("PASSED" if v.passed else "FAILED")
-    return "\n".join(lines) + "\n"
+    return lines

@@ -29,7 +29,8 @@ from ..simulate import MAX_STEPS
 from ..spec import PlantSpec
 from ..verify import (CONFIDENCE, DOUBLE_RELATIVE_TOLERANCE, FLOAT_NOISE_REFUSED, FLOAT_NOISE_WARNING,
                       FLOAT_UNIT_ROUNDOFF, CompiledController, FloatBound, GeneratedCodeError, check_verifiable,
-                      compile_controller, delayed, load_python_controller, noise_gains, probed_compiler, write_fresh)
+                      closing_lines, comparison_line, compile_controller, delayed, float_model_json, head_json,
+                      load_python_controller, noise_gains, probed_compiler, write_fresh)
 from .design import MimoDesign, make_mimo_design
 from .reference import mimo_law_layout, mimo_reference_law
 from .simulate import MimoSimulationResult, simulate_mimo
@@ -308,21 +309,10 @@ def mimo_verification_json(verification: MimoVerification) -> dict:
                  "tolerance_c": json_number(channel.tolerance_c),
                  "tolerance_python": json_number(channel.tolerance_python)}
         if channel.float_bound is not None:
-            bound = channel.float_bound
-            entry["float_model"] = {"sigma": bound.sigma, "confidence": CONFIDENCE,
-                                    "share_of_input_range": channel.float_noise_share,
-                                    "roundings_per_value": bound.roundings, "magnitudes": bound.magnitudes,
-                                    "noise_gains": bound.noise_gains}
+            entry["float_model"] = float_model_json(channel.float_bound, channel.float_noise_share)
         channels.append(entry)
     return {
-        "passed": v.passed,
-        "max_abs_u_error_c": json_number(v.max_abs_u_error_c),
-        "max_abs_u_error_python": json_number(v.max_abs_u_error_python),
-        "samples": v.samples,
-        "name": v.name,
-        "generated": v.generated,
-        "precision": v.precision,
-        "max_abs_u": json_number(v.max_abs_u),
+        **head_json(v),
         "diverged": v.diverged,
         "checks_passed": v.checks_passed,
         "errors": list(v.errors),
@@ -348,19 +338,7 @@ def mimo_verification_text(verification: MimoVerification) -> str:
              + (f" ({v.start_note})" if v.start_note else "")]
     for channel in v.channels:
         lines.append(f"  {channel.input}: largest |u_ref| = {channel.max_abs_u:.4g}")
-        for label, error, tolerance, rule in (("C:", channel.max_abs_u_error_c, channel.tolerance_c, c_rule),
-                                              ("Python:", channel.max_abs_u_error_python, channel.tolerance_python,
-                                               double_rule)):
-            shown = f"{error:.3g}" if math.isfinite(error) else "not run"
-            lines.append(f"    {label:<7} max |u - u_ref| = {shown:<9}  tolerance {tolerance:.3g} ({rule})  "
-                         + ("ok" if error <= tolerance else "FAILED"))
-    lines += [f"  warning: {warning}" for warning in v.warnings]
-    lines += [f"  error: {error}" for error in v.errors]
-    if not v.checks_passed:
-        lines.append("  note: the design fails its checks (verified anyway):")
-        lines += [f"    - {failure}" for failure in v.check_failures]
-    if not v.passed and v.generated != "fresh":
-        lines.append(f"  (if {v.plant_file} changed since {v.generated}/ was generated, regenerate it: "
-                     f"iol-gen generate {v.plant_file} -o {v.generated} --force)")
-    lines.append("PASSED" if v.passed else "FAILED")
-    return "\n".join(lines) + "\n"
+        lines += [comparison_line("C:", channel.max_abs_u_error_c, channel.tolerance_c, c_rule, "    "),
+                  comparison_line("Python:", channel.max_abs_u_error_python, channel.tolerance_python, double_rule,
+                                  "    ")]
+    return "\n".join(lines + closing_lines(v)) + "\n"
