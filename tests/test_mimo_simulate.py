@@ -8,15 +8,16 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import importlib.util
 import math
 
 import numpy as np
 import pytest
 
-from conftest import paper_design
+from conftest import PLANTS, ROOT, paper_design
 from toolchain.analysis import analyze
 from toolchain.errors import PlantError
-from toolchain.mimo.design import Channel, MimoDesign, MimoDesignChecks
+from toolchain.mimo.design import Channel, MimoDesign, MimoDesignChecks, make_mimo_design
 from toolchain.mimo.reference import mimo_law_initial_state, mimo_law_layout, mimo_reference_law
 from toolchain.mimo.simulate import (mimo_result_json, plot_mimo_result, simulate_mimo, steady_inputs,
                                      write_mimo_csv)
@@ -112,6 +113,29 @@ def test_law_matches_a_plain_python_transcription(limits):
         if limits:
             clipped += [u_j in pair for u_j, pair in zip(u, limits)]
     assert limits is None or np.all((clipped > 200) & (clipped < 1000))
+
+
+def test_a_sample_whose_unclipped_input_overflows_is_dropped_as_the_generated_code_drops_it():
+    """The arm: r_1 = 1e308 overflows b_m1 r_1 and so u before its clipping: the reference drops the sample (state
+    kept, the last applied u returned) as the checked-in generated Python does; it used to return u at its limits."""
+    plant = load_plant(PLANTS / "two_link_arm.yaml")
+    design = make_mimo_design(plant, analyze(plant))
+    law = mimo_reference_law(design)
+    spec = importlib.util.spec_from_file_location("arm", ROOT / "generated" / "two_link_arm" / "two_link_arm.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    python = module.Controller()
+    y0, u0 = [0.0, math.pi / 2], [6.0, 0.0]
+    state = mimo_law_initial_state(design, y0, u0)
+    python.reset(y0, u0)
+    for r in ([0.1, math.pi / 2], [1e308, math.pi / 2], [0.1, math.pi / 2]):
+        before = state
+        u, state = law(state, y0, r)
+        u, state = u.full().ravel(), state.full().ravel()
+        np.testing.assert_allclose(u, python.step(y0, r), rtol=1e-12, atol=1e-12)
+        if r[0] == 1e308:
+            np.testing.assert_array_equal(state, before)
+            np.testing.assert_array_equal(u, before[mimo_law_layout(design).last_input])
 
 
 def test_law_of_one_output_is_the_single_input_law_bit_for_bit():

@@ -273,6 +273,21 @@ def test_reference_law_state_is_unchanged_by_a_non_finite_sample():
     assert float(u) == before[law_state_layout(design).last_input]
 
 
+
+def test_a_sample_whose_unclipped_input_overflows_is_dropped():
+    """r = 1e308 makes b_m r = 4e308 = inf: the unclipped u is not finite, so the sample is dropped (state kept, the
+    last applied u returned), as the generated code's guard does; clipping must not turn the overflow into an
+    input at its limit."""
+    design = paper_design(input_limits=(-3.0, 3.0))
+    law = reference_law(design)
+    state = np.zeros(law_state_layout(design).size)
+    for y in (0.1, 0.2, 0.3):
+        _, state = law(state, y, 1.0)
+    before = np.array(state).ravel()
+    u, after = law(before, 0.3, 1e308)
+    np.testing.assert_array_equal(np.array(after).ravel(), before)
+    assert float(u) == before[law_state_layout(design).last_input]
+
 # ---------------------------------------------------------------- the reference model
 
 @pytest.mark.parametrize("sample_time", [0.001, 0.5])

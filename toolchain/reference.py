@@ -297,7 +297,8 @@ def reference_law(design: Design) -> ca.Function:
 
     e = zhat[0] - y
     model = sum(a * z for a, z in zip(design.reference_coefficients, zhat)) + design.reference_gain * r
-    u = u_past[d - 1] + (1.0 / b_hat) * (-w_past[d - 1] + model)
+    unclipped = u_past[d - 1] + (1.0 / b_hat) * (-w_past[d - 1] + model)
+    u = unclipped
     if design.input_limits is not None:
         low, high = design.input_limits
         u = ca.fmin(ca.fmax(u, low), high)
@@ -307,9 +308,10 @@ def reference_law(design: Design) -> ca.Function:
     older = range(layout.history - 1)         # (CasADi's [:-1] of a 1-vector is not empty)
     shifted = ca.vertcat(*zhat_next, u, *[u_past[j] for j in older], w, *[w_past[j] for j in older], u)
 
-    # a sample is dropped when y or r, or any new value, is not finite (as the generated code does)
+    # a sample is dropped when y or r, or any new value (u before its clipping too), is not finite (as the
+    # generated code does)
     finite = ca.logic_and(ca.fabs(y) < ca.inf, ca.fabs(r) < ca.inf)
-    for value in (u, w, *zhat_next):
+    for value in (unclipped, w, *zhat_next):
         finite = ca.logic_and(finite, ca.fabs(value) < ca.inf)
     u_out = ca.if_else(finite, u, state[layout.last_input])
     next_state = ca.if_else(finite, shifted, state)

@@ -83,9 +83,9 @@ def _row_sum(terms: list) -> ca.SX:
 def mimo_reference_law(design: MimoDesign) -> ca.Function:
     """casadi Function 'mimo_tdc_tdo_law'(state, y[m], r[m]) -> (u[m], next_state): one sample of the law.
 
-    The initial state is mimo_law_initial_state. A sample where any y_i or r_i, or any new value, is not
-    finite is dropped as a whole: the state is unchanged and the last applied u is returned (as the
-    single-input law does).
+    The initial state is mimo_law_initial_state. A sample where any y_i or r_i, or any new value (u before
+    its clipping too: an overflow is not an input at its limit), is not finite is dropped as a whole: the
+    state is unchanged and the last applied u is returned (as the single-input law and the generated code do).
     """
     layout = mimo_law_layout(design)
     m, d, ts = layout.inputs, design.tdc_delay_samples, design.sample_time
@@ -100,7 +100,8 @@ def mimo_reference_law(design: MimoDesign) -> ca.Function:
     v = [_row_sum([a * z for a, z in zip(channel.reference_coefficients, zhat[i])]) + channel.reference_gain * r[i]
          for i, channel in enumerate(design.channels)]
     u_d, w_d = past(layout.u_past, d), past(layout.w_past, d)
-    u = [u_d[j] + _row_sum([b_hat_inverse[j][l] * (-w_d[l] + v[l]) for l in range(m)]) for j in range(m)]
+    unclipped = [u_d[j] + _row_sum([b_hat_inverse[j][l] * (-w_d[l] + v[l]) for l in range(m)]) for j in range(m)]
+    u = unclipped
     if design.input_limits is not None:
         u = [ca.fmin(ca.fmax(u_j, low), high) for u_j, (low, high) in zip(u, design.input_limits)]
     w, zhat_next = [], []
@@ -118,7 +119,7 @@ def mimo_reference_law(design: MimoDesign) -> ca.Function:
     shifted = ca.vertcat(*zhat_next, *u, *older, *w, *older_w, *u)
 
     finite = ca.SX(1)
-    for value in (*(y[i] for i in range(m)), *(r[i] for i in range(m)), *u, *w, *zhat_next):
+    for value in (*(y[i] for i in range(m)), *(r[i] for i in range(m)), *unclipped, *w, *zhat_next):
         finite = ca.logic_and(finite, ca.fabs(value) < ca.inf)
     u_out = ca.if_else(finite, ca.vertcat(*u), state[layout.last_input])
     next_state = ca.if_else(finite, shifted, state)
