@@ -436,8 +436,8 @@ def _internal_coordinates(plant, graph, output_derivatives, g_fields, samples):
                                       f"{name} eta{j + 1} = {tidy(graph.to_sympy(lg))} is not identically zero: "
                                       f"eta{j + 1} = {e} is not an internal coordinate (its derivative contains {u})")
         if readable and len(_independent_rows(plant, graph, output_derivatives, eta)) < n - r:
-            raise plant.error("internal_coordinates", f"the Jacobian of (z, eta) is singular at the operating "
-                                                      f"point: (z, eta) is not a change of coordinates there")
+            raise plant.error("internal_coordinates", "the Jacobian of (z, eta) is singular at the operating "
+                                                      "point: (z, eta) is not a change of coordinates there")
         return tuple(eta), "given"
     if not readable:
         return None, "unknown"
