@@ -284,14 +284,19 @@ class FloatBound:
 
 def law_linearization(design: Design) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(A, B, C, D) of the reference law without input limits: s+ = A s + B [y, r], u = C s + D [y, r]."""
-    law = reference_law(dataclasses.replace(design, input_limits=None))
-    size = law_state_layout(design).size
-    state, inputs = ca.SX.sym("state", size), ca.SX.sym("inputs", 2)
-    u, next_state = law(state, inputs[0], inputs[1])
+    return law_jacobians(reference_law(dataclasses.replace(design, input_limits=None)), law_state_layout(design).size,
+                         1)
+
+
+def law_jacobians(law: ca.Function, size: int, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(A, B, C, D) of a law (state[size], y[m], r[m]) -> (u, next_state), linear once its limits are left out:
+    s+ = A s + B [y, r], u = C s + D [y, r] (one input: toolchain.reference; MIMO: toolchain.mimo.reference)."""
+    state, inputs = ca.SX.sym("state", size), ca.SX.sym("inputs", 2 * m)
+    u, next_state = law(state, inputs[:m], inputs[m:])
     jacobians = ca.Function("jacobians", [state, inputs],
                             [ca.jacobian(next_state, state), ca.jacobian(next_state, inputs),
                              ca.jacobian(u, state), ca.jacobian(u, inputs)])
-    return tuple(np.array(m, dtype=float) for m in jacobians(np.zeros(size), np.zeros(2)))
+    return tuple(np.array(v, dtype=float) for v in jacobians(np.zeros(size), np.zeros(2 * m)))
 
 
 def noise_gains(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray, samples: int) -> np.ndarray:

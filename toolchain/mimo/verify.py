@@ -21,7 +21,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
-import casadi as ca
 import numpy as np
 
 from ..design import json_number
@@ -30,7 +29,7 @@ from ..spec import PlantSpec
 from ..verify import (CONFIDENCE, DOUBLE_RELATIVE_TOLERANCE, FLOAT_NOISE_REFUSED, FLOAT_NOISE_WARNING,
                       FLOAT_UNIT_ROUNDOFF, CompiledController, FloatBound, GeneratedCodeError, check_verifiable,
                       closing_lines, comparison_line, compile_controller, delayed, float_model_json, head_json,
-                      load_python_controller, noise_gains, probed_compiler, write_fresh)
+                      law_jacobians, load_python_controller, noise_gains, probed_compiler, write_fresh)
 from .design import MimoDesign, make_mimo_design
 from .reference import mimo_law_layout, mimo_reference_law
 from .simulate import MimoSimulationResult, simulate_mimo
@@ -75,15 +74,8 @@ def run_mimo_controller(controller, ys: np.ndarray, rs: np.ndarray, start: tuple
 
 def mimo_law_linearization(design: MimoDesign) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(A, B, C, D) of the MIMO law without input limits: s+ = A s + B [y, r], u = C s + D [y, r]."""
-    m = design.num_outputs
-    law = mimo_reference_law(dataclasses.replace(design, input_limits=None))
-    size = mimo_law_layout(design).size
-    state, inputs = ca.SX.sym("state", size), ca.SX.sym("inputs", 2 * m)
-    u, next_state = law(state, inputs[:m], inputs[m:])
-    jacobians = ca.Function("jacobians", [state, inputs],
-                            [ca.jacobian(next_state, state), ca.jacobian(next_state, inputs),
-                             ca.jacobian(u, state), ca.jacobian(u, inputs)])
-    return tuple(np.array(v, dtype=float) for v in jacobians(np.zeros(size), np.zeros(2 * m)))
+    return law_jacobians(mimo_reference_law(dataclasses.replace(design, input_limits=None)),
+                         mimo_law_layout(design).size, design.num_outputs)
 
 
 def mimo_float_tolerance(design: MimoDesign, result: MimoSimulationResult) -> tuple[FloatBound, ...]:
