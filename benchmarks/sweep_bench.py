@@ -110,9 +110,9 @@ def sweep_section(big_runs: int = BIG_RUNS) -> list[str]:
         print(cpu_lines[-1], flush=True)
     before = load_average()
     seconds, _, summary = timed_sweep(big_runs)
-    verdict = "meets" if seconds <= TARGET_SECONDS * big_runs / BIG_RUNS else "MISSES"
-    lines.append(f"| sweep | {big_runs} | {seconds:.0f} | {1e3 * seconds / big_runs:.2f} | "
-                 f"{TARGET_SECONDS * big_runs / BIG_RUNS:.0f} s: {verdict} |")
+    verdict = "meets" if seconds <= TARGET_SECONDS else "MISSES"
+    target = f"{TARGET_SECONDS:.0f} s: {verdict}" if big_runs == BIG_RUNS else f"(the target is for {BIG_RUNS} runs)"
+    lines.append(f"| sweep | {big_runs} | {seconds:.0f} | {1e3 * seconds / big_runs:.2f} | {target} |")
     print(lines[-1], flush=True)
     rms = summary["tracking_rms"]
     note = (f"The {big_runs}-run sweep (load average {before} before, {load_average()} after): {summary['diverged']} "
