@@ -3,9 +3,11 @@ the worst run reproduced by simulate, the statistics, the command line and its e
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 import toolchain
 from toolchain.api import EXAMPLE_PLANT
@@ -148,3 +150,75 @@ def test_parse_range():
     assert parse_range(" Ps = 4e5:7e5") == ParameterRange("Ps", 4e5, 7e5)
     with pytest.raises(ValueError, match="not a finite number"):
         parse_range("m=1:inf")
+
+
+# ---------------------------------------------------------------- MIMO plants
+
+ARM = Path(__file__).resolve().parent.parent / "plants" / "two_link_arm.yaml"
+
+
+@pytest.fixture(scope="module")
+def arm():
+    """The two-link arm's file for 0.6 s (its shoulder step), with noise on both joint angles."""
+    data = yaml.safe_load(ARM.read_text())
+    data["simulation"] = {**data["simulation"], "duration": 0.6,
+                          "noise": {"kind": "uniform", "amplitude": 1e-4, "seed": 0}}
+    plant = toolchain.plant_from_dict(data, file="two_link_arm.yaml")
+    return data, plant, design_for(plant, analyze(plant), force=True)
+
+
+def arm_job(arm, runs=70):
+    _, plant, design = arm
+    return sweep_job(plant, design, runs, [ParameterRange("m2", 1.0, 2.0), ParameterRange("I2", 0.0075, 0.02)], 3)
+
+
+def test_a_mimo_sweep_gives_the_same_numbers_on_one_process_two_processes_and_dask(arm):
+    from distributed import LocalCluster
+    job = arm_job(arm)
+    alone = run_sweep(job, workers=1)
+    pool = run_sweep(job, workers=2)
+    with LocalCluster(n_workers=2, processes=False, threads_per_worker=1, dashboard_address=None) as cluster:
+        dask = run_sweep(job, scheduler=cluster.scheduler_address)
+    assert alone.envelope.shape == (3, 2, 600, 2) and len(set(alone.tracking_rms)) == 70
+    for a, b, c in zip(fields(alone), fields(pool), fields(dask)):
+        assert np.array_equal(a, b, equal_nan=True) and np.array_equal(a, c, equal_nan=True)
+
+
+def test_the_worst_run_of_a_mimo_sweep_is_what_simulate_gives(arm):
+    """The run's tracking rms is the largest over the joints, as simulate's; noise on joint i seeded seed + i."""
+    result = run_sweep(arm_job(arm, runs=16), workers=1)
+    worst = result.worst
+    assert not result.diverged.any() and result.tracking_rms[worst] == np.max(result.tracking_rms)
+    again = toolchain.api.simulate_worst(result)
+    assert again.tracking_rms == max(again.tracking_rms_per_output)
+    assert abs(again.tracking_rms - result.tracking_rms[worst]) <= REPRODUCED * result.tracking_rms[worst]
+    assert abs(again.tracking_max - result.tracking_max[worst]) <= REPRODUCED * result.tracking_max[worst]
+    assert again.samples == result.samples[worst] and again.settled == result.settled[worst]
+    assert result.max_abs_input[worst] == max(again.max_abs_input)
+    assert result.saturated_fraction[worst] == again.saturated_fraction
+    for i in range(2):                   # the envelope holds every run, the worst too, output by output
+        assert np.all(result.envelope[0, 0, :, i] <= again.y[:, i] + 1e-12)
+        assert np.all(again.y[:, i] <= result.envelope[0, 1, :, i] + 1e-12)
+        assert np.all(result.envelope[2, 0, :, i] <= again.u[:, i])
+        assert np.all(again.u[:, i] <= result.envelope[2, 1, :, i])
+
+
+def test_cli_sweep_of_a_mimo_plant(arm, tmp_path, capsys):
+    """--json with the contract's keys, the plot with a row per output's y and error and per input, and the worst
+    run again through `iol-gen simulate --plant-param ... --noise ... --noise-seed ...`."""
+    path, plot = tmp_path / "arm.yaml", tmp_path / "sweep.png"
+    path.write_text(json.dumps(arm[0]))
+    assert main(["sweep", str(path), "--runs", "8", "--param", "m2=1:2", "--workers", "1", "--json",
+                 "--plot", str(plot)]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert {"runs", "diverged", "tracking_rms", "worst", "settled", "samples"} <= set(summary)
+    assert summary["runs"] == 8 and summary["samples"] == 600 and set(summary["worst"]["parameters"]) == {"m2"}
+    image = plot.read_bytes()
+    assert image[:8] == b"\x89PNG\r\n\x1a\n"
+    assert int.from_bytes(image[20:24], "big") == 2 * 750           # six rows of 2.5 in at 100 dpi (one input: three)
+    words = summary["worst"]["command"].split()[2:]
+    assert "--noise-seed" in words
+    assert main(["simulate", *words, "--json"]) == 0
+    again = json.loads(capsys.readouterr().out)
+    assert again["tracking_rms"] == max(again["tracking_rms_per_output"])
+    assert abs(again["tracking_rms"] - summary["worst"]["tracking_rms"]) <= REPRODUCED * again["tracking_rms"]

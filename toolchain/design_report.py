@@ -106,6 +106,9 @@ def make_report(plant: PlantSpec, analysis: Analysis | MimoAnalysis, sweep: Swee
     swept = None
     if generation is not None:
         design = generation.design
+        if sweep is not None and plant.is_mimo:     # its envelope figure has one output and one input
+            raise plant.error("inputs", "the report's sweep envelope is drawn for single-input plants; sweep a MIMO "
+                                        "plant with iol-gen sweep (--plot draws a row per output and per input)")
         job = None if sweep is None else sweep_job(plant, design, sweep.runs, sweep.parameters, sweep.seed, sweep.noise)
         say("checks")
         context["design"] = design_context(plant, design)

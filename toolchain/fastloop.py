@@ -81,6 +81,8 @@ class LoopProgram:
     model_size: int                      # the reference model's state (r)
     estimates: int                       # the controller's estimates recorded per sample
     substeps: int
+    outputs: int = 1                     # m: the entries of y, r, the noise and u per sample (as many inputs)
+    model_starts: tuple[int, ...] = (0,) # where each output's reference model starts in the model's state
 
     @property
     def carry(self) -> int:
@@ -89,14 +91,15 @@ class LoopProgram:
 
     @property
     def record(self) -> int:
-        """Numbers recorded per sample: x_k (n), its size, y, measured y, y_m, u, the estimates."""
-        return self.states + 5 + self.estimates
+        """Numbers recorded per sample: x_k (n), its size, y, measured y, y_m, u (m each), the estimates."""
+        return self.states + 1 + 4 * self.outputs + self.estimates
 
 
 def fits(plant: PlantSpec, controller: str, integrator: str) -> bool:
-    """Whether the compiled loop runs this simulation: a single-input plant, the RK4 integrator, a
-    built-in controller (the generated code in the loop, and CVODES, run sample by sample)."""
-    return (len(plant.inputs) == 1 and len(plant.outputs) == 1 and controller in LAWS and integrator == "rk4"
+    """Whether the compiled loop runs this simulation: the RK4 integrator and a built-in controller
+    (one input: tdo, numdiff, pid; a MIMO plant: tdo, pid). The generated code in the loop, CVODES and
+    the MIMO numdiff run sample by sample."""
+    return (controller in (MIMO_LAWS if plant.is_mimo else LAWS) and integrator == "rk4"
             and (controller == "tdo" or plant.design is not None)
             and (controller != "pid" or plant.design.pid is not None))
 
@@ -163,7 +166,11 @@ def _numdiff(plant: PlantSpec, design: Design) -> _Law:
 
 def _pid(plant: PlantSpec, design: Design) -> _Law:
     """simulate's _Pid: [integral, last error, started, filter input, filter output]; no estimates."""
-    pid, ts = plant.design.pid, design.sample_time
+    return _pid_law(plant.design.pid, design.sample_time, design.input_limits)
+
+
+def _pid_law(pid, ts: float, input_limits: tuple[float, float] | None) -> _Law:
+    """One PID (a PidSpec) at the sample time ts, clipped to input_limits: _pid's law."""
     state, y, r = ca.SX.sym("s", 5), ca.SX.sym("y"), ca.SX.sym("r")
     integral, last_error, started, filter_input, filter_output = (state[i] for i in range(5))
     error = r - y
@@ -171,7 +178,7 @@ def _pid(plant: PlantSpec, design: Design) -> _Law:
     integral = integral + ts * error
     fed = (error - previous) / ts
     derivative = _low_pass(pid.cutoff, ts, filter_input, filter_output, fed)
-    u = _python_clip(pid.kp * error + pid.ki * integral + pid.kd * derivative, design.input_limits)
+    u = _python_clip(pid.kp * error + pid.ki * integral + pid.kd * derivative, input_limits)
     next_state = ca.vertcat(integral, error, 1.0, fed, derivative)
     return _Law(ca.Function("pid", [state, y, r], [u, next_state, ca.DM(0, 1)]), 5, 0)
 
@@ -179,49 +186,92 @@ def _pid(plant: PlantSpec, design: Design) -> _Law:
 LAWS = {"tdo": _tdo, "numdiff": _numdiff, "pid": _pid}
 
 
+def _mimo_tdo(plant: PlantSpec, design) -> _Law:
+    """The MIMO reference law of toolchain.mimo.reference (a MimoDesign); estimates as mimo.simulate
+    records them: per output zhat_i,1 .. zhat_i,r_i at k, then w_i,k."""
+    from .mimo.reference import law_estimates, mimo_law_layout, mimo_reference_law   # (mimo.design -> simulate -> here)
+    law, layout = mimo_reference_law(design), mimo_law_layout(design)
+    m = layout.inputs
+    state, y, r = ca.SX.sym("s", layout.size), ca.SX.sym("y", m), ca.SX.sym("r", m)
+    u, next_state = law(state, y, r)
+    estimates = ca.vertcat(*law_estimates(layout, state, next_state))
+    return _Law(ca.Function("mimo_tdo", [state, y, r], [u, next_state, estimates]), layout.size, estimates.numel())
+
+
+def _mimo_pid(plant: PlantSpec, design) -> _Law:
+    """mimo.simulate's _MimoPid: output i's PID (design.pid[i]) drives input i, clipped to input i's
+    limits; the state is _pid's five numbers per output; no estimates."""
+    limits = design.input_limits or (None,) * design.num_outputs
+    loops = [_pid_law(pid, design.sample_time, pair) for pid, pair in zip(plant.design.pid, limits)]
+    m = len(loops)
+    state, y, r = ca.SX.sym("s", 5 * m), ca.SX.sym("y", m), ca.SX.sym("r", m)
+    steps = [loop.step(state[5 * i:5 * i + 5], y[i], r[i]) for i, loop in enumerate(loops)]
+    return _Law(ca.Function("mimo_pid", [state, y, r], [ca.vertcat(*(u for u, _, _ in steps)),
+                                                        ca.vertcat(*(s for _, s, _ in steps)), ca.DM(0, 1)]), 5 * m, 0)
+
+
+MIMO_LAWS = {"tdo": _mimo_tdo, "pid": _mimo_pid}
+
+
 def start_state(plant: PlantSpec, design: Design, controller: str, y0: float, u0: float) -> np.ndarray:
-    """The controller's state before the first sample, at rest at y0 with u0 held (simulate's start)."""
+    """The controller's state before the first sample, at rest at y0 with u0 held (simulate's start;
+    for a MIMO plant y0 and u0 are vectors of m)."""
+    if plant.is_mimo:
+        from .mimo.reference import mimo_law_initial_state
+        if controller == "tdo":
+            return mimo_law_initial_state(design, y0, u0)
+        return np.concatenate([_pid_start(pid, u_i) for pid, u_i in zip(plant.design.pid, u0)])
     if controller == "tdo":
         return law_initial_state(design, y0, u0)
     if controller == "pid":
-        ki = plant.design.pid.ki
-        return np.array([u0 / ki if ki else 0.0, 0.0, 0.0, 0.0, 0.0])
+        return _pid_start(plant.design.pid, u0)
     r_deg, d = design.relative_degree, design.tdc_delay_samples
     u_past = u0 if design.input_limits is None else min(max(u0, design.input_limits[0]), design.input_limits[1])
     return np.concatenate([np.zeros(1 + 2 * (r_deg + 1) + r_deg), np.full(d, u_past), np.zeros(d)])
 
 
+def _pid_start(pid, u0: float) -> np.ndarray:
+    """_pid_law's state at rest with u0 held: the integral holds u0 / ki (simulate's _Pid.start)."""
+    return np.array([u0 / pid.ki if pid.ki else 0.0, 0.0, 0.0, 0.0, 0.0])
+
+
 def loop_program(plant: PlantSpec, design: Design, substeps: int, controller: str = "tdo") -> LoopProgram:
-    """The C of the loop of the simulated plant (simulation.plant where given) around a controller."""
-    n = len(plant.states)
+    """The C of the loop of the simulated plant (simulation.plant where given) around a controller
+    (a MimoDesign for a MIMO plant: y, r, the noise and u are vectors of m, one reference model per output)."""
+    n, m = len(plant.states), len(plant.inputs)
     parameters = parameter_values(plant, simulated=True)
     xdot = plant_function(plant, simulated=True, parametric=True)
     output = output_function(plant, simulated=True, parametric=True)
-    law = LAWS[controller](plant, design)
-    phi, gamma = discretize_zoh(*reference_model_matrices(design), design.sample_time)
+    law = (MIMO_LAWS if plant.is_mimo else LAWS)[controller](plant, design)
+    channels = design.channels if plant.is_mimo else (design,)     # each output's reference model
+    models = [discretize_zoh(*reference_model_matrices(channel), design.sample_time) for channel in channels]
+    starts = tuple(int(start) for start in np.cumsum([0, *(c.relative_degree for c in channels)])[:-1])
     quantization = plant.simulation.plant.quantization if plant.simulation.plant is not None else None
 
     x, p = ca.SX.sym("x", n), ca.SX.sym("p", max(1, len(parameters)))
     p_used = p[:len(parameters)]
-    state, model = ca.SX.sym("s", law.size), ca.SX.sym("m", design.relative_degree)
-    r, noise, u = ca.SX.sym("r"), ca.SX.sym("noise"), ca.SX.sym("u")
+    state, model = ca.SX.sym("s", law.size), ca.SX.sym("m", sum(c.relative_degree for c in channels))
+    r, noise, u = ca.SX.sym("r", m), ca.SX.sym("noise", m), ca.SX.sym("u", m)
 
     y = output(x, p_used)
     measured = y + noise if quantization is None else _quantized(y + noise, quantization)
     u_k, next_state, estimates = law.step(state, measured, r)
-    next_model = ca.mtimes(ca.DM(phi), model) + ca.DM(gamma) * r
+    next_model = ca.vertcat(*(ca.mtimes(ca.DM(phi), model[start:start + len(gamma)]) + ca.DM(gamma) * r[i]
+                              for i, ((phi, gamma), start) in enumerate(zip(models, starts))))
     size = ca.fabs(x[0])                 # max |x_i|, NaN where one is NaN (for the divergence test)
     for i in range(1, n):
         size = ca.if_else(ca.logic_or(size > ca.fabs(x[i]), size != size), size, ca.fabs(x[i]))
     merged = {"cse": True}               # repeated subexpressions computed once: the same numbers, less work
     sample = ca.Function("sample", [x, state, model, p, r, noise],
-                         [u_k, next_state, next_model, ca.vertcat(x, size, y, measured, model[0], u_k, estimates)], merged)
+                         [u_k, next_state, next_model, ca.vertcat(x, size, y, measured,
+                                                                  *(model[start] for start in starts), u_k, estimates)],
+                         merged)
     h = design.sample_time / substeps
     substep = ca.Function("substep", [x, u, p], [rk4_step(xdot, x, (u, p_used), h)], merged)
     stops = ca.Function("stops", [x], [end_stops(plant, x)], merged)
     program = LoopProgram(source="", parameter_names=tuple(s.name for s in parameters), states=n,
-                          law_size=law.size, model_size=design.relative_degree,
-                          estimates=estimates.numel(), substeps=substeps)
+                          law_size=law.size, model_size=model.numel(), estimates=estimates.numel(),
+                          substeps=substeps, outputs=m, model_starts=starts)
     return dataclasses.replace(program, source=_c_source(program, sample, substep, stops))
 
 
@@ -306,13 +356,25 @@ def _lanes(name: str, count: int) -> list[str]:
     return [f"{name}[{i}][j]" for i in range(count)]
 
 
+def _input_lanes(program: LoopProgram) -> list[str]:
+    """The C of u in one lane: u[j] for one input, u[i][j] for m."""
+    return ["u[j]"] if program.outputs == 1 else _lanes("u", program.outputs)
+
+
+def _sequence_lanes(program: LoopProgram) -> list[str]:
+    """The C of a sample's commands and noise in one lane: r_1 .. r_m, then noise_1 .. noise_m."""
+    if program.outputs == 1:
+        return ["seq[j]", "seq[LANES + j]"]
+    return [f"seq[{i} * LANES + j]" for i in range(2 * program.outputs)]
+
+
 def _substeps(program: LoopProgram, substep: ca.Function, parameters: int) -> list[str]:
     """The RK4 substeps of one sample. Where the plant has powers, every lane runs x ** a as
     exp(a log x) (powers of one base share its log: on the pneumatic servo 0.7 of pow's time); where
     that is not pow (a base not positive and finite, an exponent not finite) the substep runs again
     with pow itself, and the lanes that needed it keep that: a run's numbers depend on its own lane only."""
     n = program.states
-    inputs = [_lanes("x", n), ["u[j]"], _lanes("p", parameters)]
+    inputs = [_lanes("x", n), _input_lanes(program), _lanes("p", parameters)]
     lanes = ["#pragma omp simd", "for (int j = 0; j < LANES; j++) {"]
     if not _has_powers(substep):
         return [f"            for (int step = 0; step < {program.substeps}; step++) {{",
@@ -343,10 +405,10 @@ def _c_source(program: LoopProgram, sample: ca.Function, substep: ca.Function, s
     n, law, model = program.states, program.law_size, program.model_size
     parameters = max(1, len(program.parameter_names))
     record = [f"rec[{i} * LANES + j]" for i in range(program.record)]
-    sequence = ["seq[j]", "seq[LANES + j]"]
+    sequence, inputs = _sequence_lanes(program), program.outputs
     step_body = _body(sample, [_lanes("x", n), _lanes("s", law), _lanes("m", model), _lanes("p", parameters),
-                               sequence[:1], sequence[1:]],
-                      [["u[j]"], _lanes("s", law), _lanes("m", model), record], " " * 16)
+                               sequence[:inputs], sequence[inputs:]],
+                      [_input_lanes(program), _lanes("s", law), _lanes("m", model), record], " " * 16)
     stops_body = _body(stops, [_lanes("x", n)], [_lanes("x", n)], " " * 16)
     declarations = [f"#pragma omp declare simd notinbranch\ndouble {name}(double);" for name in VECTOR_MATH
                     if name not in ("pow", "atan2", "hypot")]
@@ -371,13 +433,14 @@ def _c_source(program: LoopProgram, sample: ca.Function, substep: ca.Function, s
         "                 const double *restrict inputs, double *restrict records)",
         "{",
         "    for (int g = 0; g < groups; g++) {",
-        f"        double x[{n}][LANES], s[{law}][LANES], m[{model}][LANES], p[{parameters}][LANES], u[LANES];",
+        f"        double x[{n}][LANES], s[{law}][LANES], m[{model}][LANES], p[{parameters}][LANES], "
+        f"u{'' if inputs == 1 else f'[{inputs}]'}[LANES];",
         f"        double *c = carry + (size_t)g * {program.carry} * LANES;",
         *load,
         f"        for (int i = 0; i < {parameters}; i++) for (int j = 0; j < LANES; j++) "
         f"p[i][j] = parameters[((size_t)g * {parameters} + i) * LANES + j];",
         "        for (int k = 0; k < samples; k++) {",
-        "            const double *seq = inputs + ((size_t)g * samples + k) * 2 * LANES;",
+        f"            const double *seq = inputs + ((size_t)g * samples + k) * {2 * inputs} * LANES;",
         f"            double *rec = records + ((size_t)g * samples + k) * {program.record} * LANES;",
         "            #pragma omp simd",
         "            for (int j = 0; j < LANES; j++) {",
@@ -431,7 +494,7 @@ class CompiledLoop:
 
     def run(self, carry: np.ndarray, parameters: np.ndarray, inputs: np.ndarray, records: np.ndarray) -> None:
         """One stretch of samples for groups of LANES runs: carry (groups, carry, LANES) is updated in
-        place; parameters (groups, P, LANES); inputs (groups, samples, 2, LANES) hold r and the noise;
+        place; parameters (groups, P, LANES); inputs (groups, samples, 2 m, LANES) hold r and the noise;
         the C writes records (groups, samples, record, LANES). Every array C-contiguous doubles."""
         groups, samples = records.shape[:2]
         arrays = (carry, parameters, inputs, records)
@@ -527,14 +590,19 @@ def _load(program: LoopProgram, compiler: list[str], command: tuple[str, ...], k
 @dataclasses.dataclass(frozen=True, eq=False)
 class LoopRuns:
     """The recorded samples of a batch of runs, one row per run: `records` (B, N, record); the fields
-    x (B, N, n) at t_k, y, measured y, y_m, u (B, N), estimates (B, N, E); x_final (B, n) after the
-    last sample."""
+    x (B, N, n) at t_k, y, measured y, y_m, u (B, N; a MIMO loop: (B, N, m)), estimates (B, N, E);
+    x_final (B, n) after the last sample."""
     program: LoopProgram
     records: np.ndarray
     x_final: np.ndarray
 
-    def _field(self, offset: int) -> np.ndarray:
-        return self.records[:, :, self.program.states + offset]
+    def _field(self, index: int) -> np.ndarray:
+        """The record's field `index` after x: 0 its size, 1 .. 4 y, measured y, y_m, u (m entries each)."""
+        n, m = self.program.states, self.program.outputs
+        if index == 0 or m == 1:
+            return self.records[:, :, n + index]
+        start = n + 1 + (index - 1) * m
+        return self.records[:, :, start:start + m]
 
     @property
     def x(self) -> np.ndarray:
@@ -563,16 +631,18 @@ class LoopRuns:
 
     @property
     def estimates(self) -> np.ndarray:
-        return self.records[:, :, self.program.states + 5:]
+        return self.records[:, :, self.program.states + 1 + 4 * self.program.outputs:]
 
     def divergence(self, bounds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(samples run, diverged) per run, as simulate counts them: a run stops at the first sample
-        whose u, or the state after it, is not finite or exceeds its bound (that sample is kept)."""
+        whose u (some entry of it), or the state after it, is not finite or exceeds its bound (that
+        sample is kept)."""
         bound = np.asarray(bounds, dtype=float)[:, None]
+        u = self.u.reshape(*self.u.shape[:2], -1)            # (B, N, m)
         with np.errstate(invalid="ignore"):
             final = np.where(np.all(np.isfinite(self.x_final), axis=1), np.max(np.abs(self.x_final), axis=1), np.nan)
             size_next = np.concatenate([self.state_size[:, 1:], final[:, None]], axis=1)
-            bad = ~(np.isfinite(self.u) & (np.abs(self.u) <= bound)) | ~(size_next <= bound)
+            bad = ~np.all(np.isfinite(u) & (np.abs(u) <= bound[:, :, None]), axis=2) | ~(size_next <= bound)
         diverged = bad.any(axis=1)
         samples = np.where(diverged, np.argmax(bad, axis=1) + 1, self.u.shape[1])
         return samples, diverged
@@ -582,11 +652,11 @@ def run_loops(loop: CompiledLoop, x0: np.ndarray, law_states: np.ndarray, start_
               parameters: np.ndarray, commands: np.ndarray, noise: np.ndarray,
               progress: Callable[[float], None] | None = None) -> LoopRuns:
     """B closed-loop runs: initial states x0 (B, n), controller states (B, law), initial outputs (B,)
-    (the reference model starts there at rest), parameters (B, P) in program.parameter_names order,
-    commands and noise (B, N). The samples go in stretches of at most STRETCH (CHUNKS with `progress`,
-    reported after each); the padding lanes are dropped after each."""
+    or (B, m) (the reference models start there at rest), parameters (B, P) in program.parameter_names
+    order, commands and noise (B, N) or (B, N, m). The samples go in stretches of at most STRETCH
+    (CHUNKS with `progress`, reported after each); the padding lanes are dropped after each."""
     program = loop.program
-    runs, samples = commands.shape
+    runs, samples = commands.shape[:2]
     groups = -(-runs // LANES)
     padded = groups * LANES
 
@@ -597,10 +667,11 @@ def run_loops(loop: CompiledLoop, x0: np.ndarray, law_states: np.ndarray, start_
         return np.ascontiguousarray(np.moveaxis(values.reshape(groups, LANES, *values.shape[1:]), 1, -1))
 
     model = np.zeros((runs, program.model_size))
-    model[:, 0] = start_outputs
+    model[:, list(program.model_starts)] = np.reshape(start_outputs, (runs, -1))
     carry = lanes(np.concatenate([x0, law_states, model], axis=1))
     p = lanes(parameters if parameters.shape[1] else np.zeros((runs, 1)))
-    inputs = lanes(np.stack([commands, noise], axis=2))
+    inputs = lanes(np.concatenate([np.reshape(commands, (runs, samples, -1)), np.reshape(noise, (runs, samples, -1))],
+                                  axis=2))
     stretches = max(CHUNKS if progress is not None else 1, -(-samples // STRETCH))
     edges = np.linspace(0, samples, min(samples, stretches) + 1).astype(int)
     records = np.empty((runs, samples, program.record))
@@ -625,12 +696,14 @@ def closed_loop(plant: PlantSpec, design: Design, compiler: str | Sequence[str] 
 def simulate_run(plant: PlantSpec, design: Design, controller: str, parameter_overrides: dict | None,
                  x0: np.ndarray, y0: float, u0: float, commands: np.ndarray, noise: np.ndarray, bound: float,
                  progress: Callable[[float], None] | None = None):
-    """simulate's run through the compiled loop, the controller started at rest at y0 with u0: (x, y,
-    measured y, u, estimates, samples run, diverged), cut where the run diverged, as simulate's loop."""
+    """simulate's run through the compiled loop, the controller started at rest at y0 with u0 (vectors of
+    m for a MIMO plant, as commands and noise (N, m)): (x, y, measured y, u, estimates, samples run,
+    diverged), cut where the run diverged, as simulate's (and simulate_mimo's) loop."""
     loop = closed_loop(plant, design, controller=controller)
     law_state = start_state(plant, design, controller, y0, u0)
     values = list(parameter_values(plant, parameter_overrides, simulated=True).values())
-    runs = run_loops(loop, x0[None], law_state[None], np.array([y0]), np.array([values]).reshape(1, len(values)),
+    runs = run_loops(loop, x0[None], law_state[None], np.asarray(y0, dtype=float)[None],
+                     np.array([values]).reshape(1, len(values)),
                      commands[None], noise[None], progress)
     samples, diverged = runs.divergence(np.array([bound]))
     k = int(samples[0])

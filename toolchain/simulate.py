@@ -403,14 +403,9 @@ def simulate(plant: PlantSpec, design: Design, controller: str = "tdo", noise_am
     with np.errstate(invalid="ignore"):
         bound = DIVERGENCE_FACTOR * (1.0 + float(np.max(np.abs(r))))
     quantize = _quantizer(simulation.plant.quantization if simulation.plant is not None else None)
-    if compiled:
-        xs, ys, measured, us, estimates, run, diverged = simulate_run(
-            plant, design, controller, parameter_overrides, x, y, start_input, r, noise, bound, progress)
-    else:
-        xs, ys, measured, us, estimates, run, diverged = sample_loop(law, sample, x, y, r, noise, quantize, bound,
-                                                                     progress)
-    if progress is not None:
-        progress(1.0)
+    xs, ys, measured, us, estimates, run, diverged = closed_loop_run(
+        plant, design, controller, parameter_overrides, law, sample, x, y, start_input, r, noise, quantize, bound,
+        progress)
 
     t = np.arange(run) * design.sample_time
     r = r[:run]
@@ -435,6 +430,20 @@ def simulate(plant: PlantSpec, design: Design, controller: str = "tdo", noise_am
         state_names=tuple(s.name for s in plant.states), output_name=plant.outputs[0],
         output_state=plant.states.index(plant.h[0]) if plant.h[0] in plant.states else None,
     )
+
+
+def closed_loop_run(plant: PlantSpec, design, controller: str, parameter_overrides, law: _Controller,
+                    sample: ca.Function | None, x: np.ndarray, y, u0, r: np.ndarray, noise: np.ndarray,
+                    quantize: Callable[[float], float], bound: float, progress: Callable[[float], None] | None):
+    """The run of simulate (and simulate_mimo) from x(0) = x, y(0) = y, the law started at u0: the compiled loop
+    where `sample` is None (fastloop.fits), else sample_loop; progress reaches 1. Returns sample_loop's tuple."""
+    if sample is None:
+        run = simulate_run(plant, design, controller, parameter_overrides, x, y, u0, r, noise, bound, progress)
+    else:
+        run = sample_loop(law, sample, x, y, r, noise, quantize, bound, progress)
+    if progress is not None:
+        progress(1.0)
+    return run
 
 
 def sample_loop(law: _Controller, sample: ca.Function, x: np.ndarray, y, r: np.ndarray, noise: np.ndarray,

@@ -9,6 +9,10 @@ or on whether local processes or a Dask cluster run them; `iol-gen simulate --pl
 Runs go in chunks of CHUNK_RUNS through the compiled loop (toolchain.fastloop): LANES runs side by
 side per call. Each chunk returns the runs' numbers and the envelope (min and max over the runs that
 did not diverge, per sample) of y, y - y_m and u; the envelopes of chunks merge by min and max.
+
+A MIMO plant (as many outputs as inputs) is swept as simulate_mimo runs it: every output its command, its
+reference model and its noise (seeded with the run's noise seed + i); a run's tracking_rms and tracking_max
+are the largest over the outputs, and the envelopes have one column per output (per input for u).
 """
 from __future__ import annotations
 
@@ -25,12 +29,13 @@ import numpy as np
 
 from .design import Design, json_number
 from .errors import PlantError
-from .fastloop import LoopProgram, compile_loop, fits, loop_program, run_loops
+from .fastloop import LoopProgram, compile_loop, fits, loop_program, run_loops, start_state
+from .mimo.simulate import input_limits_per_input, steady_inputs
 from .output import write_file
-from .reference import law_initial_state, output_function, parameter_values
-from .simulate import (DIVERGENCE_FACTOR, command, initial_state, input_limits, measurement_noise, sample_count,
-                       saturated_fraction, settle_tolerance, steady_input, tail_swing)
-from .spec import PlantSpec
+from .reference import output_function, parameter_values
+from .simulate import (DIVERGENCE_FACTOR, at_limit, command, initial_state, input_limits, measurement_noise,
+                       sample_count, settle_tolerance, steady_input, tail_swing)
+from .spec import PlantSpec, channel_simulation
 
 CHUNK_RUNS = 64                          # runs per task (a multiple of fastloop.LANES)
 MAX_RUNS = 10_000_000
@@ -83,15 +88,15 @@ class Runs:
     their envelope."""
     parameters: np.ndarray               # (runs, swept) in job.ranges order
     noise_seeds: np.ndarray
-    tracking_rms: np.ndarray             # over the samples run (a diverged run's too)
+    tracking_rms: np.ndarray             # over the samples run (a diverged run's too); MIMO: the largest output's
     tracking_max: np.ndarray
     diverged: np.ndarray
     samples: np.ndarray
     settled: np.ndarray
     saturated_fraction: np.ndarray
-    max_abs_input: np.ndarray
+    max_abs_input: np.ndarray            # MIMO: the largest over the inputs
     envelope: np.ndarray                 # (3, 2, N): y, y - y_m, u; min, max over the runs that did not
-                                         # diverge (NaN where none counts)
+                                         # diverge (NaN where none counts); MIMO (3, 2, N, m)
 
 
 PER_RUN = tuple(field.name for field in fields(Runs) if field.name != "envelope")
@@ -117,7 +122,7 @@ class _Prepared:
     names: tuple[str, ...]               # the parameters input's order
     nominal: dict[str, float]
     x0: np.ndarray
-    u0: float
+    u0: float | np.ndarray               # MIMO: a vector of m
     output: object                       # casadi Function y(x, p)
 
 
@@ -125,44 +130,54 @@ class _Prepared:
 def _prepared(job: SweepJob) -> _Prepared:
     base = parameter_values(job.plant, simulated=True)
     x0 = initial_state(job.plant)
-    u0 = steady_input(job.plant, x0)
+    u0 = steady_inputs(job.plant, x0) if job.plant.is_mimo else steady_input(job.plant, x0)
+    at_rest = np.zeros(len(job.plant.inputs)) if job.plant.is_mimo else 0.0     # where no constant input holds x0
     return _Prepared(loop=compile_loop(job.program), names=tuple(s.name for s in base),
-                     nominal={s.name: float(v) for s, v in base.items()}, x0=x0, u0=0.0 if u0 is None else u0,
+                     nominal={s.name: float(v) for s, v in base.items()}, x0=x0, u0=at_rest if u0 is None else u0,
                      output=output_function(job.plant, simulated=True, parametric=True))
 
 
 def run_chunk(job: SweepJob, first: int, last: int) -> Chunk:
-    """Runs first .. last - 1 of the sweep, through the compiled loop."""
-    design, simulation = job.design, job.plant.simulation
+    """Runs first .. last - 1 of the sweep, through the compiled loop (a MIMO plant's as simulate_mimo's: every
+    output's tracking and settling, the largest output's tracking numbers, some input at a limit)."""
+    plant, design, simulation = job.plant, job.design, job.plant.simulation
     shared = _prepared(job)
     names, x0 = list(shared.names), shared.x0
     draws = [run_draws(job, i) for i in range(first, last)]
+    runs = len(draws)
     parameters = np.array([[values.get(name, shared.nominal[name]) for name in names]
-                           for values, _ in draws]).reshape(len(draws), len(names))
-    y0 = np.array([float(shared.output(x0, p)) for p in parameters])
-    law_states = np.array([law_initial_state(design, y, shared.u0) for y in y0])
-    commands = np.array([command(simulation, design.sample_time, job.samples, y) for y in y0])
-    noise = np.array([measurement_noise(job.noise_kind, job.noise_amplitude, seed, job.samples) for _, seed in draws])
+                           for values, _ in draws]).reshape(runs, len(names))
+    channels = [channel_simulation(simulation, i) for i in range(len(plant.outputs))] if plant.is_mimo else [simulation]
+    y0 = np.array([shared.output(x0, p).full().ravel() for p in parameters])                  # (runs, m)
+    law_states = np.array([start_state(plant, design, "tdo", y if plant.is_mimo else y[0], shared.u0) for y in y0])
+    commands = np.array([[command(channel, design.sample_time, job.samples, y[i]) for i, channel in enumerate(channels)]
+                         for y in y0]).transpose(0, 2, 1)                                     # (runs, N, m)
+    noise = np.array([[measurement_noise(job.noise_kind, job.noise_amplitude, seed + i, job.samples)
+                       for i in range(len(channels))] for _, seed in draws]).transpose(0, 2, 1)
     with np.errstate(invalid="ignore"):
-        bounds = DIVERGENCE_FACTOR * (1.0 + np.max(np.abs(commands), axis=1))
-    runs = run_loops(shared.loop, np.tile(x0, (len(draws), 1)), law_states, y0, parameters, commands, noise)
-    samples, diverged = runs.divergence(bounds)
+        bounds = DIVERGENCE_FACTOR * (1.0 + np.max(np.abs(commands), axis=(1, 2)))
+    loops = run_loops(shared.loop, np.tile(x0, (runs, 1)), law_states, y0, parameters, commands, noise)
+    samples, diverged = loops.divergence(bounds)
     kept = np.arange(job.samples)[None, :] < samples[:, None]
+    y, y_m, u = (np.reshape(values, (runs, job.samples, -1)) for values in (loops.y, loops.y_m, loops.u))
     with np.errstate(over="ignore", invalid="ignore"):
-        error = runs.y - runs.y_m
-        squared = np.where(kept, error ** 2, 0.0)
-        tracking_rms = np.sqrt(squared.sum(axis=1) / samples)
-        tracking_max = np.where(kept, np.abs(error), 0.0).max(axis=1)
-        max_abs_input = np.where(kept, np.abs(runs.u), 0.0).max(axis=1)
-        swing = np.array([tail_swing(row) for row in error])
-    tolerance = np.array([settle_tolerance(simulation, float(y)) for y in y0])
-    limits = input_limits(design, simulation)
-    saturated = np.array([saturated_fraction(runs.u[i, :samples[i]], limits) for i in range(len(draws))])
+        error = y - y_m                                                                       # (runs, N, m)
+        per_output = range(error.shape[2])
+        tracking_rms = np.max([np.sqrt(np.where(kept, error[:, :, i] ** 2, 0.0).sum(axis=1) / samples)
+                               for i in per_output], axis=0)
+        tracking_max = np.max([np.where(kept, np.abs(error[:, :, i]), 0.0).max(axis=1) for i in per_output], axis=0)
+        max_abs_input = np.where(kept[:, :, None], np.abs(u), 0.0).max(axis=(1, 2))
+        swing = np.array([[tail_swing(row[:, i]) for i in per_output] for row in error])
+    tolerance = np.array([[settle_tolerance(channel, float(y[i])) for i, channel in enumerate(channels)] for y in y0])
+    limits = input_limits_per_input(design, plant) if plant.is_mimo else [input_limits(design, simulation)]
+    saturated = np.array([np.mean(np.any([at_limit(u[b, :samples[b], j], pairs) for j, pairs in enumerate(limits)],
+                                         axis=0)) for b in range(runs)])
     return Chunk(first=first, parameters=parameters[:, [names.index(span.name) for span in job.ranges]],
                  noise_seeds=np.array([seed for _, seed in draws], dtype=np.int64),
                  tracking_rms=tracking_rms, tracking_max=tracking_max, diverged=diverged, samples=samples,
-                 settled=~diverged & (swing <= tolerance), saturated_fraction=saturated, max_abs_input=max_abs_input,
-                 envelope=_envelope([runs.y, error, runs.u], ~diverged))
+                 settled=~diverged & np.all(swing <= tolerance, axis=1), saturated_fraction=saturated,
+                 max_abs_input=max_abs_input,
+                 envelope=_envelope([loops.y, np.reshape(error, loops.y.shape), loops.u], ~diverged))
 
 
 def _envelope(signals: Sequence[np.ndarray], counted: np.ndarray) -> np.ndarray:
@@ -249,16 +264,15 @@ def _percentile(values: np.ndarray, q: float) -> float:
 def sweep_job(plant: PlantSpec, design: Design, runs: int, ranges: Sequence[ParameterRange], seed: int = 0,
               noise_amplitude: float | None = None) -> SweepJob:
     """The checked sweep: PlantError for a bad count, an unknown parameter, an empty or inverted range,
-    a plant the compiled loop does not run."""
+    a plant the compiled loop does not run (simulation.integrator: cvodes)."""
     simulation = plant.simulation
     if simulation is None:
         raise plant.error("simulation", "a sweep simulates: the plant file needs the simulation block")
     if not 1 <= runs <= MAX_RUNS:
         raise PlantError(f"must be a whole number from 1 to {MAX_RUNS}, got {runs}", plant.file, "--runs")
     if not fits(plant, "tdo", simulation.integrator):
-        what = ("simulation.integrator is cvodes, the per-sample reference; a sweep runs the compiled RK4 "
-                "(integrator: rk4)" if simulation.integrator != "rk4" else "a sweep runs single-input, single-output plants")
-        raise plant.error("simulation.integrator" if simulation.integrator != "rk4" else "inputs", what)
+        raise plant.error("simulation.integrator", "simulation.integrator is cvodes, the per-sample reference; a "
+                                                   "sweep runs the compiled RK4 (integrator: rk4)")
     known = [symbol.name for symbol in parameter_values(plant, simulated=True)]
     seen = set()
     for span in ranges:
@@ -373,28 +387,36 @@ def sweep_text(result: SweepResult) -> str:
 
 def plot_sweep(result: SweepResult, worst_run, path) -> None:
     """PNG: the envelopes of y, y - y_m and u over the runs that did not diverge, with the worst run
-    (`worst_run`, a SimulationResult of it) and its reference model. Written atomically."""
+    (`worst_run`, a SimulationResult of it) and its reference model; a MIMO plant: a row for each output's y_i
+    and y_i - y_m,i, then one for each input. Written atomically."""
     import io
 
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
+    mimo = result.plant.is_mimo
     samples = result.envelope.shape[2]
     t = np.arange(samples) * result.design.sample_time
-    figure = Figure(figsize=(8, 7.5))
+    bands = result.envelope if mimo else result.envelope[..., None]                 # (3, 2, N, m)
+    worst_y, worst_y_m, worst_u = (np.reshape(values, (len(worst_run.t), -1))
+                                   for values in (worst_run.y, worst_run.y_m, worst_run.u))
+    rows = []                                                                       # (label, band, worst, model)
+    for i, out in enumerate(result.plant.outputs):
+        rows += [(out, bands[0, :, :, i], worst_y[:, i], worst_y_m[:, i]),
+                 (f"{out} - {out}_m", bands[1, :, :, i], worst_y[:, i] - worst_y_m[:, i], None)]
+    for j, name in enumerate([s.name for s in result.plant.inputs] if mimo else ["u"]):
+        rows.append((name, bands[2, :, :, j], worst_u[:, j], None))
+    figure = Figure(figsize=(8, 2.5 * len(rows)))
     FigureCanvasAgg(figure)
-    axes = figure.subplots(3, 1, sharex=True)
-    out = result.plant.outputs[0]
-    labels = [out, f"{out} - {out}_m", "u"]
-    worst = [worst_run.y, worst_run.y - worst_run.y_m, worst_run.u]
-    for axis, band, label, line in zip(axes, result.envelope, labels, worst):
+    axes = figure.subplots(len(rows), 1, sharex=True, squeeze=False)[:, 0]
+    for axis, (label, band, line, model) in zip(axes, rows):
         axis.fill_between(t, band[0], band[1], color="tab:blue", alpha=0.3, linewidth=0,
                           label=f"envelope of {result.runs - int(result.diverged.sum())} runs")
         axis.plot(worst_run.t, line, color="tab:red", linewidth=0.9, label=f"worst (run {result.worst})")
+        if model is not None:
+            axis.plot(worst_run.t, model, "k--", linewidth=0.9, label=f"{label}_m of the worst run")
         axis.set_ylabel(label)
         axis.grid(True, alpha=0.3)
-    axes[0].plot(worst_run.t, worst_run.y_m, "k--", linewidth=0.9, label=f"{out}_m of the worst run")
-    for axis in axes:
         axis.legend(loc="best", fontsize="small")
     axes[-1].set_xlabel("t [s]")
     ranges = ", ".join(f"{span.name} in [{span.low:g}, {span.high:g}]" for span in result.ranges)

@@ -145,6 +145,9 @@ def mimo_law_initial_state(design: MimoDesign, y0, u0) -> np.ndarray:
 
 
 def law_estimates(layout: MimoLawLayout, state: np.ndarray, next_state: np.ndarray) -> tuple[float, ...]:
-    """What simulate records of one sample: per output i, zhat_i,1 .. zhat_i,r_i at k, then w_i,k."""
-    w = next_state[layout.w_past(1)]
-    return tuple(value for i in range(layout.inputs) for value in (*state[layout.zhat(i)], w[i]))
+    """What simulate records of one sample: per output i, zhat_i,1 .. zhat_i,r_i at k, then w_i,k (the
+    states numpy arrays or CasADi vectors: the compiled loop records the same)."""
+    w = layout.w_past(1).start
+    return tuple(value for i in range(layout.inputs)
+                 for value in (*(state[k] for k in range(layout.zhat(i).start, layout.zhat(i).stop)),
+                               next_state[w + i]))

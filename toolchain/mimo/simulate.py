@@ -9,8 +9,9 @@ constant input holds x0). Output i's command is simulation.reference seen as a s
 
 Controllers: 'tdo' (the CasADi reference of the MIMO law, toolchain.mimo.reference), 'numdiff' (the same TDC
 fed with filtered backward differences of each output), 'pid' (output i's PID drives input i, design.pid), or
-any `step(y, r) -> list` (the generated C or Python). The compiled loop of toolchain.fastloop is single-input:
-a MIMO run is the per-sample loop (CVODES or RK4 as simulation.integrator says).
+any `step(y, r) -> list` (the generated C or Python). With the RK4 integrator, 'tdo' and 'pid' run in the
+compiled loop of toolchain.fastloop (the whole run in one call); the rest (CVODES, 'numdiff', the generated code)
+is the per-sample loop.
 """
 from __future__ import annotations
 
@@ -24,11 +25,12 @@ import casadi as ca
 import numpy as np
 
 from ..design import json_number
+from ..fastloop import fits
 from ..output import write_file
 from ..reference import output_function, plant_function, reference_model_response
 from ..simulate import (CONTROLLERS, DIVERGENCE_FACTOR, MAX_STEPS, FilteredDerivatives, _clip, _Controller, _Pid,
-                        _quantizer, _sampler, at_limit, command, initial_state, measurement_noise, sample_count,
-                        sample_loop, settle_tolerance, tail_swing, write_columns)
+                        _quantizer, _sampler, at_limit, closed_loop_run, command, initial_state, measurement_noise,
+                        sample_count, settle_tolerance, tail_swing, write_columns)
 from ..spec import PlantSpec, channel_simulation
 from .design import MimoDesign
 from .loop import equilibrium_inputs
@@ -212,7 +214,9 @@ def simulate_mimo(plant: PlantSpec, design: MimoDesign, controller: str = "tdo",
     samples = sample_count(plant, design.sample_time, max_steps)
     m = design.num_outputs
     law = _MimoExternal(step, start) if step is not None else _mimo_controller(plant, design, controller)
-    sample = _sampler(plant, design.sample_time, simulation.integrator, simulation.substeps, parameter_overrides)
+    compiled = step is None and fits(plant, controller, simulation.integrator)    # the run in one compiled call
+    sample = None if compiled else _sampler(plant, design.sample_time, simulation.integrator, simulation.substeps,
+                                            parameter_overrides)
 
     amplitude = simulation.noise_amplitude if noise_amplitude is None else noise_amplitude
     noise = np.column_stack([measurement_noise(simulation.noise_kind, amplitude, simulation.noise_seed + i, samples)
@@ -229,9 +233,9 @@ def simulate_mimo(plant: PlantSpec, design: MimoDesign, controller: str = "tdo",
     with np.errstate(invalid="ignore"):
         bound = DIVERGENCE_FACTOR * (1.0 + float(np.max(np.abs(r))))
     quantize = _quantizer(simulation.plant.quantization if simulation.plant is not None else None)
-    xs, ys, measured, us, estimates, run, diverged = sample_loop(law, sample, x, y, r, noise, quantize, bound, progress)
-    if progress is not None:
-        progress(1.0)
+    xs, ys, measured, us, estimates, run, diverged = closed_loop_run(
+        plant, design, controller, parameter_overrides, law, sample, x, y, start_input, r, noise, quantize, bound,
+        progress)
 
     r, y, u = r[:run], ys[:run], us[:run]
     with np.errstate(over="ignore", invalid="ignore"):           # a diverged run's numbers may overflow
