@@ -263,11 +263,12 @@ def test_c_follows_the_firmware_rules(tmp_path):
     literals = re.findall(r"(?<![\w.])(\d+\.\d*(?:e[+-]?\d+)?f?|\d+e[+-]?\d+f?)", without_comments)
     assert literals and all(lit.endswith("f") for lit in literals), literals
     assert "#ifndef THIRD_ORDER_H" in header and 'extern "C"' in header
-    assert "void third_order_init(third_order_state_t *s);" in header
+    prototypes = " ".join(without_comments.split())      # a prototype may be laid out on several lines
+    assert "void third_order_init(third_order_state_t *s);" in prototypes
     assert ("void third_order_init_at(third_order_state_t *s, third_order_real_t y0, "
-            "third_order_real_t u0);") in header
+            "third_order_real_t u0);") in prototypes
     assert ("third_order_real_t third_order_step(third_order_state_t *s, third_order_real_t y, "
-            "third_order_real_t r);") in header
+            "third_order_real_t r);") in prototypes
     # every macro is prefixed
     assert all(m.startswith("THIRD_ORDER_") for m in re.findall(r"#define (\w+)", c_source + header))
 
@@ -501,7 +502,8 @@ def test_generated_files_name_the_plant_file_and_its_sha256_not_its_path():
     design = paper_design(plant_file="/home/someone/plants/third_order.yaml")
     files = render(lower(design, digest))
     for name, text in files.items():
-        assert f"plant file: third_order.yaml, SHA-256 {digest}" in text, name
+        # the digest on the line below the file name (the lines stay within 100 characters)
+        assert re.search(rf"plant file: third_order\.yaml, SHA-256\n[ *]+{digest}\n", text), name
         assert "/home/someone" not in text and "plants/" not in text
         target = "python" if name.endswith(".py") else "c"
         assert f"template:   {target}/controller.{name.split('.')[-1]}.jinja (built in)" in text

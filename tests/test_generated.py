@@ -61,7 +61,7 @@ def test_the_plant_file_is_named_by_its_name_and_sha256_wherever_it_lies(tmp_pat
     assert generate(plant, analysis, force=True).files == here      # the golden files do not move
     digest = hashlib.sha256(original.read_bytes()).hexdigest()
     for name in ("third_order.c", "third_order.h", "third_order.py"):
-        assert f"plant file: third_order.yaml, SHA-256 {digest}" in here[name]
+        assert re.search(rf"plant file: third_order\.yaml, SHA-256\n[ *]+{digest}\n", here[name])
         assert str(tmp_path) not in here[name] and "plants/" not in here[name]
         # no version in the sources: an upgrade of iol-gen changes only summary.json
         assert not re.search(r"\bversion\b|\b(19|20)\d\d-\d\d-\d\d\b", here[name], re.I)
@@ -75,5 +75,5 @@ def test_a_changed_plant_file_changes_the_sha256(tmp_path):
     changed.write_text((PLANTS / "third_order.yaml").read_text() + "# a comment changes the bytes, not the design\n")
     plant, analysis = load_and_analyze(changed)
     files = generate(plant, analysis, force=True).files
-    assert f"SHA-256 {hashlib.sha256(changed.read_bytes()).hexdigest()}" in files["third_order.c"]
+    assert re.search(rf"SHA-256\n[ *]+{hashlib.sha256(changed.read_bytes()).hexdigest()}\n", files["third_order.c"])
     assert hashlib.sha256((PLANTS / "third_order.yaml").read_bytes()).hexdigest() not in files["third_order.c"]

@@ -465,11 +465,12 @@ def test_the_api_of_the_contract_and_the_firmware_rules():
     files = render(lower(design))
     c_source, header = files["arm.c"], files["arm.h"]
     assert "#define ARM_NUM_OUTPUTS 2u" in header
+    prototypes = " ".join(header.split())        # a prototype may be laid out on several lines
     assert ("void arm_step(arm_state_t *s, const arm_real_t y[ARM_NUM_OUTPUTS], const arm_real_t r[ARM_NUM_OUTPUTS],"
-            "\n    arm_real_t u[ARM_NUM_OUTPUTS]);") in header
-    assert "void arm_init(arm_state_t *s);" in header
+            " arm_real_t u[ARM_NUM_OUTPUTS]);") in prototypes
+    assert "void arm_init(arm_state_t *s);" in prototypes
     assert ("void arm_init_at(arm_state_t *s, const arm_real_t y0[ARM_NUM_OUTPUTS], "
-            "const arm_real_t u0[ARM_NUM_OUTPUTS]);") in header
+            "const arm_real_t u0[ARM_NUM_OUTPUTS]);") in prototypes
     # one ring buffer per delayed vector
     assert "arm_real_t u_history[ARM_HISTORY_LENGTH][ARM_NUM_OUTPUTS];" in header
     assert "arm_real_t w_history[ARM_HISTORY_LENGTH][ARM_NUM_OUTPUTS];" in header

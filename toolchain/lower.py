@@ -143,7 +143,8 @@ class Spelling(Protocol):
     def declaration(self, field: StateField) -> str: ...
     def opaque_zero(self, name: str) -> tuple[str, ...]: ...      # a real local 0 the compiler cannot fold
     def fill(self, field: StateField, values: Sequence[str]) -> str: ...   # every element of a real field
-                                                                  # to values (one per column)
+                                                                  # to values (one per column); C: a
+                                                                  # loop, one line per statement
     def last_input(self) -> str: ...                              # expression: the last applied input
     def hold(self, m: int) -> tuple[tuple[str, ...], str]: ...    # MIMO: (statements, last applied input)
     def output(self, values: Sequence[str]) -> tuple[str, ...]: ...   # MIMO: u_k to the caller
@@ -213,10 +214,11 @@ class CSpelling:
 
     def fill(self, field: StateField, values: Sequence[str]) -> str:
         if field.columns == 1:
-            stores = f"s->{field.name}[i] = {values[0]};"
+            stores = [f"s->{field.name}[i] = {values[0]};"]
         else:
-            stores = " ".join(f"s->{field.name}[i][{j}] = {value};" for j, value in enumerate(values))
-        return f"for (uint32_t i = 0u; i < {self.constant(field.length_name)}; ++i) {{ {stores} }}"
+            stores = [f"s->{field.name}[i][{j}] = {value};" for j, value in enumerate(values)]
+        return "\n".join([f"for (uint32_t i = 0u; i < {self.constant(field.length_name)}; ++i) {{",
+                          *(f"    {store}" for store in stores), "}"])
 
     def last_input(self) -> str:
         return f"s->u_history[{self._previous_slot()}]"
