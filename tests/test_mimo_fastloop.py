@@ -58,11 +58,10 @@ def assert_same_run(fast, slow, tolerance=RK4_TOLERANCE):
     assert np.allclose(fast.tracking_rms_per_output, slow.tracking_rms_per_output, rtol=1e-9, atol=0)
 
 
-def test_the_compiled_loop_takes_mimo_tdo_and_pid_with_rk4():
+def test_the_compiled_loop_takes_the_mimo_controllers_with_rk4():
     plant, _ = plant_of(file_data("two_link_arm.yaml", 0.1), "arm")
-    assert fastloop.fits(plant, "tdo", "rk4")
+    assert fastloop.fits(plant, "tdo", "rk4") and fastloop.fits(plant, "numdiff", "rk4")
     assert not fastloop.fits(plant, "tdo", "cvodes")
-    assert not fastloop.fits(plant, "numdiff", "rk4")          # the MIMO numdiff runs sample by sample
     assert not fastloop.fits(plant, "pid", "rk4")              # the arm's file has no design.pid
 
 
@@ -102,6 +101,20 @@ def test_mimo_pid_in_the_compiled_loop():
     fast, slow = simulate_mimo(plant, design, "pid"), interpreted(plant, design, "pid")
     assert fast.derivative_estimates.shape == (fast.samples, 0)
     assert_same_run(fast, slow)
+
+
+# simulate_mimo's numdiff multiplies by B_hat^-1 with numpy's matmul (BLAS: fused multiply-adds), the compiled
+# loop without fusing: an ulp per sample, which the arm's numdiff loop (its torques at their limits 86 % of the
+# time, docs/mimo.md) amplifies to 1.1e-11 of |u| over 2000 samples; the quadruple tank's stays at 7.5e-13.
+NUMDIFF_TOLERANCE = {"two_link_arm.yaml": 1e-9, "quadruple_tank.yaml": RK4_TOLERANCE}
+
+
+@pytest.mark.parametrize("name", MIMO_PLANTS)
+def test_mimo_numdiff_in_the_compiled_loop(name):
+    plant, design = plant_of(file_data(name, 2.0 if name == "two_link_arm.yaml" else 400.0), name)
+    fast, slow = simulate_mimo(plant, design, "numdiff"), interpreted(plant, design, "numdiff")
+    assert fast.derivative_estimates.shape[1] == sum(channel.relative_degree + 1 for channel in design.channels)
+    assert_same_run(fast, slow, NUMDIFF_TOLERANCE[name])
 
 
 @pytest.mark.parametrize("name", MIMO_PLANTS)

@@ -97,8 +97,8 @@ class LoopProgram:
 
 def fits(plant: PlantSpec, controller: str, integrator: str) -> bool:
     """Whether the compiled loop runs this simulation: the RK4 integrator and a built-in controller
-    (one input: tdo, numdiff, pid; a MIMO plant: tdo, pid). The generated code in the loop, CVODES and
-    the MIMO numdiff run sample by sample."""
+    (tdo, numdiff, pid; for a MIMO plant their MIMO forms). The generated code in the loop, and CVODES,
+    run sample by sample."""
     return (controller in (MIMO_LAWS if plant.is_mimo else LAWS) and integrator == "rk4"
             and (controller == "tdo" or plant.design is not None)
             and (controller != "pid" or plant.design.pid is not None))
@@ -142,26 +142,39 @@ def _low_pass(cutoff: float, sample_time: float, last_input: ca.SX, last_output:
 def _numdiff(plant: PlantSpec, design: Design) -> _Law:
     """simulate's _NumericalDifferentiation: [started, filter inputs (r+1), filter outputs (r+1),
     previous v_0 .. v_r-1, u_k-1 .. u_k-d, v_r,k-1 .. v_r,k-d]; estimates v_0 .. v_r."""
-    r_deg, d, ts = design.relative_degree, design.tdc_delay_samples, design.sample_time
-    cutoff = plant.design.numdiff_cutoff
-    size = 1 + 2 * (r_deg + 1) + r_deg + 2 * d
+    r_deg, d = design.relative_degree, design.tdc_delay_samples
+    filters = _filters_size(r_deg)
+    size = filters + 2 * d
     state, y, r = ca.SX.sym("s", size), ca.SX.sym("y"), ca.SX.sym("r")
-    started = state[0]
-    # before the first sample the filters start at rest at the first measurement
-    inputs = [ca.if_else(started, state[1 + i], y if i == 0 else 0.0) for i in range(r_deg + 1)]
-    outputs = [ca.if_else(started, state[2 + r_deg + i], y if i == 0 else 0.0) for i in range(r_deg + 1)]
-    first = 3 + 2 * r_deg
-    previous = [ca.if_else(started, state[first + i], y if i == 0 else 0.0) for i in range(r_deg)]
-    u_past, top_past = [state[first + r_deg + j] for j in range(d)], [state[first + r_deg + d + j] for j in range(d)]
-    fed = [y]
-    signals = [_low_pass(cutoff, ts, inputs[0], outputs[0], y)]
-    for i in range(1, r_deg + 1):
-        fed.append((signals[i - 1] - previous[i - 1]) / ts)
-        signals.append(_low_pass(cutoff, ts, inputs[i], outputs[i], fed[i]))
+    signals, filtered = _filtered_derivatives(state, y, r_deg, plant.design.numdiff_cutoff, design.sample_time)
+    u_past, top_past = [state[filters + j] for j in range(d)], [state[filters + d + j] for j in range(d)]
     model = sum(a * v for a, v in zip(design.reference_coefficients, signals)) + design.reference_gain * r
     u = _python_clip(u_past[d - 1] + (-top_past[d - 1] + model) / design.b_hat, design.input_limits)
-    next_state = ca.vertcat(1.0, *fed, *signals, *signals[:-1], u, *u_past[:-1], signals[-1], *top_past[:-1])
+    next_state = ca.vertcat(*filtered, u, *u_past[:-1], signals[-1], *top_past[:-1])
     return _Law(ca.Function("numdiff", [state, y, r], [u, next_state, ca.vertcat(*signals)]), size, r_deg + 1)
+
+
+def _filters_size(order: int) -> int:
+    """The numbers of _filtered_derivatives' state: started, filter inputs and outputs (order + 1 each),
+    the previous v_0 .. v_order-1."""
+    return 1 + 2 * (order + 1) + order
+
+
+def _filtered_derivatives(state: ca.SX, y: ca.SX, order: int, cutoff: float, ts: float) -> tuple[list, list]:
+    """simulate's FilteredDerivatives, one sample, its state at state[0 : _filters_size(order)]:
+    (v_0 .. v_order, the next state)."""
+    started = state[0]
+    # before the first sample the filters start at rest at the first measurement
+    inputs = [ca.if_else(started, state[1 + i], y if i == 0 else 0.0) for i in range(order + 1)]
+    outputs = [ca.if_else(started, state[2 + order + i], y if i == 0 else 0.0) for i in range(order + 1)]
+    first = 3 + 2 * order
+    previous = [ca.if_else(started, state[first + i], y if i == 0 else 0.0) for i in range(order)]
+    fed = [y]
+    signals = [_low_pass(cutoff, ts, inputs[0], outputs[0], y)]
+    for i in range(1, order + 1):
+        fed.append((signals[i - 1] - previous[i - 1]) / ts)
+        signals.append(_low_pass(cutoff, ts, inputs[i], outputs[i], fed[i]))
+    return signals, [1.0, *fed, *signals, *signals[:-1]]
 
 
 def _pid(plant: PlantSpec, design: Design) -> _Law:
@@ -198,6 +211,32 @@ def _mimo_tdo(plant: PlantSpec, design) -> _Law:
     return _Law(ca.Function("mimo_tdo", [state, y, r], [u, next_state, estimates]), layout.size, estimates.numel())
 
 
+def _mimo_numdiff(plant: PlantSpec, design) -> _Law:
+    """mimo.simulate's _MimoNumericalDifferentiation: per output i the filters of _numdiff (order r_i), then
+    u_k-1 .. u_k-d and v_top,k-1 .. v_top,k-d (m numbers each); estimates per output v_i,0 .. v_i,r_i."""
+    m, d, ts = design.num_outputs, design.tdc_delay_samples, design.sample_time
+    starts = np.cumsum([0, *(_filters_size(channel.relative_degree) for channel in design.channels)])
+    history = int(starts[-1])
+    state, y, r = ca.SX.sym("s", history + 2 * d * m), ca.SX.sym("y", m), ca.SX.sym("r", m)
+    filtered = [_filtered_derivatives(state[int(starts[i]):int(starts[i + 1])], y[i], channel.relative_degree,
+                                      plant.design.numdiff_cutoff, ts) for i, channel in enumerate(design.channels)]
+    u_past = [[state[history + j * m + l] for l in range(m)] for j in range(d)]          # u_past[j] = u_k-1-j
+    top_past = [[state[history + (d + j) * m + l] for l in range(m)] for j in range(d)]
+    model = [sum(a * v for a, v in zip(channel.reference_coefficients, signals)) + channel.reference_gain * r[i]
+             for i, (channel, (signals, _)) in enumerate(zip(design.channels, filtered))]
+    change = [-top_past[d - 1][l] + model[l] for l in range(m)]
+    limits = design.input_limits or (None,) * m
+    u = [_python_clip(u_past[d - 1][j] + sum(design.b_hat_inverse[j][l] * change[l] for l in range(m)), limits[j])
+         for j in range(m)]
+    top = [signals[-1] for signals, _ in filtered]
+    next_state = ca.vertcat(*(value for _, rest in filtered for value in rest), *u,
+                            *(value for past in u_past[:-1] for value in past), *top,
+                            *(value for past in top_past[:-1] for value in past))
+    estimates = ca.vertcat(*(value for signals, _ in filtered for value in signals))
+    return _Law(ca.Function("mimo_numdiff", [state, y, r], [ca.vertcat(*u), next_state, estimates]),
+                history + 2 * d * m, estimates.numel())
+
+
 def _mimo_pid(plant: PlantSpec, design) -> _Law:
     """mimo.simulate's _MimoPid: output i's PID (design.pid[i]) drives input i, clipped to input i's
     limits; the state is _pid's five numbers per output; no estimates."""
@@ -210,7 +249,7 @@ def _mimo_pid(plant: PlantSpec, design) -> _Law:
                                                         ca.vertcat(*(s for _, s, _ in steps)), ca.DM(0, 1)]), 5 * m, 0)
 
 
-MIMO_LAWS = {"tdo": _mimo_tdo, "pid": _mimo_pid}
+MIMO_LAWS = {"tdo": _mimo_tdo, "numdiff": _mimo_numdiff, "pid": _mimo_pid}
 
 
 def start_state(plant: PlantSpec, design: Design, controller: str, y0: float, u0: float) -> np.ndarray:
@@ -220,14 +259,20 @@ def start_state(plant: PlantSpec, design: Design, controller: str, y0: float, u0
         from .mimo.reference import mimo_law_initial_state
         if controller == "tdo":
             return mimo_law_initial_state(design, y0, u0)
-        return np.concatenate([_pid_start(pid, u_i) for pid, u_i in zip(plant.design.pid, u0)])
+        if controller == "pid":
+            return np.concatenate([_pid_start(pid, u_i) for pid, u_i in zip(plant.design.pid, u0)])
+        u_past = list(u0) if design.input_limits is None else [min(max(u_i, low), high) for u_i, (low, high)
+                                                                in zip(u0, design.input_limits)]
+        filters = sum(_filters_size(channel.relative_degree) for channel in design.channels)
+        return np.concatenate([np.zeros(filters), np.tile(u_past, design.tdc_delay_samples),
+                               np.zeros(design.tdc_delay_samples * design.num_outputs)])
     if controller == "tdo":
         return law_initial_state(design, y0, u0)
     if controller == "pid":
         return _pid_start(plant.design.pid, u0)
     r_deg, d = design.relative_degree, design.tdc_delay_samples
     u_past = u0 if design.input_limits is None else min(max(u0, design.input_limits[0]), design.input_limits[1])
-    return np.concatenate([np.zeros(1 + 2 * (r_deg + 1) + r_deg), np.full(d, u_past), np.zeros(d)])
+    return np.concatenate([np.zeros(_filters_size(r_deg)), np.full(d, u_past), np.zeros(d)])
 
 
 def _pid_start(pid, u0: float) -> np.ndarray:

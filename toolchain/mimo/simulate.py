@@ -9,9 +9,8 @@ constant input holds x0). Output i's command is simulation.reference seen as a s
 
 Controllers: 'tdo' (the CasADi reference of the MIMO law, toolchain.mimo.reference), 'numdiff' (the same TDC
 fed with filtered backward differences of each output), 'pid' (output i's PID drives input i, design.pid), or
-any `step(y, r) -> list` (the generated C or Python). With the RK4 integrator, 'tdo' and 'pid' run in the
-compiled loop of toolchain.fastloop (the whole run in one call); the rest (CVODES, 'numdiff', the generated code)
-is the per-sample loop.
+any `step(y, r) -> list` (the generated C or Python). With the RK4 integrator the three run in the compiled loop
+of toolchain.fastloop (the whole run in one call); CVODES and the generated code run the per-sample loop.
 """
 from __future__ import annotations
 
