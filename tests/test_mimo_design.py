@@ -51,6 +51,8 @@ MIXED = design([channel("y1", [-10, -10], [-200, -200], 0.8, 1), channel("y2", [
                [[4.0, 1.0], [0.5, 3.0]], d=1)
 SHARED = design([channel("y1", [-10, -10], [-200, -200], 0.8, 1), channel("y2", [-10, -10], [-200, -200], 0.8, 1)],
                 [[4.0, 1.0], [0.5, 3.0]], d=2)
+DELAYED = design([channel("y1", [-12], [-180], 0.7, 3), channel("y2", [-9, -9], [-220, -220], 0.85, 1)],
+                 [[2.0, 0.7], [-0.4, 1.5]], d=2)     # r = (1, 2), ds_1 = 3 > d = 2 > ds_2 = 1
 COUPLING = np.array([[1.0, 0.3], [-0.2, 0.7]])      # b = s * COUPLING
 
 
@@ -104,7 +106,7 @@ def stability_edge(design: MimoDesign, low: float, high: float) -> float:
     return low
 
 
-@pytest.mark.parametrize("loop", [MIXED, SHARED], ids=["mixed", "shared"])
+@pytest.mark.parametrize("loop", [MIXED, SHARED, DELAYED], ids=["mixed", "shared", "delayed"])
 def test_hand_written_loop_grows_exactly_when_the_radius_exceeds_one(loop):
     edge = stability_edge(loop, 0.3, 4.0)
     for s in (0.9 * edge, 1.1 * edge):
