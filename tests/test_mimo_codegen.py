@@ -724,3 +724,16 @@ def test_generated_mimo_c_under_valgrind(tmp_path):
     u = run_driver([VALGRIND, "-q", "--error-exitcode=1", "--track-origins=yes", "--leak-check=full", binary],
                    tmp_path, y, r)
     assert_vector_contract(u, y, r, case.input_limits)
+
+
+@pytest.mark.parametrize("b_hat", [((1e300, 1e300), (-1e300, 1e300)), ((1e-300, 0.0), (0.0, 1e-300))])
+def test_extreme_b_hat_is_lowered(b_hat):
+    """B_hat at the ends of the double range lowers: lower's check that B_hat^-1 is B_hat's inverse scales by the
+    largest entries (the Frobenius norms over- and underflowed to inf x 0 = nan, and lower refused the design as an
+    internal error); a B_hat^-1 that is not the inverse is still refused."""
+    channels = [channel("q1", [-3.0], [-60.0], 0.9, 1), channel("q2", [-4.0], [-60.0], 0.9, 1)]
+    design = mimo_design(b_hat, channels)
+    assert lower(design).num_outputs == 2
+    wrong = dataclasses.replace(design, b_hat_inverse=tuple(tuple(2 * v for v in row) for row in design.b_hat_inverse))
+    with pytest.raises(ValueError, match="not the inverse"):
+        lower(wrong)

@@ -496,7 +496,7 @@ def _check(law: Law) -> None:
     if law.vector:
         b_hat, inverse = np.array(law.b_hat), np.array(law.b_hat_inverse)
         residual = float(np.abs(b_hat @ inverse - np.eye(m)).max())
-        if not residual <= INVERSE_TOLERANCE * np.linalg.norm(b_hat) * np.linalg.norm(inverse):
+        if not residual <= INVERSE_TOLERANCE * np.abs(b_hat).max() * np.abs(inverse).max():   # norms over/underflow
             raise ValueError(f"{law.name}: b_hat_inverse is not the inverse of b_hat "
                              f"(|B_hat B_hat^-1 - I| = {residual:.3g})")
 
