@@ -42,10 +42,10 @@ from .expr import Limits
 from .pipeline import Generation, design_for
 from .pipeline import generate as _generate
 from .reference import parameter_values
-from .simulate import CONTROLLERS, MAX_STEPS, SimulationResult, result_json, sample_count
 from .mimo.analysis import MimoAnalysis
 from .mimo.design import MimoDesign
 from .mimo.simulate import MimoSimulationResult, mimo_result_json
+from .simulate import CONTROLLERS, MAX_STEPS, SimulationResult, result_json, sample_count
 from .simulate import simulate as _simulate
 from .spec import PlantSpec, design_block, simulation_block, with_blocks
 from .spec import load_plant as _load_plant

@@ -23,8 +23,8 @@ from .mimo.report import mimo_analysis_text
 from .output import check_not_input
 from .pipeline import Generation
 from .report import analysis_text
-from .simulate import CONTROLLERS, MAX_STEPS, plot_result, write_csv
 from .mimo.simulate import mimo_simulation_lines, plot_mimo_result, write_mimo_csv
+from .simulate import CONTROLLERS, MAX_STEPS, plot_result, write_csv
 from .spec import MAX_NOISE_AMPLITUDE, underflows
 from .terminal import EscapingStream, WriteFailed, json_text
 from .tune import tune, tune_pid, tuning_text, write_tuned
