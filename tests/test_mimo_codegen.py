@@ -19,7 +19,7 @@ import pytest
 from toolchain.cli import main
 from toolchain.design import code_constants
 from toolchain.lower import _constants, Names, law_of, lower, operation_counts, state_bytes
-from toolchain.mimo.design import Channel, MimoDesign, MimoDesignChecks, mimo_checks_json
+from toolchain.mimo.design import Channel, MimoDesign, MimoDesignChecks, mimo_checks_json, mimo_code_constants
 from toolchain.pipeline import generate, load_and_analyze
 from toolchain.render import render
 
@@ -563,6 +563,20 @@ def test_the_siso_constants_are_those_the_design_stage_checks(limits):
     law = law_of(design)
     folded = [(name, meaning, value) for name, meaning, value, _ in code_constants(design) if name != "SAMPLE_TIME"]
     assert _constants(law, Names(law)) == folded
+
+
+@pytest.mark.parametrize("plant_name", ["two_link_arm", "quadruple_tank"])
+def test_the_mimo_constants_are_those_the_design_stage_checks(plant_name):
+    """The lowering's coefficients of a MIMO design are mimo_code_constants (which the design stage checks for
+    representability and the design report lists), by name, meaning and value, in the same order: the products
+    alpha_i B_hat_i,j included, the zero entries of B_hat and B_hat^-1 left out."""
+    plant, analysis = load_and_analyze(PLANTS / f"{plant_name}.yaml")
+    design = generate(plant, analysis).design
+    law = law_of(design)
+    folded = [(name, meaning, value) for name, meaning, value, _ in mimo_code_constants(plant, design)
+              if name != "SAMPLE_TIME"]
+    assert _constants(law, Names(law)) == folded
+    assert any("ALPHA_B_HAT" in name for name, _, _ in folded)
 
 
 def test_lower_refuses_what_it_cannot_generate():

@@ -181,26 +181,25 @@ def _rows(matrix: np.ndarray) -> tuple[tuple[float, ...], ...]:
 
 
 def mimo_code_constants(plant: PlantSpec, design: MimoDesign) -> tuple[tuple[str, str, float, str], ...]:
-    """The numbers of the MIMO law: (name, meaning, value, the plant-file key they come from)."""
+    """The numbers the generated MIMO code holds, as toolchain.lower names them (name, meaning, value, the
+    plant-file key they come from); entries of B_hat^-1 and B_hat that are 0 multiply nothing and are left out."""
     constants = [("SAMPLE_TIME", "Ts [s]", design.sample_time, "design.sample_time")]
-    for i, row in enumerate(design.b_hat):
-        constants += [(f"B_HAT_{i + 1}_{j + 1}", f"b_hat[{i}][{j}]", v, "design.tdc.b_hat")
-                      for j, v in enumerate(row)]
-    for i, row in enumerate(design.b_hat_inverse):
-        constants += [(f"INV_B_HAT_{i + 1}_{j + 1}", f"entry ({i + 1}, {j + 1}) of B_hat^-1", v, "design.tdc.b_hat")
-                      for j, v in enumerate(row)]
+    constants += [(f"INV_B_HAT_{j + 1}_{i + 1}", f"(B_hat^-1)_{j + 1},{i + 1}", v, "design.tdc.b_hat")
+                  for j, row in enumerate(design.b_hat_inverse) for i, v in enumerate(row) if v != 0]
     for i, channel in enumerate(design.channels, 1):
         model_key = channel_key(plant, "design.reference_model", i - 1)
         tdo_key = channel_key(plant, "design.tdo", i - 1)
-        constants += [(f"A_M{i}_{j}", f"a_m{i},{j}", a, model_key)
+        constants += [(f"Y{i}_A_M{j}", f"a_m{i},{j}", a, model_key)
                       for j, a in enumerate(channel.reference_coefficients, 1)]
-        constants += [(f"B_M{i}", f"b_m{i}", channel.reference_gain, model_key),
-                      (f"ALPHA{i}", f"alpha of output {channel.output}", channel.alpha, f"{tdo_key}.alpha")]
-        constants += [(f"K{i}_{j}", f"K_{i},{j}", k, tdo_key) for j, k in enumerate(channel.tdo_gains, 1)]
+        constants += [(f"Y{i}_B_M", f"b_m{i}", channel.reference_gain, model_key),
+                      (f"Y{i}_ALPHA", f"alpha_{i}", channel.alpha, f"{tdo_key}.alpha")]
+        constants += [(f"Y{i}_ALPHA_B_HAT_{j}", f"alpha_{i} * B_hat_{i},{j}", channel.alpha * b, "design.tdc.b_hat")
+                      for j, b in enumerate(design.b_hat[i - 1], 1) if b != 0]
+        constants += [(f"Y{i}_K_{j}", f"K_{i},{j}", k, tdo_key) for j, k in enumerate(channel.tdo_gains, 1)]
     for j, (low, high) in enumerate(design.input_limits or ()):
         key = f"design.input_limits[{j}]"
-        constants += [(f"U{j + 1}_MIN", f"lower limit of input {design.inputs[j]}", low, key),
-                      (f"U{j + 1}_MAX", f"upper limit of input {design.inputs[j]}", high, key)]
+        constants += [(f"U{j + 1}_MIN", f"lower limit of u_{j + 1}", low, key),
+                      (f"U{j + 1}_MAX", f"upper limit of u_{j + 1}", high, key)]
     return tuple(constants)
 
 
