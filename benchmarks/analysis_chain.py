@@ -10,7 +10,7 @@ import time
 import sympy as sp
 
 from toolchain.analysis import analyze
-from toolchain.report import analysis_json
+from toolchain.analysis_report import analysis_json
 from toolchain.spec import parse_plant
 
 

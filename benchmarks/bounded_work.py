@@ -13,7 +13,7 @@ import yaml
 from toolchain.analysis import AnalysisLimits, analyze
 from toolchain.errors import PlantError
 from toolchain.pipeline import generate
-from toolchain.report import analysis_json
+from toolchain.analysis_report import analysis_json
 from toolchain.spec import parse_plant
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -22,7 +22,7 @@ import toolchain.reference as reference
 from toolchain import fastloop
 from toolchain.pipeline import design_for, load_and_analyze
 from toolchain.reference import law_initial_state, output_function, parameter_values
-from toolchain.simulate import command, initial_state, simulate, steady_input
+from toolchain.simulation import command, initial_state, simulate, steady_input
 
 from simulate_bench import best_of    # benchmarks/: the folder of this script
 

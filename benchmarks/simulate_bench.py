@@ -12,8 +12,8 @@ from pathlib import Path
 from typing import Callable
 
 from toolchain.pipeline import design_for, load_and_analyze
-from toolchain.simulate import simulate
-from toolchain.verify import generated_controller
+from toolchain.simulation import simulate
+from toolchain.verification import generated_controller
 
 ROOT = Path(__file__).resolve().parent.parent
 PLANT = ROOT / "plants" / "third_order.yaml"

@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from toolchain.pipeline import design_for, load_and_analyze
-from toolchain.simulate import simulate
-from toolchain.sweep import ParameterRange, run_sweep, sweep_job
+from toolchain.simulation import simulate
+from toolchain.sweeps import ParameterRange, run_sweep, sweep_job
 
 ROOT = Path(__file__).resolve().parent.parent
 PLANT = ROOT / "plants" / "pneumatic_servo.yaml"

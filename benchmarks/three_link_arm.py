@@ -31,7 +31,7 @@ import sympy as sp
 import yaml
 
 from toolchain.api import analyze, load_plant, plant_from_dict
-from toolchain.mimo.report import mimo_analysis_text
+from toolchain.mimo.analysis_report import mimo_analysis_text
 
 ROOT = Path(__file__).resolve().parent.parent
 TWO_LINK_FILE = ROOT / "plants" / "two_link_arm.yaml"

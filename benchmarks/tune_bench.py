@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from toolchain.output import write_file  # noqa: E402
-from toolchain.tune import tune  # noqa: E402
+from toolchain.tuning import tune  # noqa: E402
 
 TARGET_SECONDS = 60.0
 HEADING = "## Tuning: `iol-gen tune`, every design key searched"

@@ -28,8 +28,8 @@ from toolchain.loop import Mode, dominant_mode, loop_linearization, steady_state
 from toolchain.metrics import Growth, measured_growth, rise_time
 from toolchain.pipeline import design_for, generate, load_and_analyze
 from toolchain.reference import CVODES_OPTIONS
-from toolchain.report import analysis_json
-from toolchain.simulate import DIVERGENCE_FACTOR, SimulationResult, simulate
+from toolchain.analysis_report import analysis_json
+from toolchain.simulation import DIVERGENCE_FACTOR, SimulationResult, simulate
 from toolchain.spec import PlantSpec
 
 from . import pneumatic_experiment

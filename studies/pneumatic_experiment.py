@@ -41,9 +41,9 @@ from toolchain.loop import plant_linearization
 from toolchain.metrics import FINAL_WINDOW, RISE_BAND, SETTLING_BAND, StepMetrics, step_metrics
 from toolchain.pipeline import design_for, load_and_analyze
 from toolchain.reference import output_function, plant_function
-from toolchain.simulate import SimulationResult, simulate
+from toolchain.simulation import SimulationResult, simulate
 from toolchain.spec import PlantSpec
-from toolchain.tune import (B_HAT_DIGITS, MARGIN_GOAL, PidOptions, PidTuning, TunedDesign, TuneOptions, Tuning,
+from toolchain.tuning import (B_HAT_DIGITS, MARGIN_GOAL, PidOptions, PidTuning, TunedDesign, TuneOptions, Tuning,
                             b_function_at, tune, tune_pid, with_parameters)
 
 from .report import PLANTS, figure_axes, png, relative, render, write_results

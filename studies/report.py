@@ -14,7 +14,7 @@ import jinja2
 
 from toolchain.errors import PlantError
 from toolchain.output import write_folder
-from toolchain.simulate import SimulationResult, plot_result
+from toolchain.simulation import SimulationResult, plot_result
 
 REPOSITORY = Path(__file__).resolve().parent.parent
 PLANTS = REPOSITORY / "plants"
@@ -88,7 +88,7 @@ def write_results(name: str, files: Callable[[Callable[[str], None]], Mapping[st
 
 
 def result_png(runs: Sequence[SimulationResult]) -> bytes:
-    """toolchain.simulate.plot_result's figure of `runs` (it writes a file: written to a scratch folder, read back)."""
+    """toolchain.simulation.plot_result's figure of `runs` (it writes a file: to a scratch folder, read back)."""
     with tempfile.TemporaryDirectory() as scratch:
         path = Path(scratch) / "figure.png"
         plot_result(list(runs), path)

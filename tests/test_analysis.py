@@ -11,7 +11,7 @@ import sympy as sp
 from toolchain.analysis import AnalysisLimits, analyze, identically_zero
 from toolchain.dag import Graph
 from toolchain.errors import PlantError
-from toolchain.report import analysis_json, analysis_text
+from toolchain.analysis_report import analysis_json, analysis_text
 from toolchain.spec import load_plant, parse_plant
 
 from conftest import MINIMAL, PLANTS, ROOT

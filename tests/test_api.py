@@ -5,7 +5,9 @@ from __future__ import annotations
 import copy
 import dataclasses
 import doctest
+import importlib
 import json
+import pkgutil
 import shutil
 import subprocess
 import sys
@@ -419,10 +421,10 @@ def test_the_example_script_designs_simulates_and_plots(tmp_path):
     assert imports == {"__future__", "sys", "pathlib", "toolchain"}      # the API only
 
 
-def test_the_api_functions_keep_their_names_after_their_modules_load():
-    """toolchain.simulate, .verify and .tune are functions, though toolchain/simulate.py ... are modules too."""
-    import toolchain.simulate  # noqa: F401  (loads the module of the same name)
-    import toolchain.tune  # noqa: F401
-    import toolchain.verify  # noqa: F401
-    for name in ("simulate", "verify", "tune"):
-        assert getattr(toolchain, name) is getattr(toolchain.api, name)
+def test_the_api_functions_keep_their_names_after_every_module_loads():
+    """toolchain.simulate, .verify, .tune, .sweep and .report are the API's functions; no stage module takes one
+    of their names, so loading every module of the package leaves them as they are."""
+    for module in pkgutil.walk_packages(toolchain.__path__, "toolchain."):
+        importlib.import_module(module.name)
+    for name in ("simulate", "verify", "tune", "sweep", "report", "analyze", "generate"):
+        assert getattr(toolchain, name) is getattr(toolchain.api, name), name

@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import warnings
+from pathlib import Path
 
 import pytest
 
@@ -172,14 +173,14 @@ def test_json_text_writes_undefined_numbers_as_null():
 
 def test_a_tracking_error_that_overflows_is_null_without_a_warning(plant_file, capsys):
     """A command of 1e200: the tracking error squared overflows (the rms is undefined: null in strict
-    JSON); the run printed a RuntimeWarning with a line of simulate.py on stderr."""
+    JSON); the run printed a RuntimeWarning with a line of toolchain/simulate.py (now simulation.py) on stderr."""
     path = demo(plant_file, ("duration: 0.05", "duration: 0.05\n  reference: {value: 1e200}"))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         assert status("simulate", path, "--json") == 0
     out = json.loads(capsys.readouterr().out, parse_constant=lambda name: pytest.fail(f"{name} in the JSON"))
     assert out["tracking_rms"] is None
-    assert not [w for w in caught if w.filename.endswith("simulate.py")]
+    assert not [w for w in caught if "toolchain" in Path(w.filename).parts]
 
 
 def test_summary_json_is_strict_json_whatever_the_summary_holds(plant_file, monkeypatch, tmp_path):

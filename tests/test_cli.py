@@ -7,7 +7,7 @@ import sys
 
 from toolchain.analysis import analyze
 from toolchain.cli import main
-from toolchain.report import analysis_text
+from toolchain.analysis_report import analysis_text
 from toolchain.spec import load_plant
 
 from conftest import MINIMAL, PLANTS, ROOT

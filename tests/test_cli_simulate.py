@@ -11,7 +11,7 @@ import pytest
 
 from toolchain import cli
 from toolchain.cli import main
-from toolchain.simulate import CONTRACT_KEYS
+from toolchain.simulation import CONTRACT_KEYS
 
 from conftest import PLANTS, ROOT
 

@@ -2,7 +2,6 @@
 fails verification (exit 1); CC is split as a shell splits it; temporary folders go on SIGTERM too."""
 from __future__ import annotations
 
-import importlib
 import os
 import shutil
 import signal
@@ -18,7 +17,7 @@ from toolchain.errors import CompilerError
 
 from conftest import ROOT
 
-verify_stage = importlib.import_module("toolchain.verify")   # the package exports the function `verify`
+import toolchain.verification as verify_stage
 check_compiler, c_compiler = verify_stage.check_compiler, verify_stage.c_compiler
 
 GCC = shutil.which("gcc")

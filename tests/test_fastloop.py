@@ -3,7 +3,6 @@ replaces, run by run in any batch, with simulate's divergence, its cache and a b
 from __future__ import annotations
 
 import dataclasses
-import importlib
 from pathlib import Path
 
 import casadi as ca
@@ -18,10 +17,10 @@ from toolchain.api import EXAMPLE_PLANT
 from toolchain.errors import CompilerError
 from toolchain.pipeline import design_for
 from toolchain.reference import law_initial_state, make_integrator, output_function, parameter_values
-from toolchain.simulate import command, initial_state, simulate, steady_input
+from toolchain.simulation import command, initial_state, simulate, steady_input
 from toolchain.spec import load_plant
 
-simulate_module = importlib.import_module("toolchain.simulate")    # toolchain.simulate is the API function
+import toolchain.simulation as simulate_module
 
 ROOT = Path(__file__).resolve().parent.parent
 # plants/ files that the loop can run: a design and a simulation block

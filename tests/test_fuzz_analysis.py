@@ -19,7 +19,7 @@ from toolchain.analysis import AnalysisLimits, analyze
 from toolchain.dag import DOUBLE_MAX, DOUBLE_MIN
 from toolchain.errors import PlantError
 from toolchain.pipeline import generate
-from toolchain.report import analysis_json, analysis_text
+from toolchain.analysis_report import analysis_json, analysis_text
 from toolchain.spec import parse_plant
 
 from conftest import MINIMAL, PLANTS

@@ -9,7 +9,6 @@ few examples; IOL_GEN_FUZZ=1, `make fuzz`, about 25 times more)."""
 from __future__ import annotations
 
 import contextlib
-import importlib
 import io
 import json
 import resource
@@ -22,8 +21,8 @@ from hypothesis import given, settings, strategies as st
 
 from toolchain.cli import main
 
-simulation_module = importlib.import_module("toolchain.simulate")     # toolchain.simulate is the API's function
-fastloop_module = importlib.import_module("toolchain.fastloop")
+import toolchain.simulation as simulation_module
+import toolchain.fastloop as fastloop_module
 
 BUDGET = max(8, settings().max_examples // 25)     # 8 in make test, 200 in make fuzz
 MEMORY_HEADROOM = 3 << 30                          # bytes of address space a command may add

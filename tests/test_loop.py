@@ -23,7 +23,7 @@ from toolchain.design import (SampledPlant, gain_stability, loop_spectrum, make_
 from toolchain.loop import plant_linearization, steady_state
 from toolchain.pipeline import design_for, generate, load_and_analyze
 from toolchain.spec import parse_plant
-from toolchain.verify import load_python_controller, noise_gains
+from toolchain.verification import load_python_controller, noise_gains
 
 from conftest import PLANTS
 

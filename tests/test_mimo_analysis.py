@@ -14,8 +14,8 @@ from toolchain.analysis import Analysis, AnalysisLimits, analyze, within_limits
 from toolchain.cli import main
 from toolchain.errors import PlantError
 from toolchain.mimo.analysis import MimoAnalysis, _analyze_mimo
-from toolchain.mimo.report import mimo_analysis_text
-from toolchain.report import analysis_json
+from toolchain.mimo.analysis_report import mimo_analysis_text
+from toolchain.analysis_report import analysis_json
 from toolchain.spec import PlantSpec, load_plant
 
 from conftest import PLANTS

@@ -3,9 +3,7 @@ same plant and law, interpreted by CasADi and Python), against CVODES, run by ru
 divergence, and a MIMO plant's actuator limits, end stops, quantization and noise on every output."""
 from __future__ import annotations
 
-import copy
 import dataclasses
-import importlib
 from pathlib import Path
 
 import numpy as np
@@ -16,13 +14,13 @@ import toolchain
 from toolchain import fastloop
 from toolchain.analysis import analyze
 from toolchain.mimo.reference import mimo_law_initial_state
-from toolchain.mimo.simulate import simulate_mimo, steady_inputs
+from toolchain.mimo.simulation import simulate_mimo, steady_inputs
 from toolchain.pipeline import design_for
 from toolchain.reference import output_function, parameter_values
-from toolchain.simulate import command, initial_state
+from toolchain.simulation import command, initial_state
 from toolchain.spec import channel_simulation
 
-mimo_simulate = importlib.import_module("toolchain.mimo.simulate")
+import toolchain.mimo.simulation as mimo_simulate
 
 ROOT = Path(__file__).resolve().parent.parent
 MIMO_PLANTS = ("two_link_arm.yaml", "quadruple_tank.yaml")

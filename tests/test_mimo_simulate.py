@@ -1,4 +1,4 @@
-"""The MIMO reference law and closed-loop simulation (toolchain.mimo.reference, toolchain.mimo.simulate).
+"""The MIMO reference law and closed-loop simulation (toolchain.mimo.reference, toolchain.mimo.simulation).
 
 Independent checks: the CasADi law against a plain-Python transcription of the law in docs/mimo.md written
 here; the m = 1 law against the single-input reference law; and the MIMO simulation of two decoupled
@@ -19,11 +19,11 @@ from toolchain.analysis import analyze
 from toolchain.errors import PlantError
 from toolchain.mimo.design import Channel, MimoDesign, MimoDesignChecks, make_mimo_design
 from toolchain.mimo.reference import mimo_law_initial_state, mimo_law_layout, mimo_reference_law
-from toolchain.mimo.simulate import (mimo_result_json, plot_mimo_result, simulate_mimo, steady_inputs,
+from toolchain.mimo.simulation import (mimo_result_json, plot_mimo_result, simulate_mimo, steady_inputs,
                                      write_mimo_csv)
 from toolchain.pipeline import design_for
 from toolchain.reference import law_initial_state, reference_law
-from toolchain.simulate import CONTRACT_KEYS, simulate
+from toolchain.simulation import CONTRACT_KEYS, simulate
 from toolchain.spec import load_plant
 
 CHECKS = MimoDesignChecks(region={}, region_source="by hand", spectral_radius_max=0.0, decoupling_norm_max=0.0,
@@ -328,7 +328,7 @@ def test_csv_and_plot(two_masses, tmp_path):
 
 
 def test_siso_dispatch_goes_to_simulate_mimo(two_masses):
-    """toolchain.simulate.simulate of a MIMO plant is simulate_mimo."""
+    """toolchain.simulation.simulate of a MIMO plant is simulate_mimo."""
     plant, design, _ = two_masses
     via_siso = simulate(plant, design, "numdiff")
     direct = simulate_mimo(plant, design, "numdiff")

@@ -1,4 +1,4 @@
-"""verify for MIMO plants (toolchain.mimo.verify): the generated C and Python against the CasADi MIMO law, input
+"""verify for MIMO plants (toolchain.mimo.verification): the generated C and Python against the CasADi MIMO law, input
 by input; the float rounding model at m = 1 against the single-input one; the command line's JSON."""
 from __future__ import annotations
 
@@ -14,11 +14,11 @@ from test_mimo_simulate import channel_of, mimo_design, mimo_text
 from toolchain import api
 from toolchain.analysis import analyze
 from toolchain.cli import main
-from toolchain.mimo.simulate import simulate_mimo
-from toolchain.mimo.verify import mimo_float_tolerance, mimo_law_linearization, verify_mimo
-from toolchain.simulate import CONTRACT_KEYS, simulate
+from toolchain.mimo.simulation import simulate_mimo
+from toolchain.mimo.verification import mimo_float_tolerance, mimo_law_linearization, verify_mimo
+from toolchain.simulation import CONTRACT_KEYS, simulate
 from toolchain.spec import load_plant
-from toolchain.verify import DOUBLE_RELATIVE_TOLERANCE, float_tolerance, law_linearization, verify
+from toolchain.verification import DOUBLE_RELATIVE_TOLERANCE, float_tolerance, law_linearization, verify
 
 GCC = shutil.which("gcc") or shutil.which("cc")
 needs_gcc = pytest.mark.skipif(GCC is None, reason="no C compiler")

@@ -480,9 +480,8 @@ def test_generate_modes_follow_the_umask_and_the_main_job_keeps_the_rules(tmp_pa
 
 def test_an_os_error_outside_the_outputs_is_exit_2_with_the_path(monkeypatch, capsys):
     """A temporary folder that cannot be made (here: no space) is the machine's refusal, not a bug."""
-    import importlib
     from toolchain.cli import main
-    verify_stage = importlib.import_module("toolchain.verify")
+    import toolchain.verification as verify_stage
 
     def no_space(*args, **kwargs):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), "/tmp/iol-gen-verify-x")

@@ -14,7 +14,7 @@ import pytest
 from toolchain.api import with_values
 from toolchain.pipeline import design_for, load_and_analyze
 from toolchain.region import check_region
-from toolchain.simulate import simulate
+from toolchain.simulation import simulate
 from toolchain.spec import parse_plant
 
 from conftest import PLANTS

@@ -12,7 +12,7 @@ import pytest
 
 from toolchain.cli import main
 from toolchain.errors import PlantError
-from toolchain.simulate import command, command_range, simulate
+from toolchain.simulation import command, command_range, simulate
 from toolchain.spec import load_plant, parse_plant, simulation_block, with_blocks
 from conftest import MINIMAL, ROOT, paper_design
 

@@ -10,7 +10,7 @@ import pytest
 import sympy as sp
 
 from toolchain.analysis import analyze
-from toolchain.report import analysis_json, analysis_text, print_expressions, readable
+from toolchain.analysis_report import analysis_json, analysis_text, print_expressions, readable
 from toolchain.spec import load_plant, parse_plant
 
 from conftest import MINIMAL, PLANTS

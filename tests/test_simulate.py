@@ -15,9 +15,9 @@ from toolchain.errors import PlantError
 from toolchain.reference import law_state_layout, reference_law
 from toolchain.analysis import analyze
 from toolchain.pipeline import design_for
-from toolchain.simulate import (CONTRACT_KEYS, _NumericalDifferentiation, initial_state, plot_result,
+from toolchain.simulation import (CONTRACT_KEYS, _NumericalDifferentiation, initial_state, plot_result,
                                 result_json, saturated_fraction, simulate, steady_input, tail_swing, write_csv)
-from toolchain.verify import load_python_controller, write_fresh
+from toolchain.verification import load_python_controller, write_fresh
 from toolchain.spec import load_plant, parse_plant
 from conftest import paper_design
 

@@ -1,4 +1,4 @@
-"""iol-gen sweep (toolchain/sweep.py): draws from (seed, run) only, the same numbers on every engine,
+"""iol-gen sweep (toolchain/sweeps.py): draws from (seed, run) only, the same numbers on every engine,
 the worst run reproduced by simulate, the statistics, the command line and its errors."""
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import toolchain
 from toolchain.api import EXAMPLE_PLANT
 from toolchain.cli import main
 from toolchain.errors import PlantError
-from toolchain.sweep import ParameterRange, parse_range, run_draws, run_sweep, sweep_job
+from toolchain.sweeps import ParameterRange, parse_range, run_draws, run_sweep, sweep_job
 from toolchain.pipeline import design_for
 from toolchain.analysis import analyze
 

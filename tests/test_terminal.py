@@ -9,7 +9,6 @@ import sys
 
 import pytest
 
-from toolchain.cli import main
 from toolchain.errors import PlantError
 from toolchain.terminal import EscapingStream, escape
 

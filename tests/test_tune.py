@@ -1,4 +1,4 @@
-"""iol-gen tune (toolchain/tune.py): the search, what it holds, the plant file it writes, its failures.
+"""iol-gen tune (toolchain/tuning.py): the search, what it holds, the plant file it writes, its failures.
 
 Every search here runs on a small grid (TuneOptions) or on a file that fixes most keys, so the work
 is a few candidates and a few short runs. Expected values come from the construction of each test
@@ -20,7 +20,7 @@ from toolchain.api import EXAMPLE_PLANT
 from toolchain.cli import main
 from toolchain.errors import PlantError
 from toolchain.pipeline import load_and_analyze
-from toolchain.tune import (MARGIN_GOAL, PidOptions, TuneOptions, _choose_b_hat, _top_level_chunks, changed_values,
+from toolchain.tuning import (MARGIN_GOAL, PidOptions, TuneOptions, _choose_b_hat, _top_level_chunks, changed_values,
                             read_source, tune, tune_pid, tuned_text, write_tuned)
 
 from conftest import PLANTS
@@ -366,8 +366,7 @@ def test_a_design_whose_noise_cannot_be_predicted_is_not_within_the_noise_budget
     """With input limits and measurement noise in the file, a design whose predicted std of u is NaN
     (not computable) must not pass the noise budget: NaN > budget is False, which let it through."""
     import dataclasses
-    import sys
-    tune_module = sys.modules["toolchain.tune"]
+    import toolchain.tuning as tune_module
     original = tune_module.make_design
 
     def unpredictable(*args, **kwargs):

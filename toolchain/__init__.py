@@ -10,8 +10,6 @@ The Python API (toolchain.api); the `iol-gen` command is a thin layer over it.
 from __future__ import annotations
 
 import importlib
-import sys
-import types
 
 # name -> the module that defines it. They load on first use (PEP 562), so that `import toolchain`
 # is quick and the `iol-gen` command is inside its Ctrl-C handling before SymPy and CasADi load.
@@ -20,9 +18,10 @@ _EXPORTS = {
     "Simulation": "api", "analyze": "api", "generate": "api", "load_plant": "api", "plant_from_dict": "api",
     "report": "api", "simulate": "api", "sweep": "api", "tune": "api", "verify": "api", "with_values": "api",
     "CompilerError": "errors", "OutputError": "errors", "PlantError": "errors", "TemplateError": "errors",
-    "Limits": "expr", "Generation": "pipeline", "plot_result": "simulate", "write_csv": "simulate",
-    "PlantSpec": "spec", "SweepResult": "sweep", "PidOptions": "tune", "PidTuning": "tune", "TuneOptions": "tune", "Tuning": "tune",
-    "Verification": "verify", "Report": "design_report",
+    "Limits": "expr", "Generation": "pipeline", "plot_result": "simulation", "write_csv": "simulation",
+    "PlantSpec": "spec", "SweepResult": "sweeps",
+    "PidOptions": "tuning", "PidTuning": "tuning", "TuneOptions": "tuning", "Tuning": "tuning",
+    "Verification": "verification", "Report": "design_report",
 }
 
 
@@ -45,20 +44,6 @@ def __getattr__(name: str):
 
 def __dir__() -> list[str]:
     return sorted({*globals(), *_EXPORTS})
-
-
-class _Package(types.ModuleType):
-    """The package. Loading a submodule sets the package's attribute of that name; where an API function
-    has the name (simulate, verify, tune, sweep, report), the function stays: toolchain.simulate(plant) after any
-    `import toolchain.simulate` (the modules stay in sys.modules: from toolchain.simulate import ...)."""
-
-    def __setattr__(self, name: str, value) -> None:
-        if isinstance(value, types.ModuleType) and _EXPORTS.get(name, name) != name:
-            return
-        super().__setattr__(name, value)
-
-
-sys.modules[__name__].__class__ = _Package
 
 
 def _version() -> str:

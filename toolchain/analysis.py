@@ -61,8 +61,8 @@ class Analysis:
         return lambda points: evaluate(points)[:, 0]
 
     def to_json(self) -> dict:
-        """The `iol-gen analyze --json` object (toolchain.report.analysis_json)."""
-        from .report import analysis_json      # report reads Analysis: imported here, not at the top
+        """The `iol-gen analyze --json` object (toolchain.analysis_report.analysis_json)."""
+        from .analysis_report import analysis_json      # report reads Analysis: imported here, not at the top
         return analysis_json(self)
 
 

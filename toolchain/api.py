@@ -39,24 +39,24 @@ from .analysis import Analysis, AnalysisLimits
 from .analysis import analyze as _analyze
 from .design import Design
 from .expr import Limits
+from .mimo.analysis import MimoAnalysis
+from .mimo.design import MimoDesign
+from .mimo.simulation import MimoSimulationResult, mimo_result_json
+from .mimo.verification import MimoVerification
 from .pipeline import Generation, design_for
 from .pipeline import generate as _generate
 from .reference import parameter_values
-from .mimo.analysis import MimoAnalysis
-from .mimo.design import MimoDesign
-from .mimo.simulate import MimoSimulationResult, mimo_result_json
-from .simulate import CONTROLLERS, MAX_STEPS, SimulationResult, result_json, sample_count
-from .simulate import simulate as _simulate
+from .simulation import CONTROLLERS, MAX_STEPS, SimulationResult, result_json, sample_count
+from .simulation import simulate as _simulate
 from .spec import PlantSpec, design_block, simulation_block, with_blocks
 from .spec import load_plant as _load_plant
 from .spec import plant_from_dict as _plant_from_dict
-from .tune import PidOptions, PidTuning, TuneOptions, Tuning, read_source
-from .tune import tune as _tune
-from .tune import tune_pid as _tune_pid
-from .sweep import ParameterRange, SweepResult
-from .mimo.verify import MimoVerification
-from .verify import Verification, generated_controller
-from .verify import verify as _verify
+from .sweeps import ParameterRange, SweepResult
+from .tuning import PidOptions, PidTuning, TuneOptions, Tuning, read_source
+from .tuning import tune as _tune
+from .tuning import tune_pid as _tune_pid
+from .verification import Verification, generated_controller
+from .verification import verify as _verify
 
 if TYPE_CHECKING:                       # design_report imports firmware, which imports this module
     from .design_report import Report
@@ -305,7 +305,7 @@ def sweep(plant: PlantSpec, *, runs: int, parameters: Mapping[str, tuple[float, 
     >>> result.runs, int(result.diverged.sum()), sorted(result.to_json()["worst"]["parameters"])
     (16, 0, ['m'])
     """
-    from .sweep import run_sweep, sweep_job
+    from .sweeps import run_sweep, sweep_job
     plant = with_values(plant, **values)
     design = design_for(plant, _analysis_for(plant, analysis, limits), force=True)
     return run_sweep(sweep_job(plant, design, runs, _ranges(parameters), seed, noise), workers, scheduler, progress)

@@ -12,23 +12,23 @@ from typing import Callable, Sequence
 
 from . import __version__, api
 from .analysis import AnalysisLimits
+from .analysis_report import analysis_text
 from .dag import DOUBLE_MIN
 from .design import Design, format_checks
 from .errors import OutputError, PlantError
 from .expr import Limits
 from .firmware import firmware_plants, package
 from .lower import PRECISIONS
+from .mimo.analysis_report import mimo_analysis_text
 from .mimo.design import format_mimo_checks
-from .mimo.report import mimo_analysis_text
+from .mimo.simulation import mimo_simulation_lines, plot_mimo_result, write_mimo_csv
 from .output import check_not_input
 from .pipeline import Generation
-from .report import analysis_text
-from .mimo.simulate import mimo_simulation_lines, plot_mimo_result, write_mimo_csv
-from .simulate import CONTROLLERS, MAX_STEPS, plot_result, write_csv
+from .simulation import CONTROLLERS, MAX_STEPS, plot_result, write_csv
 from .spec import MAX_NOISE_AMPLITUDE, underflows
 from .terminal import EscapingStream, WriteFailed, json_text
-from .tune import tune, tune_pid, tuning_text, write_tuned
-from .verify import verification_text
+from .tuning import tune, tune_pid, tuning_text, write_tuned
+from .verification import verification_text
 
 PROGRESS_AFTER_SECONDS = 2.0     # a run that takes longer reports its progress on stderr
 MAX_SECONDS = 1e6                # the largest --max-seconds (about 11 days; 0 is no limit at all)
@@ -292,7 +292,7 @@ def _assignment(text: str) -> tuple[str, float]:
 
 def _range(text: str):
     """NAME=LOW:HIGH of sweep --param."""
-    from .sweep import parse_range
+    from .sweeps import parse_range
     try:
         return parse_range(text)
     except ValueError as exc:
@@ -542,7 +542,7 @@ def _tune(args: argparse.Namespace) -> int:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    from .sweep import plot_sweep, sweep_text
+    from .sweeps import plot_sweep, sweep_text
     if args.plot is not None:
         check_not_input(args.plot, [args.plant], "--plot")
     plant, analysis = _load(args)

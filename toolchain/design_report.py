@@ -31,26 +31,26 @@ from markupsafe import Markup, escape
 from sympy.printing.mathml import mathml
 
 from .analysis import READABLE_TREE_SIZE, Analysis
+from .analysis_report import readable
 from .dag import shared_form
+from .design import (NON_MINIMUM_PHASE, NOT_COVERED, RATIO_SCAN, Design, code_constants, integrator_chain,
+                     loop_spectrum, point_text, sampled_loop, stability_text)
+from .errors import PlantError
+from .expr import Limits, parse_expression
+from .firmware import CORTEX_M4F_FLAGS, STRICT_FLAGS
+from .loop import plant_linearization
 from .mimo.analysis import MimoAnalysis
 from .mimo.design import (Channel, MimoDesign, channel_design, channel_key, integrator_chains, mimo_code_constants,
                           mimo_loop, shares_one_law)
 from .mimo.loop import mimo_plant_linearization
-from .mimo.simulate import MimoSimulationResult
-from .errors import PlantError
-from .design import (NON_MINIMUM_PHASE, NOT_COVERED, RATIO_SCAN, Design, code_constants, integrator_chain,
-                     loop_spectrum, point_text, sampled_loop, stability_text)
-from .expr import Limits, parse_expression
-from .firmware import CORTEX_M4F_FLAGS, STRICT_FLAGS
-from .loop import plant_linearization
+from .mimo.simulation import MimoSimulationResult
 from .output import write_file
 from .pipeline import Generation, generate
 from .region import region_text
 from .render import BUILT_IN
-from .report import readable
-from .simulate import MAX_STEPS, SimulationResult, simulate
+from .simulation import MAX_STEPS, SimulationResult, simulate
 from .spec import PlantSpec
-from .sweep import ParameterRange, SweepResult, run_sweep, sweep_job
+from .sweeps import ParameterRange, SweepResult, run_sweep, sweep_job
 
 TEMPLATE = ("report", "report.html.jinja")   # under templates/ (the package toolchain.templates)
 SPECTRUM_POINTS = 200          # b/b_hat values of the spectral-radius figure (log-spaced over RATIO_SCAN)

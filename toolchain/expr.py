@@ -143,7 +143,7 @@ def _syntax_tree(text: object, limits: Limits) -> tuple[str, ast.Expression]:
     except SyntaxError as exc:
         raise PlantError(f"cannot parse {text.strip()!r}: {exc.msg}") from None
     except (RecursionError, MemoryError, ValueError):
-        raise PlantError(f"cannot parse expression: nested too deeply") from None
+        raise PlantError("cannot parse expression: nested too deeply") from None
     count = sum(1 for _ in ast.walk(tree))
     if count > limits.max_nodes:
         raise PlantError(f"expression has {count} syntax nodes, more than the limit {limits.max_nodes} "

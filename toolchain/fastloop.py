@@ -200,7 +200,7 @@ LAWS = {"tdo": _tdo, "numdiff": _numdiff, "pid": _pid}
 
 
 def _mimo_tdo(plant: PlantSpec, design) -> _Law:
-    """The MIMO reference law of toolchain.mimo.reference (a MimoDesign); estimates as mimo.simulate
+    """The MIMO reference law of toolchain.mimo.reference (a MimoDesign); estimates as mimo.simulation
     records them: per output zhat_i,1 .. zhat_i,r_i at k, then w_i,k."""
     from .mimo.reference import law_estimates, mimo_law_layout, mimo_reference_law   # (mimo.design -> simulate -> here)
     law, layout = mimo_reference_law(design), mimo_law_layout(design)
@@ -212,7 +212,7 @@ def _mimo_tdo(plant: PlantSpec, design) -> _Law:
 
 
 def _mimo_numdiff(plant: PlantSpec, design) -> _Law:
-    """mimo.simulate's _MimoNumericalDifferentiation: per output i the filters of _numdiff (order r_i), then
+    """mimo.simulation's _MimoNumericalDifferentiation: per output i the filters of _numdiff (order r_i), then
     u_k-1 .. u_k-d and v_top,k-1 .. v_top,k-d (m numbers each); estimates per output v_i,0 .. v_i,r_i."""
     m, d, ts = design.num_outputs, design.tdc_delay_samples, design.sample_time
     starts = np.cumsum([0, *(_filters_size(channel.relative_degree) for channel in design.channels)])
@@ -238,7 +238,7 @@ def _mimo_numdiff(plant: PlantSpec, design) -> _Law:
 
 
 def _mimo_pid(plant: PlantSpec, design) -> _Law:
-    """mimo.simulate's _MimoPid: output i's PID (design.pid[i]) drives input i, clipped to input i's
+    """mimo.simulation's _MimoPid: output i's PID (design.pid[i]) drives input i, clipped to input i's
     limits; the state is _pid's five numbers per output; no estimates."""
     limits = design.input_limits or (None,) * design.num_outputs
     loops = [_pid_law(pid, design.sample_time, pair) for pid, pair in zip(plant.design.pid, limits)]
@@ -552,7 +552,7 @@ class CompiledLoop:
 def compile_loop(program: LoopProgram, compiler: str | Sequence[str] | None = None) -> CompiledLoop:
     """The loop compiled (or found in the cache) and loaded; once per content and process.
     CompilerError when the C compiler cannot build even the probe of toolchain.verify."""
-    from .verify import compiler_words          # verify runs simulate, which runs this module
+    from .verification import compiler_words          # verify runs simulate, which runs this module
     words = compiler_words(compiler)
     with _loading:
         for flags in _build_options():
@@ -591,7 +591,7 @@ def _process_folder() -> Path:
 def _load(program: LoopProgram, compiler: list[str], command: tuple[str, ...], key: str) -> CompiledLoop | None:
     """The library of `key` from the cache, compiled into it first where missing; None where this
     command cannot build it (the caller tries a plainer one)."""
-    from .verify import COMPILER_SECONDS, check_compiler
+    from .verification import COMPILER_SECONDS, check_compiler
     folder = cache_folder()
     try:
         folder.mkdir(mode=0o700, parents=True, exist_ok=True)

@@ -17,8 +17,8 @@ import textwrap
 from pathlib import Path
 from typing import Sequence
 
-from .errors import PlantError
 from .api import analyze, generate, load_plant
+from .errors import PlantError
 from .lower import lower, operation_counts, state_bytes
 from .output import check_not_input, write_folder
 from .pipeline import Generation

@@ -145,7 +145,7 @@ def same_point(point: PlantPoint, x: np.ndarray, u: float | np.ndarray) -> bool:
 def loop_linearization(plant: PlantSpec, design: Design, x: np.ndarray, u: float) -> np.ndarray:
     """Transition matrix of the sampled closed loop (simulated plant over one sample, ZOH, and the
     reference law), linearized at the steady state (x, u); state [plant x, law state]."""
-    from .verify import law_linearization        # here: verify imports the pipeline, which imports this module
+    from .verification import law_linearization        # here: verify imports the pipeline, which imports this module
     simulation = plant.simulation
     plant_step = make_integrator(plant, design.sample_time, simulation.integrator, simulation.substeps,
                                  simulated=True)

@@ -15,11 +15,11 @@ from .loop import plant_linearization
 from .lower import lower, operation_counts, state_bytes
 from .mimo.analysis import MimoAnalysis
 from .mimo.design import MimoDesign, MimoDesignChecks, make_mimo_design, mimo_checks_json
-from .mimo.simulate import steady_inputs
+from .mimo.simulation import steady_inputs
 from .output import write_folder
 from .reference import output_function
 from .render import render
-from .simulate import steady_input
+from .simulation import steady_input
 from .spec import PlantSpec, load_plant
 from .terminal import json_text
 
@@ -73,7 +73,7 @@ def _start_note(start: dict, name: str, mimo: bool) -> str:
 def operating_start(plant: PlantSpec) -> dict:
     """The bumpless start at the operating point (summary.json's "start"): the design model's output h(x0)
     and its steady-state input there (None where no constant input holds x0). MIMO: a list of outputs
-    h_i(x0) and a list of inputs (the least-squares steady state of toolchain.mimo.simulate, or None)."""
+    h_i(x0) and a list of inputs (the least-squares steady state of toolchain.mimo.simulation, or None)."""
     x0 = np.array(plant.x0, dtype=float)
     if plant.is_mimo:
         outputs = np.array(output_function(plant)(x0), dtype=float).ravel()

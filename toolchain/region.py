@@ -178,7 +178,7 @@ def ideal_run(plant: PlantSpec, design: Design) -> np.ndarray | str:
 def _run(plant: PlantSpec, design: Design) -> np.ndarray | str:
     import casadi as ca
     from .reference import output_function, plant_function     # they import design.py, which imports this module
-    from .simulate import command, initial_state
+    from .simulation import command, initial_state
 
     simulation = plant.simulation
     steps = run_steps(simulation, design.sample_time, [design.reference_coefficients])

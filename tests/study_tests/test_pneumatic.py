@@ -16,8 +16,8 @@ from studies.pneumatic_experiment import (MASSES, MAX_INPUT_NOISE, MIN_MARGIN, P
                                           numdiff_loop_matrix, search_tdo_designs, true_input_gains,
                                           tune_comparison_pid)
 from toolchain.pipeline import design_for, load_and_analyze
-from toolchain.simulate import simulate
-from toolchain.verify import verify
+from toolchain.simulation import simulate
+from toolchain.verification import verify
 
 # ../shared/reference/pneumatic.md
 K, R, T = 1.4, 287.0, 293.0

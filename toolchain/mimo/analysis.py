@@ -54,8 +54,8 @@ class MimoAnalysis:
         return lambda points: evaluate(points).reshape(-1, m, m)
 
     def to_json(self) -> dict:
-        """The `iol-gen analyze --json` object (toolchain.mimo.report.mimo_analysis_json)."""
-        from .report import mimo_analysis_json
+        """The `iol-gen analyze --json` object (toolchain.mimo.analysis_report.mimo_analysis_json)."""
+        from .analysis_report import mimo_analysis_json
         return mimo_analysis_json(self)
 
 

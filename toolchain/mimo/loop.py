@@ -16,7 +16,7 @@ from ..errors import PlantError
 from ..loop import EQUILIBRIUM_TOLERANCE, newton_root, same_point
 from ..reference import discretize_zoh, output_function, plant_function
 from ..region import RUN_NODES, rk4_function, run_steps
-from ..simulate import command, initial_state
+from ..simulation import command, initial_state
 from ..spec import PlantSpec, channel_simulation
 
 if TYPE_CHECKING:

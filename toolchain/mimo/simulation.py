@@ -27,7 +27,7 @@ from ..design import json_number
 from ..fastloop import fits
 from ..output import write_file
 from ..reference import output_function, plant_function, reference_model_response
-from ..simulate import (CONTROLLERS, DIVERGENCE_FACTOR, MAX_STEPS, FilteredDerivatives, _clip, _Controller, _Pid,
+from ..simulation import (CONTROLLERS, DIVERGENCE_FACTOR, MAX_STEPS, FilteredDerivatives, _clip, _Controller, _Pid,
                         _quantizer, _sampler, at_limit, closed_loop_run, command, initial_state, measurement_noise,
                         sample_count, settle_tolerance, tail_swing, write_columns)
 from ..spec import PlantSpec, channel_simulation
@@ -201,7 +201,7 @@ def simulate_mimo(plant: PlantSpec, design: MimoDesign, controller: str = "tdo",
                   step: Callable[[list, list], Sequence[float]] | None = None,
                   progress: Callable[[float], None] | None = None, max_steps: int = MAX_STEPS,
                   start: Callable[[list, list], None] | None = None) -> MimoSimulationResult:
-    """Run the closed loop of a MIMO plant over simulation.duration (the arguments of toolchain.simulate.simulate;
+    """Run the closed loop of a MIMO plant over simulation.duration (the arguments of toolchain.simulation.simulate;
     `step(y, r) -> u` and `start(y0, u0)` take and give lists of m numbers).
 
     Measurement noise: simulation.noise on every output, output i's drawn with the seed noise.seed + i (output 0's
@@ -270,7 +270,7 @@ def _largest(values: Sequence[float]) -> float:
 # ---------------------------------------------------------------- outputs
 
 def mimo_result_json(result: MimoSimulationResult) -> dict:
-    """The contract's keys (toolchain.simulate.CONTRACT_KEYS: tracking_rms and tracking_max the largest over the
+    """The contract's keys (toolchain.simulation.CONTRACT_KEYS: tracking_rms and tracking_max the largest over the
     outputs, final_output a list per output, max_abs_input a list per input) and tracking_rms_per_output,
     tracking_max_per_output; non-finite numbers as None."""
     numbers = lambda values: [json_number(v) for v in values]

@@ -28,8 +28,8 @@ import numpy as np
 
 from .design import Design, json_number
 from .fastloop import fits, simulate_run
-from .output import write_file
 from .loop import equilibrium_input
+from .output import write_file
 from .reference import (law_initial_state, law_state_layout, make_integrator, output_function, plant_function,
                         reference_law, reference_model_response)
 from .spec import PidSpec, PlantSpec, SimulationSpec
@@ -376,8 +376,8 @@ def simulate(plant: PlantSpec, design: Design, controller: str = "tdo", noise_am
     `parameter_overrides` (name -> value) change the simulated plant only: model mismatch.
     `max_steps` bounds the work (`sample_count`); a longer run is a PlantError before it starts.
     """
-    if plant.is_mimo:                    # vectors of m: toolchain.mimo.simulate (its result has lists per output)
-        from .mimo.simulate import simulate_mimo
+    if plant.is_mimo:                    # vectors of m: toolchain.mimo.simulation (its result has lists per output)
+        from .mimo.simulation import simulate_mimo
         return simulate_mimo(plant, design, controller, noise_amplitude, parameter_overrides, step, progress,
                              max_steps, start)
     if controller not in CONTROLLERS:

@@ -24,15 +24,15 @@ from typing import Sequence
 import numpy as np
 
 from ..design import json_number
-from ..simulate import MAX_STEPS
+from ..simulation import MAX_STEPS
 from ..spec import PlantSpec
-from ..verify import (CONFIDENCE, DOUBLE_RELATIVE_TOLERANCE, FLOAT_NOISE_REFUSED, FLOAT_NOISE_WARNING,
+from ..verification import (CONFIDENCE, DOUBLE_RELATIVE_TOLERANCE, FLOAT_NOISE_REFUSED, FLOAT_NOISE_WARNING,
                       FLOAT_UNIT_ROUNDOFF, CompiledController, FloatBound, GeneratedCodeError, check_verifiable,
                       closing_lines, comparison_line, compile_controller, delayed, float_model_json, head_json,
                       law_jacobians, load_python_controller, noise_gains, probed_compiler, write_fresh)
 from .design import MimoDesign, make_mimo_design
 from .reference import mimo_law_layout, mimo_reference_law
-from .simulate import MimoSimulationResult, simulate_mimo
+from .simulation import MimoSimulationResult, simulate_mimo
 
 
 class CompiledMimoController(CompiledController):
@@ -82,7 +82,7 @@ def mimo_float_tolerance(design: MimoDesign, result: MimoSimulationResult) -> tu
     """How far each input of the float C may stray from the double reference law over the run `result`: one
     FloatBound per input.
 
-    The model of toolchain.verify.float_tolerance, for the values the MIMO step computes (u_j, w_i, zhat_i,j):
+    The model of toolchain.verification.float_tolerance, for the values the MIMO step computes (u_j, w_i, zhat_i,j):
     each rounding an independent error uniform within +-2^-24 |x|; every computed value through at most
     n = r_max + m + 6 roundings (the longest chain, u_j's, sums a row of B_hat^-1 over m channels: m - 1 more
     than one input's r + 7), each bounded by M, the sum of the magnitudes of the terms of its equation at its
@@ -246,7 +246,7 @@ def _max_errors(u: np.ndarray | None, reference: np.ndarray) -> tuple[float, ...
 
 def verify_mimo(plant: PlantSpec, analysis, generated: Path | None = None, compiler: str | Sequence[str] | None = None,
                 max_steps: int = MAX_STEPS) -> MimoVerification:
-    """toolchain.verify.verify for a MIMO plant (the same arguments, errors and order of checks)."""
+    """toolchain.verification.verify for a MIMO plant (the same arguments, errors and order of checks)."""
     design = make_mimo_design(plant, analysis, force=True)
     check_verifiable(plant, design.sample_time, generated, max_steps)
     name, m = plant.name, design.num_outputs

@@ -36,7 +36,7 @@ from .design import Design, json_number
 from .errors import CompilerError, PlantError
 from .pipeline import design_for, generate
 from .reference import law_state_layout, reference_law
-from .simulate import MAX_STEPS, SimulationResult, sample_count, simulate
+from .simulation import MAX_STEPS, SimulationResult, sample_count, simulate
 from .spec import PlantSpec
 
 DOUBLE_RELATIVE_TOLERANCE = 1e-9        # of the largest |u_ref|: double arithmetic
@@ -199,7 +199,7 @@ class CompiledController:
 def compile_controller(source_dir: Path, name: str, precision: str, build_dir: Path,
                        compiler: str | Sequence[str] | None = None, outputs: int = 1) -> CompiledController:
     """Compile source_dir/NAME.c with `$CC -std=c99 -O2 -ffp-contract=off -fPIC -shared` and load it
-    (`outputs` > 1: the MIMO API, toolchain.mimo.verify.CompiledMimoController).
+    (`outputs` > 1: the MIMO API, toolchain.mimo.verification.CompiledMimoController).
 
     The compiler is probed first (check_compiler): a broken toolchain is a CompilerError, code that
     does not compile or load a GeneratedCodeError."""
@@ -218,7 +218,7 @@ def compile_controller(source_dir: Path, name: str, precision: str, build_dir: P
         raise GeneratedCodeError(f"the C does not compile ({' '.join([shlex.join(words), *C_FLAGS])}):\n"
                                  + "\n".join(built.stderr.strip().splitlines()[:10]))
     if outputs > 1:
-        from .mimo.verify import CompiledMimoController
+        from .mimo.verification import CompiledMimoController
         return CompiledMimoController(library, name, precision, outputs)
     return CompiledController(library, name, precision)
 
@@ -420,11 +420,11 @@ def verify(plant: PlantSpec, analysis: Analysis, generated: Path | None = None,
     PlantError for what the user must fix (no simulation block, a missing file) and CompilerError
     when the C compiler ($CC, or `compiler`) fails the probe (check_compiler); code that does not
     compile, load or run is a failed verification, not an exception. `max_steps` bounds the closed-loop
-    run as in `simulate` (checked before anything is compiled). A MIMO plant: toolchain.mimo.verify
+    run as in `simulate` (checked before anything is compiled). A MIMO plant: toolchain.mimo.verification
     (every input compared; a MimoVerification).
     """
     if plant.is_mimo:
-        from .mimo.verify import verify_mimo
+        from .mimo.verification import verify_mimo
         return verify_mimo(plant, analysis, generated, compiler, max_steps)
     design = design_for(plant, analysis, force=True)
     check_verifiable(plant, design.sample_time, generated, max_steps)
@@ -551,9 +551,9 @@ def float_model_json(bound: FloatBound, share: float | None) -> dict:
 
 
 def verification_text(verification: Verification) -> str:
-    """A few lines for people (a MIMO plant's: toolchain.mimo.verify.mimo_verification_text)."""
+    """A few lines for people (a MIMO plant's: toolchain.mimo.verification.mimo_verification_text)."""
     if not isinstance(verification, Verification):
-        from .mimo.verify import mimo_verification_text
+        from .mimo.verification import mimo_verification_text
         return mimo_verification_text(verification)
     v = verification
     source = "freshly generated code" if v.generated == "fresh" else f"the code in {v.generated}/"

@@ -48,8 +48,8 @@ from .errors import PlantError
 from .expr import Limits
 from .loop import plant_linearization
 from .metrics import itae
-from .simulate import SimulationResult, simulate
 from .output import write_file
+from .simulation import SimulationResult, simulate
 from .spec import (MAX_FILE_BYTES, PidSpec, PlantSpec, design_block, line_of, read_bounded, simulation_block,
                    with_blocks)
 from .spec import compose_plant, decode_plant, plain_plant, validate_plant    # the reader's stages: tune completes a design block in between

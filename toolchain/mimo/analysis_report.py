@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import textwrap
 
-from ..report import (expression_texts, held_value_texts, jacobian_det_text, normal_form_json, warning_lines,
+from ..analysis_report import (expression_texts, held_value_texts, jacobian_det_text, normal_form_json, warning_lines,
                       zero_dynamics_lines)
 from .analysis import MimoAnalysis
 

@@ -30,10 +30,10 @@ import numpy as np
 from .design import Design, json_number
 from .errors import PlantError
 from .fastloop import LoopProgram, compile_loop, fits, loop_program, run_loops, start_state
-from .mimo.simulate import input_limits_per_input, steady_inputs
+from .mimo.simulation import input_limits_per_input, steady_inputs
 from .output import write_file
 from .reference import output_function, parameter_values
-from .simulate import (DIVERGENCE_FACTOR, at_limit, command, initial_state, input_limits, measurement_noise,
+from .simulation import (DIVERGENCE_FACTOR, at_limit, command, initial_state, input_limits, measurement_noise,
                        sample_count, settle_tolerance, steady_input, tail_swing)
 from .spec import PlantSpec, channel_simulation
 
