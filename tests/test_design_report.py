@@ -14,7 +14,7 @@ import pytest
 import sympy as sp
 
 import toolchain
-from toolchain.api import EXAMPLE_PLANT
+from toolchain.api import EXAMPLE_PLANT, simulate_worst
 from toolchain.cli import main
 from toolchain.design_report import (ANALYSIS_NAMES, MAX_DEFINITIONS, WRAP_CHARS, equation_rows, math_markup,
                                      readable_expressions, terms, unused_name)
@@ -308,7 +308,6 @@ def test_command_line(tmp_path, capsys):
     ([str(PLANTS / "third_order.yaml"), "-o", "OUT", "--sweep-param", "x1=0:1"], "--sweep-runs"),
     ([str(PLANTS / "third_order.yaml"), "-o", "OUT", "--sweep-runs", "4", "--sweep-param", "nope=0:1"], "nope"),
     ([str(PLANTS / "third_order.yaml"), "-o", "NOFOLDER/deeper/OUT"], "NOFOLDER"),
-    ([str(PLANTS / "two_link_arm.yaml"), "-o", "OUT", "--sweep-runs", "4"], "single-input"),
 ])
 def test_user_errors_are_one_line_and_exit_2(tmp_path, monkeypatch, capsys, arguments, message):
     monkeypatch.chdir(tmp_path)
@@ -366,3 +365,24 @@ def test_a_mimo_plant_whose_decoupling_matrix_is_singular_gets_the_analysis():
     checked(page.html)
     assert page.sections == ("plant", "analysis", "provenance")
     assert any("singular at the operating point" in item for item in page.missing)
+
+
+def test_a_mimo_sweep_has_a_row_per_output_and_per_input(arm):
+    plant, analysis, without = arm
+    ranges = {"m2": (1.0, 2.0), "I2": (0.0075, 0.01875)}
+    sweep = dict(runs=4, parameters=ranges, workers=1, duration=0.3)
+    page = toolchain.report(plant, analysis=analysis, sweep_runs=4, sweep_parameters=ranges, workers=1, duration=0.3)
+    parser = checked(page.html)
+    assert "sweep" in page.sections and parser.svgs == checked(without.html).svgs + 1
+    text = html.unescape(page.html[page.html.index('<section id="sweep">'):page.html.index('<section id="code">')])
+    figure = text[text.index("<svg"):text.index("</svg>")]
+    assert len(re.findall(r'<g id="sweep-axes_\d+"', figure)) == 2 * len(plant.outputs) + len(plant.inputs)
+    for label in (*plant.outputs, *(f"{y} - {y}_m" for y in plant.outputs), *map(str, plant.inputs)):
+        assert f">{label}<" in figure
+    result = toolchain.sweep(plant, analysis=analysis, **sweep)
+    again = simulate_worst(result, analysis=analysis)                    # sample by sample, each output's rms
+    assert max(again.tracking_rms_per_output) == pytest.approx(float(np.max(result.tracking_rms)), rel=1e-9)
+    assert f"largest over the outputs): median" in text and f"largest {np.max(result.tracking_rms):.4g}." in text
+    assert f"The worst run ({result.worst}):" in text and result.reproduce_command() in text
+    assert ", ".join(f"{k} = {v:.6g}" for k, v in result.worst_parameters().items()) in text
+    assert "--sweep-runs 4 --sweep-param=m2=1.0:2.0 --sweep-param=I2=0.0075:0.01875" in page.html   # provenance

@@ -106,9 +106,6 @@ def make_report(plant: PlantSpec, analysis: Analysis | MimoAnalysis, sweep: Swee
     swept = None
     if generation is not None:
         design = generation.design
-        if sweep is not None and plant.is_mimo:     # its envelope figure has one output and one input
-            raise plant.error("inputs", "the report's sweep envelope is drawn for single-input plants; sweep a MIMO "
-                                        "plant with iol-gen sweep (--plot draws a row per output and per input)")
         job = None if sweep is None else sweep_job(plant, design, sweep.runs, sweep.parameters, sweep.seed, sweep.noise)
         say("checks")
         context["design"] = design_context(plant, design)
@@ -1015,29 +1012,37 @@ def response_figure(analysis: Analysis | MimoAnalysis, runs: Sequence) -> Markup
 
 # ---------------------------------------------------------------- the sweep
 
-def sweep_context(result: SweepResult, nominal: SimulationResult) -> dict:
+def sweep_context(result: SweepResult, nominal: SimulationResult | MimoSimulationResult) -> dict:
+    """The sweep's ranges, statistics (a MIMO run's tracking rms is its largest output's), worst run and figure."""
     summary = result.to_json()
     rms = summary["tracking_rms"]
     shown = lambda v: "infinite (diverged)" if v is None else f"{v:.4g}"
     return {"runs": result.runs, "diverged": summary["diverged"], "settled": summary["settled"],
             "ranges": [(span.name, f"{span.low:g}", f"{span.high:g}") for span in result.ranges],
-            "seed": result.seed, "noise": f"{result.noise_amplitude:g}",
+            "seed": result.seed, "noise": f"{result.noise_amplitude:g}", "per_output": result.plant.is_mimo,
             "rms": (shown(rms["median"]), shown(rms["p95"]), shown(rms["max"])),
             "worst": ", ".join(f"{k} = {v:.6g}" for k, v in summary["worst"]["parameters"].items()),
             "worst_run": summary["worst"]["run"], "worst_command": summary["worst"]["command"],
             "figure": sweep_figure(result, nominal)}
 
 
-def sweep_figure(result: SweepResult, nominal: SimulationResult) -> Markup:
-    """The envelopes of y, y - y_m and u over the runs that did not diverge, with the nominal run."""
-    samples = result.envelope.shape[2]
-    t = np.arange(samples) * result.design.sample_time
-    figure = _figure(8, 6)
-    axes = figure.subplots(3, 1, sharex=True)
-    out = result.plant.outputs[0]
+def sweep_figure(result: SweepResult, nominal: SimulationResult | MimoSimulationResult) -> Markup:
+    """The envelopes over the runs that did not diverge, with the nominal run: a row for each output's y_i and
+    y_i - y_m,i, then one for each input (y, y - y_m and u for a single-input plant)."""
+    plant = result.plant
+    t = np.arange(result.envelope.shape[2]) * result.design.sample_time
+    bands = result.envelope if plant.is_mimo else result.envelope[..., None]          # (3, 2, N, m)
+    y, y_m, u = (_columns(values) for values in (nominal.y, nominal.y_m, nominal.u))
+    rows = []                                                                      # (label, band, nominal trace)
+    for i, out in enumerate(plant.outputs):
+        rows += [(out, bands[0, :, :, i], y[:, i]), (f"{out} - {out}_m", bands[1, :, :, i], y[:, i] - y_m[:, i])]
+    for j, name in enumerate([str(s) for s in plant.inputs] if plant.is_mimo else ["u"]):
+        rows.append((name, bands[2, :, :, j], u[:, j]))
+    height = 2.0 * len(rows)
+    figure = _figure(8, height)
+    axes = figure.subplots(len(rows), 1, sharex=True, squeeze=False)[:, 0]
     counted = result.runs - int(result.diverged.sum())
-    for axis, band, label, line in zip(axes, result.envelope, (out, f"{out} - {out}_m", "u"),
-                                       (nominal.y, nominal.y - nominal.y_m, nominal.u)):
+    for axis, (label, band, line) in zip(axes, rows):
         low_t, low = thinned(t, band[0])
         high_t, high = thinned(t, band[1])
         axis.fill_between(low_t, low, np.interp(low_t, high_t, high), color="tab:blue", alpha=0.3, linewidth=0,
@@ -1047,7 +1052,7 @@ def sweep_figure(result: SweepResult, nominal: SimulationResult) -> Markup:
         axis.grid(True, alpha=0.3)
         axis.legend(loc="best", fontsize="x-small")
     axes[-1].set_xlabel("t [s]")
-    figure.subplots_adjust(left=0.11, right=0.98, bottom=0.09, top=0.98, hspace=0.12)
+    figure.subplots_adjust(left=0.11, right=0.98, bottom=0.54 / height, top=(height - 0.12) / height, hspace=0.12)
     return svg_figure(figure, "sweep", "envelope of the sweep")
 
 
