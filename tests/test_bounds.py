@@ -13,7 +13,9 @@ from pathlib import Path
 
 import pytest
 
+import toolchain
 from toolchain.cli import main
+from toolchain.design import measurement_noise_std
 from toolchain.spec import MAX_FILE_BYTES, MAX_SUBSTEPS
 from toolchain.terminal import json_text
 
@@ -123,6 +125,23 @@ def test_a_noise_amplitude_of_minus_zero_is_no_noise(plant_file, capsys, where):
     else:
         assert status("simulate", demo(plant_file), "--noise", "-0") == 0
     assert "50 samples" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("plant", ["demo", "two_link_arm"])
+def test_the_largest_noise_amplitude_the_file_takes_is_checked_and_simulated(plant_file, tmp_path, capsys, plant):
+    """gaussian noise of 1e300 (the file takes up to MAX_NOISE_AMPLITUDE): the design checks' noise std squared
+    each part (1e600: OverflowError, exit 3 in generate and simulate, one input and MIMO); it is hypot now."""
+    noise = "  noise: {kind: gaussian, amplitude: 1.0e+300, seed: 1}"
+    if plant == "demo":
+        path = demo(plant_file, ("duration: 0.05", "duration: 0.05\n" + noise))
+    else:
+        text = (ROOT / "plants" / "two_link_arm.yaml").read_text()
+        assert "  duration: 2.0\n" in text
+        path = str(plant_file(text.replace("  duration: 2.0\n", "  duration: 0.01\n" + noise + "\n")))
+    assert measurement_noise_std(toolchain.load_plant(path)) == 1e300
+    assert status("generate", path, "-o", str(tmp_path / "out")) in (0, 2)
+    assert status("simulate", path) in (0, 2)
+    assert "internal error" not in capsys.readouterr().err
 
 
 # ---------------------------------------------------------------- the simulation's work

@@ -528,7 +528,7 @@ def measurement_noise_std(plant: PlantSpec) -> float | None:
         parts.append(simulation.noise_amplitude / (math.sqrt(3.0) if simulation.noise_kind == "uniform" else 1.0))
     if simulation.plant is not None and simulation.plant.quantization:
         parts.append(simulation.plant.quantization / math.sqrt(12.0))
-    return math.sqrt(sum(part ** 2 for part in parts)) if parts else None
+    return math.hypot(*parts) if parts else None          # hypot: no overflow of the squares
 
 
 def region_failures(plant: PlantSpec, region: Region, b_function: BFunction, points: np.ndarray,
