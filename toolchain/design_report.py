@@ -24,12 +24,18 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable, Mapping, Sequence
 
+import casadi
 import jinja2
+import matplotlib
 import numpy as np
 import sympy as sp
 from markupsafe import Markup, escape
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.ticker import FuncFormatter, NullFormatter
 from sympy.printing.mathml import mathml
 
+from . import __version__
 from .analysis import READABLE_TREE_SIZE, Analysis
 from .analysis_report import readable
 from .dag import shared_form
@@ -185,6 +191,10 @@ def mi(name: str) -> str:
     return f"<mi>{escape(name)}</mi>"
 
 
+def mtext(text: str) -> str:
+    return f"<mtext>{escape(text)}</mtext>"
+
+
 def mo(symbol: str) -> str:
     return f"<mo>{escape(symbol)}</mo>"
 
@@ -201,9 +211,27 @@ def msub(base: str, sub: str) -> str:
     return f"<msub>{base}{sub}</msub>"
 
 
+def mfrac(top: str, bottom: str) -> str:
+    return f"<mfrac>{top}{bottom}</mfrac>"
+
+
+TIMES = mo("\u2062")          # the invisible times between factors
+SAMPLE_TIME = msub(mi("T"), mi("s"))
+
+
+def over_dot(base: str) -> str:
+    """The time derivative of the MathML `base`: a dot over it."""
+    return f'<mover accent="true">{base}<mo>&#x2D9;</mo></mover>'
+
+
+def hat(name: str) -> str:
+    """An estimate: `name` with a hat (b_hat, B_hat, z_hat)."""
+    return f'<mover accent="true">{mi(name)}<mo>^</mo></mover>'
+
+
 def dotted(symbol: sp.Symbol) -> str:
     """x' written with a dot over it."""
-    return f'<mover accent="true">{math_markup(symbol)}<mo>&#x2D9;</mo></mover>'
+    return over_dot(math_markup(symbol))
 
 
 def derivative(base: str, order: int) -> str:
@@ -215,15 +243,16 @@ def derivative(base: str, order: int) -> str:
     return f"<msup>{base}{mrow(mo('('), mn(order), mo(')'))}</msup>"
 
 
+def signed(term: sp.Expr) -> tuple[bool, sp.Expr]:
+    """(negative, magnitude) of a term: the sign written as a minus in front, the rest shown."""
+    negative = bool(term.could_extract_minus_sign())
+    return negative, -term if negative else term
+
+
 def terms(expr: sp.Expr) -> list[tuple[bool, str, int]]:
     """(negative, MathML of |term|, width in characters) of each term of a sum (one term otherwise)."""
     parts = expr.as_ordered_terms() if isinstance(expr, sp.Add) else [expr]
-    out = []
-    for term in parts:
-        negative = bool(term.could_extract_minus_sign())
-        shown = -term if negative else term
-        out.append((negative, math_markup(shown), len(str(shown))))
-    return out
+    return [(negative, math_markup(shown), len(str(shown))) for negative, shown in map(signed, parts)]
 
 
 def equation_rows(lhs: str, rhs: Sequence[tuple[bool, str, int]] | sp.Expr, label: str = "") -> list[str]:
@@ -244,10 +273,6 @@ def equation_rows(lhs: str, rhs: Sequence[tuple[bool, str, int]] | sp.Expr, labe
         rows.append("<mtr>" + f"<mtd>{lhs if i == 0 else ''}</mtd><mtd>{mo('=') if i == 0 else ''}</mtd>"
                     f"<mtd>{mrow(text)}</mtd><mtd>{mtext(label) if i == len(lines) - 1 and label else ''}</mtd></mtr>")
     return rows
-
-
-def mtext(text: str) -> str:
-    return f"<mtext>{escape(text)}</mtext>"
 
 
 def math_block(rows: Iterable[str], label: str) -> Markup:
@@ -346,7 +371,14 @@ PLANT_NAMES = ("sigma", "kappa", "chi")     # the plant's shared subexpressions 
 ANALYSIS_NAMES = ("tau", "psi", "omega")
 
 
+def _value_rows(values: Mapping[sp.Symbol, float]) -> list[tuple[Markup, str]]:
+    """(the symbol as math, its value) of each entry: the rows of a parameter or operating-point table."""
+    return [(inline_math(math_markup(symbol)), number_text(value)) for symbol, value in values.items()]
+
+
 def plant_context(plant: PlantSpec) -> dict:
+    """The design model's equations (shared subexpressions where large), parameters, operating point and the
+    simulated plant of simulation.plant."""
     columns = plant.g_columns or (plant.g,)
     n, m = len(plant.states), len(columns)
     shown = shared_subexpressions([*plant.f, *(column[i] for column in columns for i in range(n)), *plant.h],
@@ -360,11 +392,10 @@ def plant_context(plant: PlantSpec) -> dict:
             gain = gains[j * n + i]
             if gain == 0:
                 continue
-            negative = bool(gain.could_extract_minus_sign())
-            magnitude = -gain if negative else gain
+            negative, magnitude = signed(gain)
             factor = "" if magnitude == 1 else (mrow(mo("("), math_markup(magnitude), mo(")"))
                                                 if isinstance(magnitude, sp.Add) else math_markup(magnitude))
-            parts.append((negative, mrow(factor, mo("\u2062") if factor else "", math_markup(u)), len(str(magnitude)) + 2))
+            parts.append((negative, mrow(factor, TIMES if factor else "", math_markup(u)), len(str(magnitude)) + 2))
         rows += equation_rows(dotted(x), parts or [(False, mn(0), 1)])
     for name, output in zip(plant.outputs, h):
         rows += equation_rows(mi(name), output)
@@ -379,11 +410,11 @@ def plant_context(plant: PlantSpec) -> dict:
         "outputs": list(plant.outputs),
         "equations": math_block(rows, "the plant equations"),
         "definitions": math_block(definitions, "shared subexpressions of the plant") if definitions else None,
-        "parameters": [(inline_math(math_markup(p)), number_text(v)) for p, v in plant.parameters.items()],
-        "operating_point": [(inline_math(math_markup(x)), number_text(plant.operating_point[x])) for x in plant.states],
+        "parameters": _value_rows(plant.parameters),
+        "operating_point": _value_rows({x: plant.operating_point[x] for x in plant.states}),
         "simulated": None if simulated is None else {
             "equations": math_block(true_rows, "the simulated plant") if true_rows else None,
-            "parameters": [(inline_math(math_markup(p)), number_text(v)) for p, v in simulated.parameters.items()],
+            "parameters": _value_rows(simulated.parameters),
             "input_limits": simulated.input_limits, "quantization": simulated.quantization,
             "end_stops": [f"{stop.state} in [{stop.low:g}, {stop.high:g}]" for stop in simulated.end_stops]},
     }
@@ -465,11 +496,11 @@ def analysis_context(analysis: Analysis | MimoAnalysis) -> dict:
         out["normal_form"] = math_block(normal, "normal form")
     chain = []
     for i, (row, ri) in enumerate(zip(rows_of, r)):
-        dot = lambda k: f'<mover accent="true">{_indexed("z", *index(i), k)}<mo>&#x2D9;</mo></mover>'
+        dot = lambda k: over_dot(_indexed("z", *index(i), k))
         for k in range(1, ri):
             chain += equation_rows(dot(k), [(False, _indexed("z", *index(i), k + 1), 2)])
         chain += equation_rows(dot(ri), [(False, derivative(mi(row.name), ri), 2)])
-        inputs = [(False, mrow(_of_x(_indexed("b", *index(i), *((j + 1,) if mimo else ()))), mo("\u2062"),
+        inputs = [(False, mrow(_of_x(_indexed("b", *index(i), *((j + 1,) if mimo else ()))), TIMES,
                                math_markup(u)), 6) for j, u in enumerate(plant.inputs)]
         chain += equation_rows(derivative(mi(row.name), ri), [(False, _of_x(_indexed("a", *index(i))), 4), *inputs],
                                "(2), (6)")
@@ -563,7 +594,7 @@ def _delay_text(samples: int, sample_time: float, name: str) -> str:
 def _zhat(i: int, later: bool = False) -> str:
     """zhat_i,k (zhat_i,k+1 when `later`)."""
     sample = mrow(mi("k"), mo("+"), mn(1)) if later else mi("k")
-    return msub('<mover accent="true"><mi>z</mi><mo>^</mo></mover>', mrow(mn(i), mo(","), sample))
+    return msub(hat("z"), mrow(mn(i), mo(","), sample))
 
 
 def _signal(name: str, index: str) -> str:
@@ -573,65 +604,59 @@ def _signal(name: str, index: str) -> str:
 def law_rows(design: Design) -> list[str]:
     """The discrete law of docs/algorithm.md for this r, with the paper's equation numbers (29), (30)."""
     r = design.relative_degree
-    b_hat = '<mover accent="true"><mi>b</mi><mo>^</mo></mover>'
+    b_hat = hat("b")
     e, y = _signal("e", "k"), _signal("y", "k")
     rows = equation_rows(e, [(False, _zhat(1), 4), (True, y, 2)], "observer error")
-    model = "".join((mo("+") if i else "") + mrow(msub(mi("a"), mrow(mi("m"), mn(i + 1))), mo("⁢"), _zhat(i + 1))
+    model = "".join((mo("+") if i else "") + mrow(msub(mi("a"), mrow(mi("m"), mn(i + 1))), TIMES, _zhat(i + 1))
                     for i in range(r))
-    correction = mrow(mfrac(mn(1), b_hat), mo("⁢"),
+    correction = mrow(mfrac(mn(1), b_hat), TIMES,
                       mrow(mo("("), mo("−"), _signal("w", "k - d"), mo("+"), model, mo("+"),
-                           msub(mi("b"), mi("m")), mo("⁢"), _signal("r", "k"), mo(")")))
+                           msub(mi("b"), mi("m")), TIMES, _signal("r", "k"), mo(")")))
     rows += equation_rows(_signal("u", "k"), [(False, _signal("u", "k - d"), 4), (False, correction, 40)], "(30)")
     if design.input_limits is not None:
         rows += equation_rows(_signal("u", "k"), [(False, mrow(mi("clip"), mo("("), _signal("u", "k"), mo(","),
                                                                mn(design.input_limits[0]), mo(","),
                                                                mn(design.input_limits[1]), mo(")")), 20)],
                               "input_limits")
-    bracket = mrow(mo("("), _signal("w", "k - ds"), mo("−"), b_hat, mo("⁢"), _signal("u", "k - ds"),
-                   mo("+"), b_hat, mo("⁢"), _signal("u", "k"), mo(")"))
-    rows += equation_rows(_signal("w", "k"), [(False, mrow(mi("α"), mo("⁢"), bracket), 30),
-                                              (False, mrow(msub(mi("K"), mn(r)), mo("⁢"), e), 4)], "(29)")
-    ts = msub(mi("T"), mi("s"))
+    bracket = mrow(mo("("), _signal("w", "k - ds"), mo("−"), b_hat, TIMES, _signal("u", "k - ds"),
+                   mo("+"), b_hat, TIMES, _signal("u", "k"), mo(")"))
+    rows += equation_rows(_signal("w", "k"), [(False, mrow(mi("α"), TIMES, bracket), 30),
+                                              (False, mrow(msub(mi("K"), mn(r)), TIMES, e), 4)], "(29)")
     for i in range(1, r):
-        rows += equation_rows(_zhat(i, later=True), [(False, _zhat(i), 4), (False, mrow(ts, mo("⁢"), mo("("), _zhat(i + 1),
-                                                                              mo("+"), msub(mi("K"), mn(i)),
-                                                                              mo("⁢"), e, mo(")")), 20)], "(29)")
-    rows += equation_rows(_zhat(r, later=True), [(False, _zhat(r), 4), (False, mrow(ts, mo("⁢"), _signal("w", "k")), 6)],
-                          "(29)")
+        step = mrow(SAMPLE_TIME, TIMES, mo("("), _zhat(i + 1), mo("+"), msub(mi("K"), mn(i)), TIMES, e, mo(")"))
+        rows += equation_rows(_zhat(i, later=True), [(False, _zhat(i), 4), (False, step, 20)], "(29)")
+    rows += equation_rows(_zhat(r, later=True),
+                          [(False, _zhat(r), 4), (False, mrow(SAMPLE_TIME, TIMES, _signal("w", "k")), 6)], "(29)")
     return rows
-
-
-def mfrac(top: str, bottom: str) -> str:
-    return f"<mfrac>{top}{bottom}</mfrac>"
 
 
 def reference_rows(channel: Channel, indexed: bool) -> list[str]:
     """y_m^(r) = sum_i a_mi y_m^(i-1) + b_m r with the design's numbers, (7)-(8)."""
     name = msub(mi(channel.output), mi("m"))
     command = msub(mi("r"), mi(channel.output)) if indexed else mi("r")
-    parts = [(a < 0, mrow(mn(abs(a)), mo("\u2062"), derivative(name, i)), 8)
+    parts = [(a < 0, mrow(mn(abs(a)), TIMES, derivative(name, i)), 8)
              for i, a in enumerate(channel.reference_coefficients) if a != 0]
-    parts.append((channel.reference_gain < 0, mrow(mn(abs(channel.reference_gain)), mo("\u2062"), command), 8))
+    parts.append((channel.reference_gain < 0, mrow(mn(abs(channel.reference_gain)), TIMES, command), 8))
     return equation_rows(derivative(name, channel.relative_degree), parts, "(7), (8)")
 
 
 def mimo_law_rows(design: MimoDesign) -> list[str]:
     """The MIMO law (docs/mimo.md), vectors of m, output i's channel with its own r_i, K_i, alpha_i, ds_i."""
-    b_hat = '<mover accent="true"><mi>B</mi><mo>^</mo></mover>'
+    b_hat = hat("B")
     k = mi("k")
     signal = lambda name, *index: msub(mi(name), mrow(*index))
     comma = mo(",")
-    zhat = lambda j, at: msub('<mover accent="true"><mi>z</mi><mo>^</mo></mover>', mrow(mi("i"), comma, j, comma, at))
+    zhat = lambda j, at: msub(hat("z"), mrow(mi("i"), comma, j, comma, at))
     e = signal("e", mi("i"), comma, k)
     later = mrow(mi("k"), mo("+"), mn(1))
     ds = msub(mi("ds"), mi("i"))
     rows = equation_rows(e, [(False, zhat(mn(1), k), 4), (True, signal("y", mi("i"), comma, k), 2)], "observer error")
     rows += equation_rows(signal("v", mi("i"), comma, k), [
         (False, mrow("<munderover><mo>&#x2211;</mo>" + mrow(mi("j"), mo("="), mn(1)) + msub(mi("r"), mi("i"))
-                     + "</munderover>", signal("a", mi("m"), mi("i"), comma, mi("j")), mo("\u2062"), zhat(mi("j"), k)), 12),
-        (False, mrow(signal("b", mi("m"), mi("i")), mo("\u2062"), signal("r", mi("i"), comma, k)), 6)])
+                     + "</munderover>", signal("a", mi("m"), mi("i"), comma, mi("j")), TIMES, zhat(mi("j"), k)), 12),
+        (False, mrow(signal("b", mi("m"), mi("i")), TIMES, signal("r", mi("i"), comma, k)), 6)])
     rows += equation_rows(signal("u", k), [(False, signal("u", mi("k"), mo("−"), mi("d")), 4), (False, mrow(
-        f"<msup>{b_hat}{mrow(mo('−'), mn(1))}</msup>", mo("\u2062"),
+        f"<msup>{b_hat}{mrow(mo('−'), mn(1))}</msup>", TIMES,
         mrow(mo("("), mo("−"), signal("w", mi("k"), mo("−"), mi("d")), mo("+"), signal("v", k), mo(")"))), 20)], "(30)")
     if design.input_limits is not None:
         rows += equation_rows(signal("u", mi("j"), comma, k), [(False, mrow(
@@ -641,14 +666,13 @@ def mimo_law_rows(design: MimoDesign) -> list[str]:
                    msub(mrow(mo("("), b_hat, signal("u", mi("k"), mo("−"), ds), mo(")")), mi("i")), mo("+"),
                    msub(mrow(mo("("), b_hat, signal("u", k), mo(")")), mi("i")), mo(")"))
     rows += equation_rows(signal("w", mi("i"), comma, k), [
-        (False, mrow(msub(mi("α"), mi("i")), mo("\u2062"), bracket), 30),
-        (False, mrow(signal("K", mi("i"), comma, msub(mi("r"), mi("i"))), mo("\u2062"), e), 6)], "(29)")
-    ts = msub(mi("T"), mi("s"))
+        (False, mrow(msub(mi("α"), mi("i")), TIMES, bracket), 30),
+        (False, mrow(signal("K", mi("i"), comma, msub(mi("r"), mi("i"))), TIMES, e), 6)], "(29)")
     rows += equation_rows(zhat(mi("j"), later), [(False, zhat(mi("j"), k), 4), (False, mrow(
-        ts, mo("\u2062"), mo("("), zhat(mrow(mi("j"), mo("+"), mn(1)), k), mo("+"), signal("K", mi("i"), comma, mi("j")),
-        mo("\u2062"), e, mo(")")), 20)], "(29), j < r_i")
+        SAMPLE_TIME, TIMES, mo("("), zhat(mrow(mi("j"), mo("+"), mn(1)), k), mo("+"), signal("K", mi("i"), comma, mi("j")),
+        TIMES, e, mo(")")), 20)], "(29), j < r_i")
     rows += equation_rows(zhat(msub(mi("r"), mi("i")), later), [
-        (False, zhat(msub(mi("r"), mi("i")), k), 4), (False, mrow(ts, mo("\u2062"), signal("w", mi("i"), comma, k)), 6)],
+        (False, zhat(msub(mi("r"), mi("i")), k), 4), (False, mrow(SAMPLE_TIME, TIMES, signal("w", mi("i"), comma, k)), 6)],
         "(29)")
     return rows
 
@@ -792,7 +816,6 @@ def _margin_texts(margin) -> tuple[str, str]:
 
 def svg_figure(figure, key: str, label: str) -> Markup:
     """A matplotlib figure as inline SVG: no XML prolog or metadata, every id prefixed with `key` (unique)."""
-    import matplotlib
     buffer = io.StringIO()
     with matplotlib.rc_context({"svg.fonttype": "none", "svg.hashsalt": key}):
         figure.savefig(buffer, format="svg", metadata={"Date": None, "Creator": None})
@@ -807,41 +830,28 @@ def svg_figure(figure, key: str, label: str) -> Markup:
     return Markup(text.strip())
 
 
-def _plain_ticks():
-    from matplotlib.ticker import FuncFormatter
-    return FuncFormatter(lambda value, position: f"{value:g}")
-
-
-def _no_ticks():
-    from matplotlib.ticker import NullFormatter
-    return NullFormatter()
-
-
-def _figure(width: float, height: float):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+def _figure(width: float, height: float) -> Figure:
+    """A figure of `width` x `height` inches drawn by Agg (no pyplot, no global state)."""
     figure = Figure(figsize=(width, height))
     FigureCanvasAgg(figure)
     return figure
 
 
-def thinned(t: np.ndarray, *traces: np.ndarray) -> list[np.ndarray]:
-    """t and traces at most about 2 PLOT_POINTS samples: each bucket's smallest and largest value of the first trace
-    kept (its extremes, so that noise and spikes stay visible), the others at the same samples."""
+def thinned(t: np.ndarray, trace: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """t and a trace at most about 2 PLOT_POINTS samples: each bucket's smallest and largest value kept (its
+    extremes, so that noise and spikes stay visible)."""
     n = len(t)
     if n <= 2 * PLOT_POINTS:
-        return [t, *traces]
+        return t, trace
     bucket = math.ceil(n / PLOT_POINTS)
     keep = {0, n - 1}
-    for trace in traces:
-        values = np.asarray(trace, dtype=float)
-        for start in range(0, n, bucket):
-            part = values[start:start + bucket]
-            finite = np.where(np.isfinite(part), part, 0.0)
-            keep.update((start + int(np.argmin(finite)), start + int(np.argmax(finite))))
-        break
+    values = np.asarray(trace, dtype=float)
+    for start in range(0, n, bucket):
+        part = values[start:start + bucket]
+        finite = np.where(np.isfinite(part), part, 0.0)
+        keep.update((start + int(np.argmin(finite)), start + int(np.argmax(finite))))
     index = np.array(sorted(keep))
-    return [t[index], *(np.asarray(trace)[index] for trace in traces)]
+    return t[index], values[index]
 
 
 def spectral_radius_figure(loop, intervals: Sequence[tuple[float, float]], shaded: tuple[float, float] | None,
@@ -864,8 +874,8 @@ def spectral_radius_figure(loop, intervals: Sequence[tuple[float, float]], shade
     axis.axvline(1.0, color="0.4", linewidth=0.8, linestyle=":", label="b = b_hat")
     axis.plot([], [], color="tab:green", alpha=0.3, linewidth=8, label="stable")
     axis.set_xscale("log")
-    axis.xaxis.set_major_formatter(_plain_ticks())
-    axis.xaxis.set_minor_formatter(_no_ticks())
+    axis.xaxis.set_major_formatter(FuncFormatter(lambda value, position: f"{value:g}"))
+    axis.xaxis.set_minor_formatter(NullFormatter())
     finite = radius[np.isfinite(radius)]
     top = min(float(finite.max()) if finite.size else 2.0, 1.5)
     low = float(finite.min()) if finite.size else 0.0
@@ -1095,9 +1105,7 @@ def cortex_m4f_size(generation: Generation) -> dict:
 
 def provenance_context(plant: PlantSpec, generation: Generation | None, runs: Sequence[SimulationResult],
                        swept: SweepResult | None, sweep: SweepRequest | None, command: str | None) -> dict:
-    from . import __version__
-    import casadi
-    import matplotlib
+    """The plant file's name and SHA-256, the versions, and the command that reproduces each number shown."""
     file = shlex.quote(plant.file)
     commands = [("the analysis", f"iol-gen analyze {file} --json")]
     if generation is not None:
