@@ -166,3 +166,34 @@ def test_python_is_broken_inside_brackets_only():
 def test_a_line_that_fits_is_left_alone():
     assert c_code("const float e = s->zhat[0] - y;", 4) == "const float e = s->zhat[0] - y;"
     assert python_code("e = zhat[0] - y", 8) == "e = zhat[0] - y"
+
+
+
+LITERAL = '"y, r + u, (w, v), x"'      # commas, an operator and brackets inside a string
+
+
+@pytest.mark.parametrize("layout, statement", [
+    (c_code, "log_values(s, " + ", ".join(f"value_{i}" for i in range(8)) + f", {LITERAL}, "
+     "(u_history[0] + u_history[1]) * gain);"),
+    (python_code, "note = describe(" + ", ".join(f"value_{i}" for i in range(7)) + f", {LITERAL}, (u_0 + u_1) * gain)"),
+])
+def test_a_string_literal_is_never_broken_and_its_brackets_do_not_count(layout, statement):
+    """The literal straddles column 100: a break after its first comma would split it (C: an unterminated
+    string; Python: a syntax error); the breaker split this very literal before it skipped literals."""
+    text = layout(statement, 4)
+    lines = text.split("\n")
+    assert len(lines) == 2 and 4 + len(lines[0]) <= WIDTH and len(lines[1]) <= WIDTH
+    assert lines[1].lstrip().startswith(LITERAL)
+    if layout is python_code:
+        assert ast.dump(ast.parse(text)) == ast.dump(ast.parse(statement))
+    else:
+        assert " ".join(line.strip() for line in lines) == statement and c_tokens(text) == c_tokens(statement)
+
+
+def test_a_bracket_in_a_string_literal_does_not_count():
+    """A ")" in a literal closed describe's bracket for the breaker: the lines after it were aligned one past
+    the outer parenthesis (column 12) instead of one past describe's (column 21)."""
+    statement = 'note = describe(")", ' + ", ".join(f"value_{i}" for i in range(14)) + ")"
+    lines = python_code(statement, 4).split("\n")
+    assert len(lines) == 2 and lines[0].startswith('note = (describe(")", ')
+    assert len(lines[1]) - len(lines[1].lstrip()) == 4 + len("note = (describe(")

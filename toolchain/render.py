@@ -164,11 +164,33 @@ class _Break:
     bracket: int | None  # index of the innermost open bracket there, None outside any
 
 
+def _quoted(text: str) -> list[bool]:
+    """For each index of `text`, whether it lies in a string or character literal ('...' or "...",
+    with backslash escapes), its quotes included: no break there, and no bracket counted."""
+    inside, quote, escaped = [], None, False
+    for char in text:
+        if quote is None:
+            quote = char if char in "'\"" else None
+            inside.append(quote is not None)
+            continue
+        inside.append(True)
+        if escaped:
+            escaped = False
+        elif char == "\\":
+            escaped = True
+        elif char == quote:
+            quote = None
+    return inside
+
+
 def _open_brackets(text: str) -> list[tuple[int, ...]]:
-    """For each index of `text`, the indices of the brackets open there, outermost first."""
+    """For each index of `text`, the indices of the brackets open there, outermost first (those in a
+    string literal are not brackets)."""
     open_at, stack = [], []
-    for index, char in enumerate(text):
+    for index, (char, quoted) in enumerate(zip(text, _quoted(text))):
         open_at.append(tuple(stack))
+        if quoted:
+            continue
         if char in "([{":
             stack.append(index)
         elif char in ")]}" and stack:
@@ -177,12 +199,12 @@ def _open_brackets(text: str) -> list[tuple[int, ...]]:
 
 
 def _breaks(text: str, open_at: list[tuple[int, ...]], python: bool) -> tuple[_Break, ...]:
-    """Where `text` (one statement, no string literals) may be broken: at a space after an
-    operator or a comma; in Python only inside a bracket (the implicit continuation); in C also
+    """Where `text` (one statement) may be broken: at a space after an operator or a comma, never in
+    a string literal; in Python only inside a bracket (the implicit continuation); in C also
     between a type and a name outside any bracket."""
-    found = []
+    found, quoted = [], _quoted(text)
     for index, char in enumerate(text[:-1]):
-        if char != " " or text[index + 1] == " ":
+        if char != " " or text[index + 1] == " " or quoted[index]:
             continue
         before, brackets = text[:index].rsplit(" ", 1)[-1], open_at[index]
         operator = "," if before.endswith(",") else before
