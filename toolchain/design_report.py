@@ -304,6 +304,7 @@ def number_text(value: float | int) -> str:
 
 
 def complex_text(value: complex) -> str:
+    """A complex number for people: its real part alone where the imaginary part is round-off."""
     if abs(value.imag) <= 1e-12 * max(1.0, abs(value)):
         return number_text(value.real)
     return f"{value.real:.6g} {'+' if value.imag >= 0 else '-'} {abs(value.imag):.6g}j"
@@ -337,6 +338,7 @@ def shared_subexpressions(expressions: Sequence[sp.Expr], name: str) -> Readable
 
 
 def plant_symbols(plant: PlantSpec) -> dict[str, sp.Symbol]:
+    """Name -> symbol of every state, input and parameter."""
     return {str(s): s for s in (*plant.states, *plant.inputs, *plant.parameters)}
 
 
@@ -361,8 +363,9 @@ def _shared_nodes(graph, roots: Sequence[int], name: str, symbols: Mapping[str, 
     return Readable(tuple(shared), tuple(parse_expression(text, known, GENERATED_TEXT) for text in texts))
 
 
-def definition_rows(readable_: Readable) -> list[str]:
-    return [row for symbol, expr in readable_.definitions for row in equation_rows(math_markup(symbol), expr)]
+def definition_rows(shown: Readable) -> list[str]:
+    """The rows name_k = ... of the shared subexpressions."""
+    return [row for symbol, expr in shown.definitions for row in equation_rows(math_markup(symbol), expr)]
 
 
 # ---------------------------------------------------------------- the plant
@@ -441,6 +444,7 @@ def output_rows(analysis: Analysis | MimoAnalysis) -> list[OutputRows]:
 
 
 def degrees(analysis: Analysis | MimoAnalysis) -> tuple[int, ...] | None:
+    """Each output's relative degree (one for a single-input plant), or None where there is none."""
     r = analysis.relative_degree
     return None if r is None else tuple(r) if isinstance(r, tuple) else (r,)
 
@@ -456,7 +460,19 @@ def _of_x(base: str) -> str:
     return mrow(base, mo("("), mi("x"), mo(")"))
 
 
+def _of_output(name: str, mimo: bool, i: int, *indices: int) -> str:
+    """`name` with output i's index (MIMO plants only, from 1), then `indices`: z_i,k or z_k, a_i or a."""
+    return _indexed(name, *((i + 1,) if mimo else ()), *indices)
+
+
+def _b_entry(mimo: bool, i: int, j: int) -> str:
+    """b_ij(x), the decoupling matrix's entry of output i and input j (b(x) of a single-input plant)."""
+    return _of_x(_indexed("b", i + 1, j + 1) if mimo else mi("b"))
+
+
 def analysis_context(analysis: Analysis | MimoAnalysis) -> dict:
+    """The relative degree, b(x0), the normal form, the external dynamics, the internal coordinates and the zero
+    dynamics, with the analysis's warnings."""
     plant = analysis.plant
     r = degrees(analysis)
     n = len(plant.states)
@@ -476,35 +492,14 @@ def analysis_context(analysis: Analysis | MimoAnalysis) -> dict:
     if r is None:
         return out
     rows_of = output_rows(analysis)
-    index = (lambda i: (i + 1,)) if mimo else (lambda i: ())
     roots = [node for row in rows_of for node in (*row.derivatives, row.a, *row.b)]
     shown = readable_expressions(analysis.graph, roots, plant_symbols(plant), unused_name(plant, *ANALYSIS_NAMES))
     out["omitted"] = shown.omitted
     if not shown.omitted:
-        expressions = iter(shown.expressions)
         rows = definition_rows(shown)
         out["definitions"] = math_block(rows, "shared subexpressions") if rows else None
-        normal = []
-        for i, row in enumerate(rows_of):
-            for k in range(len(row.derivatives)):
-                normal += equation_rows(_indexed("z", *index(i), k + 1), next(expressions),
-                                        f"{row.name}" + "'" * k if k < 4 else f"{row.name}^({k})")
-            normal += equation_rows(_of_x(_indexed("a", *index(i))), next(expressions), "(6)")
-            for j in range(len(row.b)):
-                normal += equation_rows(_of_x(_indexed("b", *index(i), *((j + 1,) if mimo else ()))),
-                                        next(expressions), "(6)")
-        out["normal_form"] = math_block(normal, "normal form")
-    chain = []
-    for i, (row, ri) in enumerate(zip(rows_of, r)):
-        dot = lambda k: over_dot(_indexed("z", *index(i), k))
-        for k in range(1, ri):
-            chain += equation_rows(dot(k), [(False, _indexed("z", *index(i), k + 1), 2)])
-        chain += equation_rows(dot(ri), [(False, derivative(mi(row.name), ri), 2)])
-        inputs = [(False, mrow(_of_x(_indexed("b", *index(i), *((j + 1,) if mimo else ()))), TIMES,
-                               math_markup(u)), 6) for j, u in enumerate(plant.inputs)]
-        chain += equation_rows(derivative(mi(row.name), ri), [(False, _of_x(_indexed("a", *index(i))), 4), *inputs],
-                               "(2), (6)")
-    out["chain"] = math_block(chain, "the external dynamics")
+        out["normal_form"] = math_block(_normal_form_rows(rows_of, shown.expressions, mimo), "normal form")
+    out["chain"] = math_block(_chain_rows(rows_of, r, plant.inputs, mimo), "the external dynamics")
     if analysis.internal_coordinates is not None:
         rows = [row for j, eta in enumerate(analysis.internal_coordinates)
                 for row in equation_rows(msub(mi("η"), mn(j + 1)), eta)]
@@ -521,6 +516,34 @@ def analysis_context(analysis: Analysis | MimoAnalysis) -> dict:
         out["eigenvalues"] = [complex_text(v) for v in zd.eigenvalues]
         out["classification"] = zd.classification.replace("_", " ")
     return out
+
+
+def _normal_form_rows(rows_of: Sequence[OutputRows], expressions: Sequence[sp.Expr], mimo: bool) -> list[str]:
+    """z_i,k = L_f^(k-1) h_i, a_i(x) and b_ij(x) of every output, from `expressions` in the order of the nodes."""
+    expressions = iter(expressions)
+    rows = []
+    for i, row in enumerate(rows_of):
+        for k in range(len(row.derivatives)):
+            rows += equation_rows(_of_output("z", mimo, i, k + 1), next(expressions),
+                                  f"{row.name}" + "'" * k if k < 4 else f"{row.name}^({k})")
+        rows += equation_rows(_of_x(_of_output("a", mimo, i)), next(expressions), "(6)")
+        for j in range(len(row.b)):
+            rows += equation_rows(_b_entry(mimo, i, j), next(expressions), "(6)")
+    return rows
+
+
+def _chain_rows(rows_of: Sequence[OutputRows], r: Sequence[int], inputs: Sequence[sp.Symbol], mimo: bool) -> list[str]:
+    """The external dynamics of every output: z_i,1' = z_i,2, ..., y_i^(r_i) = a_i(x) + sum_j b_ij(x) u_j."""
+    rows = []
+    for i, (row, ri) in enumerate(zip(rows_of, r)):
+        dot = lambda k: over_dot(_of_output("z", mimo, i, k))
+        for k in range(1, ri):
+            rows += equation_rows(dot(k), [(False, _of_output("z", mimo, i, k + 1), 2)])
+        rows += equation_rows(dot(ri), [(False, derivative(mi(row.name), ri), 2)])
+        input_terms = [(False, mrow(_b_entry(mimo, i, j), TIMES, math_markup(u)), 6) for j, u in enumerate(inputs)]
+        rows += equation_rows(derivative(mi(row.name), ri), [(False, _of_x(_of_output("a", mimo, i)), 4), *input_terms],
+                              "(2), (6)")
+    return rows
 
 
 # ---------------------------------------------------------------- the design
@@ -544,6 +567,8 @@ def _limits_text(pair: tuple[float, float] | None) -> str:
 
 
 def design_context(plant: PlantSpec, design: Design | MimoDesign) -> dict:
+    """Every design number with its plant-file key, the generated code's constants, the reference model and the
+    discrete law."""
     spec = plant.design
     mimo = isinstance(design, MimoDesign)
     channels = channels_of(plant, design)
@@ -706,10 +731,10 @@ CHECKS_COVER = {
 
 
 def checks_context(plant: PlantSpec, design: Design | MimoDesign, analysis: Analysis | MimoAnalysis) -> dict:
+    """Each check's verdict and what it covers, the plant loops' table, the figures, the margins."""
     checks = design.checks
     mimo = isinstance(design, MimoDesign)
-    part = _mimo_checks(plant, design, analysis) if mimo else _siso_checks(plant, design)
-    loops = part.pop("loops")
+    part, loops = _mimo_checks(plant, design, analysis) if mimo else _siso_checks(plant, design)
     return {
         "mimo": mimo, "passed": checks.passed, "failures": list(checks.failures), "warnings": list(checks.warnings),
         "plant_loops": [(loop.label, point_text(loop.state, loop.input), number_text(loop.spectral_radius),
@@ -738,7 +763,8 @@ def _zero_dynamics_verdict(checks) -> tuple:
             checks.zero_dynamics.replace("_", " "))
 
 
-def _siso_checks(plant: PlantSpec, design: Design) -> dict:
+def _siso_checks(plant: PlantSpec, design: Design) -> tuple[dict, list[tuple[str, np.ndarray]]]:
+    """The single-input checks' verdicts, margins, noise gain and spectral-radius figure; the loops to draw."""
     checks = design.checks
     nominal = sampled_loop(design, integrator_chain(design))
     verdicts = [
@@ -765,10 +791,13 @@ def _siso_checks(plant: PlantSpec, design: Design) -> dict:
             "noise_to_input": number_text(checks.noise_to_input), "input_noise_std": number_text(checks.input_noise_std),
             "spectrum_figure": spectral_radius_figure(nominal, checks.stable_ratio_intervals, shaded,
                                                       "check region: b/b_hat in"),
-            "spectrum_note": "", "loops": loops}
+            "spectrum_note": ""}, loops
 
 
-def _mimo_checks(plant: PlantSpec, design: MimoDesign, analysis: MimoAnalysis) -> dict:
+def _mimo_checks(plant: PlantSpec, design: MimoDesign, analysis: MimoAnalysis
+                 ) -> tuple[dict, list[tuple[str, np.ndarray]]]:
+    """The MIMO checks' verdicts and, where every output shares one law, the shared loop's figure; the loops
+    to draw."""
     checks = design.checks
     m = design.num_outputs
     low, high = checks.ratio_moduli
@@ -802,9 +831,9 @@ def _mimo_checks(plant: PlantSpec, design: MimoDesign, analysis: MimoAnalysis) -
                 + (" (all real)." if checks.ratio_imaginary_max == 0 else
                    f"; some are complex (imaginary parts up to {checks.ratio_imaginary_max:.4g}), where the real "
                    f"axis of this figure is only a guide."))
-    return {"verdicts": verdicts, "margins": [], "margin": "not computed for a MIMO loop",
-            "noise_to_input": "not computed for a MIMO loop", "input_noise_std": "not computed for a MIMO loop",
-            "spectrum_figure": figure, "spectrum_note": note, "loops": loops}
+    not_computed = "not computed for a MIMO loop"
+    return {"verdicts": verdicts, "margins": [], "margin": not_computed, "noise_to_input": not_computed,
+            "input_noise_std": not_computed, "spectrum_figure": figure, "spectrum_note": note}, loops
 
 
 def _margin_texts(margin) -> tuple[str, str]:
@@ -925,10 +954,12 @@ def _columns(values) -> np.ndarray:
 
 
 def _each(values) -> tuple[float, ...]:
+    """A MIMO run's tuple of per-output numbers as it is, a single-input run's number as a tuple of one."""
     return tuple(values) if isinstance(values, tuple) else (values,)
 
 
 def simulation_context(analysis: Analysis | MimoAnalysis, runs: Sequence[SimulationResult | MimoSimulationResult]) -> dict:
+    """The table of each run's numbers (per output for MIMO), how the runs started, the response figure."""
     plant = analysis.plant
     first = runs[0]
     simulation = plant.simulation
@@ -1069,6 +1100,7 @@ def sweep_figure(result: SweepResult, nominal: SimulationResult | MimoSimulation
 # ---------------------------------------------------------------- the generated code
 
 def code_context(generation: Generation) -> dict:
+    """The generated files, the operation counts of one step (and the paper's), the state size, the M4F size."""
     summary = generation.summary
     counts = summary["operations_per_step"]
     r = generation.design.relative_degree            # a tuple for a MIMO design: the paper counts one observer
@@ -1103,7 +1135,8 @@ def cortex_m4f_size(generation: Generation) -> dict:
 
 # ---------------------------------------------------------------- provenance
 
-def provenance_context(plant: PlantSpec, generation: Generation | None, runs: Sequence[SimulationResult],
+def provenance_context(plant: PlantSpec, generation: Generation | None,
+                       runs: Sequence[SimulationResult | MimoSimulationResult],
                        swept: SweepResult | None, sweep: SweepRequest | None, command: str | None) -> dict:
     """The plant file's name and SHA-256, the versions, and the command that reproduces each number shown."""
     file = shlex.quote(plant.file)
@@ -1115,7 +1148,7 @@ def provenance_context(plant: PlantSpec, generation: Generation | None, runs: Se
         commands += [(f"the simulated run ({run.controller})", f"iol-gen simulate {file} --controller {run.controller} --json")
                      for run in runs]
     if swept is not None:
-        words = [f"iol-gen sweep {file} --runs {swept.runs}", *(f"--param {s.name}={s.low!r}:{s.high!r}" for s in swept.ranges),
+        words = [f"iol-gen sweep {file} --runs {swept.runs}", *(f"--param {_range_text(s)}" for s in swept.ranges),
                  f"--seed {swept.seed}"]
         if sweep.noise is not None:
             words.append(f"--noise {sweep.noise!r}")
@@ -1130,11 +1163,16 @@ def provenance_context(plant: PlantSpec, generation: Generation | None, runs: Se
             "commands": commands}
 
 
+def _range_text(span: ParameterRange) -> str:
+    """NAME=LOW:HIGH, the numbers exact (repr), as --param and --sweep-param read it."""
+    return f"{span.name}={span.low!r}:{span.high!r}"
+
+
 def report_command(plant: PlantSpec, output: str | Path | None, sweep: SweepRequest | None, max_steps: int) -> str:
     """The `iol-gen report` command line that makes this report."""
     words = ["iol-gen", "report", plant.file, "-o", str(output or "report.html")]
     if sweep is not None:
-        words += ["--sweep-runs", str(sweep.runs), *(f"--sweep-param={s.name}={s.low!r}:{s.high!r}" for s in sweep.parameters),
+        words += ["--sweep-runs", str(sweep.runs), *(f"--sweep-param={_range_text(s)}" for s in sweep.parameters),
                   "--sweep-seed", str(sweep.seed)]
         if sweep.noise is not None:
             words += ["--sweep-noise", repr(sweep.noise)]
