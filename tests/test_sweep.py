@@ -3,6 +3,7 @@ the worst run reproduced by simulate, the statistics, the command line and its e
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -222,3 +223,17 @@ def test_cli_sweep_of_a_mimo_plant(arm, tmp_path, capsys):
     again = json.loads(capsys.readouterr().out)
     assert again["tracking_rms"] == max(again["tracking_rms_per_output"])
     assert abs(again["tracking_rms"] - summary["worst"]["tracking_rms"]) <= REPRODUCED * again["tracking_rms"]
+
+
+def test_a_mimo_sweep_near_the_double_range_warns_nothing(arm):
+    """Commands of +-1e308 on the arm: the divergence bound 100 (1 + 1e308) overflows to inf and the design's
+    steady-state Newton meets inf norms; both are expected there (the runs diverge or fail, as simulate's), and
+    numpy printed 'RuntimeWarning: overflow' for them on stderr."""
+    data = {**arm[0], "simulation": {**arm[0]["simulation"], "reference": {"kind": "step", "value": [1e308, -1e308]}}}
+    plant = toolchain.plant_from_dict(data, file="two_link_arm.yaml")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        design = design_for(plant, analyze(plant), force=True)
+        result = run_sweep(sweep_job(plant, design, 8, [ParameterRange("m2", 1.0, 2.0)], 3), workers=1)
+    assert result.runs == 8
+    assert [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)] == []

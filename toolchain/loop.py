@@ -42,18 +42,19 @@ def newton_root(equations: ca.SX, unknown: ca.SX, point: np.ndarray) -> np.ndarr
     """A root of `equations` (in `unknown`) by Newton from `point`, each step the least-squares step of smallest
     norm; None where it does not converge to one (residual within EQUILIBRIUM_TOLERANCE of the linear terms)."""
     newton = ca.Function("steady_state", [unknown], [equations, ca.jacobian(equations, unknown)])
-    for _ in range(NEWTON_ITERATIONS):
-        residual, jacobian = (np.array(m, dtype=float) for m in newton(point))
-        if not (np.all(np.isfinite(residual)) and np.all(np.isfinite(jacobian))):
-            break
-        step = np.linalg.lstsq(jacobian, -residual.ravel(), rcond=None)[0]
-        point = point + step
-        if np.linalg.norm(step) <= NEWTON_STEP_TOLERANCE * (1.0 + np.linalg.norm(point)):
+    with np.errstate(over="ignore", invalid="ignore"):    # near the double range the norms are inf: no root
+        for _ in range(NEWTON_ITERATIONS):
             residual, jacobian = (np.array(m, dtype=float) for m in newton(point))
-            scale = np.linalg.norm(jacobian) * (1.0 + np.linalg.norm(point))      # the size of the linear terms
-            if np.linalg.norm(residual) <= EQUILIBRIUM_TOLERANCE * scale:
-                return point
-            break
+            if not (np.all(np.isfinite(residual)) and np.all(np.isfinite(jacobian))):
+                break
+            step = np.linalg.lstsq(jacobian, -residual.ravel(), rcond=None)[0]
+            point = point + step
+            if np.linalg.norm(step) <= NEWTON_STEP_TOLERANCE * (1.0 + np.linalg.norm(point)):
+                residual, jacobian = (np.array(m, dtype=float) for m in newton(point))
+                scale = np.linalg.norm(jacobian) * (1.0 + np.linalg.norm(point))      # the size of the linear terms
+                if np.linalg.norm(residual) <= EQUILIBRIUM_TOLERANCE * scale:
+                    return point
+                break
     return None
 
 

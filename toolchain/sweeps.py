@@ -154,7 +154,7 @@ def run_chunk(job: SweepJob, first: int, last: int) -> Chunk:
                          for y in y0]).transpose(0, 2, 1)                                     # (runs, N, m)
     noise = np.array([[measurement_noise(job.noise_kind, job.noise_amplitude, seed + i, job.samples)
                        for i in range(len(channels))] for _, seed in draws]).transpose(0, 2, 1)
-    with np.errstate(invalid="ignore"):
+    with np.errstate(over="ignore", invalid="ignore"):           # a command near the double range: bound inf
         bounds = DIVERGENCE_FACTOR * (1.0 + np.max(np.abs(commands), axis=(1, 2)))
     loops = run_loops(shared.loop, np.tile(x0, (runs, 1)), law_states, y0, parameters, commands, noise)
     samples, diverged = loops.divergence(bounds)
