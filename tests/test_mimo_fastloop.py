@@ -17,7 +17,7 @@ from toolchain.mimo.reference import mimo_law_initial_state
 from toolchain.mimo.simulation import simulate_mimo, steady_inputs
 from toolchain.pipeline import design_for
 from toolchain.reference import output_function, parameter_values
-from toolchain.simulation import command, initial_state
+from toolchain.simulation import command, initial_state, measurement_noise
 from toolchain.spec import channel_simulation
 
 import toolchain.mimo.simulation as mimo_simulate
@@ -70,7 +70,10 @@ def test_compiled_mimo_loop_is_the_interpreted_rk4(name):
     plant, design = plant_of(file_data(name, duration, noise={"kind": "uniform", "amplitude": 1e-3, "seed": 7}), name)
     fast, slow = simulate_mimo(plant, design), interpreted(plant, design)
     assert not fast.diverged and fast.samples >= 1000
-    assert np.ptp(fast.y_measured[:, 1] - fast.y[:, 1]) > 1e-3      # the second output's noise is there
+    for i in range(2):                   # y_i + output i's own draw (seed 7 + i), in the compiled and the per-sample loop
+        noise = measurement_noise("uniform", 1e-3, 7 + i, fast.samples)
+        assert np.array_equal(fast.y_measured[:, i], fast.y[:, i] + noise)
+        assert np.array_equal(slow.y_measured[:, i], slow.y[:, i] + noise)
     assert_same_run(fast, slow)
 
 
