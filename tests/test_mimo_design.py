@@ -12,10 +12,11 @@ import sympy as sp
 import yaml
 
 from conftest import PLANTS, paper_design
-from toolchain.design import closed_loop_matrix
+from toolchain.design import PlantPoint, RATIO_SCAN, SampledPlant, closed_loop_matrix, stable_ratio_intervals
 from toolchain.errors import PlantError
-from toolchain.mimo.design import (Channel, MimoDesign, MimoDesignChecks, decoupled_radii, full_loop_radii,
-                                   integrator_chains, make_mimo_design, mimo_checks_json, mimo_loop)
+from toolchain.mimo.design import (Channel, MimoDesign, MimoDesignChecks, _plant_loop_check, _shared_margin,
+                                   channel_design, decoupled_radii, format_mimo_checks, full_loop_radii,
+                                   integrator_chains, make_mimo_design, mimo_checks_json, mimo_loop, scaled_margin)
 from toolchain.mimo.analysis import analyze_mimo
 from toolchain.spec import (ChannelSpec, MimoDesignSpec, PlantSpec, ReferenceModelSpec, SimulationSpec, TdoSpec,
                            parse_plant, plant_from_dict)
@@ -367,7 +368,166 @@ def test_outputs_with_their_own_laws_are_decided_on_the_full_loop_matrix():
     listed = (block([-10, -10], [-200, -200]), block([-8, -8], [-150, -150], alpha=0.6, delay=2 * TS))
     result = make_mimo_design(plant(listed, lines=LISTED), Analysis())
     checks = result.checks
-    assert checks.method == "full loop matrix" and checks.shared_stable_intervals == () and checks.b_margin is None
+    assert checks.method == "full loop matrix" and checks.shared_stable_intervals == ()
+    assert checks.b_margin is not None and checks.b_margin_method == "scan of s b(x)"    # the margin in every case
     assert result.channels[1].tdo_delay_samples == 2 and result.channels[1].reference_coefficients == (-64.0, -16.0)
     assert checks.passed and checks.spectral_radius_max == pytest.approx(
         full_loop_radii(result, Analysis().b_function()(np.array([list(checks.worst_state.values())])))[0], rel=1e-12)
+
+
+# ---------------------------------------------------------------- margins and noise gains against a hand-built loop
+
+def expm(matrix: np.ndarray) -> np.ndarray:
+    """exp(matrix) by its Taylor series (for the small matrix * Ts used here)."""
+    out = term = np.eye(len(matrix))
+    for k in range(1, 25):
+        term = term @ matrix / k
+        out = out + term
+    return out
+
+
+def hand_loop(design: MimoDesign, ad: np.ndarray, bd: np.ndarray, c: np.ndarray):
+    """The law of docs/mimo.md around x_{k+1} = ad x_k + bd u_k, y_k = c x_k + n_k, written as one step of its
+    signals (not through mimo_loop); the law is linear, so the step of each unit state (or unit noise) is a column
+    of the loop matrix (or of the noise input). Returns (matrix, noise columns, input rows)."""
+    m, d, n = design.num_outputs, design.tdc_delay_samples, len(ad)
+    degrees = design.relative_degree
+    history = max(d, *(c.tdo_delay_samples for c in design.channels))
+    b_hat, inverse = np.array(design.b_hat), np.linalg.inv(np.array(design.b_hat))
+    size = n + sum(degrees) + 2 * m * history
+
+    def step(state: np.ndarray, noise: np.ndarray):
+        x, rest = state[:n], state[n:]
+        zhat = []
+        for r in degrees:
+            zhat, rest = zhat + [rest[:r]], rest[r:]
+        u_past = rest[:m * history].reshape(history, m)           # row j: u_{k-1-j}
+        w_past = rest[m * history:].reshape(history, m)
+        y = c @ x + noise
+        e = np.array([zhat[i][0] - y[i] for i in range(m)])
+        v = np.array([sum(a * z for a, z in zip(ch.reference_coefficients, zhat[i]))
+                      for i, ch in enumerate(design.channels)])
+        u = u_past[d - 1] + inverse @ (-w_past[d - 1] + v)
+        w = np.array([ch.alpha * (w_past[ch.tdo_delay_samples - 1][i] - (b_hat @ u_past[ch.tdo_delay_samples - 1])[i]
+                                  + (b_hat @ u)[i]) + ch.tdo_gains[-1] * e[i] for i, ch in enumerate(design.channels)])
+        new_zhat = []
+        for i, ch in enumerate(design.channels):
+            z = zhat[i].copy()
+            for j in range(ch.relative_degree - 1):
+                z[j] = zhat[i][j] + TS * (zhat[i][j + 1] + ch.tdo_gains[j] * e[i])
+            z[-1] = zhat[i][-1] + TS * w[i]
+            new_zhat.append(z)
+        new = np.concatenate((ad @ x + bd @ u, *new_zhat, u, u_past[:-1].ravel(), w, w_past[:-1].ravel()))
+        return new, u
+
+    unit, quiet = np.eye(size), np.zeros(m)
+    steps = [step(unit[k], quiet) for k in range(size)]
+    matrix = np.column_stack([new for new, _ in steps])
+    rows = np.column_stack([u for _, u in steps])
+    noise = np.column_stack([step(np.zeros(size), np.eye(m)[i])[0] for i in range(m)])
+    return matrix, noise, rows
+
+
+A_PLANT = np.array([[0.0, 1.0, 0.0], [0.0, -2.0, 0.0], [0.0, 0.0, -1.0]])    # y1 = p (r = 2), y2 = h (r = 1)
+B_PLANT = 0.1 * np.array([[0.0, 0.0], [4.5, 0.7], [0.7, 3.4]])
+C_PLANT = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+
+
+def sampled_plant() -> tuple[np.ndarray, np.ndarray]:
+    """A_PLANT, B_PLANT under a zero-order hold at TS (exp([[A, B], [0, 0]] Ts))."""
+    block = np.zeros((5, 5))
+    block[:3, :3], block[:3, 3:] = A_PLANT, B_PLANT
+    held = expm(block * TS)
+    return held[:3, :3], held[:3, 3:]
+
+
+def brute_force_intervals(radius, points: int = 3000) -> list[tuple[float, float]]:
+    """The intervals of s in RATIO_SCAN where radius(s) < 1: a log-spaced scan, each edge bisected to 1e-11."""
+    grid = np.geomspace(*RATIO_SCAN, points)
+    stable = [radius(s) < 1 for s in grid]
+    def edge(good, bad):
+        for _ in range(60):
+            middle = (good + bad) / 2
+            good, bad = (middle, bad) if radius(middle) < 1 else (good, middle)
+            if abs(good - bad) < 1e-11 * good:
+                break
+        return good
+    intervals, start = [], None
+    for i, flag in enumerate(stable):
+        if flag and start is None:
+            start = grid[0] if i == 0 else edge(grid[i], grid[i - 1])
+        if flag and (i == len(grid) - 1 or not stable[i + 1]):
+            intervals.append((start, grid[-1] if i == len(grid) - 1 else edge(grid[i], grid[i + 1])))
+            start = None
+    return intervals
+
+
+def test_the_factor_edges_on_the_plants_B_are_those_of_a_brute_force_scan_of_a_hand_built_loop():
+    ad, bd = sampled_plant()
+    check = _plant_loop_check(MIXED, PlantPoint("point", {}, (0.0, 0.0), SampledPlant(ad, bd, C_PLANT)))
+    radius = lambda s: max(abs(np.linalg.eigvals(hand_loop(MIXED, ad, s * bd, C_PLANT)[0])))
+    expected = brute_force_intervals(radius)
+    assert len(expected) == 1 and RATIO_SCAN[0] < expected[0][0] < 1 < expected[0][1] < RATIO_SCAN[1]
+    np.testing.assert_allclose(check.stable_gain_intervals, expected, rtol=1e-8)
+    (low, high), = expected
+    assert check.margin.down == pytest.approx(1 / low, rel=1e-8) and check.margin.up == pytest.approx(high, rel=1e-8)
+    assert not (check.margin.down_to_scan_limit or check.margin.up_to_scan_limit)
+    assert check.spectral_radius == pytest.approx(radius(1.0), rel=1e-10)
+
+
+def test_the_noise_gains_are_the_std_of_each_input_in_a_long_run_of_the_hand_built_loop():
+    """White noise of unit std on both outputs (independent), 100,000 samples of the hand-built loop: the std of
+    each input within 3 % of the check's noise_to_input (the run's own sampling error is about 1 %)."""
+    ad, bd = sampled_plant()
+    check = _plant_loop_check(MIXED, PlantPoint("point", {}, (0.0, 0.0), SampledPlant(ad, bd, C_PLANT)))
+    matrix, noise, rows = hand_loop(MIXED, ad, bd, C_PLANT)
+    draws = np.random.default_rng(5).normal(size=(101_000, 2))
+    state, inputs = np.zeros(len(matrix)), np.empty((len(draws), 2))
+    for k, n in enumerate(draws):
+        inputs[k] = rows @ state
+        state = matrix @ state + noise @ n
+    measured = inputs[1000:].std(axis=0)                  # settled (radius 0.992: 1,000 samples is e^-8)
+    np.testing.assert_allclose(check.noise_to_inputs, measured, rtol=0.03)
+    assert check.noise_to_input == max(check.noise_to_inputs)
+    assert measured[0] > 2 * measured[1]                  # two different numbers, each checked
+
+
+def test_the_margin_of_s_b_x_is_where_the_hand_built_loop_turns_unstable_at_a_point():
+    """The outputs' laws differ (MIXED): the factor s on b(x) at a few points, against the hand-built loops."""
+    b_values = 0.3 * np.array([COUPLING, COUPLING @ np.diag([1.4, 0.8]), 1.3 * COUPLING.T])
+    margin = scaled_margin(MIXED, b_values)
+    chains = integrator_chains(MIXED)
+    worst = lambda s: max(max(abs(np.linalg.eigvals(hand_loop(MIXED, chains.ad, chains.bd @ (s * b), chains.c)[0])))
+                          for b in b_values)
+    (low, high), = [interval for interval in brute_force_intervals(worst, 600) if interval[0] < 1 < interval[1]]
+    assert RATIO_SCAN[0] < low and high < RATIO_SCAN[1]
+    assert margin.down == pytest.approx(1 / low, rel=1e-7) and margin.up == pytest.approx(high, rel=1e-7)
+
+
+def test_the_scan_of_s_b_x_agrees_with_the_exact_margin_of_a_shared_law():
+    """Where every output shares one law the exact margin (the shared interval over the eigenvalues of
+    b(x) B_hat^-1) applies; the general scan of s b(x) gives the same factors."""
+    b_hat = np.array(SHARED.b_hat)
+    basis = np.array([[1.0, 0.4], [-0.3, 1.0]])
+    b_values = np.array([basis @ np.diag(q) @ np.linalg.inv(basis) @ b_hat for q in ((0.1, 0.15), (0.2, 0.12))])
+    ratios = np.linalg.eigvals(b_values @ np.linalg.inv(b_hat))
+    exact = _shared_margin(stable_ratio_intervals(channel_design(SHARED, 0)), ratios)
+    scanned = scaled_margin(SHARED, b_values)
+    assert not (exact.down_to_scan_limit or exact.up_to_scan_limit)
+    assert scanned.down == pytest.approx(exact.down, rel=1e-7) and scanned.up == pytest.approx(exact.up, rel=1e-7)
+    assert (scanned.down_to_scan_limit, scanned.up_to_scan_limit) == (False, False)
+
+
+@pytest.mark.parametrize("name", ["two_link_arm", "quadruple_tank"])
+def test_the_mimo_plants_report_margins_and_noise_gains_per_input(name):
+    arm = parse_plant((PLANTS / f"{name}.yaml").read_text(), f"{name}.yaml")
+    result = make_mimo_design(arm, analyze_mimo(arm))
+    checks, summary = result.checks, mimo_checks_json(result)
+    loops = summary["plant_loops"]
+    assert all(loop["margin"] is not None and len(loop["noise_to_input"]) == 2 for loop in loops)
+    assert all(lo < 1 < hi for loop in loops for lo, hi in loop["stable_gain_intervals"][:1])
+    assert summary["margin"] == min(checks.b_margin.smallest, *(loop.margin.smallest for loop in checks.plant_loops))
+    assert summary["noise_to_input"] == [max(loop["noise_to_input"][j] for loop in loops) for j in range(2)]
+    assert all(v > 0 for v in summary["noise_to_input_at_b_hat"])
+    assert "noise: std of each input" in format_mimo_checks(result) and "; B may fall by a factor" in \
+        format_mimo_checks(result)

@@ -124,6 +124,7 @@ class PlantLoopCheck:
                                                              # stable (the loop depends on B / b_hat only)
     margin: Margin | None               # of the factor 1 in its stable interval; None if unstable
     noise_to_input: float               # std of u per unit std of white measurement noise; nan if unstable
+                                        # (a MIMO loop: the largest over its inputs)
 
 
 @dataclass(frozen=True)
@@ -374,7 +375,7 @@ def check_design(plant: PlantSpec, design: Design, b_function: BFunction, zero_d
         spectral_radius_max = max(spectrum.spectral_radius for spectrum in stability.spectra.values())
         around = [(lo, hi) for lo, hi in intervals if lo < b_ratio_min and b_ratio_max < hi]
         if around and all(spectrum.stable for spectrum in stability.spectra.values()):
-            b_margin = _margin(around[0], b_ratio_min, b_ratio_max)
+            b_margin = interval_margin(around[0], b_ratio_min, b_ratio_max)
             warnings += margin_warning("the nominal loop y^(r) = b u over the check region", b_margin)
         elif not changes_sign:                 # (that is a failure of the region, above)
             failures.append(f"b(x)/b_hat ranges over [{b_ratio_min:.4g}, {b_ratio_max:.4g}] in the check region "
@@ -454,7 +455,7 @@ def _plant_loop_check(design: Design, point: PlantPoint, law: np.ndarray) -> Pla
         frequency=abs(float(np.angle(spectrum.dominant))) / design.sample_time if finite else math.nan,
         verdict=spectrum.verdict, fixed_modes=spectrum.fixed_modes,
         stable_gain_intervals=tuple((float(lo), float(hi)) for lo, hi in stability.intervals),
-        margin=_margin(interval, 1.0, 1.0) if interval and spectrum.stable else None, noise_to_input=noise)
+        margin=interval_margin(interval, 1.0, 1.0) if interval and spectrum.stable else None, noise_to_input=noise)
 
 
 def point_text(state: Mapping[str, float], u: float | Sequence[float]) -> str:
@@ -486,7 +487,7 @@ def _plant_hint(b_hat: float, intervals: Sequence[tuple[float, float]]) -> str:
     return f"; it would be stable with b_hat {ranges} (other checks aside)"
 
 
-def _margin(interval: tuple[float, float], low: float, high: float) -> Margin:
+def interval_margin(interval: tuple[float, float], low: float, high: float) -> Margin:
     """How far [low, high] may move inside the stable `interval`."""
     lo, hi = interval
     return Margin(float(low / lo), float(hi / high), bool(lo <= RATIO_SCAN[0]), bool(hi >= RATIO_SCAN[1]))
@@ -952,12 +953,7 @@ def scan_gain_intervals(loop: SampledLoop, scan: tuple[float, float] = RATIO_SCA
             solves[0] += 1
         return loop_spectrum(loop, gain).stable
 
-    def edge(good: float, bad: float) -> float:
-        while abs(good - bad) > RATIO_EDGE_TOLERANCE * good:
-            middle = (good + bad) / 2
-            good, bad = (middle, bad) if stable(middle) else (good, middle)
-        return good
-
+    edge = lambda good, bad: bisect_edge(stable, good, bad)
     points = np.unique(np.concatenate((np.geomspace(scan[0], scan[1], RATIO_SCAN_POINTS), [1.0])))
     flags = [stable(q) for q in points]
     intervals = []
@@ -968,6 +964,14 @@ def scan_gain_intervals(loop: SampledLoop, scan: tuple[float, float] = RATIO_SCA
             end = float(points[-1]) if i == len(flags) - 1 else edge(float(points[i]), float(points[i + 1]))
             intervals.append((start, end))
     return tuple(intervals)
+
+
+def bisect_edge(stable: Callable[[float], bool], good: float, bad: float) -> float:
+    """The stable end of [good, bad] (or [bad, good]) once the edge between them is known to RATIO_EDGE_TOLERANCE."""
+    while abs(good - bad) > RATIO_EDGE_TOLERANCE * good:
+        middle = (good + bad) / 2
+        good, bad = (middle, bad) if stable(middle) else (good, middle)
+    return good
 
 
 def spectral_radius(design: Design, ratio: float) -> float:
@@ -992,18 +996,26 @@ def stationary_gain(matrix: np.ndarray, column: np.ndarray, row: np.ndarray) -> 
     Summed by doubling, P_2m = P_m + A^m P_m (A^m)^T (P_m the sum of the first m terms), until the
     sum no longer grows: about log2 of the settling samples steps. inf where it does not settle.
     """
-    covariance, power = np.outer(column, column), matrix.copy()
-    total = float(row @ covariance @ row)
+    return float(stationary_gains(matrix, column[:, np.newaxis], row[np.newaxis])[0])
+
+
+def stationary_gains(matrix: np.ndarray, columns: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """stationary_gain for several independent white inputs of unit variance (the columns, (S, k)) and several
+    outputs (the rows, (j, S)): the std of each row @ X_k once settled, from the covariance
+    sum_k A^k N N^T (A^k)^T (the discrete Lyapunov equation's solution) summed by doubling; inf where it does
+    not settle."""
+    covariance, power = columns @ columns.T, matrix.copy()
+    totals = np.array([float(row @ covariance @ row) for row in rows])
     for doubling in range(NOISE_DOUBLINGS):
         with np.errstate(all="ignore"):
             covariance = covariance + power @ covariance @ power.T
             power = power @ power
         if not (np.all(np.isfinite(covariance)) and np.all(np.isfinite(power))):
-            return math.inf
-        previous, total = total, float(row @ covariance @ row)
-        if 2 ** doubling > len(matrix) and total - previous <= NOISE_TOLERANCE * total:
-            return math.sqrt(total)
-    return math.inf
+            return np.full(len(rows), math.inf)
+        previous, totals = totals, np.array([float(row @ covariance @ row) for row in rows])
+        if 2 ** doubling > len(matrix) and np.all(totals - previous <= NOISE_TOLERANCE * totals):
+            return np.sqrt(totals)
+    return np.full(len(rows), math.inf)
 
 
 # ---------------------------------------------------------------- reports

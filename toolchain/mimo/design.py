@@ -15,16 +15,18 @@ from typing import Callable, Mapping
 import numpy as np
 
 from ..design import (Design, DesignChecks, Margin, NOT_COVERED, PlantLinearization, PlantLoopCheck, PlantPoint,
-                      PRECISIONS, RATIO_SCAN, SampledPlant, channel_numbers, check_representable, complex_text,
-                      delay_samples, hidden_modes_on_circle, integrator_chain, json_number, loop_spectrum,
-                      margin_json, margin_text, margin_warning, plant_findings, plant_loop_json, point_text,
-                      region_failures, sampled_loop, stability_text, stable_ratio_intervals, verdicts_json,
-                      zoh_integrator_chain)
+                      PRECISIONS, RATIO_SCAN, SampledPlant, bisect_edge, channel_numbers,
+                      check_representable, complex_text, delay_samples, hidden_modes_on_circle, integrator_chain,
+                      interval_margin, json_number, loop_spectrum, margin_json, margin_text, margin_warning,
+                      measurement_noise_std, plant_findings, plant_loop_json, point_text, region_failures,
+                      sampled_loop, scan_gain_intervals, stability_text, stable_ratio_intervals, stationary_gains,
+                      verdicts_json, zoh_integrator_chain)
 from ..region import GIVEN, check_region, held_dependence, region_text
 from ..spec import MAX_B_HAT_CONDITION, PlantSpec
 from .loop import mimo_ideal_run, mimo_plant_linearization
 
 BATCH = 2048                   # loop matrices per batched eigenvalue solve
+REGION_SCAN_POINTS = 100       # the scan of a factor s on b(x) over the region: log-spaced points across RATIO_SCAN
 
 BMatrixFunction = Callable[[np.ndarray], np.ndarray]     # points (k, n) -> b(x) (k, m, m)
 
@@ -42,6 +44,12 @@ class Channel:
 
 
 @dataclass(frozen=True)
+class MimoPlantLoopCheck(PlantLoopCheck):
+    """The loop around the plant at one point, with the noise gain of each input (noise_to_input: the largest)."""
+    noise_to_inputs: tuple[float, ...] = ()    # per input: std of u_j per unit std of white noise on every output
+
+
+@dataclass(frozen=True)
 class MimoDesignChecks:
     """What the tool checked about a MIMO design before generating code for it."""
     region: Mapping[str, tuple[float, float]]  # state box over which b(x) was sampled
@@ -53,7 +61,7 @@ class MimoDesignChecks:
     failures: tuple[str, ...]                  # one sentence per failed check; empty = passed
     warnings: tuple[str, ...] = ()
     spectral_radius_at_b_hat: float = math.nan # of the exact loop with b(x) = B_hat
-    plant_loops: tuple[PlantLoopCheck, ...] = ()
+    plant_loops: tuple[MimoPlantLoopCheck, ...] = ()
     plant_notes: tuple[str, ...] = ()
     method: str = ""                           # how the loop was decided ("full loop matrix" | "decoupled ...")
     worst_state: Mapping[str, float] = field(default_factory=dict)   # the sampled point of spectral_radius_max
@@ -62,8 +70,14 @@ class MimoDesignChecks:
     ratio_imaginary_max: float = math.nan      # max |Im| of those eigenvalues (0: all real)
     shared_stable_intervals: tuple[tuple[float, float], ...] = ()   # where every output shares one law: the b/b_hat
                                                # intervals (in RATIO_SCAN) where that single-input loop is stable
-    b_margin: Margin | None = None             # shared law, real eigenvalues of b(x) B_hat^-1 in one of those
-                                               # intervals: the factors by which b(x) may fall and rise
+    b_margin: Margin | None = None             # the factors by which b(x) (all of it, scaled) may fall and rise
+                                               # before the nominal loop is unstable at a sampled point
+    b_margin_method: str = ""                  # how b_margin was found ("shared law" | "scan of s b(x)")
+    margin: float = math.nan                   # the smallest factor of b_margin and the plant loops' margins
+    noise_to_input: tuple[float, ...] = ()     # per input: std of u_j per unit std of white noise on every
+                                               # output (independent), the largest over the plant loops
+    noise_to_input_at_b_hat: tuple[float, ...] = ()   # the same of the nominal loop at b(x) = B_hat
+    input_noise_std: tuple[float, ...] = ()    # per input: the std of u_j simulation.noise and quantization give
 
     @property
     def passed(self) -> bool:
@@ -211,17 +225,21 @@ class MimoLoop:
     and m outputs whose input is multiplied by an m x m `gain`: X_{k+1} = matrix(gain) X_k, with
         X = [x (N), zhat_1 (r_1) ... zhat_m (r_m), u_{k-1} ... u_{k-D} (m each), w_{k-1} ... w_{k-D} (m each)],
     D = max(d, ds_1 ... ds_m). Around the integrator chains y_i^(r_i) = sum_j b_ij u_j the gain is b(x); around
-    a plant's linearization it is the identity."""
+    a plant's linearization it is the identity (a scalar s: the plant's B scaled by s)."""
     base: np.ndarray            # (S, S): the loop with the plant's input cut
     input_column: np.ndarray    # (S, m): where gain @ u_k enters X_{k+1} (the plant's bd)
     input_row: np.ndarray       # (m, S): u_k = input_row @ X_k
+    noise_columns: np.ndarray   # (S, m): where a measurement error n_i,k (y_i,k + n_i,k measured) enters X_{k+1}
     plant_order: int            # N
     hidden_modes: tuple[complex, ...] = ()
 
-    def matrix(self, gain: np.ndarray) -> np.ndarray:
-        """The loop matrix at `gain` (m, m), or a stack of them at gains (k, m, m)."""
+    def matrix(self, gain: np.ndarray | float) -> np.ndarray:
+        """The loop matrix at `gain` (m, m), a stack of them at gains (k, m, m), or at a scalar s (s I)."""
+        gain = np.asarray(gain)
         with np.errstate(all="ignore"):
-            return self.base + self.input_column @ np.asarray(gain) @ self.input_row
+            if gain.ndim == 0:
+                return self.base + gain * (self.input_column @ self.input_row)
+            return self.base + self.input_column @ gain @ self.input_row
 
 
 def mimo_loop(design: MimoDesign, plant: SampledPlant) -> MimoLoop:
@@ -235,10 +253,10 @@ def mimo_loop(design: MimoDesign, plant: SampledPlant) -> MimoLoop:
     starts = n + np.concatenate(([0], np.cumsum(degrees)))           # zhat_i,1 is X[starts[i]]
     u_past = lambda j: n + sum(degrees) + m * j + np.arange(m)       # u_{k-1-j}
     w_past = lambda j: n + sum(degrees) + m * (history + j) + np.arange(m)
-    unit = np.eye(size)
+    unit = np.eye(size + m)                                           # entries S ... S + m - 1: the noise n_k
     b_hat, inverse = np.array(design.b_hat), np.array(design.b_hat_inverse)
 
-    y = plant.c @ unit[:n]                                            # (m, S)
+    y = plant.c @ unit[:n] + unit[size:]                              # (m, S + m): y_k as measured
     e = np.array([unit[starts[i]] for i in range(m)]) - y
     model = np.array([sum(a * unit[starts[i] + j] for j, a in enumerate(channel.reference_coefficients))
                       for i, channel in enumerate(design.channels)])
@@ -247,7 +265,7 @@ def mimo_loop(design: MimoDesign, plant: SampledPlant) -> MimoLoop:
                                    - b_hat[i] @ unit[u_past(channel.tdo_delay_samples - 1)] + b_hat[i] @ u)
                   + channel.tdo_gains[-1] * e[i] for i, channel in enumerate(design.channels)])
 
-    rows = np.zeros((size, size))
+    rows = np.zeros((size, size + m))
     rows[:n, :n] = plant.ad
     for i, channel in enumerate(design.channels):
         zhat = starts[i] + np.arange(channel.relative_degree)
@@ -259,7 +277,7 @@ def mimo_loop(design: MimoDesign, plant: SampledPlant) -> MimoLoop:
         rows[u_past(j)], rows[w_past(j)] = unit[u_past(j - 1)], unit[w_past(j - 1)]
     column = np.zeros((size, m))
     column[:n] = plant.bd.reshape(n, m)
-    return MimoLoop(rows, column, u, n, hidden_modes_on_circle(plant))
+    return MimoLoop(rows[:, :size], column, u[:, :size], rows[:, size:], n, hidden_modes_on_circle(plant))
 
 
 def integrator_chains(design: MimoDesign) -> SampledPlant:
@@ -388,9 +406,17 @@ def check_mimo_design(plant: PlantSpec, design: MimoDesign, b_function: BMatrixF
     warnings += warned
     shared = tuple((float(lo), float(hi)) for lo, hi in
                    (stable_ratio_intervals(channel_design(design, 0)) if decoupled else ()))
-    b_margin = _shared_margin(shared, ratios)
+    b_margin, b_margin_method = _shared_margin(shared, ratios), "shared law"
+    if b_margin is None and len(distinct) and spectral_radius_max < 1:
+        b_margin, b_margin_method = scaled_margin(design, distinct), "scan of s b(x)"
     if b_margin is not None:
         warnings += margin_warning("the nominal loop over the check region", b_margin)
+    margins = [b_margin, *(loop.margin for loop in plant_loops)]
+    nominal = mimo_loop(design, integrator_chains(design))
+    at_b_hat = _noise_gains(nominal, np.array(design.b_hat))
+    noise = _noise_to_input(nominal, plant_loops, lambda: np.asarray(
+        b_function(np.array([plant.x0], dtype=float)), dtype=float).reshape(m, m))
+    sigma = measurement_noise_std(plant)
     return MimoDesignChecks(
         region=region.box, region_source=region.source, spectral_radius_max=spectral_radius_max,
         decoupling_norm_max=decoupling_norm_max, zero_dynamics=zero_dynamics, failures=tuple(failures),
@@ -401,7 +427,10 @@ def check_mimo_design(plant: PlantSpec, design: MimoDesign, b_function: BMatrixF
         sampled_points=len(points),
         ratio_moduli=(float(np.abs(ratios).min()), float(np.abs(ratios).max())) if ratios.size else (math.nan,) * 2,
         ratio_imaginary_max=float(np.abs(ratios.imag).max()) if ratios.size else math.nan,
-        shared_stable_intervals=shared, b_margin=b_margin)
+        shared_stable_intervals=shared, b_margin=b_margin, b_margin_method=b_margin_method if b_margin else "",
+        margin=math.nan if None in margins else min(margin.smallest for margin in margins), noise_to_input=noise,
+        noise_to_input_at_b_hat=at_b_hat,
+        input_noise_std=tuple(gain * sigma for gain in noise) if sigma is not None else (math.nan,) * m)
 
 
 def _shared_margin(intervals: tuple[tuple[float, float], ...], ratios: np.ndarray) -> Margin | None:
@@ -417,6 +446,57 @@ def _shared_margin(intervals: tuple[tuple[float, float], ...], ratios: np.ndarra
     return Margin(low / lo, hi / high, lo <= RATIO_SCAN[0], hi >= RATIO_SCAN[1])
 
 
+def scaled_margin(design: MimoDesign, b_values: np.ndarray) -> Margin | None:
+    """The factors s on b(x) (s b(x) at every b(x) of b_values, (k, m, m)) in RATIO_SCAN for which the nominal
+    loop stays stable at every point, out from s = 1: along a log-spaced grid (REGION_SCAN_POINTS across
+    RATIO_SCAN, 8.7 % apart) to the first grid point where a loop is unstable, then bisected to
+    RATIO_EDGE_TOLERANCE on the points unstable there; None where s = 1 is unstable. Each grid step is one
+    eigenvalue solve per point (at most REGION_SCAN_POINTS of them), each bisection step one per point left.
+    Blind spot: a window of s narrower than the grid's step where a point is unstable between two stable grid
+    points. The rank-one edge method of the single-input check (an edge where the scalar 1 / G(e^(i theta)) is
+    real) does not carry over: with m inputs s enters through an m x m transfer matrix G(z), an edge is where
+    one of its m eigenvalue branches is real, and those branches would have to be followed over theta."""
+    loop = mimo_loop(design, integrator_chains(design))
+    radii = lambda s, points: spectral_radii(loop.matrix, s * points)
+    if np.any(radii(1.0, b_values) >= 1):
+        return None
+    grid = np.geomspace(RATIO_SCAN[0], RATIO_SCAN[1], REGION_SCAN_POINTS)
+
+    def edge(outward: np.ndarray) -> tuple[float, bool]:
+        previous = 1.0
+        for s in outward:
+            unstable = radii(float(s), b_values) >= 1
+            if unstable.any():
+                critical = b_values[unstable]
+                return bisect_edge(lambda q: bool(np.all(radii(q, critical) < 1)), previous, float(s)), False
+            previous = float(s)
+        return previous, True
+
+    (high, high_limited), (low, low_limited) = edge(grid[grid > 1]), edge(grid[grid < 1][::-1])
+    return Margin(1.0 / low, high, low_limited, high_limited)
+
+
+def _noise_gains(loop: MimoLoop, gain: np.ndarray | float) -> tuple[float, ...]:
+    """Per input, the std of u_j per unit std of white noise on every output (independent) of the loop at `gain`
+    once settled (toolchain.design.stationary_gains); nan where the loop is unstable."""
+    m = loop.input_row.shape[0]
+    if not loop_spectrum(loop, gain).stable:
+        return (math.nan,) * m
+    return tuple(float(v) for v in stationary_gains(loop.matrix(gain), loop.noise_columns, loop.input_row))
+
+
+def _noise_to_input(nominal: MimoLoop, plant_loops: tuple[MimoPlantLoopCheck, ...],
+                    b_at_x0: Callable[[], np.ndarray]) -> tuple[float, ...]:
+    """Per input, the largest noise gain of the plant loops; without them, the nominal loop's at b(x0)."""
+    if plant_loops:
+        if any(loop.verdict == "unstable" for loop in plant_loops):
+            return (math.nan,) * nominal.input_row.shape[0]
+        return tuple(float(v) for v in np.max([loop.noise_to_inputs for loop in plant_loops], axis=0))
+    with np.errstate(all="ignore"):
+        b0 = b_at_x0()
+    return _noise_gains(nominal, b0) if np.all(np.isfinite(b0)) else (math.nan,) * nominal.input_row.shape[0]
+
+
 def _determinants(b_values: np.ndarray) -> np.ndarray:
     with np.errstate(all="ignore"):
         return np.where(np.all(np.isfinite(b_values), axis=(1, 2)),
@@ -427,18 +507,25 @@ def _state_text(state: Mapping[str, float]) -> str:
     return ", ".join(f"{x} = {v:.4g}" for x, v in state.items())
 
 
-def _plant_loop_check(design: MimoDesign, point: PlantPoint) -> PlantLoopCheck:
-    """Check 3 at one point: the spectrum of the loop around point.sampled (ad, bd (n, m), c (m, n)). The gain
-    scans, margins and noise gains of the single-input check are not done for a MIMO loop."""
+def _plant_loop_check(design: MimoDesign, point: PlantPoint) -> MimoPlantLoopCheck:
+    """Check 3 at one point: the spectrum of the loop around point.sampled (ad, bd (n, m), c (m, n)); the stable
+    intervals of a factor s on the plant's B (B -> s B) in RATIO_SCAN, by toolchain.design.scan_gain_intervals (a
+    log-spaced scan, each edge bisected: some 1,300 eigenvalue solves; see scaled_margin for why not the edge
+    method); the margin of s = 1 in its interval; the noise gains per input (_noise_gains)."""
     loop = mimo_loop(design, point.sampled)
     spectrum = loop_spectrum(loop, np.eye(design.num_outputs))
+    intervals = scan_gain_intervals(loop)
+    interval = next(((lo, hi) for lo, hi in intervals if lo < 1 < hi), None)
     finite = math.isfinite(spectrum.spectral_radius)
-    return PlantLoopCheck(
+    noise = _noise_gains(loop, np.eye(design.num_outputs))
+    return MimoPlantLoopCheck(
         label=point.label, state=dict(point.state), input=tuple(float(u) + 0.0 for u in point.input),
         spectral_radius=spectrum.spectral_radius, moved_radius=spectrum.moved_radius,
         frequency=abs(float(np.angle(spectrum.dominant))) / design.sample_time if finite else math.nan,
-        verdict=spectrum.verdict, fixed_modes=spectrum.fixed_modes, stable_gain_intervals=(), margin=None,
-        noise_to_input=math.nan)
+        verdict=spectrum.verdict, fixed_modes=spectrum.fixed_modes,
+        stable_gain_intervals=tuple((float(lo), float(hi)) for lo, hi in intervals),
+        margin=interval_margin(interval, 1.0, 1.0) if interval and spectrum.stable else None,
+        noise_to_input=max(noise), noise_to_inputs=noise)
 
 
 # ---------------------------------------------------------------- reports
@@ -461,9 +548,18 @@ def mimo_checks_json(design: MimoDesign) -> dict:
         "ratio_imaginary_max": json_number(checks.ratio_imaginary_max),
         "shared_stable_intervals": [list(interval) for interval in checks.shared_stable_intervals],
         "b_margin": margin_json(checks.b_margin),
+        "b_margin_method": checks.b_margin_method,
         "ratio_scan": list(RATIO_SCAN),
-        "plant_loops": [plant_loop_json(loop) for loop in checks.plant_loops],
+        "plant_loops": [{
+            **plant_loop_json(loop),
+            "stable_gain_intervals": [list(interval) for interval in loop.stable_gain_intervals],
+            "margin": margin_json(loop.margin), "noise_to_input": [json_number(v) for v in loop.noise_to_inputs],
+        } for loop in checks.plant_loops],
         "plant_notes": list(checks.plant_notes),
+        "margin": json_number(checks.margin),
+        "noise_to_input": [json_number(v) for v in checks.noise_to_input],
+        "noise_to_input_at_b_hat": [json_number(v) for v in checks.noise_to_input_at_b_hat],
+        "input_noise_std": [json_number(v) for v in checks.input_noise_std],
         **verdicts_json(checks),
     }
 
@@ -492,15 +588,24 @@ def format_mimo_checks(design: MimoDesign) -> str:
     if checks.shared_stable_intervals:
         lines.append(f"    the shared single-input loop is {stability_text(checks.shared_stable_intervals)}")
     if checks.b_margin is not None:
-        lines.append(f"  margin: b(x) may {margin_text(checks.b_margin)} before that loop is unstable")
+        lines.append(f"  margin ({checks.b_margin_method}): b(x) may {margin_text(checks.b_margin)} before the "
+                     f"nominal loop is unstable")
     lines += [
         "  exact discrete loop around the plant's linearization (design model, nominal parameters):",
     ]
     for loop in checks.plant_loops:
-        lines.append(f"    {loop.label} ({point_text(loop.state, loop.input)}): spectral radius "
-                     f"{loop.spectral_radius:.6g}, {loop.verdict}")
+        text = (f"    {loop.label} ({point_text(loop.state, loop.input)}): spectral radius "
+                f"{loop.spectral_radius:.6g}, {loop.verdict}")
+        lines.append(text + (f"; B may {margin_text(loop.margin)}" if loop.margin else ""))
     lines += [f"    ({note})" for note in checks.plant_notes]
     lines.append(f"  zero dynamics: {checks.zero_dynamics}")
+    if checks.noise_to_input and all(math.isfinite(v) for v in checks.noise_to_input):
+        gains = lambda values: ", ".join(f"{u} {v:.4g}" for u, v in zip(design.inputs, values))
+        noise = (f"  noise: std of each input per unit std of white noise on every output (independent): "
+                 f"{gains(checks.noise_to_input)}")
+        if all(math.isfinite(v) for v in checks.input_noise_std):
+            noise += f"; for simulation.noise and quantization: {gains(checks.input_noise_std)}"
+        lines.append(noise)
     lines.append(f"  these checks are linear, around the points above; not covered: {', '.join(NOT_COVERED)}")
     lines += [f"  WARNING: {warning}" for warning in checks.warnings]
     lines += [f"  FAILED: {failure}" for failure in checks.failures] or ["  passed"]
