@@ -202,7 +202,8 @@ LAWS = {"tdo": _tdo, "numdiff": _numdiff, "pid": _pid}
 def _mimo_tdo(plant: PlantSpec, design) -> _Law:
     """The MIMO reference law of toolchain.mimo.reference (a MimoDesign); estimates as mimo.simulation
     records them: per output zhat_i,1 .. zhat_i,r_i at k, then w_i,k."""
-    from .mimo.reference import law_estimates, mimo_law_layout, mimo_reference_law   # (mimo.design -> simulate -> here)
+    # local: mimo.reference imports mimo.design -> mimo.loop -> simulation, which imports this module
+    from .mimo.reference import law_estimates, mimo_law_layout, mimo_reference_law
     law, layout = mimo_reference_law(design), mimo_law_layout(design)
     m = layout.inputs
     state, y, r = ca.SX.sym("s", layout.size), ca.SX.sym("y", m), ca.SX.sym("r", m)
@@ -256,7 +257,7 @@ def start_state(plant: PlantSpec, design: Design, controller: str, y0: float, u0
     """The controller's state before the first sample, at rest at y0 with u0 held (simulate's start;
     for a MIMO plant y0 and u0 are vectors of m)."""
     if plant.is_mimo:
-        from .mimo.reference import mimo_law_initial_state
+        from .mimo.reference import mimo_law_initial_state      # local: the cycle of _mimo_tdo's import
         if controller == "tdo":
             return mimo_law_initial_state(design, y0, u0)
         if controller == "pid":
@@ -551,8 +552,8 @@ class CompiledLoop:
 
 def compile_loop(program: LoopProgram, compiler: str | Sequence[str] | None = None) -> CompiledLoop:
     """The loop compiled (or found in the cache) and loaded; once per content and process.
-    CompilerError when the C compiler cannot build even the probe of toolchain.verify."""
-    from .verification import compiler_words          # verify runs simulate, which runs this module
+    CompilerError when the C compiler cannot build even the probe of toolchain.verification."""
+    from .verification import compiler_words      # local: verification imports simulation, which imports this module
     words = compiler_words(compiler)
     with _loading:
         for flags in _build_options():
@@ -591,7 +592,7 @@ def _process_folder() -> Path:
 def _load(program: LoopProgram, compiler: list[str], command: tuple[str, ...], key: str) -> CompiledLoop | None:
     """The library of `key` from the cache, compiled into it first where missing; None where this
     command cannot build it (the caller tries a plainer one)."""
-    from .verification import COMPILER_SECONDS, check_compiler
+    from .verification import COMPILER_SECONDS, check_compiler     # local: as compile_loop's
     folder = cache_folder()
     try:
         folder.mkdir(mode=0o700, parents=True, exist_ok=True)

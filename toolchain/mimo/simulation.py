@@ -1,6 +1,6 @@
 """Closed-loop simulation of a square MIMO plant: the plant integrated by CasADi, the controller sampled every Ts.
 
-The conventions of toolchain.simulate, output by output: samples k = 0 .. N-1 at t_k = k Ts; y_i(t_k) measured
+The conventions of toolchain.simulation, output by output: samples k = 0 .. N-1 at t_k = k Ts; y_i(t_k) measured
 (plus noise, then quantized), the input vector u_k computed and held over [t_k, t_k+1). The start is bumpless:
 every controller starts at rest at y0 = h(x(0)) with the steady-state input vector u0 of the initial state
 (f(x0) + sum_j g_j(x0) u0_j = 0 on the design model, least squares; u0 = 0, and the result says why, where no
