@@ -531,3 +531,15 @@ def test_the_mimo_plants_report_margins_and_noise_gains_per_input(name):
     assert all(v > 0 for v in summary["noise_to_input_at_b_hat"])
     assert "noise: std of each input" in format_mimo_checks(result) and "; B may fall by a factor" in \
         format_mimo_checks(result)
+
+
+def test_the_input_noise_std_is_the_noise_gain_times_the_std_of_simulation_noise():
+    """Uniform noise of amplitude A on every output has std A / sqrt(3); each input's std is its gain times it."""
+    noisy = plant()
+    noisy = replace(noisy, simulation=replace(noisy.simulation, noise_kind="uniform", noise_amplitude=0.002))
+    checks = make_mimo_design(noisy, Analysis()).checks
+    assert len(checks.noise_to_input) == 2 and all(math.isfinite(v) and v > 0 for v in checks.noise_to_input)
+    np.testing.assert_allclose(checks.input_noise_std, np.array(checks.noise_to_input) * 0.002 / math.sqrt(3),
+                               rtol=1e-12)
+    quiet = make_mimo_design(plant(), Analysis()).checks            # no noise, no quantization: none predicted
+    assert len(quiet.input_noise_std) == 2 and all(math.isnan(v) for v in quiet.input_noise_std)
