@@ -192,6 +192,8 @@ BAD = [
      "got a list of 3"),
     (MIMO.replace("[[-5, 5], [-3, 4]]", "[[-5, 5], [4, -3]]"), "design.input_limits[1]", "input_limits:",
      "low < high"),
+    (MIMO.replace("[[-5, 5], [-3, 4]]", "[[-5, 5], 4]"), "design.input_limits[1]", "input_limits:",
+     "must be a [low, high] pair (input 2's limits), got 4"),    # was at the whole list: '2 of them; got a list of 2'
     (MIMO.replace("value: [0.5, -0.3]", "value: [0.5, -0.3, 1]"), "simulation.reference.value", "reference:",
      "one number for every output or a list of 2 (one per output), got a list of 3"),
     (MIMO.replace("time: [0.0, 0.25]", "time: [0.0]"), "simulation.reference.time", "reference:", "got a list of 1"),

@@ -725,11 +725,14 @@ def _low_high(rd: _Reader, value: Any, key: str) -> tuple[float, float]:
 
 def _low_high_per_input(rd: _Reader, value: Any, key: str, m: int) -> tuple[tuple[float, float], ...]:
     """One [low, high] pair per input (m of them, in `inputs` order)."""
-    if not isinstance(value, list) or len(value) != m or not all(isinstance(pair, list) for pair in value):
+    if not isinstance(value, list) or len(value) != m or not any(isinstance(pair, list) for pair in value):
         got = f"a list of {len(value)}" if isinstance(value, list) else _kind(value)
         if isinstance(value, list) and not any(isinstance(pair, list) for pair in value):
             got += " numbers"
         raise rd.error(key, f"must be one [low, high] pair per input, {m} of them ([[low, high], ...]); got {got}")
+    for i, pair in enumerate(value):
+        if not isinstance(pair, list):
+            raise rd.error(f"{key}[{i}]", f"must be a [low, high] pair (input {i + 1}'s limits), got {_kind(pair)}")
     return tuple(_low_high(rd, pair, f"{key}[{i}]") for i, pair in enumerate(value))
 
 
