@@ -511,6 +511,16 @@ def test_delay_beyond_the_bound_is_an_error():
     assert info.value.key == "design.tdc.delay"
 
 
+@pytest.mark.parametrize("sample_time, delay, says", [
+    (1e-300, 1e300, "1e+300 s is inf samples"),             # delay / sample_time overflows: round(inf) raised
+    (1e-300, 0.005, "0.005 s is 5e+297 samples"),            # a 298-digit count of samples was printed
+])
+def test_a_delay_of_astronomically_many_samples_is_the_same_error(sample_time, delay, says):
+    with pytest.raises(PlantError, match="more than the 250") as info:
+        make_design(plant_with(sample_time=sample_time, tdc__delay=delay), 2, paper_b, "minimum_phase", force=True)
+    assert info.value.key == "design.tdc.delay" and says in info.value.message
+
+
 def test_overflowing_design_numbers_fail_the_check_instead_of_crashing():
     plant = plant_with(tdc__b_hat=1e-300, tdo__gains=[-1.0, -179769314.0])
     design = make_design(plant, 2, paper_b, "minimum_phase", force=True)

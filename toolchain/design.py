@@ -306,16 +306,16 @@ def delay_samples(plant: PlantSpec, key: str, delay: float, sample_time: float) 
     if samples < 1 - DELAY_TOLERANCE:
         raise plant.error(key, f"{delay:g} s is shorter than one sample time ({sample_time:g} s); "
                                f"the delay must be at least one sample")
+    if not samples < MAX_DELAY_SAMPLES + 0.5:            # also where delay / sample_time overflows to inf
+        raise plant.error(key, f"{delay:g} s is {samples:.6g} samples, more than the {MAX_DELAY_SAMPLES} the "
+                               f"design checks and the ring buffers are bounded to; use a longer sample_time or "
+                               f"a shorter delay")
     nearest = round(samples)
     if abs(samples - nearest) > DELAY_TOLERANCE * samples:
         near = " or ".join(f"{n * sample_time:.12g} s ({n} samples)"
                            for n in (math.floor(samples), math.ceil(samples)))
         raise plant.error(key, f"{delay:g} s is {samples:.6g} sample times (sample_time = {sample_time:g} s); "
                                f"it must be a whole multiple: the nearest are {near}")
-    if nearest > MAX_DELAY_SAMPLES:
-        raise plant.error(key, f"{delay:g} s is {nearest} samples, more than the {MAX_DELAY_SAMPLES} the design "
-                               f"checks and the ring buffers are bounded to; use a longer sample_time or a "
-                               f"shorter delay")
     return int(nearest)
 
 
