@@ -342,6 +342,31 @@ def test_a_mimo_report_has_every_section_and_the_vector_numbers(arm):
     assert page.failures == generation.checks.failures
 
 
+def test_a_mimo_report_shows_the_checks_margins_and_noise_gains_per_input(arm):
+    plant, analysis, page = arm
+    checks = toolchain.generate(plant, analysis=analysis, force=True).design.checks      # computed apart
+    part = html.unescape(page.html[page.html.index('<section id="checks">'):page.html.index('<section id="simulation">')])
+    assert "not computed" not in part.lower()
+    factor = lambda value, limited: f'<td class="num">{"at least " if limited else ""}{value:.4g}</td>'
+    margin = lambda m: factor(m.down, m.down_to_scan_limit) + factor(m.up, m.up_to_scan_limit)
+    per_input = lambda values: ", ".join(f"{u} {v:.6g}" for u, v in zip(plant.inputs, values))
+    assert checks.b_margin is not None and checks.b_margin_method == "shared law" and len(checks.plant_loops) == 2
+    assert (f"<tr><td>the nominal loop over the check region ({checks.b_margin_method})</td>{margin(checks.b_margin)}"
+            "</tr>") in part
+    for loop in checks.plant_loops:
+        assert loop.margin is not None and len(loop.noise_to_inputs) == len(plant.inputs)
+        assert f"<tr><td>the loop around the plant at the {loop.label}</td>{margin(loop.margin)}</tr>" in part
+        intervals = ", ".join(f"({lo:.4g}, {hi:.4g})" for lo, hi in loop.stable_gain_intervals)
+        assert f'<td>{intervals}</td><td class="num">{per_input(loop.noise_to_inputs)}</td></tr>' in part
+    assert f"<p>The smallest factor: {checks.margin:.6g}.</p>" in part
+    assert checks.margin == min(m.smallest for m in (checks.b_margin, *(loop.margin for loop in checks.plant_loops)))
+    noise = " ".join(part[part.index("<h3>Noise to input</h3>"):].split())
+    assert all(np.isfinite(checks.noise_to_input)) and all(np.isfinite(checks.noise_to_input_at_b_hat))
+    assert f"the largest over the loops around the plant: {per_input(checks.noise_to_input)};" in noise
+    assert f"at b(x) = B_hat: {per_input(checks.noise_to_input_at_b_hat)};" in noise
+    assert checks.noise_to_input == tuple(max(gains) for gains in zip(*(l.noise_to_inputs for l in checks.plant_loops)))
+
+
 def test_a_failing_mimo_design_names_the_checks_it_fails(arm):
     plant, analysis, _ = arm
     page = toolchain.report(plant, analysis=analysis, tdc_b_hat=[[0.5, 0.0], [0.0, 0.5]], duration=0.5)

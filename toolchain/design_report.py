@@ -740,7 +740,8 @@ def checks_context(plant: PlantSpec, design: Design | MimoDesign, analysis: Anal
         "plant_loops": [(loop.label, point_text(loop.state, loop.input), number_text(loop.spectral_radius),
                          f"{loop.frequency:.4g}" if math.isfinite(loop.frequency) else "", loop.verdict,
                          ", ".join(f"({lo:.4g}, {hi:.4g})" for lo, hi in loop.stable_gain_intervals) or "none",
-                         number_text(loop.noise_to_input)) for loop in checks.plant_loops],
+                         per_input_text(plant, loop.noise_to_inputs) if mimo else number_text(loop.noise_to_input))
+                        for loop in checks.plant_loops],
         "plant_notes": list(checks.plant_notes), "not_covered": list(NOT_COVERED),
         "eigenvalue_figure": eigenvalue_figure(loops[:MAX_EIGENVALUE_PANELS]),
         "eigenvalue_panels": len(loops[:MAX_EIGENVALUE_PANELS]), "eigenvalue_loops": len(loops), **part}
@@ -775,11 +776,7 @@ def _siso_checks(plant: PlantSpec, design: Design) -> tuple[dict, list[tuple[str
          f"{stability_text(checks.stable_ratio_intervals)}; worst spectral radius over the region "
          f"{number_text(checks.spectral_radius_max)}; at b = b_hat {number_text(checks.spectral_radius_at_b_hat)}"),
         _plant_verdict(checks), _zero_dynamics_verdict(checks)]
-    margins = []
-    if checks.b_margin is not None:
-        margins.append(("the nominal loop over the check region", *_margin_texts(checks.b_margin)))
-    margins += [(f"the loop around the plant at the {loop.label}", *_margin_texts(loop.margin))
-                for loop in checks.plant_loops if loop.margin is not None]
+    margins = _margin_rows(checks, "the nominal loop over the check region")
     loops = [(f"nominal, b/b_hat = {q:.4g} ({where})", nominal.matrix(q)) for q, where in
              ((checks.b_ratio_min, "smallest of the region"), (checks.b_ratio_max, "largest of the region"))
              if math.isfinite(q)]
@@ -796,8 +793,8 @@ def _siso_checks(plant: PlantSpec, design: Design) -> tuple[dict, list[tuple[str
 
 def _mimo_checks(plant: PlantSpec, design: MimoDesign, analysis: MimoAnalysis
                  ) -> tuple[dict, list[tuple[str, np.ndarray]]]:
-    """The MIMO checks' verdicts and, where every output shares one law, the shared loop's figure; the loops
-    to draw."""
+    """The MIMO checks' verdicts, margins and noise gains per input and, where every output shares one law, the
+    shared loop's figure; the loops to draw."""
     checks = design.checks
     m = design.num_outputs
     low, high = checks.ratio_moduli
@@ -831,9 +828,24 @@ def _mimo_checks(plant: PlantSpec, design: MimoDesign, analysis: MimoAnalysis
                 + (" (all real)." if checks.ratio_imaginary_max == 0 else
                    f"; some are complex (imaginary parts up to {checks.ratio_imaginary_max:.4g}), where the real "
                    f"axis of this figure is only a guide."))
-    not_computed = "not computed for a MIMO loop"
-    return {"verdicts": verdicts, "margins": [], "margin": not_computed, "noise_to_input": not_computed,
-            "input_noise_std": not_computed, "spectrum_figure": figure, "spectrum_note": note}, loops
+    margins = _margin_rows(checks, f"the nominal loop over the check region ({checks.b_margin_method})")
+    return {"verdicts": verdicts, "margins": margins, "margin": number_text(checks.margin),
+            "noise_to_input": per_input_text(plant, checks.noise_to_input),
+            "noise_to_input_at_b_hat": per_input_text(plant, checks.noise_to_input_at_b_hat),
+            "input_noise_std": per_input_text(plant, checks.input_noise_std),
+            "spectrum_figure": figure, "spectrum_note": note}, loops
+
+
+def per_input_text(plant: PlantSpec, values: Sequence[float]) -> str:
+    """One number per input, each after the input's name."""
+    return ", ".join(f"{u} {number_text(v)}" for u, v in zip(plant.inputs, values))
+
+
+def _margin_rows(checks, nominal: str) -> list[tuple[str, str, str]]:
+    """The margins' table: the nominal loop over the region (labelled `nominal`), then each stable plant loop."""
+    rows = [(nominal, *_margin_texts(checks.b_margin))] if checks.b_margin is not None else []
+    return rows + [(f"the loop around the plant at the {loop.label}", *_margin_texts(loop.margin))
+                   for loop in checks.plant_loops if loop.margin is not None]
 
 
 def _margin_texts(margin) -> tuple[str, str]:
