@@ -16,7 +16,9 @@ are the largest over the outputs, and the envelopes have one column per output (
 """
 from __future__ import annotations
 
+import io
 import math
+import multiprocessing
 import os
 import re
 import time
@@ -339,7 +341,6 @@ def _worker_chunk(first: int, last: int) -> Chunk:
 def _processes(job: SweepJob, chunks: Sequence[tuple[int, int]], workers: int) -> Iterator[Chunk]:
     """Local worker processes, each sent the job once (forked from a server that has this module
     loaded, where the platform has one; else started afresh)."""
-    import multiprocessing
     if "forkserver" in multiprocessing.get_all_start_methods():
         context = multiprocessing.get_context("forkserver")
         context.set_forkserver_preload([__name__])
@@ -357,7 +358,7 @@ def _processes(job: SweepJob, chunks: Sequence[tuple[int, int]], workers: int) -
 
 
 def _dask(job: SweepJob, chunks: Sequence[tuple[int, int]], scheduler: str) -> Iterator[Chunk]:
-    from distributed import Client, as_completed as completed
+    from distributed import Client, as_completed as completed      # slow to import: only with a scheduler
     with Client(scheduler) as client:
         shared = client.scatter(job, broadcast=True)
         futures = [client.submit(run_chunk, shared, first, last, pure=False) for first, last in chunks]
@@ -389,9 +390,7 @@ def plot_sweep(result: SweepResult, worst_run, path) -> None:
     """PNG: the envelopes of y, y - y_m and u over the runs that did not diverge, with the worst run
     (`worst_run`, a SimulationResult of it) and its reference model; a MIMO plant: a row for each output's y_i
     and y_i - y_m,i, then one for each input. Written atomically."""
-    import io
-
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.backends.backend_agg import FigureCanvasAgg     # matplotlib is slow to import: only to plot
     from matplotlib.figure import Figure
 
     mimo = result.plant.is_mimo
