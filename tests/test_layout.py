@@ -16,7 +16,7 @@ import pytest
 from toolchain import api, render as render_module
 from toolchain.firmware import render_example
 from toolchain.lower import lower
-from toolchain.render import WIDTH, c_code, python_code, render
+from toolchain.render import WIDTH, c_code, c_trailing_comments, python_code, render
 from toolchain.spec import load_plant
 
 from conftest import PLANTS
@@ -197,3 +197,13 @@ def test_a_bracket_in_a_string_literal_does_not_count():
     lines = python_code(statement, 4).split("\n")
     assert len(lines) == 2 and lines[0].startswith('note = (describe(")", ')
     assert len(lines[1]) - len(lines[1].lstrip()) == 4 + len("note = (describe(")
+
+
+def test_a_preprocessor_line_is_never_broken():
+    """A macro ends at its line's end: c_code broke a long #define inside its brackets, and so did
+    c_trailing_comments' layout of the code once it moved the comment above (the macro cut short, the rest
+    of its body stray code)."""
+    define = "#define DEMO_GAIN (" + " + ".join(f"DEMO_K_{i} * DEMO_X_{i}" for i in range(8)) + ")"
+    assert len(define) > WIDTH and c_code(define) == define
+    block = define + "  /* the gain */\n#define DEMO_ONE 1.0  /* one */"
+    assert c_trailing_comments(block).split("\n") == ["/* the gain */", define, "/* one */", "#define DEMO_ONE 1.0"]

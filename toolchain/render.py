@@ -264,7 +264,8 @@ def _code(text: str, indent: int, python: bool) -> str:
         statement = line.lstrip(" ")
         if python and indent + own + len(statement) > WIDTH:
             statement = _parenthesized(statement)
-        wrapped = _wrap(statement, indent + own, python)
+        # a C preprocessor line ends at its newline: it is never broken (it may run past WIDTH)
+        wrapped = [statement] if not python and statement.startswith("#") else _wrap(statement, indent + own, python)
         first = wrapped[0] if number == 0 else " " * (indent + own) + wrapped[0]
         out += [first, *wrapped[1:]]
     return "\n".join(out)
