@@ -237,3 +237,18 @@ def test_a_mimo_sweep_near_the_double_range_warns_nothing(arm):
         result = run_sweep(sweep_job(plant, design, 8, [ParameterRange("m2", 1.0, 2.0)], 3), workers=1)
     assert result.runs == 8
     assert [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)] == []
+
+
+def test_plots_of_a_mimo_run_near_the_double_range(arm, tmp_path, capsys):
+    """The arm started at q1 = 1e308: y_1 stays there, and matplotlib's autoscale overflowed on it (simulate --plot:
+    OverflowError, sweep --plot: ValueError, exit 3). Values beyond 1e300 are left out of a figure (a gap)."""
+    data = {**arm[0], "simulation": {**arm[0]["simulation"], "duration": 0.05,
+                                     "initial_state": {"q1": 1e308, "q2": 0, "dq1": 0, "dq2": 0}}}
+    path = tmp_path / "arm.yaml"
+    path.write_text(json.dumps(data))
+    assert main(["simulate", str(path), "--plot", str(tmp_path / "run.png")]) == 0
+    assert main(["sweep", str(path), "--runs", "4", "--param", "m2=1:2", "--workers", "1",
+                 "--plot", str(tmp_path / "sweep.png")]) == 0
+    for name in ("run.png", "sweep.png"):
+        assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "internal error" not in capsys.readouterr().err

@@ -32,7 +32,7 @@ import numpy as np
 from .design import Design, json_number
 from .errors import PlantError
 from .fastloop import LoopProgram, compile_loop, fits, loop_program, run_loops, start_state
-from .mimo.simulation import input_limits_per_input, steady_inputs
+from .mimo.simulation import input_limits_per_input, plottable, steady_inputs
 from .output import write_file
 from .reference import output_function, parameter_values
 from .simulation import (DIVERGENCE_FACTOR, at_limit, command, initial_state, input_limits, measurement_noise,
@@ -396,13 +396,13 @@ def plot_sweep(result: SweepResult, worst_run, path) -> None:
     mimo = result.plant.is_mimo
     samples = result.envelope.shape[2]
     t = np.arange(samples) * result.design.sample_time
-    bands = result.envelope if mimo else result.envelope[..., None]                 # (3, 2, N, m)
-    worst_y, worst_y_m, worst_u = (np.reshape(values, (len(worst_run.t), -1))
+    bands = plottable(result.envelope if mimo else result.envelope[..., None])      # (3, 2, N, m)
+    worst_y, worst_y_m, worst_u = (np.reshape(plottable(values), (len(worst_run.t), -1))
                                    for values in (worst_run.y, worst_run.y_m, worst_run.u))
     rows = []                                                                       # (label, band, worst, model)
     for i, out in enumerate(result.plant.outputs):
         rows += [(out, bands[0, :, :, i], worst_y[:, i], worst_y_m[:, i]),
-                 (f"{out} - {out}_m", bands[1, :, :, i], worst_y[:, i] - worst_y_m[:, i], None)]
+                 (f"{out} - {out}_m", bands[1, :, :, i], plottable(worst_y[:, i] - worst_y_m[:, i]), None)]
     for j, name in enumerate([s.name for s in result.plant.inputs] if mimo else ["u"]):
         rows.append((name, bands[2, :, :, j], worst_u[:, j], None))
     figure = Figure(figsize=(8, 2.5 * len(rows)))

@@ -301,6 +301,16 @@ def write_mimo_csv(result: MimoSimulationResult, path: str | Path) -> None:
     write_columns(header, columns, path)
 
 
+PLOT_LIMIT = 1e300    # matplotlib's autoscale (5 % margins, tick steps) overflows for data near the double range
+
+
+def plottable(values) -> np.ndarray:
+    """values for a figure: those beyond +-PLOT_LIMIT (a diverged run's) as NaN, a gap in the line."""
+    values = np.asarray(values, dtype=float)
+    with np.errstate(invalid="ignore"):
+        return np.where(np.abs(values) <= PLOT_LIMIT, values, np.nan)
+
+
 def plot_mimo_result(results: MimoSimulationResult | Sequence[MimoSimulationResult], path: str | Path) -> None:
     """PNG with one row per output (y_i against y_m,i and r_i) and one per input (u_j). Written atomically."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg     # matplotlib is slow to import: only to plot
@@ -313,14 +323,14 @@ def plot_mimo_result(results: MimoSimulationResult | Sequence[MimoSimulationResu
     FigureCanvasAgg(figure)
     axes = figure.subplots(outputs + inputs, 1, sharex=True, squeeze=False)[:, 0]
     for i, out in enumerate(first.output_names):
-        axes[i].plot(first.t, first.r[:, i], color="0.6", linewidth=0.8, label=f"r_{out} (command)")
-        axes[i].plot(first.t, first.y_m[:, i], "k--", label=f"{out}_m (reference model)")
+        axes[i].plot(first.t, plottable(first.r[:, i]), color="0.6", linewidth=0.8, label=f"r_{out} (command)")
+        axes[i].plot(first.t, plottable(first.y_m[:, i]), "k--", label=f"{out}_m (reference model)")
         for run in runs:
-            axes[i].plot(run.t, run.y[:, i], label=f"{out} ({run.controller})")
+            axes[i].plot(run.t, plottable(run.y[:, i]), label=f"{out} ({run.controller})")
         axes[i].set_ylabel(out)
     for j, name in enumerate(first.input_names):
         for run in runs:
-            axes[outputs + j].plot(run.t, run.u[:, j], label=run.controller)
+            axes[outputs + j].plot(run.t, plottable(run.u[:, j]), label=run.controller)
         axes[outputs + j].set_ylabel(name)
     for axis in axes:
         axis.grid(True, alpha=0.3)
