@@ -44,7 +44,7 @@ from .mimo.design import Channel, MimoDesign
 
 PRECISIONS = {"double": 8, "float": 4}       # sizeof(NAME_real_t) [bytes]
 INDEX_BYTES = 4                              # sizeof(uint32_t), the ring index
-INVERSE_TOLERANCE = 1e-9                     # |B_hat B_hat^-1 - I| allowed, relative to |B_hat| |B_hat^-1|
+INVERSE_TOLERANCE = 1e-9                     # |B_hat B_hat^-1 - I| allowed, relative to max|B_hat_ij| max|B_hat^-1_ij|
 
 
 @dataclass(frozen=True)
@@ -496,7 +496,7 @@ def _check(law: Law) -> None:
     if law.vector:
         b_hat, inverse = np.array(law.b_hat), np.array(law.b_hat_inverse)
         residual = float(np.abs(b_hat @ inverse - np.eye(m)).max())
-        if not residual <= INVERSE_TOLERANCE * np.abs(b_hat).max() * np.abs(inverse).max():   # norms over/underflow
+        if not residual <= INVERSE_TOLERANCE * np.abs(b_hat).max() * np.abs(inverse).max():   # norms would overflow
             raise ValueError(f"{law.name}: b_hat_inverse is not the inverse of b_hat "
                              f"(|B_hat B_hat^-1 - I| = {residual:.3g})")
 
