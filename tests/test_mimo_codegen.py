@@ -18,6 +18,7 @@ import pytest
 
 from toolchain.cli import main
 from toolchain.design import code_constants
+from toolchain.figures import rounded
 from toolchain.lower import _constants, Names, law_of, lower, operation_counts, state_bytes
 from toolchain.mimo.design import Channel, MimoDesign, MimoDesignChecks, mimo_checks_json, mimo_code_constants
 from toolchain.pipeline import generate, load_and_analyze
@@ -615,12 +616,12 @@ def test_summary_json_of_a_mimo_plant(arm_generation):
     plant, design = arm_generation.plant, arm_generation.design
     summary = json.loads(arm_generation.files["summary.json"])
     assert summary["relative_degree"] == [c.relative_degree for c in design.channels] == [2, 2]
-    assert summary["checks"] == json.loads(json.dumps(mimo_checks_json(design)))
+    assert summary["checks"] == rounded(json.loads(json.dumps(mimo_checks_json(design))))   # to FIGURE_DIGITS
     spec = lower(design, plant.sha256)
     assert summary["operations_per_step"] == operation_counts(spec) and summary["state_bytes"] == state_bytes(spec)
     assert summary["files"] == ["two_link_arm.c", "two_link_arm.h", "two_link_arm.py"]
     at_x0 = {**plant.parameters, **plant.operating_point}
-    assert summary["start"]["output"] == [float(h.subs(at_x0)) for h in plant.h]
+    assert summary["start"]["output"] == rounded([float(h.subs(at_x0)) for h in plant.h])
     u0 = summary["start"]["input"]
     residual = [float((f + sum(g[k] * u for g, u in zip(plant.g_columns, u0))).subs(at_x0))
                 for k, f in enumerate(plant.f)]

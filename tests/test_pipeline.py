@@ -9,6 +9,7 @@ import pytest
 from toolchain.analysis import analyze
 from toolchain.design import checks_json
 from toolchain.errors import PlantError
+from toolchain.figures import rounded
 from toolchain.lower import lower, operation_counts, state_bytes
 from toolchain.pipeline import design_for, generate, load_and_analyze
 from toolchain.spec import load_plant, parse_plant
@@ -74,7 +75,7 @@ def test_the_summary_describes_the_files():
     spec = lower(generation.design)
     assert summary["operations_per_step"] == operation_counts(spec)
     assert summary["state_bytes"] == state_bytes(spec)
-    assert summary["checks"] == checks_json(generation.design)
+    assert summary["checks"] == rounded(checks_json(generation.design))     # the figures to FIGURE_DIGITS
     assert generation.checks is generation.design.checks and generation.to_json() == summary
     generation.to_json()["name"] = "changed"                # a copy: the generation stays as it was
     assert generation.summary["name"] == name

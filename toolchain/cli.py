@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import shlex
 import signal
 import sys
 import threading
@@ -17,7 +18,8 @@ from .dag import DOUBLE_MIN
 from .design import Design, format_checks
 from .errors import OutputError, PlantError
 from .expr import Limits
-from .firmware import firmware_plants, package
+from .firmware import check_package, firmware_plants, package
+from .freshness import FolderCheck
 from .lower import PRECISIONS
 from .mimo.analysis_report import mimo_analysis_text
 from .mimo.design import format_mimo_checks
@@ -60,13 +62,19 @@ examples:
 
 exit codes: 0 success (also when the relative degree is not well defined, or a simulated loop
               diverges: those are results),
-            1 verify: the generated code does not match the reference law,
+            1 verify: the generated code does not match the reference law; generate --check and
+              firmware --check: the folder is not what would be written (what differs is printed),
             2 a problem with the plant file, the command line, an output path or the C compiler
               (one line names file, line and key),
             3 an internal error (a bug: please report it with the plant file),
             130, 143 interrupted (Ctrl-C, SIGTERM; temporary files are removed),
             141 the output pipe was closed by its reader (iol-gen ... | head): the run stops quietly
 """
+
+
+CHECK_HELP = ("write nothing; exit 0 when the folder holds exactly what {what} (code byte for byte, "
+              "summary.json's figures to 8 significant digits: docs/guarantees.md), 1 listing what differs "
+              "(missing, out of date, edited by hand) with a unified diff and the command that updates it")
 
 
 def _add_limits(parser: argparse.ArgumentParser) -> None:
@@ -118,6 +126,7 @@ def _parser() -> argparse.ArgumentParser:
     gen.add_argument("plant", metavar="PLANT.yaml")
     gen.add_argument("-o", "--output", metavar="DIR", type=Path, required=True, help="output folder")
     gen.add_argument("--json", action="store_true", help="print the generation summary as JSON")
+    gen.add_argument("--check", action="store_true", help=CHECK_HELP.format(what="would be generated"))
     _add_generation_options(gen)
     _add_limits(gen)
 
@@ -279,6 +288,7 @@ def _parser() -> argparse.ArgumentParser:
     fw.add_argument("--precision", choices=sorted(PRECISIONS), help="override design.precision of every plant")
     fw.add_argument("--force", action="store_true",
                     help="package a design whose checks fail (the note lists the failures)")
+    fw.add_argument("--check", action="store_true", help=CHECK_HELP.format(what="the run would write"))
     return parser
 
 
@@ -413,6 +423,13 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _generate(args: argparse.Namespace) -> int:
+    if args.check:
+        plant, analysis = _load(args)
+        generation = api.generate(plant, analysis=analysis, templates=args.templates, force=args.force)
+        update = ["iol-gen", "generate", str(args.plant), "-o", str(args.output),
+                  *(["--templates", str(args.templates)] if args.templates is not None else []),
+                  *(["--force"] if args.force else [])]
+        return _report_checks([generation.check(args.output)], update, args.json)
     check_not_input(args.output, [args.plant, args.templates], "--output")
     plant, analysis = _load(args)
     generation = api.generate(plant, analysis=analysis, templates=args.templates, force=args.force)
@@ -604,9 +621,30 @@ def _firmware(args: argparse.Namespace) -> int:
         raise PlantError("no plants/ folder here: run from the repository, or name the files with --plants",
                          key="--plants")
     paths = args.plants if args.plants is not None else firmware_plants(Path("plants"))
+    if args.check:
+        update = ["iol-gen", "firmware", str(args.out_dir),
+                  *(["--plants", *map(str, args.plants)] if args.plants is not None else []),
+                  *(["--precision", args.precision] if args.precision else []), *(["--force"] if args.force else [])]
+        return _report_checks(check_package(paths, args.out_dir, args.precision, args.force), update, False)
     for folder in package(paths, args.out_dir, args.precision, args.force):
         print(f"wrote {folder}/")
     return 0
+
+
+def _report_checks(checks: Sequence[FolderCheck], update: Sequence[str], as_json: bool) -> int:
+    """`--check`: 0 when every folder is current, else 1 with what differs, the diff and the update command."""
+    current = all(check.current for check in checks)
+    if as_json:
+        print(json_text({"current": current, "folders": [check.to_json() for check in checks],
+                         "update": None if current else shlex.join(update)}))
+        return 0 if current else 1
+    for check in checks:
+        print(f"{check.folder}: current\n" if check.current else check.describe(), end="")
+    if current:
+        return 0
+    print("".join(check.diff for check in checks), end="")
+    print(f"update it with: {shlex.join(update)}")
+    return 1
 
 
 HANDLERS = {"run": _run, "analyze": _analyze, "generate": _generate, "simulate": _simulate, "verify": _verify,

@@ -15,6 +15,7 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 from .dag import DOUBLE_MAX, DOUBLE_MIN
+from .figures import snapped
 from .region import GIVEN, Region, check_region, held_dependence, region_text
 from .spec import PlantSpec, ReferenceModelSpec, TdoSpec
 
@@ -463,10 +464,9 @@ def point_text(state: Mapping[str, float], u: float | Sequence[float]) -> str:
     zero) printed as 0."""
     several = isinstance(u, Sequence)
     inputs = tuple(u) if several else (u,)
-    floor = 1e-12 * max(1.0, *(abs(v) for v in state.values()), *(abs(v) for v in inputs))
-    shown = lambda v: f"{v if abs(v) > floor else 0.0:.4g}"
-    u_text = "(" + ", ".join(shown(v) for v in inputs) + ")" if several else shown(u)
-    return ", ".join(f"{x} = {shown(v)}" for x, v in state.items()) + f"; u = {u_text}"
+    values = [f"{v:.4g}" for v in snapped([*state.values(), *inputs])]
+    u_text = "(" + ", ".join(values[len(state):]) + ")" if several else values[-1]
+    return ", ".join(f"{x} = {v}" for x, v in zip(state, values)) + f"; u = {u_text}"
 
 
 def _plant_hint(b_hat: float, intervals: Sequence[tuple[float, float]]) -> str:
@@ -1061,8 +1061,12 @@ def checks_json(design: Design) -> dict:
 
 def plant_loop_json(loop: PlantLoopCheck) -> dict:
     """What the single-input and the MIMO checks say alike of the loop around the plant at one point."""
-    return {"point": loop.label, "state": dict(loop.state),
-            "input": list(loop.input) if isinstance(loop.input, tuple) else loop.input,
+    several = isinstance(loop.input, tuple)
+    inputs = list(loop.input) if several else [loop.input]
+    coordinates = snapped([*loop.state.values(), *inputs])      # Newton's residues are written as 0
+    state, inputs = coordinates[:len(loop.state)], coordinates[len(loop.state):]
+    return {"point": loop.label, "state": dict(zip(loop.state, state)),
+            "input": inputs if several else inputs[0],
             "spectral_radius": json_number(loop.spectral_radius), "moved_radius": json_number(loop.moved_radius),
             "frequency": json_number(loop.frequency), "verdict": loop.verdict,
             "fixed_modes": [[mode.real, mode.imag] for mode in loop.fixed_modes]}

@@ -1,6 +1,6 @@
 """`iol-gen firmware` (`make firmware`): per plant, a folder a firmware engineer copies into a project.
 
-    iol-gen firmware [OUTDIR] [--plants FILE ...] [--precision float|double] [--force]
+    iol-gen firmware [OUTDIR] [--plants FILE ...] [--precision float|double] [--force] [--check]
 
 For every plant file with a design block and a controller (default: plants/*.yaml; not the
 unicycle, whose decoupling matrix is singular), OUTDIR/NAME/ (default
@@ -9,7 +9,7 @@ minimal example that calls NAME_step once per sample, whose header comment is th
 note (call rate, state size, units, precision, non-finite and saturation behaviour, compile
 flags). Every plant is generated before anything is written; each folder is replaced
 atomically. A design that fails its checks stops the run unless --force is given (then the
-note lists the failures).
+note lists the failures). --check writes nothing and says whether each folder is current.
 """
 from __future__ import annotations
 
@@ -19,6 +19,7 @@ from typing import Sequence
 
 from .api import analyze, generate, load_plant
 from .errors import PlantError
+from .freshness import FolderCheck, check_folder
 from .lower import lower, operation_counts, state_bytes
 from .output import check_not_input, write_folder
 from .pipeline import Generation
@@ -77,6 +78,15 @@ def package(paths: Sequence[Path], out_dir: Path, precision: str | None = None,
     for generation, folder in zip(generations, folders):
         write_folder(firmware_files(generation), folder)
     return folders
+
+
+def check_package(paths: Sequence[Path], out_dir: Path, precision: str | None = None,
+                  force: bool = False) -> list[FolderCheck]:
+    """`iol-gen firmware --check`: whether OUTDIR/NAME/ holds what `package` would write, for every plant file;
+    writes nothing."""
+    generations = [firmware_generation(path, precision, force) for path in paths]
+    return [check_folder(firmware_files(generation), Path(out_dir) / generation.plant.name)
+            for generation in generations]
 
 
 def _note(generation: Generation) -> dict:

@@ -164,6 +164,12 @@ def _inspect(path: Path, shown: str, payloads: Mapping[str, bytes]) -> tuple[str
     return "ours", extra
 
 
+def written_digests(folder: str | Path) -> dict[str, str | None] | None:
+    """name -> SHA-256 of the files iol-gen wrote into `folder` (its manifest; None for a legacy folder's
+    files); None when iol-gen did not write the folder. Reads only (`generate --check`)."""
+    return _manifest(Path(folder))
+
+
 def _manifest(folder: Path) -> dict[str, str | None] | None:
     """name -> SHA-256 of the files iol-gen wrote into `folder`; None when it has no manifest.
 

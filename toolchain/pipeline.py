@@ -11,6 +11,8 @@ import numpy as np
 from .analysis import Analysis, AnalysisLimits, analyze
 from .design import Design, DesignChecks, checks_json, json_number, make_design
 from .expr import Limits
+from .figures import rounded, snapped
+from .freshness import FolderCheck, check_folder, settled_files
 from .loop import plant_linearization
 from .lower import lower, operation_counts, state_bytes
 from .mimo.analysis import MimoAnalysis
@@ -39,8 +41,15 @@ class Generation:
         return self.design.checks
 
     def write(self, out_dir: str | Path) -> None:
-        """Replace the folder `out_dir` by exactly these files, atomically (as `iol-gen generate -o`)."""
-        write_folder(self.files, Path(out_dir))
+        """Replace the folder `out_dir` by exactly these files, atomically (as `iol-gen generate -o`); where
+        the folder's summary.json has figures that agree with these within toolchain.figures' tolerance, it
+        keeps them (a regeneration on another machine changes no byte)."""
+        write_folder(settled_files(self.files, Path(out_dir)), Path(out_dir))
+
+    def check(self, out_dir: str | Path) -> FolderCheck:
+        """Whether `out_dir` holds exactly what `write(out_dir)` would leave there; writes nothing
+        (`iol-gen generate --check`). `.current` is the answer, `.describe()` and `.diff` say what differs."""
+        return check_folder(self.files, out_dir)
 
     def to_json(self) -> dict:
         """The summary (summary.json, `iol-gen generate --json`)."""
@@ -78,9 +87,11 @@ def operating_start(plant: PlantSpec) -> dict:
     if plant.is_mimo:
         outputs = np.array(output_function(plant)(x0), dtype=float).ravel()
         inputs = steady_inputs(plant, x0)
-        return {"output": [json_number(float(y)) for y in outputs],
-                "input": None if inputs is None else [json_number(float(u)) for u in inputs]}
-    return {"output": json_number(float(output_function(plant)(x0))), "input": steady_input(plant, x0)}
+        return {"output": [json_number(y) for y in snapped(outputs)],
+                "input": None if inputs is None else [json_number(u) for u in snapped(inputs)]}
+    u0 = steady_input(plant, x0)
+    return {"output": json_number(float(output_function(plant)(x0))),
+            "input": None if u0 is None else snapped([u0])[0]}
 
 
 def load_and_analyze(path: str | Path, limits: Limits = Limits(),
@@ -115,7 +126,7 @@ def generate(plant: PlantSpec, analysis: Analysis | MimoAnalysis, templates_dir:
     spec = lower(design, plant.sha256)
     files = render(spec, templates_dir)
     counts = operation_counts(spec)
-    summary = {
+    summary = rounded({
         "name": plant.name,
         "plant_file": spec.plant_file,          # the file's name, percent-encoded; no folder
         "plant_sha256": spec.plant_sha256,
@@ -127,6 +138,6 @@ def generate(plant: PlantSpec, analysis: Analysis | MimoAnalysis, templates_dir:
         "state_bytes": state_bytes(spec),
         "checks": mimo_checks_json(design) if plant.is_mimo else checks_json(design),
         "start": operating_start(plant),
-    }
+    })                                          # figures to the digits every machine gives (toolchain.figures)
     files = {**files, "summary.json": json_text(summary, sort_keys=True) + "\n"}     # strict JSON: no NaN
     return Generation(plant, analysis, design, files, summary)
