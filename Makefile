@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench generate verify paper firmware fuzz clean report
+.PHONY: demo test bench generate verify paper firmware fuzz clean report mutate
 
 # plants with a design block get checked-in generated code, except those generate refuses by design
 # (unicycle: its decoupling matrix is singular; tests/test_generated.py checks the refusal)
@@ -78,6 +78,13 @@ firmware: $(STAMP)
 # the property-based tests with about 25 times more examples (tests/conftest.py, profile "fuzz")
 fuzz: $(STAMP)
 	IOL_GEN_FUZZ=1 $(BIN)/pytest -q tests/test_fuzz_reader.py tests/test_fuzz_analysis.py tests/test_fuzz_cli.py tests/test_fuzz_templates.py tests/test_injection.py
+
+# mutation testing of the core modules (mutmut; benchmarks/mutate.py): each module in a snapshot of the committed
+# tree under build/mutate/, with its own tests, within MUTATE_FLAGS' budget (default 300 s a module, 8 modules,
+# a tenth of the mutants); niced, as it takes both cores. Not part of make test. Report: build/mutate/report.md
+MUTATE_FLAGS ?=
+mutate: $(STAMP)
+	nice -n 15 $(BIN)/python benchmarks/mutate.py $(MUTATE_FLAGS)
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis build
