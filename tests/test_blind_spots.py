@@ -306,3 +306,19 @@ def test_the_interacting_tanks_tube_comes_to_45_mm_of_equal_levels_at_its_corner
     assert gap.min() == pytest.approx(0.04515, abs=1e-5)
     assert design.checks.b_ratio_min == pytest.approx(0.0870127, rel=1e-5)
     assert design.checks.b_ratio_max == pytest.approx(0.154588, rel=1e-5)
+
+
+def test_the_ideal_run_follows_the_reference_model_to_rk4_precision():
+    """The paper plant's ideal run (RK4 at the sample time, 1 ms, over 10 s): y = x1 and y' = x3 - x2^3 are the
+    reference model's step response y'' = -4 y - 2 y' + 4 from rest, in closed form, to 1e-10 (measured 1.1e-12
+    and 5.1e-12); a wrong RK4 weight or stage is first order in the step, about 1e-6 or more. The run starts
+    at the initial state and has one row per step."""
+    plant = paper(extra="simulation: {duration: 10, reference: {kind: step, value: 1.0}}\n")
+    run = ideal_run(plant, make_design(plant, 2, lambda p: 3 * p[:, 1] ** 2 + 1, "minimum_phase", force=True))
+    assert run.shape == (10_001, 3) and np.array_equal(run[0], [0.0, 0.0, 0.0])
+    t = np.arange(len(run)) * 1e-3
+    w = math.sqrt(3.0)
+    y = 1 - np.exp(-t) * (np.cos(w * t) + np.sin(w * t) / w)
+    y_dot = 4 / w * np.exp(-t) * np.sin(w * t)
+    assert np.abs(run[:, 0] - y).max() < 1e-10
+    assert np.abs(run[:, 2] - run[:, 1] ** 3 - y_dot).max() < 1e-10
