@@ -237,8 +237,9 @@ def test_compiled_once_per_content(tmp_path, monkeypatch):
 
 def test_a_cache_others_may_write_is_not_loaded_from(tmp_path, monkeypatch):
     """ctypes runs a library's constructors when it loads it: a library in a cache folder that another user
-    can write (a shared XDG_CACHE_HOME) could be anyone's. Such a folder is passed over for this process's
-    own (0700, removed at exit), and a library that others may write is compiled again, never loaded."""
+    can write (a shared XDG_CACHE_HOME) could be anyone's. Such a folder is passed over: the library is kept
+    apart (in a 0700 folder of its own, removed once it is open), and one that others may write is compiled
+    again, never loaded. tests/test_loop_cache.py has the rest of the cache's tests."""
     import os
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     monkeypatch.setattr(fastloop, "_loaded", {})
@@ -248,7 +249,7 @@ def test_a_cache_others_may_write_is_not_loaded_from(tmp_path, monkeypatch):
     plant, design = loaded("third_order.yaml")
     loop = fastloop.closed_loop(plant, design)
     assert loop.library.parent != shared and not any(shared.iterdir())
-    assert oct(loop.library.parent.stat().st_mode & 0o777) == oct(0o700)
+    assert not loop.library.parent.exists()
     shared.chmod(0o700)                         # private again: the cache is used
     monkeypatch.setattr(fastloop, "_loaded", {})
     cached = fastloop.closed_loop(plant, design)

@@ -18,7 +18,9 @@ same numbers alone (simulate) as in any batch of a sweep, on any worker of this 
 The C is keyed by the SHA-256 of its text and of the compile command, and kept in a per-user cache
 (`$XDG_CACHE_HOME/iol-gen/loops`, else `~/.cache/iol-gen/loops`), written atomically: every
 process, and every run of iol-gen, compiles a loop once. Plant parameters, initial states, commands
-and noise are inputs, so one compilation serves a whole sweep.
+and noise are inputs, so one compilation serves a whole sweep. A library is loaded through the
+descriptor it was checked on (its folders, its owner, its bytes against its name), and the cache is
+pruned to CACHE_BYTES; docs/guarantees.md ("The compiled-loop cache") says what is promised.
 
 Accuracy: the arithmetic is that of the interpreted RK4 (`make_integrator(..., 'rk4')`), except that
 the vectorized math functions (exp, tanh, ...) may round differently in the last bits (libmvec:
@@ -28,15 +30,18 @@ gives the convergence study against CVODES.
 """
 from __future__ import annotations
 
-import atexit
+import contextlib
 import ctypes
 import dataclasses
+import errno
 import hashlib
+import multiprocessing
 import os
 import platform
 import shlex
-import shutil
+import stat
 import subprocess
+import sys
 import tempfile
 import threading
 import time
@@ -47,7 +52,7 @@ import casadi as ca
 import numpy as np
 
 from .design import Design
-from .errors import CompilerError
+from .errors import CompilerError, OutputError
 from .reference import (discretize_zoh, end_stops, law_initial_state, law_state_layout, output_function,
                         parameter_values, plant_function, reference_law, reference_model_matrices, rk4_step)
 from .spec import PlantSpec
@@ -507,9 +512,33 @@ def _c_source(program: LoopProgram, sample: ca.Function, substep: ca.Function, s
 
 # ---------------------------------------------------------------- compiling and loading
 
+CACHE_BYTES = 64 * 2 ** 20               # the cache keeps its most recently used libraries up to this size in all
+STALE_SECONDS = 3600                     # a staging file this old was left by a killed run: pruned
+_FOLDER = os.O_RDONLY | os.O_DIRECTORY | os.O_NOFOLLOW | os.O_CLOEXEC
+_LIBRARY = os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC
+
+
+class _Unusable(Exception):
+    """A folder or library that may not be used; the message says why."""
+
+
+class _BuildFailed(Exception):
+    """A compile command that cannot build a library that loads; the message says why."""
+
+
+@dataclasses.dataclass(frozen=True)
+class _Folder:
+    """A folder libraries are kept in, open by descriptor (what is written and loaded goes through it)."""
+    path: Path
+    descriptor: int
+
+
 def cache_folder() -> Path:
-    """Where compiled loops are kept: $XDG_CACHE_HOME/iol-gen/loops, else ~/.cache/iol-gen/loops."""
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    """Where compiled loops are kept: $XDG_CACHE_HOME/iol-gen/loops, else ~/.cache/iol-gen/loops; a relative
+    XDG_CACHE_HOME is ignored, as the XDG rule says."""
+    base = os.environ.get("XDG_CACHE_HOME", "")
+    if not os.path.isabs(base):
+        base = os.path.join(os.path.expanduser("~"), ".cache")
     return Path(base) / "iol-gen" / "loops"
 
 
@@ -552,83 +581,302 @@ class CompiledLoop:
 
 def compile_loop(program: LoopProgram, compiler: str | Sequence[str] | None = None) -> CompiledLoop:
     """The loop compiled (or found in the cache) and loaded; once per content and process.
-    CompilerError when the C compiler cannot build even the probe of toolchain.verification."""
+    CompilerError when the C compiler cannot build even the probe of toolchain.verification, or
+    builds no loop that loads; OutputError when the library can be kept in no folder."""
     from .verification import compiler_words      # local: verification imports simulation, which imports this module
     words = compiler_words(compiler)
+    failure = ""
     with _loading:
         for flags in _build_options():
             command = (*words, *flags)
             key = hashlib.sha256("\0".join([program.source, *command, *LIBRARIES]).encode()).hexdigest()
             if key not in _loaded:
-                loop = _load(program, words, command, key)
-                if loop is None:
+                try:
+                    _loaded[key] = _load(program, words, command, key)
+                except _BuildFailed as exc:
+                    failure = str(exc)
                     continue
-                _loaded[key] = loop
             return _loaded[key]
     raise CompilerError(f"{shlex.join(words)} cannot compile the closed loop that simulates rk4 runs "
-                        f"(simulation.integrator: cvodes runs without it)", key="CC")
+                        f"(simulation.integrator: cvodes runs without it): {failure}", key="CC")
 
 
-def _private(path: Path) -> bool:
-    """Whether `path` is this user's and nobody else may write it: a library is loaded from it only then."""
-    try:
-        info = path.stat()
-    except OSError:
-        return False
-    return info.st_uid == os.getuid() and not info.st_mode & 0o022
-
-
-_process_folders: list[Path] = []
-
-
-def _process_folder() -> Path:
-    """A folder of this process's own (mode 0700), removed at exit: the cache where the user's is not private."""
-    if not _process_folders:
-        _process_folders.append(Path(tempfile.mkdtemp(prefix="iol-gen-loops-")))
-        atexit.register(shutil.rmtree, _process_folders[0], True)
-    return _process_folders[0]
-
-
-def _load(program: LoopProgram, compiler: list[str], command: tuple[str, ...], key: str) -> CompiledLoop | None:
-    """The library of `key` from the cache, compiled into it first where missing; None where this
-    command cannot build it (the caller tries a plainer one)."""
-    from .verification import COMPILER_SECONDS, check_compiler     # local: as compile_loop's
+def _load(program: LoopProgram, compiler: list[str], command: tuple[str, ...], key: str) -> CompiledLoop:
+    """The library of `key` from the cache, else compiled and kept there; where the cache cannot be used
+    or written (a note on stderr says why), kept apart for this process alone (_kept_apart). _BuildFailed
+    where this command builds no library that loads (the caller tries a plainer one)."""
     folder = cache_folder()
     try:
-        folder.mkdir(mode=0o700, parents=True, exist_ok=True)
-    except OSError:
-        pass
-    if not _private(folder):                     # not ours alone (or not there): this process's own folder
-        folder = _process_folder()
-    library = folder / f"loop-{key[:32]}.so"
-    seconds = 0.0
-    if library.is_file() and not _private(library):
-        library.unlink()                         # a library someone else could have written is never loaded
-    if not library.is_file():
-        start = time.perf_counter()
-        with tempfile.TemporaryDirectory(prefix="iol-gen-loop-") as scratch:
-            check_compiler(compiler, Path(scratch) / "probe")
-            source = Path(scratch) / "loop.c"
-            source.write_text(program.source, encoding="utf-8")
-            staged = folder / f".{library.name}.{os.getpid()}.{threading.get_ident()}.tmp"
-            try:
-                result = subprocess.run([*command, "-o", str(staged), "-x", "c", str(source), *LIBRARIES],
-                                        capture_output=True, timeout=COMPILER_SECONDS)
-                if result.returncode != 0 or not staged.is_file():
-                    return None
-                os.chmod(staged, 0o755)              # writable by its owner only, whatever the umask
-                os.replace(staged, library)          # atomic: a reader sees all of it or nothing
-            except (OSError, subprocess.TimeoutExpired):
-                return None
-            finally:
-                staged.unlink(missing_ok=True)
-        seconds = time.perf_counter() - start
+        cache = _Folder(folder, _open_cache(folder))
+    except _Unusable as exc:
+        _note_unused(str(exc))
+        cache = None
     try:
-        function = ctypes.CDLL(str(library)).iolgen_loop
-    except (OSError, AttributeError):
-        return None
-    function.restype = None
+        found = _cached(cache, key) if cache is not None else None
+        if found is not None:
+            return CompiledLoop(program, folder / found[0], command, 0.0, found[1])
+        start = time.perf_counter()
+        data = _build(program, compiler, command)
+        seconds = time.perf_counter() - start
+        if cache is not None:
+            try:
+                descriptor, name = _keep(cache, key, data)
+                function = _loaded_library(descriptor, name, key)
+            except _Unusable as exc:
+                _note_unused(str(exc))
+            else:
+                _prune(cache, name)
+                return CompiledLoop(program, folder / name, command, seconds, function)
+    finally:
+        if cache is not None:
+            os.close(cache.descriptor)
+    try:
+        descriptor, library = _kept_apart(key, data)
+    except _Unusable as exc:
+        raise OutputError(f"the compiled loop can be kept nowhere: {exc} (free some space, or set "
+                          "XDG_CACHE_HOME and TMPDIR to writable folders)", str(folder)) from None
+    try:
+        function = _loaded_library(descriptor, library.name, key)
+    except _Unusable as exc:                     # in a temporary folder, where the probe loaded: the library itself
+        raise _BuildFailed(str(exc)) from None
     return CompiledLoop(program, library, command, seconds, function)
+
+
+def _open_cache(folder: Path) -> int:
+    """A descriptor of the cache folder, reached from / one folder at a time: the symbolic links of its
+    base ($XDG_CACHE_HOME or ~/.cache) resolved first, then each folder opened by descriptor without
+    following a link (one put in its place since is refused), made 0700 where missing, and checked
+    (_refusal) as opened. _Unusable says why it cannot be used."""
+    if not folder.is_absolute():
+        raise _Unusable(f"{folder} is not an absolute path")
+    real = Path(os.path.realpath(folder.parent.parent), folder.parent.name, folder.name)
+    descriptor = os.open("/", _FOLDER)
+    try:
+        for depth in range(1, len(real.parts) + 1):
+            shown = str(Path(*real.parts[:depth]))
+            if depth > 1:
+                parent, descriptor = descriptor, -1
+                try:
+                    descriptor = _subfolder(parent, real.parts[depth - 1], shown)
+                finally:
+                    os.close(parent)
+            refusal = _refusal(shown, os.fstat(descriptor), cache=depth == len(real.parts))
+            if refusal:
+                raise _Unusable(refusal)
+        return descriptor
+    except BaseException:
+        if descriptor >= 0:
+            os.close(descriptor)
+        raise
+
+
+def _subfolder(parent: int, name: str, shown: str) -> int:
+    """The folder `name` in the folder open at `parent`, opened without following a link (made 0700 first
+    where missing); _Unusable naming `shown` where it cannot be."""
+    try:
+        try:
+            return os.open(name, _FOLDER, dir_fd=parent)
+        except FileNotFoundError:
+            with contextlib.suppress(FileExistsError):          # another process made it meanwhile
+                os.mkdir(name, 0o700, dir_fd=parent)
+            return os.open(name, _FOLDER, dir_fd=parent)
+    except OSError as exc:
+        raise _Unusable(f"{shown} is a symbolic link" if exc.errno == errno.ELOOP else _reason(shown, exc)) from None
+
+
+def _refusal(path: str, info: os.stat_result, cache: bool) -> str:
+    """Why a folder may not be the cache (`cache`) or a folder above it; '' where it may. The cache must be
+    this user's and writable by nobody else; a folder above, root's or this user's, and writable by nobody
+    else or sticky (as /tmp: nobody may rename or remove there what is not theirs)."""
+    if info.st_uid not in ((os.geteuid(),) if cache else (0, os.geteuid())):
+        return f"{path} belongs to another user (uid {info.st_uid})"
+    if info.st_mode & 0o022 and (cache or not info.st_mode & stat.S_ISVTX):
+        return f"{path} may be written by others (mode {stat.S_IMODE(info.st_mode):o})"
+    return ""
+
+
+def _reason(path: object, exc: OSError) -> str:
+    return f"{path}: {exc.strerror or exc}"
+
+
+_noted: set[str] = set()
+
+
+def _note_unused(reason: str) -> None:
+    """Say once on stderr why the cache is not used (each run then compiles its loops again); a sweep's
+    worker processes say nothing (their parent has)."""
+    if reason not in _noted and multiprocessing.parent_process() is None:
+        _noted.add(reason)
+        print(f"iol-gen: note: the compiled-loop cache is not used ({reason}): each loop is compiled for this "
+              "run alone", file=sys.stderr)
+
+
+def _kept_apart(key: str, data: bytes) -> tuple[int, Path]:
+    """The library written into a temporary folder of its own (0700), which is removed once the library is
+    open: (a descriptor open on it, where it was). The cache of a process whose user's cannot be used;
+    _Unusable where it cannot be written."""
+    try:
+        with tempfile.TemporaryDirectory(prefix="iol-gen-loop-", ignore_cleanup_errors=True) as path:
+            descriptor = os.open(path, _FOLDER)
+            try:
+                refusal = _refusal(path, os.fstat(descriptor), cache=True)     # what is open is what was made
+                if refusal:
+                    raise _Unusable(refusal)
+                reader, name = _keep(_Folder(Path(path), descriptor), key, data)
+            finally:
+                os.close(descriptor)
+    except OSError as exc:
+        raise _Unusable(_reason(exc.filename or tempfile.gettempdir(), exc)) from None
+    return reader, Path(path) / name
+
+
+def _library_name(key: str, data: bytes) -> str:
+    """loop-KEY-CHECK.so: CHECK, of the key and the library's bytes, ties the file to its key and shows one
+    cut short (a power cut) or changed."""
+    check = hashlib.sha256(key.encode() + b"\0" + data).hexdigest()
+    return f"loop-{key[:32]}-{check[:32]}.so"
+
+
+def _cached(folder: _Folder, key: str) -> tuple[str, object] | None:
+    """(name, iolgen_loop) of the library of `key` in `folder`, checked and loaded; None where none passes.
+    One that fails its check or its load is removed (and built again), and one used is touched: the
+    least recently used are pruned first."""
+    prefix = f"loop-{key[:32]}-"
+    try:
+        names = sorted(os.listdir(folder.descriptor))
+    except OSError:                              # a folder this user may not list: nothing found
+        return None
+    for name in names:
+        if not (name.startswith(prefix) and name.endswith(".so")):
+            continue
+        try:
+            descriptor = os.open(name, _LIBRARY, dir_fd=folder.descriptor)
+        except OSError:
+            continue
+        try:
+            function = _loaded_library(descriptor, name, key)
+        except _Unusable:
+            with contextlib.suppress(OSError):
+                os.unlink(name, dir_fd=folder.descriptor)
+            continue
+        with contextlib.suppress(OSError):      # a read-only cache is still read
+            os.utime(descriptor)
+        return name, function
+    return None
+
+
+_held: list[int] = []                    # descriptors of the libraries loaded, open for the process's life
+
+
+def _loaded_library(descriptor: int, name: str, key: str) -> object:
+    """iolgen_loop of the library open at `descriptor`, checked, then loaded through that descriptor
+    (/proc/self/fd/N: the file checked is the file loaded, whatever its folder holds by then). Checked:
+    a regular file of this user's that nobody else may write, whose bytes match `name` for `key`
+    (_library_name; before dlopen, which a truncated file kills with SIGBUS). On success the descriptor
+    stays open (dlopen knows a library by its path: a number used again would give the first library);
+    otherwise it is closed and _Unusable says why."""
+    try:
+        info = os.fstat(descriptor)
+        if not stat.S_ISREG(info.st_mode) or not _ours(info):
+            raise _Unusable(f"{name} is not a file of this user's alone")
+        chunks, offset = [], 0
+        while chunk := os.pread(descriptor, 1 << 20, offset):
+            chunks.append(chunk)
+            offset += len(chunk)
+        if _library_name(key, b"".join(chunks)) != name:
+            raise _Unusable(f"{name} does not match its check (cut short or changed)")
+        function = ctypes.CDLL(f"/proc/self/fd/{descriptor}").iolgen_loop
+    except (OSError, AttributeError) as exc:
+        os.close(descriptor)
+        raise _Unusable(f"{name} cannot be loaded: {exc}") from None
+    except BaseException:
+        os.close(descriptor)
+        raise
+    _held.append(descriptor)
+    function.restype = None
+    return function
+
+
+def _ours(info: os.stat_result) -> bool:
+    """Whether a file is this user's and nobody else may write it."""
+    return info.st_uid == os.geteuid() and not info.st_mode & 0o022
+
+
+def _build(program: LoopProgram, compiler: list[str], command: tuple[str, ...]) -> bytes:
+    """The library's bytes, compiled in a temporary folder after the compiler's probe; _BuildFailed with
+    the compiler's first lines where it fails."""
+    from .verification import COMPILER_SECONDS, check_compiler     # local: as compile_loop's
+    with tempfile.TemporaryDirectory(prefix="iol-gen-loop-") as scratch:
+        check_compiler(compiler, Path(scratch) / "probe")
+        source, library = Path(scratch) / "loop.c", Path(scratch) / "loop.so"
+        source.write_text(program.source, encoding="utf-8")
+        try:
+            result = subprocess.run([*command, "-o", str(library), "-x", "c", str(source), *LIBRARIES],
+                                    capture_output=True, encoding="utf-8", errors="replace", timeout=COMPILER_SECONDS)
+        except subprocess.TimeoutExpired:
+            raise _BuildFailed(f"it did not finish within {COMPILER_SECONDS} s") from None
+        except OSError as exc:
+            raise _BuildFailed(exc.strerror or str(exc)) from None
+        if result.returncode != 0:
+            raise _BuildFailed("\n    ".join((result.stderr + result.stdout).strip().splitlines()[:6]))
+        try:
+            return library.read_bytes()
+        except OSError:
+            raise _BuildFailed("it exited 0 but wrote no library") from None
+
+
+def _keep(folder: _Folder, key: str, data: bytes) -> tuple[int, str]:
+    """`data` written into `folder` as the library of `key`: (a descriptor open on it, its name). Written
+    through a staging file, fsynced before its rename (a power cut leaves all of the library or none),
+    the folder fsynced after; _Unusable where it cannot be written (a full or read-only folder)."""
+    name = _library_name(key, data)
+    staged = f".{name}.{os.getpid()}.{threading.get_ident()}.tmp"
+    reader = -1
+    try:
+        writer = os.open(staged, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC, 0o700,
+                         dir_fd=folder.descriptor)
+        try:
+            os.fchmod(writer, 0o755)                 # writable by its owner only, whatever the umask
+            view = memoryview(data)
+            while view:
+                view = view[os.write(writer, view):]
+            os.fsync(writer)
+        finally:
+            os.close(writer)
+        reader = os.open(staged, _LIBRARY, dir_fd=folder.descriptor)   # this file, renamed or pruned since
+        os.replace(staged, name, src_dir_fd=folder.descriptor, dst_dir_fd=folder.descriptor)
+        os.fsync(folder.descriptor)
+    except OSError as exc:
+        if reader >= 0:
+            os.close(reader)
+        with contextlib.suppress(OSError):
+            os.unlink(staged, dir_fd=folder.descriptor)
+        raise _Unusable(_reason(folder.path, exc)) from None
+    return reader, name
+
+
+def _prune(folder: _Folder, kept: str) -> None:
+    """The cache cut to CACHE_BYTES of libraries, the least recently used (the oldest modification time: a
+    load touches its library) removed first, never `kept`; staging files older than STALE_SECONDS removed."""
+    now, libraries, total = time.time(), [], 0
+    for name in os.listdir(folder.descriptor):
+        try:
+            info = os.stat(name, dir_fd=folder.descriptor, follow_symlinks=False)
+        except OSError:
+            continue
+        if name.startswith(".loop-") and name.endswith(".tmp") and now - info.st_mtime > STALE_SECONDS:
+            with contextlib.suppress(OSError):
+                os.unlink(name, dir_fd=folder.descriptor)
+        elif name.startswith("loop-") and name.endswith(".so"):
+            total += info.st_size
+            if name != kept:
+                libraries.append((info.st_mtime, name, info.st_size))
+    for _, name, size in sorted(libraries):
+        if total <= CACHE_BYTES:
+            break
+        with contextlib.suppress(OSError):
+            os.unlink(name, dir_fd=folder.descriptor)
+        total -= size
 
 
 # ---------------------------------------------------------------- runs
