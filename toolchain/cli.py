@@ -27,9 +27,9 @@ from .mimo.simulation import mimo_simulation_lines, plot_mimo_result, write_mimo
 from .output import check_not_input
 from .pipeline import Generation
 from .simulation import CONTROLLERS, MAX_STEPS, plot_result, write_csv
-from .spec import MAX_NOISE_AMPLITUDE, underflows
+from .spec import MAX_NOISE_AMPLITUDE, input_files, underflows
 from .terminal import EscapingStream, WriteFailed, json_text
-from .tuning import tune, tune_pid, tuning_text, write_tuned
+from .tuning import read_source, tune, tune_pid, tuning_text, write_tuned
 from .verification import verification_text
 
 PROGRESS_AFTER_SECONDS = 2.0     # a run that takes longer reports its progress on stderr
@@ -388,6 +388,15 @@ def _load(args: argparse.Namespace):
     return plant, api.analyze(plant, analysis_limits)
 
 
+def _check_outputs(args: argparse.Namespace, outputs: Sequence[tuple[str, Path | None]], plant=None) -> None:
+    """Refuse an output that is, or is a folder holding, what the command reads: the plant file, its
+    samples reference (once `plant` is read), the --templates folder."""
+    inputs = [args.plant, getattr(args, "templates", None), *(input_files(plant) if plant is not None else ())]
+    for option, path in outputs:
+        if path is not None:
+            check_not_input(path, inputs, option)
+
+
 def _summary_text(generation: Generation, out_dir: Path) -> str:
     counts = generation.summary["operations_per_step"]
     mimo = generation.plant.is_mimo
@@ -415,7 +424,7 @@ def _run(args: argparse.Namespace) -> int:
         return 0
     generation = api.generate(plant, analysis=analysis, templates=args.templates, force=args.force)
     out_dir = Path("generated") / plant.name
-    check_not_input(out_dir, [args.plant, args.templates])
+    _check_outputs(args, [("", out_dir)], plant)
     generation.write(out_dir)
     print()
     print(_summary_text(generation, out_dir), end="")
@@ -430,8 +439,9 @@ def _generate(args: argparse.Namespace) -> int:
                   *(["--templates", str(args.templates)] if args.templates is not None else []),
                   *(["--force"] if args.force else [])]
         return _report_checks([generation.check(args.output)], update, args.json)
-    check_not_input(args.output, [args.plant, args.templates], "--output")
+    _check_outputs(args, [("--output", args.output)])
     plant, analysis = _load(args)
+    _check_outputs(args, [("--output", args.output)], plant)
     generation = api.generate(plant, analysis=analysis, templates=args.templates, force=args.force)
     try:
         generation.write(args.output)
@@ -475,13 +485,13 @@ def _note_failed_checks(design: Design) -> None:
 
 
 def _simulate(args: argparse.Namespace) -> int:
-    for option, path in (("--csv", args.csv), ("--plot", args.plot)):
-        if path is not None:
-            check_not_input(path, [args.plant], option)
+    outputs = [("--csv", args.csv), ("--plot", args.plot)]
+    _check_outputs(args, outputs)
     if args.implementation != "reference" and args.controller != "tdo":
         raise PlantError(f"--implementation {args.implementation} is a tdo controller; "
                          f"--controller {args.controller} has only its built-in one", args.plant, "--implementation")
     plant, analysis = _load(args)
+    _check_outputs(args, outputs, plant)
     values = {key: value for key, value in (("duration", args.duration), ("noise_amplitude", args.noise),
                                             ("noise_seed", args.noise_seed)) if value is not None}
     result = api.simulate(plant, controller=args.controller, implementation=args.implementation,
@@ -536,13 +546,14 @@ def _verify(args: argparse.Namespace) -> int:
 
 
 def _tune(args: argparse.Namespace) -> int:
-    if args.write is not None:
-        check_not_input(args.write, [args.plant], "--write")
-    elif args.name is not None:
+    _check_outputs(args, [("--write", args.write)])
+    if args.write is None and args.name is not None:
         raise PlantError("--name names the file --write writes; give --write OUT.yaml too", args.plant, "--name")
     limits, analysis_limits = _limits(args)
+    source = read_source(args.plant, args.free, limits)
+    _check_outputs(args, [("--write", args.write)], source.plant)
     search = tune_pid if args.controller == "pid" else tune
-    tuning = search(args.plant, args.free, limits=limits, analysis_limits=analysis_limits,
+    tuning = search(source, limits=limits, analysis_limits=analysis_limits,
                     progress=_progress(f"tuning {args.plant}"))
     if args.write is not None:
         try:
@@ -560,9 +571,9 @@ def _tune(args: argparse.Namespace) -> int:
 
 def _sweep(args: argparse.Namespace) -> int:
     from .sweeps import plot_sweep, sweep_text
-    if args.plot is not None:
-        check_not_input(args.plot, [args.plant], "--plot")
+    _check_outputs(args, [("--plot", args.plot)])
     plant, analysis = _load(args)
+    _check_outputs(args, [("--plot", args.plot)], plant)
     bar = _progress_bar(f"sweeping {plant.name}")
     result = api.sweep(plant, runs=args.runs, parameters=args.param, seed=args.seed, noise=args.noise,
                        workers=args.workers, scheduler=args.scheduler, analysis=analysis, progress=bar)
@@ -597,11 +608,12 @@ def _progress_bar(label: str, width: int = 30) -> Callable[[int, int], None]:
 
 
 def _report(args: argparse.Namespace) -> int:
-    check_not_input(args.output, [args.plant], "--output")
+    _check_outputs(args, [("--output", args.output)])
     if args.sweep_runs is None and (args.sweep_param or args.sweep_noise is not None):
         raise PlantError("--sweep-param and --sweep-noise describe a sweep; give --sweep-runs N too", args.plant,
                          "--sweep-runs")
     plant, analysis = _load(args)
+    _check_outputs(args, [("--output", args.output)], plant)
     try:
         page = api.report(plant, args.output, sweep_runs=args.sweep_runs or 0, sweep_parameters=args.sweep_param,
                           sweep_seed=args.sweep_seed, sweep_noise=args.sweep_noise, workers=args.workers,

@@ -24,6 +24,7 @@ from .lower import lower, operation_counts, state_bytes
 from .output import check_not_input, write_folder
 from .pipeline import Generation
 from .render import built_in_template, render_template
+from .spec import input_files
 
 EXAMPLE_TEMPLATE = ("c", "example_main.c.jinja")   # (target, file) under templates/
 EXAMPLE_SAMPLES = 1000                   # samples the example's main runs before it returns
@@ -73,8 +74,9 @@ def package(paths: Sequence[Path], out_dir: Path, precision: str | None = None,
         raise PlantError(f"two plant files are named {', '.join(repeated)}; each needs its own folder",
                          key="name")
     folders = [Path(out_dir) / name for name in names]
+    inputs = [file for generation in generations for file in input_files(generation.plant)]
     for folder in folders:
-        check_not_input(folder, paths)
+        check_not_input(folder, [*paths, *inputs])
     for generation, folder in zip(generations, folders):
         write_folder(firmware_files(generation), folder)
     return folders

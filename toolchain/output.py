@@ -21,9 +21,10 @@ changed). `write_folder(files, target)`:
 - creates folders and files with the modes open() and mkdir() would give (0o777 and 0o666 less the
   umask), not the 0700/0600 of temporary files.
 
-`write_file(data, target)` replaces one file the same way (a temporary sibling, then a rename).
-Every OSError becomes an OutputError naming the path and the reason; `check_not_input` refuses an
-output that is, or would replace a folder holding, one of the run's inputs.
+`write_file(data, target)` replaces one regular file the same way (a temporary sibling, then a
+rename; the old file's permission bits kept), and writes into a stream (a FIFO, a device, /dev/stdout)
+without replacing it. Every OSError becomes an OutputError naming the path and the reason;
+`check_not_input` refuses an output that is, or would replace a folder holding, one of the run's inputs.
 """
 from __future__ import annotations
 
@@ -44,6 +45,7 @@ from pathlib import Path
 from typing import Iterable, Iterator, Mapping
 
 from .errors import OutputError
+from .terminal import WriteFailed
 
 MANIFEST = ".iol-gen-manifest"
 STAGING = ".iol-gen-"             # .NAME.iol-gen-XXXXXXXX: a folder being built, or the previous one
@@ -51,6 +53,8 @@ STAGING_RANDOM = 8                # the random characters mkdtemp appends
 LOCK = ".iol-gen-lock"            # .NAME.iol-gen-lock beside the target
 RENAME_EXCHANGE = 2               # <linux/fs.h>
 AT_FDCWD = -100
+STANDARD_STREAMS = {1: "standard output", 2: "standard error"}
+SYMLINK_HOPS = 40                 # as the kernel follows (MAXSYMLINKS)
 
 
 # ---------------------------------------------------------------- checks before writing
@@ -77,30 +81,111 @@ def _refuse_current_folder(target: Path, shown: str) -> None:
 # ---------------------------------------------------------------- one file
 
 def write_file(data: str | bytes, target: str | Path) -> None:
-    """Replace file `target` by `data` (text as UTF-8, line ends as given): a temporary sibling, then a
-    rename. Its folder must exist (as for open()); a symbolic link is written through; the mode is
-    0o666 less the umask."""
+    """Write `data` (text as UTF-8, line ends as given) to the file `target`.
+
+    A regular file, or a new one, is replaced: a temporary sibling, then a rename (its folder must exist,
+    a symbolic link is written through). An existing file keeps its permission bits; a new one gets
+    0o666 less the umask. A stream (a FIFO, a character or block device, or a path that reaches its file
+    through a descriptor: /dev/stdout, /dev/fd/N, /proc/PID/fd/N) is written into and stays what it is.
+    A folder or a socket is refused."""
     shown = str(target)
-    path = Path(os.path.realpath(target))
     payload = data.encode("utf-8") if isinstance(data, str) else bytes(data)
-    temporary = None
     try:
-        if path.is_dir():
-            raise OutputError("is a folder; give a file name", shown)
-        fd, temporary = tempfile.mkstemp(prefix=f".{path.name}{STAGING}", dir=path.parent)
+        fd = _open_stream(target, shown)
+        if fd is None:
+            _replace_file(payload, Path(os.path.realpath(target)))
+            return
+        try:
+            _write_all(fd, payload)
+        finally:
+            os.close(fd)
+    except BrokenPipeError as exc:
+        number = _own_descriptor(target)
+        if number in STANDARD_STREAMS:         # as all printing: `... --csv /dev/stdout | head` ends quietly
+            raise WriteFailed(STANDARD_STREAMS[number], exc) from None
+        raise _os_error(exc, shown) from None
+    except OSError as exc:
+        raise _os_error(exc, shown) from None
+
+
+def _open_stream(target: str | Path, shown: str) -> int | None:
+    """A descriptor to write `target` into when it is a stream, None when it is a regular file to replace
+    (or no file yet); OutputError for a folder or a socket."""
+    number = _own_descriptor(target)
+    if number is not None:                     # its offset and O_APPEND, as the shell set them
+        for stream in (sys.stdout, sys.stderr):
+            if stream is not None:
+                stream.flush()                 # what was printed comes first
+        return os.dup(number)
+    if _descriptor_link(target) is not None:   # another process's
+        return os.open(target, os.O_WRONLY | os.O_APPEND | os.O_CLOEXEC)
+    try:
+        mode = os.stat(target).st_mode
+    except FileNotFoundError:
+        return None
+    if stat.S_ISDIR(mode):
+        raise OutputError("is a folder; give a file name", shown)
+    if stat.S_ISSOCK(mode):
+        raise OutputError("is a socket; iol-gen writes files, FIFOs and devices", shown)
+    if stat.S_ISREG(mode):
+        return None
+    fd = os.open(target, os.O_WRONLY | os.O_CLOEXEC)     # no O_CREAT, no O_TRUNC; a FIFO waits for its reader
+    if stat.S_ISREG(os.fstat(fd).st_mode):               # a regular file took the stream's place meanwhile
+        os.close(fd)
+        return None
+    return fd
+
+
+def _descriptor_link(target: str | Path) -> tuple[int, int] | None:
+    """(process id, descriptor) when `target` reaches its file through /proc/PID/fd/N, as /dev/stdout,
+    /dev/fd/N and /proc/self/fd/N do (a link there names an open file, not a path to replace); else None."""
+    path = os.path.abspath(target)
+    for _ in range(SYMLINK_HOPS):
+        folder, name = os.path.split(path)
+        folder = os.path.realpath(folder)
+        parts = folder.split("/")
+        if (len(parts) in (4, 6) and parts[:2] == ["", "proc"] and parts[2].isdigit() and parts[-1] == "fd"
+                and (len(parts) == 4 or parts[3] == "task") and name.isdigit()):
+            return int(parts[2]), int(name)
+        try:
+            link = os.readlink(os.path.join(folder, name))
+        except OSError:                        # not a link, or not there
+            return None
+        path = os.path.normpath(os.path.join(folder, link))
+    return None
+
+
+def _own_descriptor(target: str | Path) -> int | None:
+    """N when `target` is this process's descriptor N (/dev/stdout: 1), else None."""
+    descriptor = _descriptor_link(target)
+    return descriptor[1] if descriptor is not None and descriptor[0] == os.getpid() else None
+
+
+def _replace_file(payload: bytes, path: Path) -> None:
+    """Replace the regular file at `path` (or make it) by `payload`: a temporary sibling, then a rename."""
+    try:
+        mode = stat.S_IMODE(os.stat(path).st_mode) & 0o777    # the permission bits; never set-id bits
+    except FileNotFoundError:
+        mode = 0o666 & ~_umask()
+    fd, temporary = tempfile.mkstemp(prefix=f".{path.name}{STAGING}", dir=path.parent)
+    try:
         with os.fdopen(fd, "wb") as handle:
-            os.fchmod(fd, 0o666 & ~_umask())
+            os.fchmod(fd, mode)
             handle.write(payload)
             handle.flush()
             os.fsync(fd)
         os.replace(temporary, path)
         temporary = None
         _sync_folder(path.parent)
-    except OSError as exc:
-        raise _os_error(exc, shown) from None
     finally:
         if temporary is not None:
             Path(temporary).unlink(missing_ok=True)
+
+
+def _write_all(fd: int, payload: bytes) -> None:
+    view = memoryview(payload)
+    while view:
+        view = view[os.write(fd, view):]
 
 
 # ---------------------------------------------------------------- a folder
@@ -114,8 +199,12 @@ def write_folder(files: Mapping[str, str | bytes], target: str | Path) -> None:
             raise ValueError(f"bad output file name {name!r}")
     payloads = {name: (text.encode("utf-8") if isinstance(text, str) else bytes(text))
                 for name, text in sorted(files.items())}
+    if _descriptor_link(target) is not None:
+        raise OutputError("names an open file (as /dev/stdout does), not a folder; give a folder", shown)
     path = Path(os.path.realpath(target))
     _refuse_current_folder(path, shown)
+    if os.path.lexists(path) and not path.is_dir():      # refused before the lock is made beside it
+        raise OutputError("exists and is not a folder", shown)
     try:
         _make_parents(path.parent)
         with _locked(path):

@@ -443,6 +443,17 @@ def load_plant(path: str | Path, limits: Limits = Limits()) -> PlantSpec:
     return parse_plant(decode_plant(read_bounded(path, MAX_FILE_BYTES, file), file), file, limits)
 
 
+def input_files(plant: PlantSpec) -> tuple[Path, ...]:
+    """The files reading the plant file of `plant` read: that file and its samples reference's CSV."""
+    name = plant.simulation.reference_file if plant.simulation is not None else None
+    return (Path(plant.file),) if name is None else (Path(plant.file), reference_path(plant.file, name))
+
+
+def reference_path(file: str, name: str) -> Path:
+    """Where the samples reference `name` of the plant file `file` is: relative to the file's folder."""
+    return Path(file).parent / name
+
+
 def decode_plant(raw: bytes, file: str) -> str:
     """The text of a plant file's bytes (UTF-8), or a PlantError naming the first byte that is not."""
     try:
@@ -854,7 +865,7 @@ def _reference_samples(rd: _Reader, name: Any, key: str, m: int = 1) -> tuple[tu
     columns = ", ".join(labels)
     if not isinstance(name, str) or not name.strip():
         raise rd.error(key, f"must be the name of a CSV file of {columns} rows, got {_kind(name)}")
-    path = Path(rd.file).parent / name
+    path = reference_path(rd.file, name)
     try:
         raw = read_bounded(path, MAX_REFERENCE_FILE_BYTES, name, "a reference file")
         text = raw.decode("utf-8")
