@@ -1,11 +1,13 @@
 """Outputs, third round (issue 21): no output replaces any file a command reads, a FIFO, a device or
-/dev/stdout is written into and stays what it is, and a replaced file keeps its mode.
+/dev/stdout is written into and stays what it is, a replaced file keeps its mode, and `tune --write`
+keeps an alias's own comment and a CRLF file's line ends.
 
 Each test failed on the earlier code: only the plant file was protected (the reference samples CSV
 was replaced, exit 0), write_file renamed a regular file over whatever the path reached (a FIFO, a
 device node, the file behind /dev/stdout) with mode 0666 less the umask."""
 from __future__ import annotations
 
+import json
 import os
 import socket
 import stat
@@ -20,6 +22,7 @@ from toolchain import output
 from toolchain.cli import main
 from toolchain.errors import OutputError
 from toolchain.output import write_file, write_folder
+from toolchain.tuning import tuned_text
 
 from conftest import PLANTS, ROOT
 
@@ -224,3 +227,71 @@ def _umask() -> int:
     mask = os.umask(0o022)
     os.umask(mask)
     return mask
+
+
+# ---------------------------------------------------------------- tune --write (Low 13)
+
+ALIASED = """\
+name: demo
+design:
+  sample_time: &ts 0.001    # Ts
+  reference_model: {poles: [-2, -2]}
+  tdc:
+    b_hat: *ts   # b_hat's own
+    delay: 0.002
+  tdo:
+    alpha: &a 0.8
+    delay: *a
+"""
+
+
+def test_an_aliased_b_hat_keeps_its_own_comment_not_the_anchors():
+    """Reported: b_hat given as *ts was written with sample_time's comment (# Ts), its own comment moved
+    to a line of its own."""
+    written = tuned_text(ALIASED, {("tdc", "b_hat"): 4.5})
+    assert written == ALIASED.replace("b_hat: *ts   # b_hat's own", "b_hat: 4.5   # b_hat's own")
+    no_comment = ALIASED.replace("   # b_hat's own", "")
+    assert tuned_text(no_comment, {("tdc", "b_hat"): 4.5}) == no_comment.replace("b_hat: *ts", "b_hat: 4.5")
+
+
+def test_an_aliased_last_key_takes_its_comment_back_from_the_next_block():
+    text = ALIASED.replace("    b_hat: *ts   # b_hat's own\n    delay: 0.002\n",
+                           "    delay: 0.002\n    b_hat: *ts   # last of tdc\n")
+    assert tuned_text(text, {("tdc", "b_hat"): 4.5}) == text.replace("*ts   # last", "4.5   # last")
+
+
+def test_an_aliased_key_in_a_flow_mapping_or_aliased_gains_get_no_other_comment():
+    """In a flow mapping the line's comment is the mapping's (it was written inside the braces, with the
+    anchor's comment); gains given as *g and replaced by poles took the anchor's comment too."""
+    flow = ALIASED.replace("  tdc:\n    b_hat: *ts   # b_hat's own\n    delay: 0.002\n",
+                           "  tdc: {b_hat: *ts, delay: 0.002}   # tdc\n")
+    assert tuned_text(flow, {("tdc", "b_hat"): 4.5}) == flow.replace("{b_hat: *ts,", "{b_hat: 4.5,")
+    gains = ALIASED.replace("  tdo:\n", "  k: &k [-100, -1000]\n  tdo:\n    gains: *k   # own gains\n")
+    written = tuned_text(gains, {("tdo", "poles"): [-5, -5]})
+    assert "    poles: [-5, -5] # own gains\n" in written and written.count("#") == gains.count("#")
+
+
+def test_a_crlf_file_keeps_its_line_ends(tmp_path):
+    """Reported: the rewritten design block had LF line ends (and a CR before each comment's end) in a
+    CRLF file."""
+    plain = (PLANTS / "third_order.yaml").read_text()
+    crlf = plain.replace("\n", "\r\n")
+    written = tuned_text(crlf, {("tdo", "alpha"): 0.25})
+    assert written == tuned_text(plain, {("tdo", "alpha"): 0.25}).replace("\n", "\r\n")
+    assert "\r\r" not in written and written.count("\n") == written.count("\r\n")
+
+
+def test_tune_write_on_a_crlf_file_with_an_aliased_b_hat(tmp_path, capsys):
+    """The command line: the written file has CRLF line ends only, and b_hat its value and own comment."""
+    text = PAPER.replace("    gain: 4\n", "    gain: &four 4   # b_m\n").replace(
+        "    b_hat: 4\n", "    b_hat: *four   # the paper's b_hat\n")
+    source = tmp_path / "paper.yaml"
+    source.write_bytes(text.replace("\n", "\r\n").encode())
+    out = tmp_path / "tuned.yaml"
+    assert main(["tune", str(source), "--free", "tdc.b_hat", "--write", str(out), "--json"]) == 0
+    b_hat = json.loads(capsys.readouterr().out)["designs"][0]["design"]["tdc"]["b_hat"]
+    data = out.read_bytes()
+    assert data.count(b"\n") == data.count(b"\r\n") and b"\r\r" not in data
+    line = next(line for line in data.decode().splitlines() if "b_hat:" in line)
+    assert line.split("#")[0].rstrip() == f"    b_hat: {b_hat:g}" and line.endswith("# the paper's b_hat")
+    assert line.index("#") == "    b_hat: *four   # ".index("#")        # the comment stays in its column

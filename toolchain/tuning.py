@@ -33,6 +33,7 @@ import heapq
 import io
 import itertools
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
@@ -72,6 +73,8 @@ SHOWN = 5                                  # designs in the printed table
 PID_KP_FACTORS = (0.25, 0.5, 1.0, 2.0, 4.0)    # times kp0 = 1 / |G| at the reference model's bandwidth
 PID_KI_FACTORS = (0.0, 0.25)                   # times kp0 * bandwidth
 PID_KD_FACTORS = (0.0, 0.5, 2.0)               # times kp0 / bandwidth
+
+LINE_END = re.compile(r"\r\n?|\n")          # the line ends of YAML (CRLF, CR, LF)
 
 SEARCHABLE = ("tdc.b_hat", "tdc.delay", "tdo.observer", "tdo.alpha", "tdo.delay")
 PID_KEYS = ("pid.kp", "pid.ki", "pid.kd", "pid.cutoff")
@@ -886,17 +889,25 @@ def tuned_text(text: str, changes: Mapping[tuple[str, ...], Any], name: str | No
     Read and written by ruamel.yaml's round trip, so comments in and around the design block stay;
     every top-level key but design (and name) is copied from `text` byte for byte. The indentation of
     the design block is that of the file (the first of a few common settings that writes the file's
-    own design block back unchanged)."""
-    yaml = _round_trip(text)
-    document = yaml.load(text)
-    _set_design(document["design"], changes)
+    own design block back unchanged). The rewritten lines end as the file's lines there do (CRLF stays
+    CRLF), and a `key: *alias` keeps its own comment."""
+    plain = LINE_END.sub("\n", text)           # ruamel.yaml writes \n, and keeps a CRLF's \r in each comment
+    yaml = _round_trip(plain)
+    document = yaml.load(plain)
+    _set_design(document, changes)
     if name is not None:
         document["name"] = name
     out = io.StringIO()
     yaml.dump(document, out)
     changed = {"design"} | ({"name"} if name is not None else set())
     old, new = _top_level_chunks(text), _top_level_chunks(out.getvalue())
-    return "".join(new[key] if key in changed else old[key] for key in old)
+    return "".join(new[key].replace("\n", _line_end(old[key])) if key in changed else old[key] for key in old)
+
+
+def _line_end(chunk: str) -> str:
+    """The line end of the first line of `chunk` (\n when it has none)."""
+    found = LINE_END.search(chunk)
+    return found.group() if found else "\n"
 
 
 def _round_trip(text: str) -> YAML:
@@ -930,9 +941,11 @@ def _top_level_chunks(text: str) -> dict[str, str]:
     return chunks
 
 
-def _set_design(design: CommentedMap, changes: Mapping[tuple[str, ...], Any]) -> None:
+def _set_design(document: CommentedMap, changes: Mapping[tuple[str, ...], Any]) -> None:
     """Set design[block][key] = value in place; a missing block is added after the one before it in the
-    plant-file order; poles replace gains where the observer was given by its gains."""
+    plant-file order; poles replace gains where the observer was given by its gains; a value that was
+    an alias keeps the comment of its own line."""
+    design = document["design"]
     order = ("sample_time", "reference_model", "tdc", "tdo", "input_limits", "precision", "check_region",
              "numdiff", "pid")
     for (block, key), value in changes.items():
@@ -942,7 +955,10 @@ def _set_design(design: CommentedMap, changes: Mapping[tuple[str, ...], Any]) ->
             design.insert(before[-1] + 1 if before else len(design), block, CommentedMap())
         node = design[block]
         item = _yaml_value(value)
-        if key == "poles" and "gains" in node:
+        replaced = "gains" if key == "poles" and "gains" in node else key
+        if _is_alias(node, replaced):
+            _own_comment(document, node, replaced)
+        if replaced == "gains":
             position = list(node).index("gains")
             node.insert(position, "poles", item)
             if "gains" in node.ca.items:
@@ -950,6 +966,49 @@ def _set_design(design: CommentedMap, changes: Mapping[tuple[str, ...], Any]) ->
             del node["gains"]
         else:
             node[key] = item
+
+
+def _is_alias(mapping: CommentedMap, key: str) -> bool:
+    """`key: *alias` in the file: the value's position (the anchor's) comes before its key (a mapping
+    tune added has no positions)."""
+    where = (mapping.lc.data or {}).get(key)
+    return where is not None and (where[2], where[3]) < (where[0], where[1])
+
+
+def _own_comment(document: CommentedMap, mapping: CommentedMap, key: str) -> None:
+    """Give `key: *alias` the end-of-line comment of its own line back. ruamel.yaml gives such an entry
+    the comment of the anchor's line, and puts the alias line's own comment in front of whatever comes
+    next (in a flow mapping the line's comment is the mapping's)."""
+    line = mapping.lc.key(key)[0]
+    lists = [found for container in _containers(document) for found in _comment_lists(container)]
+    own = None if mapping.fa.flow_style() else _take_comment(lists, line)
+    mapping.ca.items.setdefault(key, [None, None, None, None])[2] = own
+
+
+def _containers(node: Any) -> Iterator[CommentedMap | CommentedSeq]:
+    """Every mapping and sequence in `node`, itself included."""
+    if isinstance(node, (CommentedMap, CommentedSeq)):
+        yield node
+        for child in (node.values() if isinstance(node, CommentedMap) else node):
+            yield from _containers(child)
+
+
+def _comment_lists(node: CommentedMap | CommentedSeq) -> Iterator[list]:
+    """The lists of whole-line comments ruamel.yaml keeps in `node` (before an entry, at its end)."""
+    for slots in node.ca.items.values():
+        yield from (slot for slot in slots if isinstance(slot, list))
+    if node.ca.comment is not None:
+        yield from (slot for slot in node.ca.comment if isinstance(slot, list))
+    yield node.ca.end
+
+
+def _take_comment(lists: Sequence[list], line: int) -> Any:
+    """Remove from `lists` the comment that stands on `line` (0-based) and return it; None if there is none."""
+    for comments in lists:
+        for index, token in enumerate(comments):
+            if token is not None and token.start_mark.line == line:
+                return comments.pop(index)
+    return None
 
 
 def _yaml_value(value: Any) -> Any:
