@@ -33,9 +33,9 @@ from markupsafe import Markup, escape
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.ticker import FuncFormatter, NullFormatter
-from sympy.printing.mathml import mathml
+from sympy.printing.mathml import MathMLPresentationPrinter
 
-from . import __version__
+from . import __version__, terminal
 from .analysis import READABLE_TREE_SIZE, Analysis
 from .analysis_report import readable
 from .dag import shared_form
@@ -67,6 +67,15 @@ MAX_DEFINITIONS = 300          # more shared subexpressions than this are not pr
 MAX_EIGENVALUE_PANELS = 4      # sampled loops whose eigenvalues are drawn
 M4F_SECONDS = 60               # the cross compiler's time for one file
 XML_ENTITIES = {"amp", "lt", "gt", "quot", "apos"}
+# the names written as Greek letters (SymPy's spelling: lamda); omicron and the capitals that look like Latin ones
+# (Alpha, Beta, ..., Upsilon) are written as spelt, so that no two names look alike
+GREEK = dict(zip("alpha beta gamma delta epsilon zeta eta theta iota kappa lamda mu nu xi pi rho sigma varsigma tau "
+                 "upsilon phi chi psi omega Gamma Delta Theta Lambda Xi Pi Sigma Phi Psi Omega".split(),
+                 "αβγδεζηθικλμνξπρσςτυφχψωΓΔΘΛΞΠΣΦΨΩ"))
+# the names typeset with a subscript or as a Greek letter: letters, then digits or _letters (x1, th_m, theta);
+# every other name (x_1, u__2, x_a_b, b_) is written as spelt (docs/report.md, how names are written)
+TYPESET_NAME = re.compile(r"(?P<base>[A-Za-z]+)(?:(?P<digits>[0-9]+)|_(?P<letters>[A-Za-z]+))?\Z")
+SURROGATE = re.compile("[\ud800-\udfff]")    # lone surrogates: no characters, UTF-8 cannot hold them
 # shared_form's text is the tool's own, as large as the analysis's DAG: the bounds of a plant file's text do not apply
 GENERATED_TEXT = Limits(max_chars=10 ** 9, max_nodes=10 ** 9, max_depth=10 ** 6, max_exponent=10 ** 6)
 SECTIONS = (("plant", "The plant"), ("analysis", "Analysis"), ("design", "Design"), ("checks", "Checks"),
@@ -139,8 +148,8 @@ def make_report(plant: PlantSpec, analysis: Analysis | MimoAnalysis, sweep: Swee
                                                report_command(plant, output, sweep, max_steps))
     sections = tuple((key, title) for key, title in SECTIONS if key in context)
     failures = generation.design.checks.failures if generation is not None else ()
-    page = _render(title=f"{plant.name}: design report", name=plant.name, sections=sections, missing=missing,
-                   failures=failures, **context)
+    page = encodable(_render(title=f"{plant.name}: design report", name=plant.name, sections=sections,
+                             missing=missing, failures=failures, **context))
     return Report(plant, page, tuple(key for key, _ in sections), tuple(missing), tuple(failures))
 
 
@@ -175,7 +184,37 @@ def controllers(plant: PlantSpec) -> list[str]:
 
 def math_markup(expr: sp.Expr) -> str:
     """An expression in presentation MathML (without the <math> element), named entities as numbers."""
-    return _numeric_entities(mathml(expr, printer="presentation"))
+    return _numeric_entities(_NamePrinter().doprint(expr))
+
+
+def symbol_parts(name: str) -> tuple[str, str | None]:
+    """(what is written, its subscript or None) of a plant name: x1 -> (x, 1), th_m -> (th, m), theta -> (θ, None),
+    and a name of any other form as spelt, x_1 -> (x_1, None): no two names are written alike."""
+    match = TYPESET_NAME.match(name)
+    if match is None:
+        return name, None
+    base, digits, letters = match.group("base", "digits", "letters")
+    return GREEK.get(base, base), digits or (GREEK.get(letters, letters) if letters else None)
+
+
+class _NamePrinter(MathMLPresentationPrinter):
+    """SymPy's presentation MathML, each symbol written by symbol_parts (SymPy's own writes x_1 as x1 and u__2 as
+    u squared)."""
+
+    def _print_Symbol(self, sym, style="plain"):
+        base, subscript = symbol_parts(sym.name)
+        element = self._identifier(base)
+        if subscript is None:
+            return element
+        pair = self.dom.createElement("msub")
+        pair.appendChild(element)
+        pair.appendChild(self._identifier(subscript))
+        return pair
+
+    def _identifier(self, text: str):
+        element = self.dom.createElement("mi")
+        element.appendChild(self.dom.createTextNode(text))
+        return element
 
 
 def _numeric_entities(text: str) -> str:
@@ -1194,6 +1233,12 @@ def report_command(plant: PlantSpec, output: str | Path | None, sweep: SweepRequ
 
 
 # ---------------------------------------------------------------- the page
+
+def encodable(text: str) -> str:
+    """`text` with every lone surrogate written as the terminal writes it (terminal.escape): an undecodable byte of
+    a file name as that byte, `\\xff`, one from the plant file's YAML (`"\\ud800"`) as `\\ud800`; the page is UTF-8."""
+    return SURROGATE.sub(lambda match: terminal.escape(match.group(), keep=""), text)
+
 
 def _render(**context) -> str:
     """The page from templates/report/report.html.jinja, every value autoescaped (Markup passes as it is)."""
