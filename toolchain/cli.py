@@ -16,7 +16,7 @@ from .analysis import AnalysisLimits
 from .analysis_report import analysis_text
 from .dag import DOUBLE_MIN
 from .design import Design, format_checks
-from .errors import OutputError, PlantError
+from .errors import OutputError, PlantError, quoted
 from .expr import Limits
 from .firmware import check_package, firmware_plants, package
 from .freshness import FolderCheck
@@ -296,7 +296,7 @@ def _assignment(text: str) -> tuple[str, float]:
     """NAME=VALUE of --plant-param."""
     name, equals, value = text.partition("=")
     if not (equals and name.strip()):
-        raise argparse.ArgumentTypeError(f"expected NAME=VALUE with a number VALUE, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE with a number VALUE, got {quoted(text)}")
     return name.strip(), _number(value)
 
 
@@ -323,14 +323,14 @@ def _noise(text: str) -> float:
     value = _number(text)
     if not 0 <= value <= MAX_NOISE_AMPLITUDE:
         raise argparse.ArgumentTypeError(f"must be a number from 0 to {MAX_NOISE_AMPLITUDE:.4g} (the noise spans "
-                                         f"[-A, A], which a double must hold), got {text!r}")
+                                         f"[-A, A], which a double must hold), got {quoted(text)}")
     return value
 
 
 def _positive(text: str) -> float:
     value = _number(text)
     if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be a number > 0, got {text!r}")
+        raise argparse.ArgumentTypeError(f"must be a number > 0, got {quoted(text)}")
     return value
 
 
@@ -338,7 +338,7 @@ def _seconds(text: str) -> float:
     value = _number(text)
     if not 0 <= value <= MAX_SECONDS:
         raise argparse.ArgumentTypeError(f"must be a number of seconds from 0 (no limit) to {MAX_SECONDS:g}, "
-                                         f"got {text!r}")
+                                         f"got {quoted(text)}")
     return value
 
 
@@ -347,11 +347,11 @@ def _number(text: str) -> float:
     try:
         value = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        raise argparse.ArgumentTypeError(f"not a number: {quoted(text)}") from None
     if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {quoted(text)}")
     if underflows(text, value) or (value and abs(value) < DOUBLE_MIN):
-        raise argparse.ArgumentTypeError(f"{text!r} is below the range of a double (about 2.2e-308)")
+        raise argparse.ArgumentTypeError(f"{quoted(text)} is below the range of a double (about 2.2e-308)")
     return value
 
 

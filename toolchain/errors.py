@@ -8,6 +8,23 @@ from __future__ import annotations
 
 from .terminal import escape
 
+QUOTE_CHARS = 80               # an error quotes a text from outside (a field, a name, an argument) up to this long
+
+
+def quoted(value: object) -> str:
+    """`value` as an error quotes it, `repr`, a text of more than QUOTE_CHARS characters cut short after them
+    with its length: `'1111...'… (3145728 characters)`. Every error that quotes a value does it here."""
+    if not isinstance(value, str):
+        return shown(repr(value))
+    if len(value) <= QUOTE_CHARS:
+        return repr(value)
+    return f"{value[:QUOTE_CHARS]!r}… ({len(value)} characters)"
+
+
+def shown(text: str) -> str:
+    """`text` written as it is, cut short as `quoted` cuts it (a number's digits, a file name in a message)."""
+    return text if len(text) <= QUOTE_CHARS else f"{text[:QUOTE_CHARS]}… ({len(text)} characters)"
+
 
 class PlantError(Exception):
     """A problem with what the user wrote (or asked for), located in the plant file."""

@@ -21,7 +21,7 @@ import mpmath
 import sympy as sp
 
 from .dag import DOUBLE_MAX, DOUBLE_MIN, DOUBLE_RANGE, mp_namespace, propagated
-from .errors import PlantError
+from .errors import PlantError, quoted, shown
 
 FUNCTIONS: Mapping[str, tuple[int, object]] = {
     "sin": (1, sp.sin), "cos": (1, sp.cos), "tan": (1, sp.tan),
@@ -81,13 +81,13 @@ class Limits:
 def check_name(name: str) -> str | None:
     """Why `name` cannot be a declared symbol, or None when it can."""
     if not isinstance(name, str) or not name.isidentifier() or not name.isascii():
-        return f"{name!r} is not an identifier (letters, digits and _, not starting with a digit)"
+        return f"{quoted(name)} is not an identifier (letters, digits and _, not starting with a digit)"
     if keyword.iskeyword(name) or keyword.issoftkeyword(name):
-        return f"{name!r} is a Python keyword and cannot be a name here; rename it (e.g. {name}_)"
+        return f"{quoted(name)} is a Python keyword and cannot be a name here; rename it (e.g. {name}_)"
     if name in RESERVED:
-        return f"{name!r} is a built-in function or constant of plant expressions; rename it"
+        return f"{quoted(name)} is a built-in function or constant of plant expressions; rename it"
     if name.startswith("_"):
-        return f"{name!r} starts with '_', which is reserved for the tool's own names"
+        return f"{quoted(name)} starts with '_', which is reserved for the tool's own names"
     return None
 
 
@@ -112,7 +112,7 @@ def constant_value(text: object, limits: Limits = Limits()) -> float:
     called = {id(node.func) for node in ast.walk(tree) if isinstance(node, ast.Call)}
     for node in ast.walk(tree):
         if isinstance(node, ast.Name) and node.id not in CONSTANTS and id(node) not in called:
-            raise PlantError(f"{node.id!r} is a name; a number field takes a number or a constant expression "
+            raise PlantError(f"{quoted(node.id)} is a name; a number field takes a number or a constant expression "
                              f"such as pi/4 or sqrt(2)/2, without states or parameters")
     builder = _Builder({}, limits, source)
     _, known = builder.build(tree.body, 0)
@@ -141,7 +141,7 @@ def _syntax_tree(text: object, limits: Limits) -> tuple[str, ast.Expression]:
     try:
         tree = ast.parse(text.strip(), mode="eval")
     except SyntaxError as exc:
-        raise PlantError(f"cannot parse {text.strip()!r}: {exc.msg}") from None
+        raise PlantError(f"cannot parse {quoted(text.strip())}: {exc.msg}") from None
     except (RecursionError, MemoryError, ValueError):
         raise PlantError("cannot parse expression: nested too deeply") from None
     count = sum(1 for _ in ast.walk(tree))
@@ -171,9 +171,9 @@ class _Builder:
                              f"{', '.join(sorted(FUNCTIONS))})")
         result, known = method(node, depth + 1)
         if result.has(sp.I):
-            raise PlantError(f"{self._text(node)} is not real")
+            raise PlantError(f"{shown(self._text(node))} is not real")
         if result.has(sp.nan, sp.zoo, sp.oo, -sp.oo):
-            raise PlantError(f"{self._text(node)} is undefined (division by zero or an infinite value)")
+            raise PlantError(f"{shown(self._text(node))} is undefined (division by zero or an infinite value)")
         result = self.checked_numbers(result, _top_numbers(result), node)
         if result.is_Rational:
             known = _exact(result)      # SymPy folded it exactly: carry no rounding on
@@ -197,7 +197,7 @@ class _Builder:
         for number in numbers:
             value = _MP.mpf(number.p) / number.q if number.is_Rational else _MP.mpf(number)
             if value and not DOUBLE_MIN <= abs(value) <= DOUBLE_MAX:
-                raise PlantError(f"{self._text(node)} contains the number {_MP.nstr(value, 5)}, {DOUBLE_RANGE}")
+                raise PlantError(f"{shown(self._text(node))} contains the number {_MP.nstr(value, 5)}, {DOUBLE_RANGE}")
             if number.is_Rational and max(abs(number.p), number.q) >= _LONG:
                 long[number] = sp.Float(number, 30)
         return expr.xreplace(long) if long else expr
@@ -207,31 +207,31 @@ class _Builder:
         be real, with the rounding of its arguments carried through its slope."""
         if isinstance(value, _MP.mpc):
             if value.imag:
-                raise PlantError(f"{self._text(node)} is not real")
+                raise PlantError(f"{shown(self._text(node))} is not real")
             value = value.real
         return self._checked(node, value, abs(value) + propagated(kind, args, value, mags, _MP_NAMESPACE, RESOLVED))
 
     def _checked(self, node: ast.AST, value, magnitude) -> _Known:
         """The known value of a real constant, made sure to be finite and within the range of a double."""
         if not _MP.isfinite(value):
-            raise PlantError(f"{self._text(node)} is undefined (division by zero or an infinite value)")
+            raise PlantError(f"{shown(self._text(node))} is undefined (division by zero or an infinite value)")
         known = _Known(value, magnitude)
         if value and not DOUBLE_MIN <= abs(value) <= DOUBLE_MAX:
             raise self._unresolved(node) if not known.resolved else self._outside(node, value)
         return known
 
     def _outside(self, node: ast.AST, value: object = None) -> PlantError:
-        shown = "" if value is None else f" = {_MP.nstr(value, 5)}"
-        return PlantError(f"{self._text(node)}{shown} is {DOUBLE_RANGE}")
+        equals = "" if value is None else f" = {_MP.nstr(value, 5)}"
+        return PlantError(f"{shown(self._text(node))}{equals} is {DOUBLE_RANGE}")
 
     def _unresolved(self, node: ast.AST) -> PlantError:
-        return PlantError(f"{self._text(node)} cannot be told from 0 in 50-digit arithmetic (its terms cancel); "
+        return PlantError(f"{shown(self._text(node))} cannot be told from 0 in 50-digit arithmetic (its terms cancel); "
                           f"write its value, or 0")
 
     def _Constant(self, node: ast.Constant, depth: int) -> tuple[sp.Expr, _Known]:
         value = node.value
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise PlantError(f"{value!r} is not a number")
+            raise PlantError(f"{quoted(value)} is not a number")
         if isinstance(value, int):
             if abs(value) >= 10 ** MAX_INTEGER_DIGITS:
                 raise PlantError(f"integer literal with more than {MAX_INTEGER_DIGITS} digits; "
@@ -240,7 +240,7 @@ class _Builder:
         else:
             literal = self._text(node).replace("_", "")
             if value != value or value in (float("inf"), float("-inf")):
-                raise PlantError(f"{literal} is not a finite number")
+                raise PlantError(f"{shown(literal)} is not a finite number")
             number = sp.Rational(literal)
         known = _exact(number)
         return number, self._checked(node, known.value, known.magnitude)
@@ -251,8 +251,8 @@ class _Builder:
         if node.id in CONSTANTS:
             return CONSTANTS[node.id], _Known(_MP.pi, _MP.pi)
         if node.id in FUNCTIONS:
-            raise PlantError(f"{node.id!r} is a function: call it, as in {node.id}(x)")
-        raise PlantError(f"unknown name {node.id!r} (declare it in states or parameters)")
+            raise PlantError(f"{quoted(node.id)} is a function: call it, as in {node.id}(x)")
+        raise PlantError(f"unknown name {quoted(node.id)} (declare it in states or parameters)")
 
     def _UnaryOp(self, node: ast.UnaryOp, depth: int) -> tuple[sp.Expr, _Known | None]:
         operand, known = self.build(node.operand, depth)
@@ -286,7 +286,7 @@ class _Builder:
                                                                                  term_known.magnitude)
             elif kind is ast.Div:
                 if term == 0 or term_known is not None and term_known.value == 0 and term_known.resolved:
-                    raise PlantError(f"division by zero in {self._text(partial)!r}")
+                    raise PlantError(f"division by zero in {quoted(self._text(partial))}")
                 if term_known is not None and not term_known.resolved:
                     raise self._unresolved(partial.right)
                 term = 1 / term
@@ -308,12 +308,12 @@ class _Builder:
         left, base = self.build(node.left, depth)
         right, exponent = self.build(node.right, depth)
         if exponent is not None and not abs(exponent.value) <= self.limits.max_exponent:
-            raise PlantError(f"exponent {right} in {self._text(node)!r} exceeds "
+            raise PlantError(f"exponent {right} in {quoted(self._text(node))} exceeds "
                              f"the limit {self.limits.max_exponent} (raise it with --max-exponent)")
         if base is not None and not base.resolved and not (right.is_Integer and right > 0):
             raise self._unresolved(node.left)       # its sign or its zero decides the power
         if base is not None and base.value == 0 and exponent is not None and exponent.value < 0:
-            raise PlantError(f"division by zero in {self._text(node)!r}")
+            raise PlantError(f"division by zero in {quoted(self._text(node))}")
         known = None
         if base is not None and exponent is not None:
             known = self._function(node, "pow", [base.value, exponent.value],
@@ -330,7 +330,7 @@ class _Builder:
                 return sp.Float(known.value, 30), known
         result = left ** right
         if result.is_Pow and result.exp.is_number and not abs(result.exp) <= self.limits.max_exponent:
-            raise PlantError(f"{self._text(node)!r} is a power {result.exp}, beyond the "
+            raise PlantError(f"{quoted(self._text(node))} is a power {result.exp}, beyond the "
                              f"limit {self.limits.max_exponent} (raise it with --max-exponent)")
         return result, known
 
@@ -343,14 +343,14 @@ class _Builder:
         value = base ** exponent
         if isinstance(value, _MP.mpc) and right.is_Rational and right.q % 2:
             root = f"{-left if (-left).is_Integer else f'({-left})'}**({right})"
-            raise PlantError(f"{self._text(node)} is not real: the principal root of a negative number is "
+            raise PlantError(f"{shown(self._text(node))} is not real: the principal root of a negative number is "
                              f"complex; for the real root write {f'-({root})' if right.p % 2 else root}")
         return value
 
     def _Call(self, node: ast.Call, depth: int) -> tuple[sp.Expr, _Known | None]:
         if not isinstance(node.func, ast.Name) or node.func.id not in FUNCTIONS:
             name = node.func.id if isinstance(node.func, ast.Name) else _describe(node.func)
-            raise PlantError(f"call of {name!r} is not allowed (functions: {', '.join(sorted(FUNCTIONS))})")
+            raise PlantError(f"call of {quoted(name)} is not allowed (functions: {', '.join(sorted(FUNCTIONS))})")
         if node.keywords:
             raise PlantError(f"{node.func.id}() takes no keyword arguments")
         name = node.func.id
@@ -369,7 +369,7 @@ class _Builder:
             if name in ("exp", "sinh", "cosh") and abs(args[0].value) > FAR_LOG:
                 raise self._outside(node)
             if name == "atan2" and args[0].value == 0 and args[1].value == 0:
-                raise PlantError(f"{self._text(node)} is undefined (the point (0, 0) has no angle)")
+                raise PlantError(f"{shown(self._text(node))} is undefined (the point (0, 0) has no angle)")
             value = _MP_FUNCTIONS[name](*(a.value for a in args))
             if name == "sqrt":           # the DAG's u**(1/2), with an exact exponent
                 known = self._function(node, "pow", [args[0].value, _MP.mpf(0.5)], value, [args[0].magnitude, 0])

@@ -13,7 +13,7 @@ import numpy as np
 import sympy as sp
 
 from .design import Design
-from .errors import PlantError
+from .errors import PlantError, quoted
 from .spec import PlantSpec, TruePlantSpec
 
 CVODES_OPTIONS = {"abstol": 1e-12, "reltol": 1e-10, "max_num_steps": 100_000,
@@ -111,7 +111,7 @@ def parameter_values(plant: PlantSpec, parameter_overrides: Mapping[str, float] 
     for name, value in (parameter_overrides or {}).items():
         if name not in by_name:
             known = ", ".join(sorted(by_name)) or "none"
-            raise plant.error("parameters", f"cannot override unknown parameter {name!r} (parameters: {known})")
+            raise plant.error("parameters", f"cannot override unknown parameter {quoted(name)} (parameters: {known})")
         values[by_name[name]] = float(value)
     return values
 

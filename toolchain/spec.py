@@ -23,7 +23,7 @@ import sympy as sp
 import yaml
 
 from .dag import DOUBLE_MAX, DOUBLE_MIN
-from .errors import PlantError
+from .errors import PlantError, quoted, shown
 from .expr import Limits, check_name, constant_value, parse_expression
 
 NAME_PATTERN = re.compile(r"[a-z][a-z0-9_]*\Z")
@@ -251,7 +251,7 @@ def _value(node, path, lines, budget, constructor, file, depth):
                                  file, path, key_node.start_mark.line + 1)
             sub = f"{path}.{key}" if path else key
             if key in out:
-                raise PlantError(f"duplicate key {key!r}", file, sub, key_node.start_mark.line + 1)
+                raise PlantError(f"duplicate key {quoted(key)}", file, sub, key_node.start_mark.line + 1)
             lines[sub] = key_node.start_mark.line + 1
             out[key] = _value(value_node, sub, lines, budget, constructor, file, depth + 1)
         return out
@@ -263,8 +263,8 @@ def _value(node, path, lines, budget, constructor, file, depth):
     except (yaml.YAMLError, ValueError) as exc:   # ValueError: a date like 2001-13-01, a 5000-digit integer
         raise PlantError(f"bad value: {str(exc).split(';')[0]}", file, path, node.start_mark.line + 1) from None
     if isinstance(value, float) and underflows(node.value, value):
-        raise PlantError(f"bad value: {node.value} is below the range of a double (about 2.2e-308) and would read "
-                         f"as 0", file, path, node.start_mark.line + 1)
+        raise PlantError(f"bad value: {shown(node.value)} is below the range of a double (about 2.2e-308) and would "
+                         f"read as 0", file, path, node.start_mark.line + 1)
     if isinstance(value, int) and abs(value) >= _HUGE_INTEGER:     # possible in hex: 0xffff...
         raise PlantError(f"bad value: a whole number of more than {MAX_YAML_INTEGER_DIGITS} digits", file, path,
                          node.start_mark.line + 1)
@@ -328,7 +328,7 @@ class _Reader:
             if k not in known:
                 near = difflib.get_close_matches(str(k), allowed, n=1)
                 hint = f" (did you mean {near[0]!r}?)" if near else f" (allowed: {', '.join(allowed)})"
-                raise self.error(f"{key}.{k}" if key else str(k), f"unknown key {k!r}{hint}")
+                raise self.error(f"{key}.{k}" if key else str(k), f"unknown key {quoted(k)}{hint}")
         for k in required:
             if k not in value:
                 raise self.error(key, f"missing required key {k!r}")
@@ -338,9 +338,10 @@ class _Reader:
         if isinstance(value, str) and DECIMAL.match(value.strip()):
             text, value = value.strip(), float(value)   # YAML 1.1 reads 1e5 and 6.013e5 as text; 1.2 as numbers
             if math.isinf(value):
-                raise self.error(key, f"{text} is beyond the range of a double (about 1.8e308)")
+                raise self.error(key, f"{shown(text)} is beyond the range of a double (about 1.8e308)")
             if underflows(text, value):
-                raise self.error(key, f"{text} is below the range of a double (about 2.2e-308) and would read as 0")
+                raise self.error(key, f"{shown(text)} is below the range of a double (about 2.2e-308) and would "
+                                      f"read as 0")
         elif isinstance(value, str):                    # a constant expression: pi/4, 2*pi, sqrt(2)/2
             try:
                 value = constant_value(value, self.limits)
@@ -388,12 +389,12 @@ class _Reader:
                 try:
                     pole = complex(constant_value(v, self.limits))
                 except PlantError as exc:
-                    raise self.error(f"{key}[{i}]", f"{v!r} is not a number (write complex poles as \"-1+2j\"; a "
+                    raise self.error(f"{key}[{i}]", f"{quoted(v)} is not a number (write complex poles as \"-1+2j\"; a "
                                                     f"real one may be a constant expression): {exc.message}") from None
             for part in (pole.real, pole.imag):             # each part a number as number() takes it
                 self.number(part, f"{key}[{i}]")
             if not math.hypot(pole.real, pole.imag) <= DOUBLE_MAX / 2:     # pole - conjugate stays a double
-                raise self.error(f"{key}[{i}]", f"{v!r} has a magnitude beyond half the range of a double "
+                raise self.error(f"{key}[{i}]", f"{quoted(v)} has a magnitude beyond half the range of a double "
                                                 f"(about 9e307)")
             out.append(pole)
         return tuple(out)
@@ -415,7 +416,7 @@ class _Reader:
                 raise self.error(sub, why)
             if name in taken or name in out:
                 where = taken.get(name, key)
-                raise self.error(sub, f"duplicate name {name!r} (already declared in {where})")
+                raise self.error(sub, f"duplicate name {quoted(name)} (already declared in {where})")
             out[name] = None
         return tuple(out)
 
@@ -428,10 +429,8 @@ def _count(n: int, noun: str) -> str:
 def _kind(value: Any) -> str:
     if value is None:
         return "nothing"
-    if isinstance(value, bool):
-        return f"{value!r}"
-    if isinstance(value, (int, float, str)):
-        return f"{value!r}"
+    if isinstance(value, (bool, int, float, str)):
+        return quoted(value)
     return {dict: "a mapping", list: "a list"}.get(type(value), type(value).__name__)
 
 
@@ -521,7 +520,7 @@ def validate_plant(data: Any, lines: Mapping[str, int], file: str, limits: Limit
     name = data["name"]
     if not isinstance(name, str) or not NAME_PATTERN.match(name) or len(name) > 40:
         raise rd.error("name", f"must match [a-z][a-z0-9_]* (at most 40 characters; it prefixes every "
-                               f"generated C symbol), got {name!r}")
+                               f"generated C symbol), got {quoted(name)}")
     if keyword.iskeyword(name) or name in sys.stdlib_module_names:
         kind = "a Python keyword" if keyword.iskeyword(name) else "a module of Python's standard library"
         raise rd.error("name", f"{name!r} is {kind}: the generated {name}.py could not be imported as "
@@ -609,7 +608,7 @@ def _expression(rd: _Reader, key: str, value: Any, symbol: Mapping[str, sp.Symbo
     except PlantError as exc:
         bad = next((u for u in inputs if isinstance(value, str) and re.search(rf"\b{re.escape(u)}\b", value)), None)
         if bad and "unknown name" in exc.message:
-            message = (f"the input {bad!r} may not appear in {key.split('[')[0]}: the plant is "
+            message = (f"the input {quoted(bad)} may not appear in {key.split('[')[0]}: the plant is "
                        f"x' = f(x) + g(x) u, so f, g and h are functions of states and parameters only")
             raise rd.error(key, message) from None
         raise rd.error(key, exc.message) from None
@@ -750,7 +749,7 @@ def _low_high_per_input(rd: _Reader, value: Any, key: str, m: int) -> tuple[tupl
 def _precision(rd: _Reader, raw: dict) -> str:
     precision = raw.get("precision", "double")
     if precision not in ("double", "float"):
-        raise rd.error("design.precision", f"must be double or float, got {precision!r}")
+        raise rd.error("design.precision", f"must be double or float, got {quoted(precision)}")
     return precision
 
 
@@ -787,7 +786,7 @@ def _simulation(rd: _Reader, raw: Any, states: tuple[str, ...], m: int = 1) -> S
     noise = rd.mapping(raw.get("noise") or {}, "simulation.noise", ("kind", "amplitude", "seed"))
     noise_kind = noise.get("kind", "uniform")
     if noise_kind not in ("uniform", "gaussian"):
-        raise rd.error("simulation.noise.kind", f"must be uniform or gaussian, got {noise_kind!r}")
+        raise rd.error("simulation.noise.kind", f"must be uniform or gaussian, got {quoted(noise_kind)}")
     amplitude = rd.number(noise.get("amplitude", 0.0), "simulation.noise.amplitude")
     if not 0 <= amplitude <= MAX_NOISE_AMPLITUDE:
         raise rd.error("simulation.noise.amplitude", f"must be from 0 to {MAX_NOISE_AMPLITUDE:.4g} (the noise spans "
@@ -795,7 +794,7 @@ def _simulation(rd: _Reader, raw: Any, states: tuple[str, ...], m: int = 1) -> S
     seed = rd.integer(noise.get("seed", 0), "simulation.noise.seed", 0)
     integrator = raw.get("integrator", "rk4")            # the compiled loop (toolchain/fastloop.py); cvodes: the reference
     if integrator not in ("cvodes", "rk4"):
-        raise rd.error("simulation.integrator", f"must be cvodes or rk4, got {integrator!r}")
+        raise rd.error("simulation.integrator", f"must be cvodes or rk4, got {quoted(integrator)}")
     substeps = rd.integer(raw.get("substeps", 10), "simulation.substeps", 1, MAX_SUBSTEPS)
     return SimulationSpec(duration=duration, initial_state=initial_state, noise_kind=noise_kind,
                           noise_amplitude=amplitude, noise_seed=seed, integrator=integrator, substeps=substeps,
@@ -816,7 +815,7 @@ def _reference(rd: _Reader, raw: Any, m: int = 1) -> dict[str, Any]:
         if name not in allowed:
             owners = [other for other, (keys, _) in REFERENCE_KEYS.items() if name in keys]
             hint = f" (a key of {' and '.join(owners)})" if owners else ""
-            raise rd.error(f"{key}.{name}", f"unknown key {name!r} for a {kind} reference{hint}; "
+            raise rd.error(f"{key}.{name}", f"unknown key {quoted(name)} for a {kind} reference{hint}; "
                                             f"a {kind} has {', '.join(allowed)}")
     for name in required:
         if name not in raw:
@@ -870,15 +869,15 @@ def _reference_samples(rd: _Reader, name: Any, key: str, m: int = 1) -> tuple[tu
         raw = read_bounded(path, MAX_REFERENCE_FILE_BYTES, name, "a reference file")
         text = raw.decode("utf-8")
     except PlantError as exc:
-        raise rd.error(key, f"{name}: {exc.message}") from None
+        raise rd.error(key, f"{shown(name)}: {exc.message}") from None
     except UnicodeDecodeError as exc:
-        raise rd.error(key, f"{name}: not UTF-8 text (byte {exc.start})") from None
+        raise rd.error(key, f"{shown(name)}: not UTF-8 text (byte {exc.start})") from None
     rows: list[tuple[float, ...]] = []
     for number, line in enumerate(text.splitlines(), start=1):
         fields = [part.strip() for part in line.split(",")]
         if fields == [""]:
             continue
-        where = f"{name} line {number}"
+        where = f"{shown(name)} line {number}"
         if len(fields) != len(labels):
             raise rd.error(key, f"{where}: {len(fields)} fields; each line is {columns}")
         if not rows and not any(DECIMAL.match(part) for part in fields):
@@ -889,9 +888,9 @@ def _reference_samples(rd: _Reader, name: Any, key: str, m: int = 1) -> tuple[tu
                                 f"t must increase")
         rows.append((t, *r))
     if not rows:
-        raise rd.error(key, f"{name}: no {columns} rows")
+        raise rd.error(key, f"{shown(name)}: no {columns} rows")
     if rows[0][0] > 0:
-        raise rd.error(key, f"{name}: the first t is {rows[0][0]:g}; the command must be given from t = 0 on "
+        raise rd.error(key, f"{shown(name)}: the first t is {rows[0][0]:g}; the command must be given from t = 0 on "
                             f"(a first row at t <= 0)")
     return tuple(rows)
 
@@ -899,12 +898,12 @@ def _reference_samples(rd: _Reader, name: Any, key: str, m: int = 1) -> tuple[tu
 def _csv_number(rd: _Reader, key: str, where: str, label: str, text: str) -> float:
     """One number of the reference CSV, finite and a double."""
     if not DECIMAL.match(text):
-        raise rd.error(key, f"{where}: {label} = {text!r} is not a number")
+        raise rd.error(key, f"{where}: {label} = {quoted(text)} is not a number")
     value = float(text)
     if math.isinf(value):
-        raise rd.error(key, f"{where}: {label} = {text} is beyond the range of a double (about 1.8e308)")
+        raise rd.error(key, f"{where}: {label} = {shown(text)} is beyond the range of a double (about 1.8e308)")
     if underflows(text, value) or (value and abs(value) < DOUBLE_MIN):
-        raise rd.error(key, f"{where}: {label} = {text} is below the range of a double (about 2.2e-308)")
+        raise rd.error(key, f"{where}: {label} = {shown(text)} is below the range of a double (about 2.2e-308)")
     return value
 
 
@@ -920,11 +919,11 @@ def _true_plant(rd: _Reader, raw: Any, states: tuple[str, ...], inputs: tuple[st
     parameters: dict[sp.Symbol, float] = {}
     for name, value in raw_parameters.items():
         sub = f"{key}.parameters.{name}"
-        why = check_name(name) if isinstance(name, str) else f"{name!r} is not a name"
+        why = check_name(name) if isinstance(name, str) else f"{quoted(name)} is not a name"
         if why:
             raise rd.error(sub, why)
         if taken.get(name) in ("states", "inputs", "outputs"):
-            raise rd.error(sub, f"{name!r} is already declared in {taken[name]}")
+            raise rd.error(sub, f"{quoted(name)} is already declared in {taken[name]}")
         local.setdefault(name, sp.Symbol(name, real=True))
         parameters[local[name]] = rd.number(value, sub)
     local.update(zip(inputs, input_symbols))           # f may use every input (non-affine)
@@ -954,7 +953,7 @@ def _true_plant(rd: _Reader, raw: Any, states: tuple[str, ...], inputs: tuple[st
         rd.mapping(stop, sub, ("state", "rate", "limits"), ("state", "limits"))
         for part in ("state", "rate"):
             if part in stop and not (isinstance(stop[part], str) and stop[part] in state_names):
-                raise rd.error(f"{sub}.{part}", f"must be one of the states {', '.join(states)}, got {stop[part]!r}")
+                raise rd.error(f"{sub}.{part}", f"must be one of the states {', '.join(states)}, got {quoted(stop[part])}")
         pair = rd.numbers(stop["limits"], f"{sub}.limits")
         if len(pair) != 2 or not pair[0] < pair[1]:
             raise rd.error(f"{sub}.limits", f"must be [low, high] with low < high, got {list(pair)}")

@@ -1,0 +1,88 @@
+"""Issue 21, the third hardening round, Low 12: errors quoted the offending text whole (a 3 MB field of a
+reference CSV gave a 3 MB error line). errors.quoted and errors.shown cut a text of more than QUOTE_CHARS
+characters short, with its length; the plant reader, the expression reader and the CSV reader quote through them.
+"""
+from __future__ import annotations
+
+import pytest
+import yaml
+
+from toolchain.api import EXAMPLE_PLANT
+from toolchain.cli import main
+from toolchain.errors import QUOTE_CHARS, quoted, shown
+
+
+def test_quoted_cuts_a_long_text_and_gives_its_length():
+    assert quoted("x" * QUOTE_CHARS) == repr("x" * QUOTE_CHARS)
+    assert quoted("a'b") == repr("a'b") and quoted(1.5) == "1.5"
+    assert quoted("x" * 3_000_000) == f"'{'x' * QUOTE_CHARS}'… (3000000 characters)"
+    assert quoted("\x1b" * 100).startswith("'\\x1b") and quoted("\x1b" * 100).endswith("… (100 characters)")
+    assert quoted(10 ** 1000) == f"{'1' + '0' * (QUOTE_CHARS - 1)}… (1001 characters)"
+    assert shown("9" * 200) == "9" * QUOTE_CHARS + "… (200 characters)" and shown("1e999") == "1e999"
+
+
+def _one_short_line(error: str, *parts: str) -> None:
+    assert error.startswith("iol-gen: error: ") and error.count("\n") == 1, error[:500]
+    assert len(error) < 600, error[:700]
+    for part in parts:
+        assert part in error, error[:700]
+
+
+def test_a_3_mb_field_of_the_reference_csv_gives_a_short_error(tmp_path, capsys):
+    data = {**EXAMPLE_PLANT, "simulation": {"duration": 0.2, "reference": {"kind": "samples", "file": "ref.csv"}}}
+    (tmp_path / "plant.yaml").write_text(yaml.safe_dump(data), encoding="utf-8")
+    (tmp_path / "ref.csv").write_text("t, r\n0, 1\n0.1, " + "x" * 3_000_000 + "\n", encoding="utf-8")
+    assert main(["simulate", str(tmp_path / "plant.yaml")]) == 2
+    _one_short_line(capsys.readouterr().err, "simulation.reference.file", "ref.csv line 3", "r = 'xxx",
+                    "(3000000 characters) is not a number")
+    (tmp_path / "ref.csv").write_text("t, r\n0, 1\n0.1, 1" + "0" * 3_000_000 + "\n", encoding="utf-8")
+    assert main(["simulate", str(tmp_path / "plant.yaml")]) == 2
+    _one_short_line(capsys.readouterr().err, "(3000001 characters) is beyond the range of a double")
+
+
+LONG = 500_000
+
+
+@pytest.mark.parametrize("change, parts", [
+    ({"name": "a" * LONG}, ["name: must match", f"({LONG} characters)"]),
+    ({"design": {**EXAMPLE_PLANT["design"], "precision": "q" * LONG}},
+     ["design.precision: must be double or float", f"({LONG} characters)"]),
+    ({"parameters": {"m": "1" * LONG + "e999", "k": 1.0}}, ["parameters.m:", "characters) is beyond the range"]),
+    ({"f": ["v +* " + "p" * LONG, "-k/m*p"]}, ["f[0]: cannot parse 'v +* ppp", f"({LONG + 5} characters)"]),
+    ({"f": ["v + " + "q" * LONG, "-k/m*p"]}, ["f[0]: unknown name 'qqq", f"({LONG} characters)"]),
+    ({"states": ["p", "v" * (LONG // 2), "v" * (LONG // 2)]},          # the file holds at most 1 MB
+     ["states[2]: duplicate name 'vvv", f"({LONG // 2} characters)"]),
+    ({"design": {**EXAMPLE_PLANT["design"], "reference_model": {"poles": ["-4" + "j" * LONG, -5]}}},
+     ["design.reference_model.poles[0]: '-4jjj", f"({LONG + 2} characters) is not a number"]),
+])
+def test_errors_quote_a_long_text_of_the_plant_file_short(tmp_path, capsys, change, parts):
+    data = {**EXAMPLE_PLANT, **change}
+    (tmp_path / "plant.yaml").write_text(yaml.safe_dump(data, width=10 ** 7), encoding="utf-8")
+    limits = ["--max-expression-chars", str(2 * LONG), "--max-expression-nodes", str(2 * LONG)]
+    assert main(["analyze", str(tmp_path / "plant.yaml"), *limits]) == 2
+    _one_short_line(capsys.readouterr().err, *parts)
+
+
+ARGUMENT = 100_000                  # a command-line argument holds up to 128 KiB (Linux's MAX_ARG_STRLEN)
+
+
+@pytest.mark.parametrize("options, parts", [
+    (["--duration", "x" + "9" * ARGUMENT], ["--duration: not a number: 'x999", f"({ARGUMENT + 1} characters)"]),
+    (["--noise", "9" * ARGUMENT], ["--noise: must be a finite number, got '999", f"({ARGUMENT} characters)"]),
+    (["--noise", "-1." + "0" * 400], ["--noise: must be a number from 0", "(403 characters)"]),
+    (["--plant-param", "m" * ARGUMENT], ["argument --plant-param: expected NAME=VALUE", f"({ARGUMENT} characters)"]),
+])
+def test_usage_errors_quote_a_long_argument_short(capsys, options, parts):
+    with pytest.raises(SystemExit) as info:
+        main(["simulate", "plant.yaml", *options])
+    error = capsys.readouterr().err.splitlines()[-1]
+    assert info.value.code == 2 and len(error) < 300, error[:500]
+    for part in parts:
+        assert part in error, error
+
+
+def test_an_unknown_plant_param_is_quoted_short(tmp_path, capsys):
+    (tmp_path / "plant.yaml").write_text(yaml.safe_dump(EXAMPLE_PLANT), encoding="utf-8")
+    assert main(["simulate", str(tmp_path / "plant.yaml"), "--plant-param", "q" * ARGUMENT + "=1"]) == 2
+    _one_short_line(capsys.readouterr().err, "parameters: cannot override unknown parameter 'qqq",
+                    f"({ARGUMENT} characters) (parameters: k, m)")
