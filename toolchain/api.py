@@ -51,7 +51,7 @@ from .simulation import simulate as _simulate
 from .spec import PlantSpec, design_block, simulation_block, with_blocks
 from .spec import load_plant as _load_plant
 from .spec import plant_from_dict as _plant_from_dict
-from .sweeps import ParameterRange, SweepResult
+from .sweeps import MAX_SWEEP_STEPS, ParameterRange, SweepResult
 from .tuning import PidOptions, PidTuning, TuneOptions, Tuning, read_source
 from .tuning import tune as _tune
 from .tuning import tune_pid as _tune_pid
@@ -293,13 +293,15 @@ def simulate(plant: PlantSpec, *, controller: str = "tdo", implementation: str =
 def sweep(plant: PlantSpec, *, runs: int, parameters: Mapping[str, tuple[float, float]] | Sequence[ParameterRange] = (),
           seed: int = 0, noise: float | None = None, workers: int | None = None, scheduler: str | None = None,
           analysis: Analysis | None = None, limits: AnalysisLimits = AnalysisLimits(),
-          progress: Callable[[int, int], None] | None = None, **values: Any) -> SweepResult:
+          progress: Callable[[int, int], None] | None = None, max_steps: int = MAX_STEPS,
+          max_sweep_steps: int = MAX_SWEEP_STEPS, **values: Any) -> SweepResult:
     """Monte Carlo over the simulated plant's parameters, the design fixed (what `iol-gen sweep` runs).
 
     `parameters`: name -> (low, high), each drawn uniformly; `noise` overrides simulation.noise.amplitude
     (every run has its own noise seed). Run i's draws depend on (seed, i) only, so the result is the same
     on `workers` local processes (default: every core) or on the Dask cluster at `scheduler`.
-    `progress(done, runs)` after each chunk of runs. Keywords change design and simulation values.
+    `progress(done, runs)` after each chunk of runs. `max_steps` bounds one run's integration steps (as
+    simulate's), `max_sweep_steps` all runs' together. Keywords change design and simulation values.
 
     >>> result = sweep(plant_from_dict(EXAMPLE_PLANT), runs=16, parameters={"m": (1.5, 2.5)}, workers=1)
     >>> result.runs, int(result.diverged.sum()), sorted(result.to_json()["worst"]["parameters"])
@@ -308,7 +310,8 @@ def sweep(plant: PlantSpec, *, runs: int, parameters: Mapping[str, tuple[float, 
     from .sweeps import run_sweep, sweep_job
     plant = with_values(plant, **values)
     design = design_for(plant, _analysis_for(plant, analysis, limits), force=True)
-    return run_sweep(sweep_job(plant, design, runs, _ranges(parameters), seed, noise), workers, scheduler, progress)
+    job = sweep_job(plant, design, runs, _ranges(parameters), seed, noise, max_steps, max_sweep_steps)
+    return run_sweep(job, workers, scheduler, progress)
 
 
 def simulate_worst(result: SweepResult, analysis: Analysis | None = None) -> Simulation:

@@ -28,6 +28,7 @@ from .output import check_not_input
 from .pipeline import Generation
 from .simulation import CONTROLLERS, MAX_STEPS, plot_result, write_csv
 from .spec import MAX_NOISE_AMPLITUDE, input_files, underflows
+from .sweeps import MAX_SWEEP_STEPS, MAX_WORKERS, parse_range, plot_sweep, scheduler_address, sweep_text
 from .terminal import EscapingStream, WriteFailed, json_text
 from .tuning import read_source, tune, tune_pid, tuning_text, write_tuned
 from .verification import verification_text
@@ -245,13 +246,19 @@ def _parser() -> argparse.ArgumentParser:
                      help="amplitude of the measurement noise, overriding simulation.noise.amplitude")
     swp.add_argument("--seed", type=_seed, default=0, metavar="S", help="seed of the draws (default %(default)s)")
     where = swp.add_mutually_exclusive_group()
-    where.add_argument("--workers", type=_count, metavar="W", help="local processes (default: one per core)")
-    where.add_argument("--scheduler", metavar="ADDRESS",
-                       help="send the runs to the Dask distributed scheduler at ADDRESS (tcp://host:8786)")
+    where.add_argument("--workers", type=_workers, metavar="W",
+                       help=f"local processes, at most {MAX_WORKERS} (default: one per core)")
+    where.add_argument("--scheduler", type=_scheduler, metavar="ADDRESS",
+                       help="send the runs to the Dask distributed scheduler at ADDRESS: tcp://HOST:PORT or "
+                            "tls://HOST:PORT (docs/sweep.md: the scheduler and its workers are trusted completely)")
     swp.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     swp.add_argument("--plot", type=Path, metavar="FILE.png",
                      help="plot the envelopes of y, y - y_m and u over the runs, with the worst run (PNG)")
     _add_limits(swp)
+    _add_steps(swp)
+    swp.add_argument("--max-sweep-steps", type=_count, default=MAX_SWEEP_STEPS, metavar="N",
+                     help="integration steps of the whole sweep: runs x samples x simulation.substeps "
+                          "(default %(default)s)")
     rep = commands.add_parser(
         "report", help="the design report: one self-contained HTML page (equations, checks, responses, code)",
         description="Write the design report of the plant to FILE.html, in the order a reviewer reads: the plant as\n"
@@ -271,7 +278,8 @@ def _parser() -> argparse.ArgumentParser:
                      help="a parameter of the sweep's simulated plant, uniform in [LOW, HIGH]; repeatable")
     rep.add_argument("--sweep-seed", type=_seed, default=0, metavar="S", help="seed of the sweep's draws (default %(default)s)")
     rep.add_argument("--sweep-noise", type=_noise, metavar="A", help="the sweep's measurement noise amplitude")
-    rep.add_argument("--workers", type=_count, metavar="W", help="the sweep's local processes (default: one per core)")
+    rep.add_argument("--workers", type=_workers, metavar="W",
+                     help=f"the sweep's local processes, at most {MAX_WORKERS} (default: one per core)")
     _add_limits(rep)
     _add_steps(rep)
     fw = commands.add_parser(
@@ -302,9 +310,24 @@ def _assignment(text: str) -> tuple[str, float]:
 
 def _range(text: str):
     """NAME=LOW:HIGH of sweep --param."""
-    from .sweeps import parse_range
     try:
         return parse_range(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _workers(text: str) -> int:
+    """W of --workers: a whole number from 1 to MAX_WORKERS."""
+    value = _count(text)
+    if value > MAX_WORKERS:
+        raise argparse.ArgumentTypeError(f"must be a whole number from 1 to {MAX_WORKERS}, got {text[:40]!r}")
+    return value
+
+
+def _scheduler(text: str) -> str:
+    """ADDRESS of sweep --scheduler, in its form (what answers there is checked when the sweep starts)."""
+    try:
+        return scheduler_address(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
@@ -570,13 +593,13 @@ def _tune(args: argparse.Namespace) -> int:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    from .sweeps import plot_sweep, sweep_text
     _check_outputs(args, [("--plot", args.plot)])
     plant, analysis = _load(args)
     _check_outputs(args, [("--plot", args.plot)], plant)
     bar = _progress_bar(f"sweeping {plant.name}")
     result = api.sweep(plant, runs=args.runs, parameters=args.param, seed=args.seed, noise=args.noise,
-                       workers=args.workers, scheduler=args.scheduler, analysis=analysis, progress=bar)
+                       workers=args.workers, scheduler=args.scheduler, analysis=analysis, progress=bar,
+                       max_steps=args.max_steps, max_sweep_steps=args.max_sweep_steps)
     if args.plot is not None:
         try:
             plot_sweep(result, api.simulate_worst(result, analysis=analysis), args.plot)

@@ -6,9 +6,16 @@ seed. A run's numbers therefore do not depend on how the runs are split, on the 
 or on whether local processes or a Dask cluster run them; `iol-gen simulate --plant-param NAME=VALUE
 ... --noise-seed SEED` runs any of them again (the worst case prints that command).
 
-Runs go in chunks of CHUNK_RUNS through the compiled loop (toolchain.fastloop): LANES runs side by
-side per call. Each chunk returns the runs' numbers and the envelope (min and max over the runs that
-did not diverge, per sample) of y, y - y_m and u; the envelopes of chunks merge by min and max.
+Runs go in chunks (tasks) of at most CHUNK_RUNS runs and CHUNK_SAMPLES run-samples through the compiled
+loop (toolchain.fastloop): LANES runs side by side per call. Each chunk returns the runs' numbers and the
+envelope (min and max over the runs that did not diverge, per sample) of y, y - y_m and u. The chunks are
+taken as they finish, a few per worker in flight: each chunk's numbers go into arrays of one entry per run
+and its envelope is merged into one (order-free, -0.0 below 0.0), so the memory is the runs' numbers and
+one envelope whatever the number of chunks.
+
+A local worker process ends when the sweep's process ends, SIGKILL included. A scheduler is checked before
+anything is sent: something must answer at its address within Dask's connect timeout with a Dask
+handshake, and say it is a scheduler.
 
 A MIMO plant (as many outputs as inputs) is swept as simulate_mimo runs it: every output its command, its
 reference model and its noise (seeded with the run's noise seed + i); a run's tracking_rms and tracking_max
@@ -16,31 +23,49 @@ are the largest over the outputs, and the envelopes have one column per output (
 """
 from __future__ import annotations
 
+import asyncio
+import ctypes
 import io
 import math
 import multiprocessing
 import os
 import re
+import select
+import signal
+import socket
+import ssl
+import struct
+import sys
+import threading
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, ThreadPoolExecutor, wait
+from contextlib import ExitStack
 from dataclasses import dataclass, fields
 from functools import lru_cache
-from typing import Callable, Iterator, Sequence
+from itertools import islice
+from typing import Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 
+from .dag import DOUBLE_MIN
 from .design import Design, json_number
 from .errors import PlantError
-from .fastloop import LoopProgram, compile_loop, fits, loop_program, run_loops, start_state
+from .fastloop import LANES, LoopProgram, compile_loop, fits, loop_program, run_loops, start_state
 from .mimo.simulation import input_limits_per_input, plottable, steady_inputs
 from .output import write_file
 from .reference import output_function, parameter_values
-from .simulation import (DIVERGENCE_FACTOR, at_limit, command, initial_state, input_limits, measurement_noise,
-                       sample_count, settle_tolerance, steady_input, tail_swing)
-from .spec import PlantSpec, channel_simulation
+from .simulation import (DIVERGENCE_FACTOR, MAX_STEPS, at_limit, command, initial_state, input_limits,
+                         measurement_noise, sample_count, settle_tolerance, steady_input, tail_swing)
+from .spec import PlantSpec, channel_simulation, underflows
 
-CHUNK_RUNS = 64                          # runs per task (a multiple of fastloop.LANES)
-MAX_RUNS = 10_000_000
+CHUNK_RUNS = 64                          # the most runs per task (a multiple of fastloop.LANES)
+CHUNK_SAMPLES = 2 ** 19                  # the most run-samples per task: it keeps its runs' trajectories
+MAX_RUNS = 1_000_000                     # the sweep keeps about 100 bytes per run
+MAX_SWEEP_STEPS = 10 ** 10               # integration steps of a sweep: runs x samples x substeps
+MAX_WORKERS = 256                        # local processes (each holds its own iol-gen)
+IN_FLIGHT = 2                            # chunks per worker submitted and not yet taken
+SCHEMES = ("tcp", "tls", "inproc")       # of a scheduler's address; inproc: a cluster in this process
+HANDSHAKE_BYTES = 1 << 16                # the most a scheduler's first message may hold (Dask's: about 60)
 RANGE = re.compile(r"\s*([A-Za-z_][A-Za-z0-9_]*)\s*=\s*([^:]+):(.+)\Z")
 
 
@@ -67,6 +92,8 @@ def _finite(part: str, text: str) -> float:
         raise ValueError(f"{part.strip()!r} in {text!r} is not a number") from None
     if not math.isfinite(value):
         raise ValueError(f"{part.strip()!r} in {text!r} is not a finite number")
+    if underflows(part, value) or (value and abs(value) < DOUBLE_MIN):
+        raise ValueError(f"{part.strip()!r} in {text!r} is below the range of a double (about 2.2e-308)")
     return value
 
 
@@ -189,10 +216,16 @@ def _envelope(signals: Sequence[np.ndarray], counted: np.ndarray) -> np.ndarray:
     return np.array([[s[counted].min(axis=0), s[counted].max(axis=0)] for s in signals])
 
 
-def _merged(envelopes: Sequence[np.ndarray]) -> np.ndarray:
-    """The chunks' envelopes as one: fmin and fmax pass over the NaN of a chunk where no run counted."""
-    stacked = np.array(envelopes)
-    return np.stack([np.fmin.reduce(stacked[:, :, 0], axis=0), np.fmax.reduce(stacked[:, :, 1], axis=0)], axis=1)
+def merge_envelopes(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Two chunks' envelopes as one, the same bits in either order: fmin and fmax pass over the NaN of a chunk
+    where no run counted, and of two zeros the minimum is -0.0 and the maximum 0.0 (fmin and fmax return
+    either)."""
+    zeros = (a == 0) & (b == 0)
+    low = np.where(zeros[:, 0], np.where(np.signbit(a[:, 0]) | np.signbit(b[:, 0]), -0.0, 0.0),
+                   np.fmin(a[:, 0], b[:, 0]))
+    high = np.where(zeros[:, 1], np.where(np.signbit(a[:, 1]) & np.signbit(b[:, 1]), -0.0, 0.0),
+                    np.fmax(a[:, 1], b[:, 1]))
+    return np.stack([low, high], axis=1)
 
 
 # ---------------------------------------------------------------- the sweep
@@ -264,9 +297,11 @@ def _percentile(values: np.ndarray, q: float) -> float:
 
 
 def sweep_job(plant: PlantSpec, design: Design, runs: int, ranges: Sequence[ParameterRange], seed: int = 0,
-              noise_amplitude: float | None = None) -> SweepJob:
-    """The checked sweep: PlantError for a bad count, an unknown parameter, an empty or inverted range,
-    a plant the compiled loop does not run (simulation.integrator: cvodes)."""
+              noise_amplitude: float | None = None, max_steps: int = MAX_STEPS,
+              max_sweep_steps: int = MAX_SWEEP_STEPS) -> SweepJob:
+    """The checked sweep: PlantError for a bad count, an unknown parameter, an empty, inverted or too wide
+    range, a plant the compiled loop does not run (simulation.integrator: cvodes), a run of more than
+    `max_steps` integration steps or a sweep of more than `max_sweep_steps`."""
     simulation = plant.simulation
     if simulation is None:
         raise plant.error("simulation", "a sweep simulates: the plant file needs the simulation block")
@@ -286,39 +321,97 @@ def sweep_job(plant: PlantSpec, design: Design, runs: int, ranges: Sequence[Para
         if not span.low < span.high:
             what = "an empty range" if span.low == span.high else "an inverted range"
             raise PlantError(f"{span.name}={span.low!r}:{span.high!r} is {what}: give LOW < HIGH", plant.file, "--param")
+        if not math.isfinite(span.high - span.low):
+            raise PlantError(f"{span.name}={span.low!r}:{span.high!r} is wider than the double range (HIGH - LOW "
+                             f"overflows): give a narrower range", plant.file, "--param")
         seen.add(span.name)
-    samples = sample_count(plant, design.sample_time)
+    samples = sample_count(plant, design.sample_time, max_steps)
+    steps = runs * samples * simulation.substeps
+    if steps > max_sweep_steps:
+        raise PlantError(f"{runs} runs of {samples} samples x {simulation.substeps} RK4 substeps are {steps:.4g} "
+                         f"integration steps, more than the bound of {max_sweep_steps} for a sweep (raise it with "
+                         f"--max-sweep-steps)", plant.file, "--runs")
     amplitude = simulation.noise_amplitude if noise_amplitude is None else float(noise_amplitude)
     return SweepJob(plant=plant, design=design, program=loop_program(plant, design, simulation.substeps),
                     ranges=tuple(sorted(ranges, key=lambda span: span.name)), seed=int(seed), runs=runs,
                     samples=samples, noise_kind=simulation.noise_kind, noise_amplitude=amplitude)
 
 
+def chunk_runs(samples: int) -> int:
+    """Runs per chunk for runs of `samples` samples: CHUNK_RUNS, fewer for long runs so that a chunk's
+    trajectories stay within CHUNK_SAMPLES run-samples, a multiple of LANES (at least LANES)."""
+    return LANES * max(1, min(CHUNK_RUNS // LANES, CHUNK_SAMPLES // (LANES * samples)))
+
+
+def check_workers(workers: int, file: str = "") -> int:
+    """`workers` (of --workers) if it is from 1 to MAX_WORKERS, else PlantError at --workers."""
+    if not 1 <= workers <= MAX_WORKERS:
+        raise PlantError(f"must be a whole number from 1 to {MAX_WORKERS}, got {workers}", file, "--workers")
+    return workers
+
+
 def run_sweep(job: SweepJob, workers: int | None = None, scheduler: str | None = None,
               progress: Callable[[int, int], None] | None = None) -> SweepResult:
-    """All runs of `job`: on `workers` local processes (default: every core; 1 runs them here), or on
-    the Dask cluster at `scheduler`. `progress(done, runs)` after each chunk."""
-    loop = compile_loop(job.program)             # once, here: the workers find it in the cache
-    chunks = [(first, min(first + CHUNK_RUNS, job.runs)) for first in range(0, job.runs, CHUNK_RUNS)]
-    start = time.perf_counter()
-    if scheduler is not None:
-        engine, results = f"dask ({scheduler})", _dask(job, chunks, scheduler)
-    else:
-        count = min(workers or os.cpu_count() or 1, len(chunks))
-        engine = "in-process" if count == 1 else f"processes ({count})"
-        results = _local(job, chunks) if count == 1 else _processes(job, chunks, count)
-    done = {}
-    for chunk in results:
-        done[chunk.first] = chunk
-        if progress is not None:
-            progress(sum(len(c.tracking_rms) for c in done.values()), job.runs)
-    ordered = [done[first] for first, _ in chunks]
-
-    joined = {name: np.concatenate([getattr(chunk, name) for chunk in ordered]) for name in PER_RUN}
+    """All runs of `job`: on `workers` local processes (default: every core, at most MAX_WORKERS; 1 runs
+    them here), or on the Dask cluster at `scheduler` (checked first: connect_scheduler). `progress(done,
+    runs)` after each chunk."""
+    size = chunk_runs(job.samples)
+    chunks = [(first, min(first + size, job.runs)) for first in range(0, job.runs, size)]
+    with ExitStack() as stack:
+        client = None if scheduler is None else stack.enter_context(connect_scheduler(scheduler, job.plant.file))
+        count = min(check_workers(workers, job.plant.file) if workers is not None else os.cpu_count() or 1,
+                    MAX_WORKERS, len(chunks))
+        loop = compile_loop(job.program)             # once, here: the workers find it in the cache
+        start = time.perf_counter()
+        if client is not None:
+            engine, results = f"dask ({scheduler})", _dask(client, job, chunks)
+        else:
+            engine = "in-process" if count == 1 else f"processes ({count})"
+            results = _local(job, chunks) if count == 1 else _processes(job, chunks, count)
+        per_run, envelope = _collect(job, results, progress)
     return SweepResult(plant=job.plant, design=job.design, ranges=job.ranges, seed=job.seed,
-                       noise_amplitude=job.noise_amplitude, engine=engine, **joined,
-                       envelope=_merged([chunk.envelope for chunk in ordered]),
+                       noise_amplitude=job.noise_amplitude, engine=engine, **per_run, envelope=envelope,
                        compile_seconds=loop.compile_seconds, run_seconds=time.perf_counter() - start)
+
+
+def _collect(job: SweepJob, chunks: Iterable[Chunk],
+             progress: Callable[[int, int], None] | None) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """The chunks' numbers, one entry per run in run order, and their envelopes merged, taken as the chunks
+    arrive in any order: no chunk is kept once taken."""
+    per_run: dict[str, np.ndarray] = {}
+    envelope = None
+    done = 0
+    for chunk in chunks:
+        span = slice(chunk.first, chunk.first + len(chunk.tracking_rms))
+        for name in PER_RUN:
+            values = getattr(chunk, name)
+            if name not in per_run:
+                per_run[name] = np.empty((job.runs, *values.shape[1:]), dtype=values.dtype)
+            per_run[name][span] = values
+        envelope = chunk.envelope if envelope is None else merge_envelopes(envelope, chunk.envelope)
+        done += span.stop - span.start
+        if progress is not None:
+            progress(done, job.runs)
+    return per_run, envelope
+
+
+def in_flight(submit: Callable[[int, int], object], first_done: Callable[[set], tuple[set, set]],
+              chunks: Iterable[tuple[int, int]], window: int) -> Iterator[Chunk]:
+    """The results of the chunks (first, last), each submitted by `submit` and taken as it finishes, with at
+    most `window` submitted and not yet taken (the rest wait here, not as finished results in memory).
+    `first_done(pending)` waits for one or more: (done, not done), as concurrent.futures.wait."""
+    waiting = iter(chunks)
+    pending = {submit(first, last) for first, last in islice(waiting, window)}
+    try:
+        while pending:
+            done, pending = first_done(pending)
+            for future in done:
+                yield future.result()
+                for first, last in islice(waiting, 1):
+                    pending.add(submit(first, last))
+    finally:
+        for future in pending:
+            future.cancel()
 
 
 def _local(job: SweepJob, chunks: Sequence[tuple[int, int]]) -> Iterator[Chunk]:
@@ -327,11 +420,32 @@ def _local(job: SweepJob, chunks: Sequence[tuple[int, int]]) -> Iterator[Chunk]:
 
 
 _worker_job: SweepJob | None = None      # in a local worker process: the job it was started with
+PR_SET_PDEATHSIG = 1                     # prctl(2): the signal this process gets when its parent ends
 
 
-def _start_worker(job: SweepJob) -> None:
+def _start_worker(job: SweepJob, sweep: int) -> None:
+    """A local worker's start: keep the job; end with the sweep's process `sweep`, even when that one is
+    killed (SIGKILL leaves it no time to stop its workers)."""
     global _worker_job
     _worker_job = job
+    if sys.platform.startswith("linux"):          # the parent: the fork server (it ends with the sweep) or the sweep
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+    threading.Thread(target=_end_with, args=(sweep, os.getppid()), name="iol-gen sweep watchdog", daemon=True).start()
+
+
+def _end_with(sweep: int, parent: int) -> None:
+    """Wait for the process `sweep` to end (or, without pidfd_open, this process's `parent`: once a second),
+    then end this process at once. The parent's signal above can be missed: it may end before prctl."""
+    try:
+        watched = os.pidfd_open(sweep)
+    except ProcessLookupError:                    # gone already
+        os._exit(1)
+    except (AttributeError, OSError):             # not Linux 5.3+
+        while os.getppid() == parent:
+            time.sleep(1.0)
+    else:
+        select.select([watched], [], [])
+    os._exit(1)
 
 
 def _worker_chunk(first: int, last: int) -> Chunk:
@@ -340,30 +454,168 @@ def _worker_chunk(first: int, last: int) -> Chunk:
 
 def _processes(job: SweepJob, chunks: Sequence[tuple[int, int]], workers: int) -> Iterator[Chunk]:
     """Local worker processes, each sent the job once (forked from a server that has this module
-    loaded, where the platform has one; else started afresh)."""
+    loaded, where the platform has one; else started afresh); each ends when this process does."""
     if "forkserver" in multiprocessing.get_all_start_methods():
         context = multiprocessing.get_context("forkserver")
         context.set_forkserver_preload([__name__])
     else:
         context = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_start_worker,
-                             initargs=(job,)) as pool:
-        futures = [pool.submit(_worker_chunk, first, last) for first, last in chunks]
+                             initargs=(job, os.getpid())) as pool:
+        yield from in_flight(lambda first, last: pool.submit(_worker_chunk, first, last),
+                             lambda pending: wait(pending, return_when=FIRST_COMPLETED), chunks, IN_FLIGHT * workers)
+
+
+def _dask(client, job: SweepJob, chunks: Sequence[tuple[int, int]]) -> Iterator[Chunk]:
+    """The chunks on the cluster of `client` (a distributed.Client), the job sent to every worker once."""
+    from distributed import wait as dask_wait
+    shared = client.scatter(job, broadcast=True)
+    window = IN_FLIGHT * max(sum(client.nthreads().values()), 8)      # workers may join later
+    yield from in_flight(lambda first, last: client.submit(run_chunk, shared, first, last, pure=False),
+                         lambda pending: dask_wait(pending, return_when="FIRST_COMPLETED"), chunks, window)
+
+
+# ---------------------------------------------------------------- the scheduler
+
+def scheduler_address(text: str) -> str:
+    """The address of --scheduler as Dask writes it: tcp://HOST:PORT (also given as HOST:PORT),
+    tls://HOST:PORT, or inproc://... (a cluster in this process). ValueError with what is wrong."""
+    scheme, separator, place = text.partition("://")
+    if not separator:
+        scheme, place = "tcp", text
+    if scheme not in SCHEMES:
+        raise ValueError(f"{scheme!r} is not the scheme of a Dask scheduler's address: give tcp://HOST:PORT or "
+                         f"tls://HOST:PORT, got {text[:80]!r}")
+    if scheme == "inproc" and not place:
+        raise ValueError(f"expected inproc://ADDRESS (a cluster in this process), got {text[:80]!r}")
+    if scheme != "inproc":
+        _host_port(place, text)
+    return f"{scheme}://{place}"
+
+
+def _host_port(place: str, text: str) -> tuple[str, int]:
+    """HOST:PORT ([HOST]:PORT for IPv6) -> (HOST, PORT); ValueError naming `text` otherwise."""
+    host, colon, port = place.rpartition(":")
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    if not (colon and host and port.isascii() and port.isdigit() and len(port) <= 5 and 1 <= int(port) <= 65535) \
+            or any(character.isspace() or character in "/[]@" for character in host):
+        raise ValueError(f"expected tcp://HOST:PORT or tls://HOST:PORT (PORT from 1 to 65535; a scheduler's is "
+                         f"8786 unless it was started with another), got {text[:80]!r}")
+    return host, int(port)
+
+
+def connect_scheduler(address: str, file: str = ""):
+    """A distributed.Client of the Dask scheduler at `address`, once something answered there within Dask's
+    connect timeout (distributed.comm.timeouts.connect) with a Dask handshake and said it is a scheduler;
+    PlantError at --scheduler ("no Dask scheduler at ADDRESS: why") otherwise. Dask's TLS settings
+    (distributed.comm.tls) apply, for tls:// addresses."""
+    import dask                                   # slow to import: only with a scheduler
+    from dask.utils import parse_timedelta
+    from distributed import Client
+    from distributed.security import Security
+
+    def refused(why: str) -> PlantError:
+        return PlantError(f"no Dask scheduler at {address[:80]}: {why}", file, "--scheduler")
+    try:
+        address = scheduler_address(address)
+    except ValueError as exc:
+        raise PlantError(str(exc), file, "--scheduler") from None
+    timeout = parse_timedelta(dask.config.get("distributed.comm.timeouts.connect"), default="seconds")
+    try:
+        security = Security()
+        arguments = security.get_connection_args("client")
+    except (OSError, ValueError) as exc:          # a TLS file of the configuration that cannot be read
+        given = ", ".join(f"{key} {str(dask.config.get('distributed.comm.tls.' + key, None))[:80]!r}"
+                          for key in ("ca-file", "client.cert", "client.key"))
+        raise PlantError(f"Dask's TLS settings (distributed.comm.tls: {given}) cannot be used: "
+                         f"{getattr(exc, 'strerror', None) or exc}", file, "--scheduler") from None
+    scheme = address.partition("://")[0]
+    if arguments["require_encryption"] and scheme != "tls":
+        raise refused("Dask's configuration requires encryption (distributed.comm.require-encryption): give a "
+                      "tls:// address")
+    if scheme == "tls" and arguments["ssl_context"] is None:
+        raise refused("tls:// needs Dask's TLS settings: distributed.comm.tls.ca-file, .client.cert and "
+                      ".client.key (docs/sweep.md)")
+    if scheme != "inproc":
         try:
-            for future in as_completed(futures):
-                yield future.result()
-        finally:
-            for future in futures:
-                future.cancel()
+            _hello(address, timeout, arguments["ssl_context"])
+        except (OSError, ValueError) as exc:
+            raise refused(_reason(exc, timeout)) from None
+    try:
+        kind = _identity(address, timeout, arguments)
+    except Exception as exc:                      # what the server sent back, its own errors too: not iol-gen's
+        raise refused(_reason(exc, timeout)) from None
+    if kind != "Scheduler":
+        raise refused(f"a Dask {kind} answers there, not a scheduler (give its scheduler's address)")
+    try:
+        return Client(address, timeout=timeout, security=security)
+    except (OSError, ValueError, asyncio.TimeoutError) as exc:
+        raise refused(_reason(exc, timeout)) from None
 
 
-def _dask(job: SweepJob, chunks: Sequence[tuple[int, int]], scheduler: str) -> Iterator[Chunk]:
-    from distributed import Client, as_completed as completed      # slow to import: only with a scheduler
-    with Client(scheduler) as client:
-        shared = client.scatter(job, broadcast=True)
-        futures = [client.submit(run_chunk, shared, first, last, pure=False) for first, last in chunks]
-        for future in completed(futures):
-            yield future.result()
+def _hello(address: str, timeout: float, context: ssl.SSLContext | None) -> None:
+    """Check what answers at the tcp:// or tls:// `address`: a Dask server speaks first, one message of
+    frames (8 bytes of its length, then the frame count, each frame's length and the frames), which must
+    come within `timeout` s and hold at most HANDSHAKE_BYTES (Dask itself waits without end, and takes
+    whatever it reads first for the length: a proxy's text asked numpy for exabytes). ValueError with what
+    answered instead; OSError (TimeoutError, ConnectionRefusedError, ...) from the connection."""
+    scheme, _, place = address.partition("://")
+    deadline = time.monotonic() + timeout
+    with socket.create_connection(_host_port(place, address), timeout=timeout) as connection:
+        with context.wrap_socket(connection) if scheme == "tls" else connection as stream:
+            head = _receive(stream, 8, deadline)
+            (size,) = struct.unpack("Q", head)
+            if not (16 <= size <= HANDSHAKE_BYTES and _framed(_receive(stream, size, deadline))):
+                raise ValueError(f"what answers is not Dask (its first bytes: {head!r})")
+
+
+def _framed(body: bytes) -> bool:
+    """Whether `body` is Dask's frames: their count, each one's length (8 bytes each), the frames."""
+    (count,) = struct.unpack_from("Q", body)
+    return 1 <= count < len(body) // 8 and 8 * (count + 1) + sum(struct.unpack_from(f"{count}Q", body, 8)) == len(body)
+
+
+def _receive(stream: socket.socket, size: int, deadline: float) -> bytes:
+    """`size` bytes from `stream` by `deadline` (time.monotonic); TimeoutError, or ConnectionError at its end."""
+    data = b""
+    while len(data) < size:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise TimeoutError("nothing answered")
+        stream.settimeout(left)
+        piece = stream.recv(size - len(data))
+        if not piece:
+            raise ConnectionError("it closed the connection" + (" without a word" if not data else " mid-message"))
+        data += piece
+    return data
+
+
+def _reason(failure: BaseException, timeout: float) -> str:
+    """What a failed connection says, in a few words."""
+    if isinstance(failure, (TimeoutError, asyncio.TimeoutError)):
+        return (f"nothing answered within {timeout:g} s (distributed.comm.timeouts.connect); a Dask scheduler "
+                f"answers at once: is this another server's port (the dashboard's), or a tls:// scheduler's?")
+    if isinstance(failure, ssl.SSLError):
+        return f"TLS: {failure.reason or failure}"
+    if isinstance(failure, socket.gaierror):
+        return f"its host is not known ({failure.strerror})"
+    if isinstance(failure, OSError) and failure.strerror:
+        return failure.strerror
+    return str(failure) or type(failure).__name__
+
+
+def _identity(address: str, timeout: float, arguments: dict) -> str:
+    """What the Dask server at `address` says it is ("Scheduler", "Worker", "Nanny"), asked within `timeout` s
+    on an event loop of its own (the caller's thread may run one)."""
+    from distributed.core import rpc
+
+    async def ask() -> dict:
+        async with rpc(address, timeout=timeout, connection_args=arguments) as server:
+            return await server.identity()
+    with ThreadPoolExecutor(1) as thread:
+        answer = thread.submit(asyncio.run, asyncio.wait_for(ask(), timeout)).result()
+    return str(answer.get("type")) if isinstance(answer, dict) else "server of another kind"
 
 
 # ---------------------------------------------------------------- text and plot
