@@ -16,7 +16,7 @@ import yaml
 from toolchain.analysis import analyze, classify, identically_zero
 from toolchain.analysis_report import analysis_json
 from toolchain.dag import Graph
-from toolchain.design import (STABILITY_TOLERANCE, LoopSpectrum, PlantLoopCheck, SampledLoop, SampledPlant,
+from toolchain.design import (ON_CIRCLE, STABILITY_TOLERANCE, LoopSpectrum, PlantLoopCheck, SampledLoop, SampledPlant,
                               hidden_modes_on_circle, loop_spectrum, make_design, plant_loop_findings)
 from toolchain.errors import PlantError
 from toolchain.pipeline import design_for, load_and_analyze
@@ -162,7 +162,9 @@ def diagonal_loop(eigenvalues, hidden=()) -> SampledLoop:
     (1.0 + 1e-7, (1.0,), "unstable"),
     (1.0 - 2 * STABILITY_TOLERANCE, (1.0,), "stable"),       # beyond it, inside: a moved mode, stable
     (1.0, (), "unstable"),                                   # on the circle, not hidden
-    (1.0 - 1e-12, (), "stable"),                             # inside, however close
+    (1.0 - 1e-12, (), "unstable"),                           # on it to the tolerance (ON_CIRCLE): not stable
+    (1.0 - 0.5 * STABILITY_TOLERANCE, (), "unstable"),
+    (1.0 - 2 * STABILITY_TOLERANCE, (), "stable"),           # inside, beyond the tolerance
     (-1.0, (-1.0,), "marginal"),
     (complex(0.6, 0.8), (complex(0.6, 0.8),), "marginal"),
     (complex(0.6, 0.8) * (1 + 2 * STABILITY_TOLERANCE), (complex(0.6, 0.8),), "unstable"),
@@ -181,8 +183,9 @@ def test_each_hidden_mode_fixes_one_eigenvalue_only():
     assert loop_spectrum(diagonal_loop([1.0, 1.0], (1.0, 1.0)), 1.0).verdict == "marginal"
 
 
-@pytest.mark.parametrize("radius, verdict", [(1.0, "unstable"), (1.0 + 1e-15, "unstable"),
-                                             (1.0 - 1e-15, "stable"), (0.0, "stable")])
+@pytest.mark.parametrize("radius, verdict", [(1.0, "unstable"), (1.0 + 1e-15, "unstable"), (1.0 - 1e-15, "unstable"),
+                                             (ON_CIRCLE, "unstable"), (ON_CIRCLE - 1e-15, "stable"),
+                                             (0.0, "stable")])
 def test_the_verdict_at_the_unit_circle(radius, verdict):
     assert LoopSpectrum(radius, complex(radius), (), radius).verdict == verdict
     marginal = LoopSpectrum(1.0, complex(1.0), (complex(1.0),), radius)
@@ -222,7 +225,8 @@ def test_a_marginal_plant_loop_is_a_warning_and_an_unstable_one_a_failure():
     assert failures == [] and len(warnings) == 1 and "z = 1" in warnings[0]
     unstable = PlantLoopCheck(verdict="unstable", fixed_modes=(), moved_radius=1.0, **common)
     failures, warnings = plant_loop_findings(unstable)
-    assert len(failures) == 1 and "is unstable: spectral radius 1" in failures[0] and warnings == []
+    assert len(failures) == 1 and "is unstable: spectral radius 1" in failures[0]
+    assert len(warnings) == 1 and "at the edge of its verdict: the spectral radius 1 lies within 1e-06" in warnings[0]
 
 
 # ---------------------------------------------------------------- 5. the check region: its content, not only its size

@@ -3,17 +3,22 @@ byte; figures agree to toolchain.figures' tolerance; missing, stale, edited and 
 apart; nothing is ever written. And the figures' own rules (rounding, snapping, agreement, settling)."""
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
 
+import numpy as np
 import pytest
 
 import toolchain
 from toolchain.cli import main
+from toolchain.design import (edge_warning, integrator_chain, loop_spectrum, plant_loop_findings, sampled_loop,
+                              stable_ratio_intervals)
 from toolchain.figures import (EDGE_DISTANCE, FIGURE_DIGITS, FIGURE_FLOOR, FIGURE_RTOL, agree, at_edge,
-                               differences, rounded, settled, snapped)
+                               differences, first_largest, rounded, settled, snapped)
 from toolchain.firmware import check_package, package
+from toolchain.pipeline import design_for, load_and_analyze
 
 from conftest import PLANTS
 
@@ -212,3 +217,39 @@ def test_firmware_check_current_stale_and_missing(tmp_path, capsys):
     assert "+/* mine */" not in text and "-/* mine */" in text
     assert f"update it with: iol-gen firmware {out} --plants {TUNED} {PLANTS / 'two_link_arm.yaml'}" in text
     assert _snapshot(out / "third_order_tuned") == before["third_order_tuned"]     # --check wrote nothing
+
+
+# ---------------------------------------------------------------- verdicts at their edges
+
+def test_ties_are_broken_the_same_way_on_every_machine():
+    assert first_largest([0.5, 0.99, 0.99 * (1 - 1e-12), 0.3]) == 1
+    assert first_largest([0.5, 0.99 * (1 - 1e-12), 0.99]) == 1             # a tie: the first, not the last bit
+    assert first_largest([0.5, 0.99 * (1 - 1e-10), 0.99]) == 2             # not a tie
+    assert first_largest([0.9, 0.9], key=lambda i: -i) == 1
+
+
+def test_a_loop_at_the_edge_of_stability_says_so(generation):
+    loop = generation.design.checks.plant_loops[0]
+    where = "at the edge of its verdict: the spectral radius"
+    for radius, at_the_edge in ((1 - 0.5e-6, True), (1 + 0.5e-6, True), (1 - 2e-6, False), (0.999, False)):
+        _, warnings = plant_loop_findings(dataclasses.replace(loop, moved_radius=radius, spectral_radius=radius))
+        assert any(where in w for w in warnings) == at_the_edge, (radius, warnings)
+    assert edge_warning("the x", "the y", 1 - 1e-7) == [
+        "The x is at the edge of its verdict: the y 0.9999999 lies within 1e-06 of 1, so another machine (another "
+        "BLAS kernel) may give the other verdict."]
+    assert not any("edge of its verdict" in w for w in generation.design.checks.warnings)
+
+
+def test_a_mode_on_the_unit_circle_for_every_gain_gets_one_verdict_on_every_machine():
+    """The paper's plant, tune's grid point d = ds = 2, observer poles -54.8, alpha 0.1: its nominal loop keeps an
+    eigenvalue at z = 1 whatever b/b_hat is, computed as 1 +- 1e-12. It was stable on [0.0041, 0.18] with the
+    autodetected kernel here and nowhere with OPENBLAS_CORETYPE=Prescott (tune counted 326 and 330 stable grid
+    points); on the circle to STABILITY_TOLERANCE is not stable, under every kernel."""
+    plant, analysis = load_and_analyze(PLANTS / "third_order.yaml")
+    base = design_for(plant, analysis, force=True)
+    unit = dataclasses.replace(base, b_hat=1.0, tdc_delay_samples=2, tdo_delay_samples=2, alpha=0.1,
+                               tdo_gains=tuple(-float(c) for c in np.poly([-54.8, -54.8])[1:]))
+    loop = sampled_loop(unit, integrator_chain(unit))
+    spectrum = loop_spectrum(loop, 0.05)
+    assert abs(spectrum.moved_radius - 1) < 1e-10 and spectrum.verdict == "unstable"
+    assert stable_ratio_intervals(unit) == ()

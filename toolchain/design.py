@@ -15,7 +15,7 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 from .dag import DOUBLE_MAX, DOUBLE_MIN
-from .figures import snapped
+from .figures import EDGE_DISTANCE, at_edge, first_largest, snapped
 from .region import GIVEN, Region, check_region, held_dependence, region_text
 from .spec import PlantSpec, ReferenceModelSpec, TdoSpec
 
@@ -30,6 +30,7 @@ NOT_COVERED = ("input_limits (saturation)", "large signals (the linearizations h
                "the simulated plant of simulation.plant")
 MARGIN_WARNING = 0.1              # warn when b may move by less than this (relative) before a loop is unstable
 STABILITY_TOLERANCE = 1e-9        # an eigenvalue this close to the unit circle is on it (fixed modes)
+ON_CIRCLE = 1.0 - STABILITY_TOLERANCE   # a modulus from here up is on or outside the unit circle: not stable
 EDGE_GRID_PER_STATE = 16          # edge search: points on the half circle per loop state, ...
 EDGE_NEAR_CIRCLE = 0.5            # ... more near eigenvalues of the open loop this close to the circle ...
 EDGE_PHASE_STEP = math.pi / 8     # ... and where the phase of G turns more than this between neighbours
@@ -375,6 +376,8 @@ def check_design(plant: PlantSpec, design: Design, b_function: BFunction, zero_d
     if ratios.size:
         spectral_radius_max = max(spectrum.spectral_radius for spectrum in stability.spectra.values())
         around = [(lo, hi) for lo, hi in intervals if lo < b_ratio_min and b_ratio_max < hi]
+        warnings += edge_warning("the nominal loop over the check region", "the largest spectral radius",
+                                 spectral_radius_max)
         if around and all(spectrum.stable for spectrum in stability.spectra.values()):
             b_margin = interval_margin(around[0], b_ratio_min, b_ratio_max)
             warnings += margin_warning("the nominal loop y^(r) = b u over the check region", b_margin)
@@ -438,7 +441,17 @@ def plant_loop_findings(loop: PlantLoopCheck, hint: str = "") -> tuple[list[str]
                         f"the loop is stable only in the linear sense; the check cannot decide those modes.")
     if loop.margin is not None:
         warnings += margin_warning(f"the loop around the plant at {where}", loop.margin)
+    warnings += edge_warning(f"the loop around the plant at {where}", "the spectral radius", loop.moved_radius)
     return failures, warnings
+
+
+def edge_warning(what: str, figure: str, value: float, edge: float = 1.0) -> list[str]:
+    """A warning where a figure that decides a verdict (a spectral radius against 1) lies within EDGE_DISTANCE of
+    its edge: there the last digits, which differ from one BLAS kernel to another, decide."""
+    if not at_edge(value, edge):
+        return []
+    return [f"{what[0].upper()}{what[1:]} is at the edge of its verdict: {figure} {value:.10g} lies within "
+            f"{EDGE_DISTANCE:g} of {edge:g}, so another machine (another BLAS kernel) may give the other verdict."]
 
 
 def _plant_loop_check(design: Design, point: PlantPoint, law: np.ndarray) -> PlantLoopCheck:
@@ -773,8 +786,10 @@ class LoopSpectrum:
 
     @property
     def verdict(self) -> str:
-        """stable (every eigenvalue inside the unit circle), marginal (only fixed modes on it), unstable."""
-        if self.moved_radius >= 1:
+        """stable (every eigenvalue inside the unit circle), marginal (only fixed modes on it), unstable. On the
+        circle means within STABILITY_TOLERANCE of it (ON_CIRCLE): a mode the loop has on the circle whatever the
+        gain comes out at 1 +- 1e-12, by the BLAS kernel's last digits, and must get one verdict everywhere."""
+        if self.moved_radius >= ON_CIRCLE:
             return "unstable"
         return "marginal" if self.fixed_modes else "stable"
 
@@ -802,8 +817,8 @@ def loop_spectrum(loop: SampledLoop, gain: float) -> LoopSpectrum:
         if distance.min() <= STABILITY_TOLERANCE:
             fixed[np.argmin(distance)] = True
     moved = moduli[~fixed]
-    top = int(np.argmax(moduli))
-    return LoopSpectrum(float(moduli[top]), complex(eigenvalues[top]), tuple(complex(mode) for mode in eigenvalues[fixed]),
+    top = first_largest(moduli, key=lambda i: -abs(float(np.angle(eigenvalues[i]))))
+    return LoopSpectrum(float(moduli.max()), complex(eigenvalues[top]), tuple(complex(mode) for mode in eigenvalues[fixed]),
                         float(moved.max()) if moved.size else 0.0)
 
 
@@ -948,12 +963,14 @@ def scan_gain_intervals(loop: SampledLoop, scan: tuple[float, float] = RATIO_SCA
     apart) with every edge bisected to 1e-9 relative: one eigenvalue solve per point, some 1,300 in all
     (counted into solves[0] where given). What gain_stability did before it found the edges; kept to test
     and benchmark it against, and for the loops whose G is too wild to follow."""
-    def stable(gain: float) -> bool:
+    def spectrum(gain: float) -> LoopSpectrum:
         if solves is not None:
             solves[0] += 1
-        return loop_spectrum(loop, gain).stable
+        return loop_spectrum(loop, gain)
 
-    edge = lambda good, bad: bisect_edge(stable, good, bad)
+    stable = lambda gain: spectrum(gain).stable
+    # the verdict at the scan's points (ON_CIRCLE); an edge between two of them is where a modulus reaches 1
+    edge = lambda good, bad: bisect_edge(lambda gain: spectrum(gain).moved_radius < 1, good, bad)
     points = np.unique(np.concatenate((np.geomspace(scan[0], scan[1], RATIO_SCAN_POINTS), [1.0])))
     flags = [stable(q) for q in points]
     intervals = []

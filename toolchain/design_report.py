@@ -979,6 +979,7 @@ def eigenvalue_figure(loops: Sequence[tuple[str, np.ndarray]]) -> Markup | None:
     for axis, (label, matrix) in zip(axes, loops):
         with np.errstate(all="ignore"):
             values = np.linalg.eigvals(matrix) if np.all(np.isfinite(matrix)) else np.array([])
+        values = np.sort_complex(np.round(values, 9))      # drawn in one order on every machine (toolchain.figures)
         radius = float(np.max(np.abs(values))) if values.size else math.inf
         axis.plot(circle.real, circle.imag, color="0.5", linewidth=0.8)
         outside = np.abs(values) >= 1

@@ -16,12 +16,13 @@ same byte for byte everywhere. For the figures:
 from __future__ import annotations
 
 import math
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable, Sequence
 
 FIGURE_DIGITS = 10        # significant digits written; the stability edges are bisected to 1e-9
 FIGURE_RTOL = 1e-8        # figures agreeing to this, relative to the larger, are the same figure
 FIGURE_FLOOR = 1e-12      # below this (times the point's scale, at least 1) a state or input is 0
 EDGE_DISTANCE = 1e-6      # a verdict whose figure lies this close to its edge says so (relative)
+TIE_RTOL = 1e-11          # eigenvalue moduli this close are a tie (the kernels moved them by 1.2e-13 at most)
 
 
 def rounded(value: Any) -> Any:
@@ -58,6 +59,15 @@ def agree(a: float, b: float) -> bool:
 def at_edge(value: float, edge: float) -> bool:
     """A figure within EDGE_DISTANCE (relative) of the edge that decides its verdict."""
     return math.isfinite(value) and abs(value - edge) <= EDGE_DISTANCE * max(abs(edge), abs(value))
+
+
+def first_largest(values: Sequence[float], key: Callable[[int], Any] = lambda i: 0) -> int:
+    """The index of the largest value, chosen the same way on every machine: among the values within TIE_RTOL
+    of the largest (ties that the kernels' last digits would break), the smallest `key`, then the first."""
+    values = [float(v) for v in values]
+    largest = max(values)
+    tied = [i for i, v in enumerate(values) if v == largest or abs(v - largest) <= TIE_RTOL * abs(largest)]
+    return min(tied, key=lambda i: (key(i), i))
 
 
 def differences(old: Any, new: Any, path: str = "") -> list[str]:

@@ -14,13 +14,14 @@ from typing import Callable, Mapping
 
 import numpy as np
 
-from ..design import (Design, DesignChecks, Margin, NOT_COVERED, PlantLinearization, PlantLoopCheck, PlantPoint,
-                      PRECISIONS, RATIO_SCAN, SampledPlant, bisect_edge, channel_numbers,
-                      check_representable, complex_text, delay_samples, hidden_modes_on_circle, integrator_chain,
-                      interval_margin, json_number, loop_spectrum, margin_json, margin_text, margin_warning,
-                      measurement_noise_std, plant_findings, plant_loop_json, point_text, region_failures,
-                      sampled_loop, scan_gain_intervals, stability_text, stable_ratio_intervals, stationary_gains,
-                      verdicts_json, zoh_integrator_chain)
+from ..design import (Design, DesignChecks, Margin, NOT_COVERED, ON_CIRCLE, PRECISIONS, PlantLinearization,
+                      PlantLoopCheck, PlantPoint, RATIO_SCAN, SampledPlant, bisect_edge, channel_numbers,
+                      check_representable, complex_text, delay_samples, edge_warning, hidden_modes_on_circle,
+                      integrator_chain, interval_margin, json_number, loop_spectrum, margin_json, margin_text,
+                      margin_warning, measurement_noise_std, plant_findings, plant_loop_json, point_text,
+                      region_failures, sampled_loop, scan_gain_intervals, stability_text, stable_ratio_intervals,
+                      stationary_gains, verdicts_json, zoh_integrator_chain)
+from ..figures import first_largest
 from ..region import GIVEN, check_region, held_dependence, region_text
 from ..spec import MAX_B_HAT_CONDITION, PlantSpec
 from .loop import mimo_ideal_run, mimo_plant_linearization
@@ -388,17 +389,21 @@ def check_mimo_design(plant: PlantSpec, design: MimoDesign, b_function: BMatrixF
     spectral_radius_max = decoupling_norm_max = math.nan
     worst_state: dict[str, float] = {}
     if len(distinct):
-        top = int(np.argmax(radii))
+        order = where.ravel()                        # the sampled points' order: the first worst one is named
+        top = order[first_largest(radii[order])]
         spectral_radius_max, decoupling_norm_max = float(radii[top]), float(norms.max())
-        worst = points[finite][np.flatnonzero(where.ravel() == top)[0]]
+        worst = points[finite][np.flatnonzero(order == top)[0]]
         worst_state = {str(x): float(v) for x, v in zip(plant.states, worst)}
-        unstable = np.count_nonzero(radii[where.ravel()] >= 1)
-        if radii[top] >= 1:
+        unstable = np.count_nonzero(radii[where.ravel()] >= ON_CIRCLE)
+        if radii[top] >= ON_CIRCLE:
             eigenvalues = ", ".join(complex_text(q) for q in np.linalg.eigvals(distinct[top] @ inverse))
             failures.append(f"The exact sampled loop on y_i^(r_i) = sum_j b_ij(x) u_j is unstable at {unstable} of "
                             f"{np.count_nonzero(finite)} sampled points of the check region {box_text}: spectral "
                             f"radius up to {radii[top]:.6g} at {_state_text(worst_state)} (b(x) B_hat^-1 has "
                             f"eigenvalues {eigenvalues} there; || I - b(x) B_hat^-1 ||_2 = {norms[top]:.4g}).")
+
+        warnings += edge_warning("the nominal loop over the check region", "the largest spectral radius",
+                                 spectral_radius_max)
 
     plant_loops = tuple(_plant_loop_check(design, point) for point in (linearization.points if linearization else ()))
     failed, warned = plant_findings(plant_loops, linearization, zero_dynamics)
@@ -407,7 +412,7 @@ def check_mimo_design(plant: PlantSpec, design: MimoDesign, b_function: BMatrixF
     shared = tuple((float(lo), float(hi)) for lo, hi in
                    (stable_ratio_intervals(channel_design(design, 0)) if decoupled else ()))
     b_margin, b_margin_method = _shared_margin(shared, ratios), "shared law"
-    if b_margin is None and len(distinct) and spectral_radius_max < 1:
+    if b_margin is None and len(distinct) and spectral_radius_max < ON_CIRCLE:
         b_margin, b_margin_method = scaled_margin(design, distinct), "scan of s b(x)"
     if b_margin is not None:
         warnings += margin_warning("the nominal loop over the check region", b_margin)
@@ -458,16 +463,17 @@ def scaled_margin(design: MimoDesign, b_values: np.ndarray) -> Margin | None:
     one of its m eigenvalue branches is real, and those branches would have to be followed over theta."""
     loop = mimo_loop(design, integrator_chains(design))
     radii = lambda s, points: spectral_radii(loop.matrix, s * points)
-    if np.any(radii(1.0, b_values) >= 1):
+    if np.any(radii(1.0, b_values) >= ON_CIRCLE):
         return None
     grid = np.geomspace(RATIO_SCAN[0], RATIO_SCAN[1], REGION_SCAN_POINTS)
 
     def edge(outward: np.ndarray) -> tuple[float, bool]:
         previous = 1.0
         for s in outward:
-            unstable = radii(float(s), b_values) >= 1
+            unstable = radii(float(s), b_values) >= ON_CIRCLE
             if unstable.any():
                 critical = b_values[unstable]
+                # the edge between a stable grid point and this one: where a modulus reaches 1
                 return bisect_edge(lambda q: bool(np.all(radii(q, critical) < 1)), previous, float(s)), False
             previous = float(s)
         return previous, True
