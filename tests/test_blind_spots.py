@@ -6,6 +6,7 @@ Each test was run against the planted bug it names (docs/benchmarks.md, mutation
 from __future__ import annotations
 
 import math
+import warnings
 from itertools import product
 
 import numpy as np
@@ -20,7 +21,8 @@ from toolchain.design import (ON_CIRCLE, STABILITY_TOLERANCE, LoopSpectrum, Plan
                               hidden_modes_on_circle, loop_spectrum, make_design, plant_loop_findings)
 from toolchain.errors import PlantError
 from toolchain.pipeline import design_for, load_and_analyze
-from toolchain.region import CORNER_STATES, GRID_POINTS, RANDOM_POINTS, REGION_MARGIN, check_region, ideal_run
+from toolchain.region import (CORNER_STATES, GRID_POINTS, RANDOM_POINTS, REGION_MARGIN, RUN_STEPS, check_region,
+                              ideal_run, run_steps, sample_region)
 from toolchain.spec import parse_plant
 
 from conftest import MINIMAL, PLANTS
@@ -326,3 +328,53 @@ def test_the_ideal_run_follows_the_reference_model_to_rk4_precision():
     y_dot = 4 / w * np.exp(-t) * np.sin(w * t)
     assert np.abs(run[:, 0] - y).max() < 1e-10
     assert np.abs(run[:, 2] - run[:, 1] ** 3 - y_dot).max() < 1e-10
+
+
+# ---------------------------------------------------------------- survivors of make mutate (docs/benchmarks.md)
+
+@pytest.mark.parametrize("free, per_axis", [(1, 4095), (2, 63), (3, 15), (4, 7), (5, 5), (6, 3), (7, 3), (9, 2),
+                                            (12, 2)])
+def test_the_grid_has_an_odd_number_of_points_per_axis_where_it_can(free, per_axis):
+    """At most GRID_POINTS: the largest count per axis, made odd (so a symmetric box's centre is on the grid)
+    where that leaves at least 3; 2 per axis (the box's corners) from 9 free states on. 5 free states: 5 (odd
+    already, kept); 9: the 512 corners."""
+    box = [(-1.0, 1.0)] * free + [(0.5, 0.5)]
+    points = sample_region(box)
+    assert len(points) == 1 + per_axis ** free + RANDOM_POINTS
+    grid = points[1:1 + per_axis ** free]
+    assert sorted(set(grid[:, 0])) == pytest.approx(np.linspace(-1, 1, per_axis), abs=1e-15)
+    assert np.all(points[:, free] == 0.5)
+    assert (tuple([-1.0] * free + [0.5]) in {tuple(p) for p in grid}) and (
+        tuple([1.0] * free + [0.5]) in {tuple(p) for p in grid})
+
+
+def test_run_steps_take_the_sample_time_or_the_duration_over_run_steps():
+    """One step at least (a run shorter than a sample), the sample time up to RUN_STEPS of them, then longer."""
+    simulation = lambda duration: type("Simulation", (), {"duration": duration})()
+    assert run_steps(simulation(0.0004), 0.001, [[-4.0, -2.0]]) == (1, 0.001)
+    assert run_steps(simulation(10.0), 0.001, [[-4.0, -2.0]]) == (10_000, 0.001)
+    assert run_steps(simulation(100.0), 0.001, [[-4.0, -2.0]]) == (RUN_STEPS, 100.0 / RUN_STEPS)
+    assert run_steps(simulation(100.0), 0.001, [[-4e4, -400.0]]).startswith(
+        "its steps of 0.005 s are too long for the reference model's pole at 200 rad/s")
+
+
+def test_without_an_ideal_run_the_box_of_the_operating_point_and_the_initial_state_is_widened():
+    """No run (its reason kept in the source): the box of x0 = 0 and the initial state (1, -2, 0.5), widened by a
+    quarter of each state's range (x3: of its value where only one point moves it)."""
+    plant = paper(extra="simulation: {duration: 10, reference: {kind: step, value: 1.0}, "
+                        "initial_state: {x1: 1, x2: -2, x3: 0.5}}\n")
+    region = check_region(plant, None, run=lambda p, d: "no run here")
+    assert dict(region.box) == {"x1": (-0.25, 1.25), "x2": (-2.5, 0.5), "x3": (-0.125, 0.625)}
+    assert region.source == ("the box of the operating point and the initial state, widened by 25% of each "
+                             "state's range or value (no ideal run: no run here)")
+
+
+def test_a_box_that_overflows_is_the_operating_point_alone_without_a_warning():
+    """x0 and the initial state 1e308 apart: the widened box overflows; the region is the point x0 itself, and
+    numpy says nothing on stderr."""
+    plant = paper(extra="operating_point: {x1: 1.0e+308}\nsimulation: {duration: 10, reference: {kind: step, "
+                        "value: 1.0}, initial_state: {x1: -1.0e+308}}\n")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        region = check_region(plant, None, run=lambda p, d: "no run here")
+    assert dict(region.box) == {"x1": (1e308, 1e308), "x2": (0.0, 0.0), "x3": (0.0, 0.0)}
