@@ -429,3 +429,22 @@ def test_the_workers_end_when_the_sweep_is_killed(tmp_path):
                 os.kill(pid, signal.SIGKILL)
         if sweep.poll() is None:
             sweep.kill()
+
+
+# ---------------------------------------------------------------- long texts in errors
+
+@pytest.mark.parametrize("option, text", [
+    ("--param", "m=" + "1" * 100_000 + "x:2"),
+    ("--param", "m" * 100_000 + "=1:2"),
+    ("--scheduler", "tcp://" + "h" * 100_000),
+    ("--scheduler", "x" * 100_000 + "://h:1"),
+], ids=["long number", "long name", "long host", "long scheme"])
+def test_errors_cut_a_long_argument_short(spring_file, capsys, option, text):
+    """An error quoted the argument whole (100,000 characters on one line)."""
+    code = 2
+    try:
+        code = main(["sweep", str(spring_file), "--runs", "4", "--workers", "1", option, text])
+    except SystemExit as exit_:
+        code = exit_.code
+    message = capsys.readouterr().err.splitlines()[-1]                  # after argparse's usage lines, if any
+    assert code == 2 and len(message) < 400 and "… (100" in message

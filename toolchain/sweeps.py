@@ -49,7 +49,7 @@ import numpy as np
 
 from .dag import DOUBLE_MIN
 from .design import Design, json_number
-from .errors import PlantError
+from .errors import PlantError, quoted, shown
 from .fastloop import LANES, LoopProgram, compile_loop, fits, loop_program, run_loops, start_state
 from .mimo.simulation import input_limits_per_input, plottable, steady_inputs
 from .output import write_file
@@ -80,7 +80,7 @@ def parse_range(text: str) -> ParameterRange:
     """NAME=LOW:HIGH (of --param); ValueError with what is wrong."""
     match = RANGE.match(text)
     if not match:
-        raise ValueError(f"expected NAME=LOW:HIGH, got {text!r}")
+        raise ValueError(f"expected NAME=LOW:HIGH, got {quoted(text)}")
     name, low, high = match.group(1), *(_finite(part, text) for part in match.group(2, 3))
     return ParameterRange(name, low, high)
 
@@ -89,11 +89,11 @@ def _finite(part: str, text: str) -> float:
     try:
         value = float(part)
     except ValueError:
-        raise ValueError(f"{part.strip()!r} in {text!r} is not a number") from None
+        raise ValueError(f"{quoted(part.strip())} in {quoted(text)} is not a number") from None
     if not math.isfinite(value):
-        raise ValueError(f"{part.strip()!r} in {text!r} is not a finite number")
+        raise ValueError(f"{quoted(part.strip())} in {quoted(text)} is not a finite number")
     if underflows(part, value) or (value and abs(value) < DOUBLE_MIN):
-        raise ValueError(f"{part.strip()!r} in {text!r} is below the range of a double (about 2.2e-308)")
+        raise ValueError(f"{quoted(part.strip())} in {quoted(text)} is below the range of a double (about 2.2e-308)")
     return value
 
 
@@ -314,15 +314,16 @@ def sweep_job(plant: PlantSpec, design: Design, runs: int, ranges: Sequence[Para
     seen = set()
     for span in ranges:
         if span.name not in known:
-            raise PlantError(f"unknown parameter {span.name!r} (the simulated plant's parameters: "
+            raise PlantError(f"unknown parameter {quoted(span.name)} (the simulated plant's parameters: "
                              f"{', '.join(known) or 'none'})", plant.file, "--param")
         if span.name in seen:
-            raise PlantError(f"{span.name} is given twice", plant.file, "--param")
+            raise PlantError(f"{shown(span.name)} is given twice", plant.file, "--param")
         if not span.low < span.high:
             what = "an empty range" if span.low == span.high else "an inverted range"
-            raise PlantError(f"{span.name}={span.low!r}:{span.high!r} is {what}: give LOW < HIGH", plant.file, "--param")
+            raise PlantError(f"{shown(span.name)}={span.low!r}:{span.high!r} is {what}: give LOW < HIGH", plant.file,
+                             "--param")
         if not math.isfinite(span.high - span.low):
-            raise PlantError(f"{span.name}={span.low!r}:{span.high!r} is wider than the double range (HIGH - LOW "
+            raise PlantError(f"{shown(span.name)}={span.low!r}:{span.high!r} is wider than the double range (HIGH - LOW "
                              f"overflows): give a narrower range", plant.file, "--param")
         seen.add(span.name)
     samples = sample_count(plant, design.sample_time, max_steps)
@@ -484,10 +485,10 @@ def scheduler_address(text: str) -> str:
     if not separator:
         scheme, place = "tcp", text
     if scheme not in SCHEMES:
-        raise ValueError(f"{scheme!r} is not the scheme of a Dask scheduler's address: give tcp://HOST:PORT or "
-                         f"tls://HOST:PORT, got {text[:80]!r}")
+        raise ValueError(f"{quoted(scheme)} is not the scheme of a Dask scheduler's address: give tcp://HOST:PORT or "
+                         f"tls://HOST:PORT, got {quoted(text)}")
     if scheme == "inproc" and not place:
-        raise ValueError(f"expected inproc://ADDRESS (a cluster in this process), got {text[:80]!r}")
+        raise ValueError(f"expected inproc://ADDRESS (a cluster in this process), got {quoted(text)}")
     if scheme != "inproc":
         _host_port(place, text)
     return f"{scheme}://{place}"
@@ -501,7 +502,7 @@ def _host_port(place: str, text: str) -> tuple[str, int]:
     if not (colon and host and port.isascii() and port.isdigit() and len(port) <= 5 and 1 <= int(port) <= 65535) \
             or any(character.isspace() or character in "/[]@" for character in host):
         raise ValueError(f"expected tcp://HOST:PORT or tls://HOST:PORT (PORT from 1 to 65535; a scheduler's is "
-                         f"8786 unless it was started with another), got {text[:80]!r}")
+                         f"8786 unless it was started with another), got {quoted(text)}")
     return host, int(port)
 
 
@@ -516,7 +517,7 @@ def connect_scheduler(address: str, file: str = ""):
     from distributed.security import Security
 
     def refused(why: str) -> PlantError:
-        return PlantError(f"no Dask scheduler at {address[:80]}: {why}", file, "--scheduler")
+        return PlantError(f"no Dask scheduler at {shown(address)}: {why}", file, "--scheduler")
     try:
         address = scheduler_address(address)
     except ValueError as exc:
@@ -526,7 +527,7 @@ def connect_scheduler(address: str, file: str = ""):
         security = Security()
         arguments = security.get_connection_args("client")
     except (OSError, ValueError) as exc:          # a TLS file of the configuration that cannot be read
-        given = ", ".join(f"{key} {str(dask.config.get('distributed.comm.tls.' + key, None))[:80]!r}"
+        given = ", ".join(f"{key} {quoted(str(dask.config.get('distributed.comm.tls.' + key, None)))}"
                           for key in ("ca-file", "client.cert", "client.key"))
         raise PlantError(f"Dask's TLS settings (distributed.comm.tls: {given}) cannot be used: "
                          f"{getattr(exc, 'strerror', None) or exc}", file, "--scheduler") from None
