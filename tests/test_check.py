@@ -253,3 +253,15 @@ def test_a_mode_on_the_unit_circle_for_every_gain_gets_one_verdict_on_every_mach
     spectrum = loop_spectrum(loop, 0.05)
     assert abs(spectrum.moved_radius - 1) < 1e-10 and spectrum.verdict == "unstable"
     assert stable_ratio_intervals(unit) == ()
+
+
+def test_a_folder_below_a_file_is_missing_and_a_folder_in_place_of_a_file_is_a_missing_file(generation, tmp_path):
+    (tmp_path / "file").write_text("x\n")
+    below = tmp_path / "file" / "out"
+    assert not generation.check(below).exists
+    generation_folder = tmp_path / "out"
+    generation.write(generation_folder)
+    (generation_folder / "summary.json").unlink()
+    (generation_folder / "summary.json").mkdir()              # a folder where a file was written
+    check = generation.check(generation_folder)
+    assert check.missing == ("summary.json",) and not check.current

@@ -461,7 +461,11 @@ def _generate(args: argparse.Namespace) -> int:
         update = ["iol-gen", "generate", str(args.plant), "-o", str(args.output),
                   *(["--templates", str(args.templates)] if args.templates is not None else []),
                   *(["--force"] if args.force else [])]
-        return _report_checks([generation.check(args.output)], update, args.json)
+        try:
+            check = generation.check(args.output)
+        except OutputError as exc:
+            raise exc.located("", "--output") from None
+        return _report_checks([check], update, args.json)
     _check_outputs(args, [("--output", args.output)])
     plant, analysis = _load(args)
     _check_outputs(args, [("--output", args.output)], plant)

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping
 
+from .errors import OutputError
 from .figures import differences, settled
 from .output import MANIFEST, written_digests
 from .terminal import json_text
@@ -78,12 +79,19 @@ def settled_files(files: Mapping[str, str], folder: Path) -> dict[str, str]:
 
 
 def check_folder(files: Mapping[str, str], folder: str | Path) -> FolderCheck:
-    """Compare `folder` with what writing `files` into it would leave (see the module docstring)."""
+    """Compare `folder` with what writing `files` into it would leave (see the module docstring); an unreadable
+    folder or file is an OutputError naming it."""
     shown = str(folder).rstrip("/") or str(folder)
-    path = Path(folder)
+    try:
+        return _check_folder(files, Path(folder), shown)
+    except OSError as exc:
+        raise OutputError(f"cannot read it: {exc.strerror or exc}", exc.filename or shown) from None
+
+
+def _check_folder(files: Mapping[str, str], path: Path, shown: str) -> FolderCheck:
     try:
         info = os.stat(path)
-    except FileNotFoundError:
+    except (FileNotFoundError, NotADirectoryError):
         return FolderCheck(shown, exists=False, ours=False, missing=tuple(sorted(files)))
     if not stat.S_ISDIR(info.st_mode):
         return FolderCheck(shown, exists=True, ours=False)
@@ -134,12 +142,16 @@ def _read_bytes(path: Path) -> bytes | None:
         if not stat.S_ISREG(os.lstat(path).st_mode):
             return None
         return path.read_bytes()
-    except FileNotFoundError:
+    except (FileNotFoundError, NotADirectoryError):
         return None
 
 
 def _read_json(path: Path):
-    data = _read_bytes(path)
+    """The JSON document at `path`; None where there is none to read (write_folder then says why)."""
+    try:
+        data = _read_bytes(path)
+    except OSError:
+        return None
     if data is None:
         return None
     try:
