@@ -378,3 +378,14 @@ def test_a_box_that_overflows_is_the_operating_point_alone_without_a_warning():
         warnings.simplefilter("error")
         region = check_region(plant, None, run=lambda p, d: "no run here")
     assert dict(region.box) == {"x1": (1e308, 1e308), "x2": (0.0, 0.0), "x3": (0.0, 0.0)}
+
+
+@pytest.mark.parametrize("text", ["log(1 + 1e-20*x1)", "log(1 + 1e-20*x1) * (1 + x1 + x2)**64"])
+def test_what_only_60_digits_resolve_is_nonzero(text):
+    """Zero in double (1 + 1e-20 x1 rounds to 1), 1e-20 x1 in 60 digits: nonzero; the swollen form, which SymPy is
+    not asked about, would be called zero if the 60-digit evidence were dropped."""
+    x1, x2 = sp.symbols("x1 x2", real=True)
+    graph = Graph()
+    node = graph.from_sympy(sp.sympify(text, locals={"x1": x1, "x2": x2}))
+    samples = [{x1: a, x2: b} for a, b in ((0.3, 0.1), (0.7, -0.2), (-0.4, 0.5))]
+    assert identically_zero(graph, node, samples) == "nonzero"
