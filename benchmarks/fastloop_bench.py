@@ -18,10 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
-import toolchain.reference as reference
+import toolchain.plant_model as plant_model
 from toolchain import fastloop
 from toolchain.pipeline import design_for, load_and_analyze
-from toolchain.reference import law_initial_state, output_function, parameter_values
+from toolchain.plant_model import output_function, parameter_values
+from toolchain.reference import law_initial_state
 from toolchain.simulation import command, initial_state, simulate, steady_input
 
 from simulate_bench import best_of    # benchmarks/: the folder of this script
@@ -67,13 +68,13 @@ def convergence_rows(path: Path, substeps: tuple[int, ...]) -> list[str]:
     name = path.stem
     rows = [f"| {name} | RK4, {count} substeps | {np.max(np.abs(y('rk4', count) - finest)):.2g} |" for count in substeps]
     rows.append(f"| {name} | CVODES abstol 1e-12, reltol 1e-10 (simulate's) | {np.max(np.abs(y('cvodes') - finest)):.2g} |")
-    saved = dict(reference.CVODES_OPTIONS)
+    saved = dict(plant_model.CVODES_OPTIONS)
     try:
-        reference.CVODES_OPTIONS.update(TIGHT_CVODES)
+        plant_model.CVODES_OPTIONS.update(TIGHT_CVODES)
         tight = y("cvodes")
     finally:
-        reference.CVODES_OPTIONS.clear()
-        reference.CVODES_OPTIONS.update(saved)
+        plant_model.CVODES_OPTIONS.clear()
+        plant_model.CVODES_OPTIONS.update(saved)
     rows.append(f"| {name} | CVODES abstol 1e-14, reltol 1e-13 | {np.max(np.abs(tight - finest)):.2g} |")
     return rows
 

@@ -40,7 +40,7 @@ from toolchain.design import Design, DesignChecks, make_design, zoh_integrator_c
 from toolchain.loop import plant_linearization
 from toolchain.metrics import FINAL_WINDOW, RISE_BAND, SETTLING_BAND, StepMetrics, step_metrics
 from toolchain.pipeline import design_for, load_and_analyze
-from toolchain.reference import output_function, plant_function
+from toolchain.plant_model import output_function, plant_function
 from toolchain.simulation import SimulationResult, simulate
 from toolchain.spec import PlantSpec
 from toolchain.tuning import (B_HAT_DIGITS, MARGIN_GOAL, PidOptions, PidTuning, TunedDesign, TuneOptions, Tuning,

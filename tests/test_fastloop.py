@@ -16,7 +16,8 @@ from toolchain.analysis import analyze
 from toolchain.api import EXAMPLE_PLANT
 from toolchain.errors import CompilerError
 from toolchain.pipeline import design_for
-from toolchain.reference import law_initial_state, make_integrator, output_function, parameter_values
+from toolchain.plant_model import make_integrator, output_function, parameter_values
+from toolchain.reference import law_initial_state
 from toolchain.simulation import command, initial_state, simulate, steady_input
 from toolchain.spec import load_plant
 

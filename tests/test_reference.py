@@ -11,8 +11,8 @@ import sympy as sp
 from toolchain.design import Design
 from toolchain.errors import PlantError
 from toolchain.expr import FUNCTIONS, parse_expression
-from toolchain.reference import (law_state_layout, make_integrator, output_function, plant_function,
-                                 reference_law, reference_model_response, sympy_to_casadi)
+from toolchain.plant_model import make_integrator, output_function, plant_function, sympy_to_casadi
+from toolchain.reference import law_state_layout, reference_law, reference_model_response
 from toolchain.spec import load_plant, parse_plant
 from conftest import paper_design
 

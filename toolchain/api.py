@@ -45,7 +45,7 @@ from .mimo.simulation import MimoSimulationResult, mimo_result_json
 from .mimo.verification import MimoVerification
 from .pipeline import Generation, design_for
 from .pipeline import generate as _generate
-from .reference import parameter_values
+from .plant_model import parameter_values
 from .simulation import CONTROLLERS, MAX_STEPS, SimulationResult, result_json, sample_count
 from .simulation import simulate as _simulate
 from .spec import PlantSpec, design_block, simulation_block, with_blocks

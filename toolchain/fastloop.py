@@ -53,8 +53,8 @@ import numpy as np
 
 from .design import Design
 from .errors import CompilerError, OutputError
-from .reference import (discretize_zoh, end_stops, law_initial_state, law_state_layout, output_function,
-                        parameter_values, plant_function, reference_law, reference_model_matrices, rk4_step)
+from .plant_model import discretize_zoh, end_stops, output_function, parameter_values, plant_function, rk4_step
+from .reference import law_initial_state, law_state_layout, reference_law, reference_model_matrices
 from .spec import PlantSpec
 
 LANES = 8                                # runs side by side in the C (a multiple of every vector width)

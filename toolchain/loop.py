@@ -13,7 +13,7 @@ import casadi as ca
 import numpy as np
 
 from .design import Design, PlantLinearization, PlantPoint, SampledPlant
-from .reference import discretize_zoh, make_integrator, output_function, plant_function
+from .plant_model import discretize_zoh, make_integrator, output_function, plant_function
 from .spec import PlantSpec
 
 EQUILIBRIUM_TOLERANCE = 1e-9      # relative residual of f + g u (and of h - y_ref) at an equilibrium

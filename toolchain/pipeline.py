@@ -19,7 +19,7 @@ from .mimo.analysis import MimoAnalysis
 from .mimo.design import MimoDesign, MimoDesignChecks, make_mimo_design, mimo_checks_json
 from .mimo.simulation import steady_inputs
 from .output import write_folder
-from .reference import output_function
+from .plant_model import output_function
 from .render import render
 from .simulation import steady_input
 from .spec import PlantSpec, load_plant

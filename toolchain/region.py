@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Callable, Mapping, Sequence
 import numpy as np
 
 from .errors import PlantError
+from .plant_model import output_function, plant_function
 from .spec import PlantSpec
 
 if TYPE_CHECKING:
@@ -177,8 +178,7 @@ def ideal_run(plant: PlantSpec, design: Design) -> np.ndarray | str:
 
 def _run(plant: PlantSpec, design: Design) -> np.ndarray | str:
     import casadi as ca
-    from .reference import output_function, plant_function     # they import design.py, which imports this module
-    from .simulation import command, initial_state
+    from .simulation import command, initial_state               # it imports design.py, which imports this module
 
     simulation = plant.simulation
     steps = run_steps(simulation, design.sample_time, [design.reference_coefficients])

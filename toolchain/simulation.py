@@ -30,8 +30,8 @@ from .design import Design, json_number
 from .fastloop import fits, simulate_run
 from .loop import equilibrium_input
 from .output import write_file
-from .reference import (law_initial_state, law_state_layout, make_integrator, output_function, plant_function,
-                        reference_law, reference_model_response)
+from .plant_model import make_integrator, output_function, plant_function
+from .reference import law_initial_state, law_state_layout, reference_law, reference_model_response
 from .spec import PidSpec, PlantSpec, SimulationSpec
 
 DIVERGENCE_FACTOR = 1e6

@@ -53,7 +53,7 @@ from .errors import PlantError, quoted, shown
 from .fastloop import LANES, LoopProgram, compile_loop, fits, loop_program, run_loops, start_state
 from .mimo.simulation import input_limits_per_input, plottable, steady_inputs
 from .output import write_file
-from .reference import output_function, parameter_values
+from .plant_model import output_function, parameter_values
 from .simulation import (DIVERGENCE_FACTOR, MAX_STEPS, at_limit, command, initial_state, input_limits,
                          measurement_noise, sample_count, settle_tolerance, steady_input, tail_swing)
 from .spec import PlantSpec, channel_simulation, underflows

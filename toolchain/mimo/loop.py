@@ -14,7 +14,7 @@ import numpy as np
 from ..design import PlantLinearization, PlantPoint, SampledPlant
 from ..errors import PlantError
 from ..loop import EQUILIBRIUM_TOLERANCE, newton_root, same_point
-from ..reference import discretize_zoh, output_function, plant_function
+from ..plant_model import discretize_zoh, output_function, plant_function
 from ..region import RUN_NODES, rk4_function, run_steps
 from ..simulation import command, initial_state
 from ..spec import PlantSpec, channel_simulation

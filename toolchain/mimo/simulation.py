@@ -26,7 +26,8 @@ import numpy as np
 from ..design import json_number
 from ..fastloop import fits
 from ..output import write_file
-from ..reference import output_function, plant_function, reference_model_response
+from ..plant_model import output_function, plant_function
+from ..reference import reference_model_response
 from ..simulation import (CONTROLLERS, DIVERGENCE_FACTOR, MAX_STEPS, FilteredDerivatives, _clip, _Controller, _Pid,
                         _quantizer, _sampler, at_limit, closed_loop_run, command, initial_state, measurement_noise,
                         sample_count, settle_tolerance, tail_swing, write_columns)
