@@ -20,10 +20,11 @@ import numpy as np
 
 import toolchain.plant_model as plant_model
 from toolchain import fastloop
+from toolchain.commands import command, initial_state
 from toolchain.pipeline import design_for, load_and_analyze
 from toolchain.plant_model import output_function, parameter_values
 from toolchain.reference import law_initial_state
-from toolchain.simulation import command, initial_state, simulate, steady_input
+from toolchain.simulation import simulate, steady_input
 
 from simulate_bench import best_of    # benchmarks/: the folder of this script
 

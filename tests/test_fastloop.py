@@ -14,11 +14,12 @@ import toolchain
 from toolchain import fastloop
 from toolchain.analysis import analyze
 from toolchain.api import EXAMPLE_PLANT
+from toolchain.commands import command, initial_state
 from toolchain.errors import CompilerError
 from toolchain.pipeline import design_for
 from toolchain.plant_model import make_integrator, output_function, parameter_values
 from toolchain.reference import law_initial_state
-from toolchain.simulation import command, initial_state, simulate, steady_input
+from toolchain.simulation import simulate, steady_input
 from toolchain.spec import load_plant
 
 import toolchain.simulation as simulate_module

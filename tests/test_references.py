@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from toolchain.cli import main
+from toolchain.commands import command, command_range
 from toolchain.errors import PlantError
-from toolchain.simulation import command, command_range, simulate
+from toolchain.simulation import simulate
 from toolchain.spec import load_plant, parse_plant, simulation_block, with_blocks
 from conftest import MINIMAL, ROOT, paper_design
 

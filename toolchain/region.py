@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING, Callable, Mapping, Sequence
 
 import numpy as np
 
+from .commands import command, initial_state
 from .errors import PlantError
 from .plant_model import output_function, plant_function
 from .spec import PlantSpec
@@ -178,7 +179,6 @@ def ideal_run(plant: PlantSpec, design: Design) -> np.ndarray | str:
 
 def _run(plant: PlantSpec, design: Design) -> np.ndarray | str:
     import casadi as ca
-    from .simulation import command, initial_state               # it imports design.py, which imports this module
 
     simulation = plant.simulation
     steps = run_steps(simulation, design.sample_time, [design.reference_coefficients])

@@ -26,6 +26,7 @@ from typing import Callable, Mapping, Sequence
 import casadi as ca
 import numpy as np
 
+from .commands import command, command_range, initial_state
 from .design import Design, json_number
 from .fastloop import fits, simulate_run
 from .loop import equilibrium_input
@@ -38,7 +39,6 @@ DIVERGENCE_FACTOR = 1e6
 SETTLE_WINDOW = 0.1        # settled: y - y_m over the last tenth of the run ...
 SETTLE_SWING = 0.01        # ... swings (max - min) by at most 1 % of the command's range
 AT_LIMIT = 1e-6            # u within this share of max(high - low, |limit|) of a limit is at it
-TIME_SLACK = 1e-9          # of a sample: a command time that close to t_k counts as reached at t_k
 MAX_STEPS = 1_000_000      # integration steps of one run: samples x substeps (rk4), samples (cvodes)
 CONTROLLERS = ("tdo", "numdiff", "pid")
 CONTRACT_KEYS = ("controller", "diverged", "tracking_rms", "tracking_max", "final_output",
@@ -257,12 +257,6 @@ def measurement_noise(kind: str, amplitude: float, seed: int, samples: int) -> n
     return rng.normal(0.0, amplitude, samples)
 
 
-def initial_state(plant: PlantSpec) -> np.ndarray:
-    """simulation.initial_state over the operating point."""
-    given = plant.simulation.initial_state if plant.simulation else {}
-    return np.array([given.get(s.name, plant.operating_point[s]) for s in plant.states], dtype=float)
-
-
 def steady_input(plant: PlantSpec, x: np.ndarray) -> float | None:
     """The u with f(x) + g(x) u = 0 on the design model (loop.equilibrium_input); None where no constant
     input holds x at rest."""
@@ -271,40 +265,6 @@ def steady_input(plant: PlantSpec, x: np.ndarray) -> float | None:
     f, g = (np.array(m, dtype=float).ravel()
             for m in ca.Function("affine", [xs], [ca.substitute(xdot, us, 0), ca.jacobian(xdot, us)])(x))
     return equilibrium_input(f, g)
-
-
-def command(simulation: SimulationSpec, sample_time: float, samples: int, y0: float) -> np.ndarray:
-    """r_k at t_k = k Ts for simulation.reference, starting from the initial output y0:
-    step: y0 before `time`, `value` from then on; ramp: y0 + slope t; sine: y0 + A sin(2 pi f t);
-    square: y0 + A over the first half of each period, y0 - A over the second; samples: the value of
-    the CSV's last row with t_i <= t_k (zero-order hold; the last value after the last row)."""
-    t = np.arange(samples) * sample_time
-    reached = t + TIME_SLACK * sample_time
-    kind, amplitude = simulation.reference_kind, simulation.reference_amplitude
-    if kind == "step":
-        return np.where(reached >= simulation.reference_time, simulation.reference_value, y0)
-    if kind == "ramp":
-        return y0 + simulation.reference_slope * t
-    if kind == "sine":
-        return y0 + amplitude * np.sin(2.0 * np.pi * simulation.reference_frequency * t)
-    if kind == "square":
-        first_half = np.mod(reached, simulation.reference_period) < simulation.reference_period / 2.0
-        return y0 + np.where(first_half, amplitude, -amplitude)
-    times, values = (np.array(column) for column in zip(*simulation.reference_samples))
-    return values[np.searchsorted(times, reached, side="right") - 1]
-
-
-def command_range(simulation: SimulationSpec, y0: float) -> float:
-    """How far the command moves: |value - y0| (step), |slope| duration (ramp), 2 |A| (sine, square),
-    max - min of the CSV's values (samples)."""
-    kind = simulation.reference_kind
-    if kind == "step":
-        return abs(simulation.reference_value - y0)
-    if kind == "ramp":
-        return abs(simulation.reference_slope) * simulation.duration
-    if kind in ("sine", "square"):
-        return 2.0 * abs(simulation.reference_amplitude)
-    return float(np.ptp([r for _, r in simulation.reference_samples]))
 
 
 def settle_tolerance(simulation: SimulationSpec, y0: float) -> float:

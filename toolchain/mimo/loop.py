@@ -11,12 +11,12 @@ from typing import TYPE_CHECKING
 import casadi as ca
 import numpy as np
 
+from ..commands import command, initial_state
 from ..design import PlantLinearization, PlantPoint, SampledPlant
 from ..errors import PlantError
 from ..loop import EQUILIBRIUM_TOLERANCE, newton_root, same_point
 from ..plant_model import discretize_zoh, output_function, plant_function
 from ..region import RUN_NODES, rk4_function, run_steps
-from ..simulation import command, initial_state
 from ..spec import PlantSpec, channel_simulation
 
 if TYPE_CHECKING:

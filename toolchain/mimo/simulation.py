@@ -23,14 +23,15 @@ from typing import Callable, Mapping, Sequence
 import casadi as ca
 import numpy as np
 
+from ..commands import command, initial_state
 from ..design import json_number
 from ..fastloop import fits
 from ..output import write_file
 from ..plant_model import output_function, plant_function
 from ..reference import reference_model_response
 from ..simulation import (CONTROLLERS, DIVERGENCE_FACTOR, MAX_STEPS, FilteredDerivatives, _clip, _Controller, _Pid,
-                        _quantizer, _sampler, at_limit, closed_loop_run, command, initial_state, measurement_noise,
-                        sample_count, settle_tolerance, tail_swing, write_columns)
+                          _quantizer, _sampler, at_limit, closed_loop_run, measurement_noise, sample_count,
+                          settle_tolerance, tail_swing, write_columns)
 from ..spec import PlantSpec, channel_simulation
 from .design import MimoDesign
 from .loop import equilibrium_inputs
