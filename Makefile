@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench generate verify paper firmware fuzz clean report mutate
+.PHONY: demo test bench generate verify paper firmware fuzz clean report mutate snapshots
 
 # plants with a design block get checked-in generated code, except those generate refuses by design
 # (unicycle: its decoupling matrix is singular; tests/test_generated.py checks the refusal)
@@ -43,6 +43,11 @@ generate: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/pytest -q
+
+# tests/snapshots/: every plant's analyze, simulate, verify and report output, rewritten from the current code
+# (tests/test_snapshots.py compares them; review git diff tests/snapshots before committing them)
+snapshots: $(STAMP)
+	$(BIN)/python -m tests.test_snapshots
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/run.py
