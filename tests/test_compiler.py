@@ -17,8 +17,8 @@ from toolchain.errors import CompilerError
 
 from conftest import ROOT
 
-import toolchain.verification as verify_stage
-check_compiler, c_compiler = verify_stage.check_compiler, verify_stage.c_compiler
+import toolchain.compiler as compiler_stage
+check_compiler, c_compiler = compiler_stage.check_compiler, compiler_stage.c_compiler
 
 GCC = shutil.which("gcc")
 GXX = shutil.which("g++")
@@ -34,7 +34,7 @@ exec g++ "$@"
 @pytest.fixture(autouse=True)
 def at_the_root(monkeypatch):
     monkeypatch.chdir(ROOT)
-    monkeypatch.setattr(verify_stage, "_working_compilers", set())     # every test probes afresh
+    monkeypatch.setattr(compiler_stage, "_working_compilers", set())     # every test probes afresh
 
 
 def probe(compiler: list[str], tmp_path: Path) -> CompilerError | None:
@@ -103,7 +103,7 @@ def test_a_compiler_that_compiles_c_as_cplusplus_is_refused_clearly(tmp_path):
 def test_the_probe_runs_once_per_compiler_and_filesystem(tmp_path, monkeypatch):
     runs = []
     real_run = subprocess.run
-    monkeypatch.setattr(verify_stage.subprocess, "run", lambda *a, **k: runs.append(a[0]) or real_run(*a, **k))
+    monkeypatch.setattr(compiler_stage.subprocess, "run", lambda *a, **k: runs.append(a[0]) or real_run(*a, **k))
     check_compiler([GCC], tmp_path / "one")
     check_compiler([GCC], tmp_path / "two")               # the same filesystem
     assert len(runs) == 1

@@ -16,9 +16,10 @@ from toolchain.analysis import analyze
 from toolchain.cli import main
 from toolchain.mimo.simulation import simulate_mimo
 from toolchain.mimo.verification import mimo_float_tolerance, mimo_law_linearization, verify_mimo
+from toolchain.reference import law_linearization
 from toolchain.simulation import CONTRACT_KEYS, simulate
 from toolchain.spec import load_plant
-from toolchain.verification import DOUBLE_RELATIVE_TOLERANCE, float_tolerance, law_linearization, verify
+from toolchain.verification import DOUBLE_RELATIVE_TOLERANCE, float_tolerance, verify
 
 GCC = shutil.which("gcc") or shutil.which("cc")
 needs_gcc = pytest.mark.skipif(GCC is None, reason="no C compiler")

@@ -18,12 +18,12 @@ from toolchain.errors import PlantError
 from toolchain.loop import loop_linearization, steady_state
 from toolchain.metrics import measured_growth, rise_time
 from toolchain.pipeline import design_for, load_and_analyze
-from toolchain.reference import law_initial_state, law_state_layout, reference_law
+from toolchain.reference import law_initial_state, law_linearization, law_state_layout, reference_law
 from toolchain.spec import parse_plant
 from toolchain.simulation import simulate
 from toolchain.verification import (DOUBLE_RELATIVE_TOLERANCE, FLOAT_NOISE_REFUSED, FLOAT_NOISE_WARNING,
-                                    compile_controller, float_tolerance, law_linearization, load_python_controller,
-                                    noise_gains, run_controller, verify, write_fresh)
+                                    compile_controller, float_tolerance, load_python_controller, noise_gains,
+                                    run_controller, verify, write_fresh)
 
 from conftest import PLANTS, ROOT
 

@@ -51,6 +51,7 @@ from typing import Callable, Sequence
 import casadi as ca
 import numpy as np
 
+from .compiler import COMPILER_SECONDS, check_compiler, compiler_words
 from .design import Design
 from .errors import CompilerError, OutputError
 from .plant_model import discretize_zoh, end_stops, output_function, parameter_values, plant_function, rk4_step
@@ -581,9 +582,8 @@ class CompiledLoop:
 
 def compile_loop(program: LoopProgram, compiler: str | Sequence[str] | None = None) -> CompiledLoop:
     """The loop compiled (or found in the cache) and loaded; once per content and process.
-    CompilerError when the C compiler cannot build even the probe of toolchain.verification, or
+    CompilerError when the C compiler cannot build even the probe of toolchain.compiler, or
     builds no loop that loads; OutputError when the library can be kept in no folder."""
-    from .verification import compiler_words      # local: verification imports simulation, which imports this module
     words = compiler_words(compiler)
     failure = ""
     with _loading:
@@ -805,7 +805,6 @@ def _ours(info: os.stat_result) -> bool:
 def _build(program: LoopProgram, compiler: list[str], command: tuple[str, ...]) -> bytes:
     """The library's bytes, compiled in a temporary folder after the compiler's probe; _BuildFailed with
     the compiler's first lines where it fails."""
-    from .verification import COMPILER_SECONDS, check_compiler     # local: as compile_loop's
     with tempfile.TemporaryDirectory(prefix="iol-gen-loop-") as scratch:
         check_compiler(compiler, Path(scratch) / "probe")
         source, library = Path(scratch) / "loop.c", Path(scratch) / "loop.so"

@@ -14,6 +14,7 @@ import numpy as np
 
 from .design import Design, PlantLinearization, PlantPoint, SampledPlant
 from .plant_model import discretize_zoh, make_integrator, output_function, plant_function
+from .reference import law_linearization
 from .spec import PlantSpec
 
 EQUILIBRIUM_TOLERANCE = 1e-9      # relative residual of f + g u (and of h - y_ref) at an equilibrium
@@ -146,7 +147,6 @@ def same_point(point: PlantPoint, x: np.ndarray, u: float | np.ndarray) -> bool:
 def loop_linearization(plant: PlantSpec, design: Design, x: np.ndarray, u: float) -> np.ndarray:
     """Transition matrix of the sampled closed loop (simulated plant over one sample, ZOH, and the
     reference law), linearized at the steady state (x, u); state [plant x, law state]."""
-    from .verification import law_linearization        # here: verify imports the pipeline, which imports this module
     simulation = plant.simulation
     plant_step = make_integrator(plant, design.sample_time, simulation.integrator, simulation.substeps,
                                  simulated=True)

@@ -5,6 +5,7 @@ Python can be checked against it sample by sample (the plant it is run on: toolc
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import casadi as ca
@@ -108,6 +109,23 @@ def law_initial_state(design: Design, y0: float, u0: float) -> np.ndarray:
     state[layout.u_history] = u0
     state[layout.last_input] = u0
     return state
+
+
+def law_linearization(design: Design) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(A, B, C, D) of the reference law without input limits: s+ = A s + B [y, r], u = C s + D [y, r]."""
+    return law_jacobians(reference_law(dataclasses.replace(design, input_limits=None)), law_state_layout(design).size,
+                         1)
+
+
+def law_jacobians(law: ca.Function, size: int, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(A, B, C, D) of a law (state[size], y[m], r[m]) -> (u, next_state), linear once its limits are left out:
+    s+ = A s + B [y, r], u = C s + D [y, r] (one input: toolchain.reference; MIMO: toolchain.mimo.reference)."""
+    state, inputs = ca.SX.sym("state", size), ca.SX.sym("inputs", 2 * m)
+    u, next_state = law(state, inputs[:m], inputs[m:])
+    jacobians = ca.Function("jacobians", [state, inputs],
+                            [ca.jacobian(next_state, state), ca.jacobian(next_state, inputs),
+                             ca.jacobian(u, state), ca.jacobian(u, inputs)])
+    return tuple(np.array(v, dtype=float) for v in jacobians(np.zeros(size), np.zeros(2 * m)))
 
 
 # ---------------------------------------------------------------- the reference model

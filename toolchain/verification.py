@@ -15,27 +15,22 @@ Tolerances (max over the run of |u - u_ref|):
 from __future__ import annotations
 
 import ctypes
-import dataclasses
 import importlib.util
-import itertools
 import math
-import os
 import shlex
-import shutil
-import subprocess
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
-import casadi as ca
 import numpy as np
 
 from .analysis import Analysis
+from .compiler import C_FLAGS, check_compiler, compile_library, compiler_words, numbered
 from .design import Design, json_number
 from .errors import CompilerError, PlantError
 from .pipeline import design_for, generate
-from .reference import law_state_layout, reference_law
+from .reference import law_linearization, law_state_layout
 from .simulation import MAX_STEPS, SimulationResult, sample_count, simulate
 from .spec import PlantSpec
 
@@ -44,118 +39,11 @@ FLOAT_NOISE_WARNING = 0.10              # float rounding noise at u (the toleran
 FLOAT_NOISE_REFUSED = 0.50              # input range: a warning; over this, float is refused
 FLOAT_UNIT_ROUNDOFF = 2.0 ** -24        # IEEE single, round to nearest
 CONFIDENCE = 6.0                        # standard deviations of the rounding-noise model
-C_FLAGS = ("-std=c99", "-O2", "-ffp-contract=off", "-fPIC", "-shared")
 REAL_BYTES = {"double": 8, "float": 4}
-_loaded = itertools.count()             # distinct names for every library and module loaded
 
 
 class GeneratedCodeError(Exception):
     """The generated code could not be compiled, loaded or run (a failed verification, exit 1)."""
-
-
-# ---------------------------------------------------------------- the C compiler
-
-C_LANGUAGE = ("-x", "c")                # before each source: C, also for a C++ driver (g++, clang++)
-PROBE_SOURCES = {                       # two files, as the real build has
-    "iolgen_probe.c": "int iolgen_probe_twice(int x);\nint iolgen_probe(int x);\n"
-                      "int iolgen_probe(int x) { return iolgen_probe_twice(x) + 1; }\n",
-    "iolgen_probe_twice.c": "int iolgen_probe_twice(int x);\nint iolgen_probe_twice(int x) { return 2 * x; }\n",
-}
-NOT_CPLUSPLUS = '#ifdef __cplusplus\n#error "the compiler compiles C as C++"\n#endif\n'
-COMPILER_SECONDS = 120                  # one compilation; beyond, the compiler is taken to hang
-_working_compilers: set[tuple] = set()  # (compiler words, filesystem and noexec of the build folder) that passed
-
-
-def c_compiler() -> list[str]:
-    """$CC split as a shell splits it ("ccache gcc", "gcc -m64"), else gcc, else cc; a CompilerError
-    (key CC) when there is none."""
-    words = _split(os.environ.get("CC", ""))
-    if words:
-        return words
-    found = shutil.which("gcc") or shutil.which("cc")
-    if not found:
-        raise CompilerError("no C compiler found: install gcc or set CC", key="CC")
-    return [found]
-
-
-def compiler_words(compiler: str | Sequence[str] | None) -> list[str]:
-    """The compiler command as words: None is $CC (c_compiler), a string is split as CC is."""
-    if compiler is None:
-        return c_compiler()
-    return _split(compiler) if isinstance(compiler, str) else list(compiler)
-
-
-def _split(text: str) -> list[str]:
-    try:
-        return shlex.split(text)
-    except ValueError as exc:
-        raise CompilerError(f"CC={text!r} cannot be split into words as a shell would: {exc}", key="CC") from None
-
-
-def _compile(compiler: Sequence[str], sources: Sequence[Path], library: Path,
-             include: Path | None = None) -> subprocess.CompletedProcess:
-    """`compiler C_FLAGS [-I include] -o library -x c source ...`, run; CompilerError when the compiler
-    cannot be run at all. (The g++ driver applies -x c to the next file only: one before each.)"""
-    command = [*compiler, *C_FLAGS, *(["-I", str(include)] if include else []), "-o", str(library),
-               *(word for source in sources for word in (*C_LANGUAGE, str(source)))]
-    try:
-        return subprocess.run(command, capture_output=True, encoding="utf-8", errors="replace",
-                              timeout=COMPILER_SECONDS)
-    except OSError as exc:
-        raise CompilerError(f"cannot run the C compiler {shlex.join(compiler)}: {exc.strerror or exc} "
-                            "(set CC to a working C compiler)", key="CC") from None
-    except subprocess.TimeoutExpired:
-        raise CompilerError(f"the C compiler {shlex.join(compiler)} did not finish within {COMPILER_SECONDS} s",
-                            key="CC") from None
-
-
-def _first_lines(text: str, count: int = 6) -> str:
-    lines = text.strip().splitlines()
-    return "\n    ".join(lines[:count] + (["..."] if len(lines) > count else []))
-
-
-def check_compiler(compiler: Sequence[str], build_dir: Path) -> None:
-    """Compile, load and call two one-line C functions with the flags of the real build, in `build_dir`.
-
-    When that fails the toolchain is broken, not the generated code: CompilerError (exit 2) with the
-    compiler's own message. A compiler that passed once on a filesystem (and mount) is not probed there again."""
-    build_dir = Path(build_dir)
-    build_dir.mkdir(parents=True, exist_ok=True)
-    noexec = os.statvfs(build_dir).f_flag & getattr(os, "ST_NOEXEC", 0)      # a noexec bind mount shares st_dev
-    key = (tuple(compiler), os.stat(build_dir).st_dev, noexec)
-    if key in _working_compilers:
-        return
-    shown = shlex.join(compiler)
-    sources = [build_dir / name for name in PROBE_SOURCES]
-    for source in sources:
-        source.write_text(NOT_CPLUSPLUS + PROBE_SOURCES[source.name], encoding="utf-8")
-    library = build_dir / f"libiolgen_probe_{next(_loaded)}.so"
-    built = _compile(compiler, sources, library)
-    if built.returncode != 0:
-        if "compiles C as C++" in built.stderr:
-            raise CompilerError(f"{shown} compiles C as C++ even with -x c: set CC to a C compiler (gcc, clang)",
-                                key="CC")
-        raise CompilerError(f"{shown} cannot build a C library of two lines ({' '.join([shown, *C_FLAGS])}):\n    "
-                            + _first_lines(built.stderr + built.stdout), key="CC")
-    if not library.is_file():
-        raise CompilerError(f"{shown} exited 0 but wrote no library: is CC a C compiler?", key="CC")
-    try:
-        probe = ctypes.CDLL(str(library))
-    except OSError as exc:
-        hint = ""
-        if "map segment" in str(exc) or "ermission" in str(exc):
-            hint = (f" (the temporary folder {build_dir.parent} is on a filesystem mounted noexec, probably: "
-                    "set TMPDIR to a folder where programs may run)")
-        raise CompilerError(f"the library {shown} built cannot be loaded: {exc}{hint}", key="CC") from None
-    try:
-        function = probe.iolgen_probe
-    except AttributeError:
-        raise CompilerError(f"the library {shown} built lacks the C function it was given: is CC a C compiler?",
-                            key="CC") from None
-    function.argtypes, function.restype = [ctypes.c_int], ctypes.c_int
-    if function(4) != 9:
-        raise CompilerError(f"the library {shown} built computes 2*4+1 as {function(4)}", key="CC")
-    _working_compilers.add(key)
 
 
 # ---------------------------------------------------------------- loading the generated code
@@ -212,8 +100,8 @@ def compile_controller(source_dir: Path, name: str, precision: str, build_dir: P
                      "size_t iolgen_verify_real_size(void);\n"
                      f"size_t iolgen_verify_state_size(void) {{ return sizeof({name}_state_t); }}\n"
                      f"size_t iolgen_verify_real_size(void) {{ return sizeof({name}_real_t); }}\n", encoding="utf-8")
-    library = build_dir / f"lib{name}_{next(_loaded)}.so"
-    built = _compile(words, [Path(source_dir) / f"{name}.c", sizes], library, include=Path(source_dir))
+    library = build_dir / f"lib{numbered(name)}.so"
+    built = compile_library(words, [Path(source_dir) / f"{name}.c", sizes], library, include=Path(source_dir))
     if built.returncode != 0:
         raise GeneratedCodeError(f"the C does not compile ({' '.join([shlex.join(words), *C_FLAGS])}):\n"
                                  + "\n".join(built.stderr.strip().splitlines()[:10]))
@@ -226,7 +114,7 @@ def compile_controller(source_dir: Path, name: str, precision: str, build_dir: P
 def load_python_controller(path: Path):
     """A `Controller()` of the generated Python module at `path`."""
     try:
-        spec = importlib.util.spec_from_file_location(f"iolgen_verify_{Path(path).stem}_{next(_loaded)}", path)
+        spec = importlib.util.spec_from_file_location(numbered(f"iolgen_verify_{Path(path).stem}"), path)
         module = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(module)
         return module.Controller()
@@ -280,23 +168,6 @@ class FloatBound:
     roundings: int               # n: roundings counted per computed value
     magnitudes: dict[str, float] # M of each computed value, and of y and r
     noise_gains: dict[str, float]   # sqrt(sum_m g_m^2) from each source to u
-
-
-def law_linearization(design: Design) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(A, B, C, D) of the reference law without input limits: s+ = A s + B [y, r], u = C s + D [y, r]."""
-    return law_jacobians(reference_law(dataclasses.replace(design, input_limits=None)), law_state_layout(design).size,
-                         1)
-
-
-def law_jacobians(law: ca.Function, size: int, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(A, B, C, D) of a law (state[size], y[m], r[m]) -> (u, next_state), linear once its limits are left out:
-    s+ = A s + B [y, r], u = C s + D [y, r] (one input: toolchain.reference; MIMO: toolchain.mimo.reference)."""
-    state, inputs = ca.SX.sym("state", size), ca.SX.sym("inputs", 2 * m)
-    u, next_state = law(state, inputs[:m], inputs[m:])
-    jacobians = ca.Function("jacobians", [state, inputs],
-                            [ca.jacobian(next_state, state), ca.jacobian(next_state, inputs),
-                             ca.jacobian(u, state), ca.jacobian(u, inputs)])
-    return tuple(np.array(v, dtype=float) for v in jacobians(np.zeros(size), np.zeros(2 * m)))
 
 
 def noise_gains(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray, samples: int) -> np.ndarray:

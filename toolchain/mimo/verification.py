@@ -24,12 +24,13 @@ from typing import Sequence
 import numpy as np
 
 from ..design import json_number
+from ..reference import law_jacobians
 from ..simulation import MAX_STEPS
 from ..spec import PlantSpec
 from ..verification import (CONFIDENCE, DOUBLE_RELATIVE_TOLERANCE, FLOAT_NOISE_REFUSED, FLOAT_NOISE_WARNING,
-                      FLOAT_UNIT_ROUNDOFF, CompiledController, FloatBound, GeneratedCodeError, check_verifiable,
-                      closing_lines, comparison_line, compile_controller, delayed, float_model_json, head_json,
-                      law_jacobians, load_python_controller, noise_gains, probed_compiler, write_fresh)
+                            FLOAT_UNIT_ROUNDOFF, CompiledController, FloatBound, GeneratedCodeError, check_verifiable,
+                            closing_lines, comparison_line, compile_controller, delayed, float_model_json, head_json,
+                            load_python_controller, noise_gains, probed_compiler, write_fresh)
 from .design import MimoDesign, make_mimo_design
 from .reference import mimo_law_layout, mimo_reference_law
 from .simulation import MimoSimulationResult, simulate_mimo
