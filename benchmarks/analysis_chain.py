@@ -9,8 +9,7 @@ import time
 
 import sympy as sp
 
-from toolchain.analysis import analyze
-from toolchain.analysis_report import analysis_json
+from toolchain.analysis import analysis_json, analyze
 from toolchain.spec import parse_plant
 
 

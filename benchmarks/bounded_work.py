@@ -10,10 +10,9 @@ from pathlib import Path
 
 import yaml
 
-from toolchain.analysis import AnalysisLimits, analyze
+from toolchain.analysis import AnalysisLimits, analysis_json, analyze
 from toolchain.errors import PlantError
 from toolchain.pipeline import generate
-from toolchain.analysis_report import analysis_json
 from toolchain.spec import parse_plant
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -13,8 +13,7 @@ import time
 
 import sympy as sp
 
-from toolchain.analysis import AnalysisLimits, analyze
-from toolchain.analysis_report import analysis_json
+from toolchain.analysis import AnalysisLimits, analysis_json, analyze
 from toolchain.spec import parse_plant
 
 SIZES = (6, 7, 8, 9, 10, 12, 14, 16, 18, 20)

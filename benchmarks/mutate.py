@@ -31,6 +31,7 @@ BIN = Path(sys.executable).parent
 MODULES = {                  # in the order run
     "design": ("toolchain/design.py", ["tests/test_design.py", "tests/test_loop.py", "tests/test_blind_spots.py"]),
     "analysis": ("toolchain/analysis.py", ["tests/test_analysis.py", "tests/test_blind_spots.py"]),
+    "normal_form": ("toolchain/normal_form.py", ["tests/test_analysis.py", "tests/test_blind_spots.py"]),
     "region": ("toolchain/region.py", ["tests/test_design.py", "tests/test_blind_spots.py"]),
     "lower": ("toolchain/lower.py", ["tests/test_codegen.py"]),
     "render": ("toolchain/render.py", ["tests/test_codegen.py", "tests/test_layout.py"]),

@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 import sympy as sp
 
-from toolchain.analysis import AnalysisLimits, analyze, identically_zero
+from toolchain.analysis import analysis_json, analyze
+from toolchain.analysis_report import analysis_text
 from toolchain.dag import Graph
 from toolchain.errors import PlantError
-from toolchain.analysis_report import analysis_json, analysis_text
+from toolchain.normal_form import AnalysisLimits, identically_zero
 from toolchain.spec import load_plant, parse_plant
 
 from conftest import MINIMAL, PLANTS, ROOT
@@ -417,7 +418,7 @@ def test_time_limit_is_checked_at_the_loop_points(monkeypatch, where):
     """The deadline is checked cooperatively (in every thread): with a clock that advances one second per
     reading, a 40-state chain (40 Lie derivatives, each checked) stops at the first check past 10 s."""
     import itertools
-    from toolchain import analysis as stage
+    from toolchain import normal_form as stage
     readings = itertools.count()
     monkeypatch.setattr(stage, "_clock", lambda: next(readings))
     n = 40
@@ -434,7 +435,7 @@ def test_time_limit_is_checked_at_the_loop_points(monkeypatch, where):
 def test_time_limit_in_the_symbolic_part_leaves_the_numbers(monkeypatch):
     """Time running out in the symbolic normal form ends only that part: the report names what is missing."""
     import itertools
-    from toolchain import analysis as stage
+    from toolchain import normal_form as stage
     readings = itertools.count()
     late = iter([])
     monkeypatch.setattr(stage, "_clock", lambda: next(late, None) or next(readings))
@@ -472,7 +473,7 @@ def test_determinant_without_expansion():
     polynomial as SymPy's det on random matrices; for the Jacobian of (z, eta) of h = (x1 + x2 + 1)**64 it
     writes no expansion (SymPy's det wrote 8128 terms)."""
     import random
-    from toolchain.analysis import determinant
+    from toolchain.normal_form import determinant
     x, y, m = sp.symbols("x y m", real=True)
     rng = random.Random(7)
     for _ in range(80):

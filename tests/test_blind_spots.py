@@ -14,12 +14,12 @@ import pytest
 import sympy as sp
 import yaml
 
-from toolchain.analysis import analyze, classify, identically_zero
-from toolchain.analysis_report import analysis_json
+from toolchain.analysis import analysis_json, analyze
 from toolchain.dag import Graph
 from toolchain.design import (ON_CIRCLE, STABILITY_TOLERANCE, LoopSpectrum, PlantLoopCheck, SampledLoop, SampledPlant,
                               hidden_modes_on_circle, loop_spectrum, make_design, plant_loop_findings)
 from toolchain.errors import PlantError
+from toolchain.normal_form import classify, identically_zero
 from toolchain.pipeline import design_for, load_and_analyze
 from toolchain.region import (CORNER_STATES, GRID_POINTS, RANDOM_POINTS, REGION_MARGIN, RUN_STEPS, check_region,
                               ideal_run, run_steps, sample_region)

@@ -18,8 +18,8 @@ from toolchain.api import EXAMPLE_PLANT, simulate_worst
 from toolchain.cli import main
 from toolchain.design_report import (ANALYSIS_NAMES, MAX_DEFINITIONS, WRAP_CHARS, equation_rows, math_markup,
                                      readable_expressions, terms, unused_name)
-from toolchain.analysis import READABLE_TREE_SIZE
 from toolchain.dag import Graph
+from toolchain.normal_form import READABLE_TREE_SIZE
 
 from conftest import PLANTS
 

@@ -14,12 +14,12 @@ import yaml
 from hypothesis import given, settings, strategies as st
 from sympy.core.expr import Expr
 
-from toolchain import analysis as stage
-from toolchain.analysis import AnalysisLimits, analyze
+from toolchain import normal_form as stage
+from toolchain.analysis import AnalysisLimits, analysis_json, analyze
+from toolchain.analysis_report import analysis_text
 from toolchain.dag import DOUBLE_MAX, DOUBLE_MIN
 from toolchain.errors import PlantError
 from toolchain.pipeline import generate
-from toolchain.analysis_report import analysis_json, analysis_text
 from toolchain.spec import parse_plant
 
 from conftest import MINIMAL, PLANTS

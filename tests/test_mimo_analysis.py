@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 import sympy as sp
 
-from toolchain.analysis import Analysis, AnalysisLimits, analyze, within_limits
+from toolchain.analysis import Analysis, analysis_json, analyze
 from toolchain.cli import main
 from toolchain.errors import PlantError
 from toolchain.mimo.analysis import MimoAnalysis, _analyze_mimo
 from toolchain.mimo.analysis_report import mimo_analysis_text
-from toolchain.analysis_report import analysis_json
+from toolchain.normal_form import AnalysisLimits, within_limits
 from toolchain.spec import PlantSpec, load_plant
 
 from conftest import PLANTS

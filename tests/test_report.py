@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 import sympy as sp
 
-from toolchain.analysis import analyze
-from toolchain.analysis_report import analysis_json, analysis_text, print_expressions, readable
+from toolchain.analysis import analysis_json, analyze, print_expressions
+from toolchain.analysis_report import analysis_text
+from toolchain.normal_form import readable
 from toolchain.spec import load_plant, parse_plant
 
 from conftest import MINIMAL, PLANTS

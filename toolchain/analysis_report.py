@@ -1,104 +1,17 @@
-"""The analysis as people read it (whiteboard equations) and as programs read it (the contract's JSON)."""
+"""The analysis as people read it: whiteboard equations (the contract's JSON is toolchain.analysis's
+analysis_json)."""
 from __future__ import annotations
 
 import textwrap
-from dataclasses import dataclass
 from typing import Sequence
 
 import sympy as sp
 
-from .analysis import READABLE_TREE_SIZE, Analysis, ZeroDynamics, expand_if_cheap
-from .dag import Graph, shared_form
+from .analysis import Analysis, print_expressions
+from .normal_form import ZeroDynamics
 
 
 PRINTED_VALUE_CHARS = 60       # a longer exact y(x0) (0.5**4096 has 1234 digits) is printed rounded
-
-
-@dataclass(frozen=True)
-class PrintedExpressions:
-    """Expression texts in SymPy syntax; `subexpressions` is non-empty when they were too large to spell out."""
-    output_derivatives: tuple[str, ...]
-    a: str | None
-    b: str | None
-    subexpressions: tuple[tuple[str, str], ...]
-
-
-def readable(expr: sp.Expr) -> sp.Expr:
-    """The expanded form when it is no longer than the given one (and cheap to find)."""
-    expanded = expand_if_cheap(expr)
-    return expanded if sp.count_ops(expanded) <= sp.count_ops(expr) else expr
-
-
-def expression_texts(graph: Graph, roots: list[int]) -> tuple[list[tuple[str, str]], list[str]]:
-    """(shared subexpressions, texts) of `roots`: each spelled out where all are small enough to read, else
-    with the subexpressions used more than once named (dag.shared_form)."""
-    if all(graph.tree_size(node) <= READABLE_TREE_SIZE for node in roots):
-        return [], [str(readable(graph.to_sympy(node))) for node in roots]
-    return shared_form(graph, roots)
-
-
-def print_expressions(analysis: Analysis) -> PrintedExpressions:
-    roots = list(analysis.output_derivatives)
-    if analysis.a is not None:
-        roots += [analysis.a, analysis.b]
-    temporaries, texts = expression_texts(analysis.graph, roots)
-    r = len(analysis.output_derivatives)
-    has_ab = analysis.a is not None
-    return PrintedExpressions(tuple(texts[:r]), texts[r] if has_ab else None, texts[r + 1] if has_ab else None,
-                              tuple(temporaries))
-
-
-def eigenvalue_pair(v: complex) -> list[float]:
-    return [float(v.real), float(v.imag)]
-
-
-def analysis_json(analysis: Analysis) -> dict:
-    """The `analyze --json` object of plant-format.md (plus documented extra keys)."""
-    printed = print_expressions(analysis)
-    plant = analysis.plant
-    out: dict = {
-        "name": plant.name,
-        "relative_degree": analysis.relative_degree,
-        "well_defined": analysis.well_defined,
-        "output_derivatives": list(printed.output_derivatives) if analysis.relative_degree else [],
-        "a": printed.a,
-        "b": printed.b,
-    }
-    if printed.subexpressions:
-        out["subexpressions"] = [list(pair) for pair in printed.subexpressions]
-    internal = analysis.relative_degree is not None and analysis.relative_degree < len(plant.states)
-    zd = analysis.zero_dynamics
-    out.update(normal_form_json(analysis, analysis.well_defined and internal,   # output_value absent: y held at 0
-                                zd.output_value_nominal if internal and zd.output_value != 0 else None))
-    out["b_at_operating_point"] = analysis.b_at_operating_point
-    out["warnings"] = list(analysis.warnings)
-    if analysis.not_found_within:                  # fields left out because a budget ran out
-        out["not_found_within"] = dict(analysis.not_found_within)
-    return out
-
-
-def normal_form_json(analysis, eigenvalues: bool, output_value) -> dict:
-    """The keys internal_coordinates, jacobian_det, zero_dynamics and internal_coordinates_source of the
-    `analyze --json` object (SISO and MIMO); zero_dynamics has eigenvalues where `eigenvalues`, output_value
-    where it is not None."""
-    out: dict = {}
-    if analysis.internal_coordinates is not None:
-        out["internal_coordinates"] = [str(e) for e in analysis.internal_coordinates]
-        if analysis.jacobian_det is not None:
-            out["jacobian_det"] = str(analysis.jacobian_det)
-    zd = analysis.zero_dynamics
-    if zd is not None:
-        block: dict = {}
-        if zd.equations is not None:
-            block["equations"] = [str(e) for e in zd.equations]
-        if eigenvalues:
-            block["eigenvalues"] = [eigenvalue_pair(v) for v in zd.eigenvalues]
-        block["classification"] = zd.classification
-        if output_value is not None:
-            block["output_value"] = output_value
-        out["zero_dynamics"] = block
-    out["internal_coordinates_source"] = analysis.internal_coordinates_source
-    return out
 
 
 def analysis_text(analysis: Analysis) -> str:

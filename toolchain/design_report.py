@@ -36,8 +36,7 @@ from matplotlib.ticker import FuncFormatter, NullFormatter
 from sympy.printing.mathml import MathMLPresentationPrinter
 
 from . import __version__, terminal
-from .analysis import READABLE_TREE_SIZE, Analysis
-from .analysis_report import readable
+from .analysis import Analysis
 from .dag import shared_form
 from .design import (NON_MINIMUM_PHASE, NOT_COVERED, RATIO_SCAN, Design, code_constants, integrator_chain,
                      loop_spectrum, point_text, sampled_loop, stability_text)
@@ -50,6 +49,7 @@ from .mimo.design import (Channel, MimoDesign, channel_design, channel_key, inte
                           mimo_loop, shares_one_law)
 from .mimo.loop import mimo_plant_linearization
 from .mimo.simulation import MimoSimulationResult
+from .normal_form import READABLE_TREE_SIZE, readable
 from .output import write_file
 from .pipeline import Generation, generate
 from .region import region_text

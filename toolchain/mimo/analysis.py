@@ -1,9 +1,9 @@
 """MIMO analysis: vector relative degree (r_1 ... r_m), decoupling matrix b(x), normal form, zero dynamics.
 
-The single-input analysis (toolchain.analysis) row by row: output i's Lie derivatives L_f^k h_i until some
-L_gj L_f^k h_i is not identically zero (the same exact zero test), then b_ij = L_gj L_f^(r_i-1) h_i and
-a_i = L_f^(r_i) h_i. det b is a node of the same DAG, so det b(x0) is decided like SISO's b(x0): in double
-where rounding cannot hide it, else in 60 digits.
+The single-input analysis (toolchain.analysis) row by row, with the same steps (toolchain.normal_form):
+output i's Lie derivatives L_f^k h_i until some L_gj L_f^k h_i is not identically zero (the same exact zero
+test), then b_ij = L_gj L_f^(r_i-1) h_i and a_i = L_f^(r_i) h_i. det b is a node of the same DAG, so det b(x0)
+is decided like SISO's b(x0): in double where rounding cannot hide it, else in 60 digits.
 """
 from __future__ import annotations
 
@@ -14,11 +14,11 @@ from typing import Callable, Sequence
 import numpy as np
 import sympy as sp
 
-from ..analysis import (NOT_AN_EQUILIBRIUM, AnalysisLimits, ZeroDynamics, _at_operating_point, _Deadline,
-                        _internal_coordinates, _is_equilibrium, _kink_warning, _output_value, _sample_points,
-                        _symbolic_normal_form, _value_at_operating_point, _zero_dynamics_eigenvalues, classify,
-                        identically_zero, input_row, not_found_warning, within_limits)
 from ..dag import Graph
+from ..normal_form import (NOT_AN_EQUILIBRIUM, AnalysisLimits, Deadline, ZeroDynamics, at_operating_point, classify,
+                           exact_output_value, expression_texts, identically_zero, input_row, internal_coordinates,
+                           is_equilibrium, kink_warning, normal_form_json, not_found_warning, sample_points,
+                           symbolic_normal_form, value_at_operating_point, within_limits, zero_dynamics_eigenvalues)
 from ..spec import PlantSpec
 
 
@@ -54,8 +54,7 @@ class MimoAnalysis:
         return lambda points: evaluate(points).reshape(-1, m, m)
 
     def to_json(self) -> dict:
-        """The `iol-gen analyze --json` object (toolchain.mimo.analysis_report.mimo_analysis_json)."""
-        from .analysis_report import mimo_analysis_json
+        """The `iol-gen analyze --json` object (mimo_analysis_json)."""
         return mimo_analysis_json(self)
 
 
@@ -64,7 +63,7 @@ def analyze_mimo(plant: PlantSpec, limits: AnalysisLimits = AnalysisLimits()) ->
     return within_limits(plant, limits, _analyze_mimo)
 
 
-def _analyze_mimo(plant: PlantSpec, graph: Graph, limits: AnalysisLimits, deadline: _Deadline) -> MimoAnalysis:
+def _analyze_mimo(plant: PlantSpec, graph: Graph, limits: AnalysisLimits, deadline: Deadline) -> MimoAnalysis:
     cache: dict = {}
     states, inputs = plant.states, plant.inputs
     n = len(states)
@@ -73,9 +72,9 @@ def _analyze_mimo(plant: PlantSpec, graph: Graph, limits: AnalysisLimits, deadli
     h_nodes = [graph.from_sympy(e, cache) for e in plant.h]
     f_field = graph.field(states, f_nodes)
     g_fields = [graph.field(states, column) for column in g_columns]
-    samples = _sample_points(plant, np.random.default_rng(20261212))
+    samples = sample_points(plant, np.random.default_rng(20261212))
     g_keys = [f"g.{u}" for u in inputs]
-    at_x0 = _at_operating_point(plant, graph, {"f": f_nodes, "h": h_nodes, **dict(zip(g_keys, g_columns))},
+    at_x0 = at_operating_point(plant, graph, {"f": f_nodes, "h": h_nodes, **dict(zip(g_keys, g_columns))},
                                 {"f": plant.f, "h": plant.h, **dict(zip(g_keys, plant.g_columns))})
     warnings: list[str] = []
     rows = []
@@ -97,40 +96,40 @@ def _analyze_mimo(plant: PlantSpec, graph: Graph, limits: AnalysisLimits, deadli
     b = tuple(tuple(row) for _, _, row in rows)
     a = tuple(graph.lie(d[-1], f_field) for d in output_derivatives)
     det_b = determinant_node(graph, b)
-    b0 = tuple(tuple(_value_at_operating_point(graph, e, plant) for e in row) for row in b)
-    det0 = _value_at_operating_point(graph, det_b, plant)
+    b0 = tuple(tuple(value_at_operating_point(graph, e, plant) for e in row) for row in b)
+    det0 = value_at_operating_point(graph, det_b, plant)
     total = sum(degrees)
     reason = _singularity(graph, det_b, det0, samples, total, n)
     well_defined = not reason
     if reason:
         warnings.append(reason)
-    if not _is_equilibrium(at_x0["f"], np.column_stack([at_x0[key] for key in g_keys])):
+    if not is_equilibrium(at_x0["f"], np.column_stack([at_x0[key] for key in g_keys])):
         warnings.append(NOT_AN_EQUILIBRIUM)
 
     internal, source, jacobian_det, equations = None, "none", None, None
     eigenvalues: tuple[complex, ...] = ()
     classification = "none" if total == n else "inconclusive"
     not_found: tuple[tuple[str, str], ...] = ()
-    output_values = tuple(_output_value(plant, h) for h in plant.h)
+    output_values = tuple(exact_output_value(plant, h) for h in plant.h)
     if total < n:
         z = [d for derivatives in output_derivatives for d in derivatives]
         deadline.check()
         found = None
         if well_defined:
-            found, kinks = _zero_dynamics_eigenvalues(plant, graph, z, f_nodes, g_columns,
+            found, kinks = zero_dynamics_eigenvalues(plant, graph, z, f_nodes, g_columns,
                                                       decoupling_input(graph, b, a, det_b))
             if kinks:
-                warnings.append(_kink_warning(graph, kinks))
+                warnings.append(kink_warning(graph, kinks))
             if found is None:
                 warnings.append("the linearization at the operating point is not finite in double precision "
                                 "(det b(x0) is tiny or a derivative is undefined there): the zero dynamics "
                                 "are not classified")
         if found is not None:
             eigenvalues, classification = found, classify(found)
-        internal, source = _internal_coordinates(plant, graph, z, g_fields, samples)
+        internal, source = internal_coordinates(plant, graph, z, g_fields, samples)
         if internal is not None:
             held = [v for y0, r in zip(output_values, degrees) for v in (y0, *[sp.Integer(0)] * (r - 1))]
-            jacobian_det, equations, not_found = _symbolic_normal_form(plant, graph, z, internal, f_field, held,
+            jacobian_det, equations, not_found = symbolic_normal_form(plant, graph, z, internal, f_field, held,
                                                                        limits, deadline)
             if not_found:
                 warnings.append(not_found_warning(not_found))
@@ -186,3 +185,50 @@ def decoupling_input(graph: Graph, b: Sequence[Sequence[int]], a: Sequence[int],
         replaced = [[a[i] if k == j else b[i][k] for k in range(m)] for i in range(m)]
         u_star.append(graph.neg(graph.div(determinant_node(graph, replaced), det_b)))
     return u_star
+
+
+# ------------------------------------------------------------------ as programs read it
+
+def printed_expressions(analysis: MimoAnalysis) -> tuple[list[tuple[str, str]], list[list[str]], list[str],
+                                                          list[list[str]]]:
+    """(shared subexpressions, output derivatives per output, a, b rows) as texts; a and b empty without a
+    relative degree."""
+    m = len(analysis.plant.outputs)
+    lengths = [len(d) for d in analysis.output_derivatives]
+    roots = [node for d in analysis.output_derivatives for node in d]
+    if analysis.a is not None:
+        roots += [*analysis.a, *(e for row in analysis.b for e in row)]
+    temporaries, texts = expression_texts(analysis.graph, roots)
+    derivatives, start = [], 0
+    for length in lengths:
+        derivatives.append(texts[start:start + length])
+        start += length
+    a, flat_b = texts[start:start + m], texts[start + m:]
+    return temporaries, derivatives, a, [flat_b[i * m:(i + 1) * m] for i in range(m)] if flat_b else []
+
+
+def mimo_analysis_json(analysis: MimoAnalysis) -> dict:
+    """The `analyze --json` object of a MIMO plant: the contract's keys, and SISO's other keys in list form."""
+    temporaries, derivatives, a, b = printed_expressions(analysis)
+    plant = analysis.plant
+    degree = analysis.relative_degree
+    out: dict = {
+        "name": plant.name,
+        "relative_degree": list(degree) if degree else None,
+        "well_defined": analysis.well_defined,
+        "output_derivatives": derivatives if degree else [],
+        "a": a or None,
+        "b": b or None,
+    }
+    if temporaries:
+        out["subexpressions"] = [list(pair) for pair in temporaries]
+    zd = analysis.zero_dynamics
+    held = zd is not None and sum(degree) < len(plant.states) and any(v != 0 for v in zd.output_value)
+    out.update(normal_form_json(analysis, analysis.well_defined, list(zd.output_value_nominal) if held else None))
+    out["b_at_operating_point"] = [list(row) for row in analysis.b_at_operating_point] \
+        if analysis.b_at_operating_point is not None else None
+    out["det_b_at_operating_point"] = analysis.det_b_at_operating_point
+    out["warnings"] = list(analysis.warnings)
+    if analysis.not_found_within:
+        out["not_found_within"] = dict(analysis.not_found_within)
+    return out

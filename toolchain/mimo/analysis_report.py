@@ -1,61 +1,17 @@
-"""The MIMO analysis as people read it (whiteboard equations) and as programs read it (the contract's JSON)."""
+"""The MIMO analysis as people read it: whiteboard equations (the contract's JSON is toolchain.mimo.analysis's
+mimo_analysis_json)."""
 from __future__ import annotations
 
 import textwrap
 
-from ..analysis_report import (expression_texts, held_value_texts, jacobian_det_text, normal_form_json, warning_lines,
-                      zero_dynamics_lines)
-from .analysis import MimoAnalysis
-
-
-def _printed(analysis: MimoAnalysis) -> tuple[list[tuple[str, str]], list[list[str]], list[str], list[list[str]]]:
-    """(shared subexpressions, output derivatives per output, a, b rows) as texts; a and b empty without a
-    relative degree."""
-    m = len(analysis.plant.outputs)
-    lengths = [len(d) for d in analysis.output_derivatives]
-    roots = [node for d in analysis.output_derivatives for node in d]
-    if analysis.a is not None:
-        roots += [*analysis.a, *(e for row in analysis.b for e in row)]
-    temporaries, texts = expression_texts(analysis.graph, roots)
-    derivatives, start = [], 0
-    for length in lengths:
-        derivatives.append(texts[start:start + length])
-        start += length
-    a, flat_b = texts[start:start + m], texts[start + m:]
-    return temporaries, derivatives, a, [flat_b[i * m:(i + 1) * m] for i in range(m)] if flat_b else []
-
-
-def mimo_analysis_json(analysis: MimoAnalysis) -> dict:
-    """The `analyze --json` object of a MIMO plant: the contract's keys, and SISO's other keys in list form."""
-    temporaries, derivatives, a, b = _printed(analysis)
-    plant = analysis.plant
-    degree = analysis.relative_degree
-    out: dict = {
-        "name": plant.name,
-        "relative_degree": list(degree) if degree else None,
-        "well_defined": analysis.well_defined,
-        "output_derivatives": derivatives if degree else [],
-        "a": a or None,
-        "b": b or None,
-    }
-    if temporaries:
-        out["subexpressions"] = [list(pair) for pair in temporaries]
-    zd = analysis.zero_dynamics
-    held = zd is not None and sum(degree) < len(plant.states) and any(v != 0 for v in zd.output_value)
-    out.update(normal_form_json(analysis, analysis.well_defined, list(zd.output_value_nominal) if held else None))
-    out["b_at_operating_point"] = [list(row) for row in analysis.b_at_operating_point] \
-        if analysis.b_at_operating_point is not None else None
-    out["det_b_at_operating_point"] = analysis.det_b_at_operating_point
-    out["warnings"] = list(analysis.warnings)
-    if analysis.not_found_within:
-        out["not_found_within"] = dict(analysis.not_found_within)
-    return out
+from ..analysis_report import held_value_texts, jacobian_det_text, warning_lines, zero_dynamics_lines
+from .analysis import MimoAnalysis, printed_expressions
 
 
 def mimo_analysis_text(analysis: MimoAnalysis) -> str:
     """The MIMO normal form as a control engineer writes it on a whiteboard."""
     plant = analysis.plant
-    temporaries, derivatives, a, b = _printed(analysis)
+    temporaries, derivatives, a, b = printed_expressions(analysis)
     n, m = len(plant.states), len(plant.inputs)
     outputs = ",  ".join(f"{y} = {h}" for y, h in zip(plant.outputs, plant.h))
     lines = [f"{plant.name}  ({plant.file})",
