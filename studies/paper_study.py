@@ -23,12 +23,13 @@ from typing import Callable, Sequence
 import numpy as np
 
 from toolchain.analysis import Analysis, analysis_json
+from toolchain.closed_loop import DIVERGENCE_FACTOR
 from toolchain.design import Design, closed_loop_matrix
 from toolchain.loop import Mode, dominant_mode, loop_linearization, steady_state
 from toolchain.metrics import Growth, measured_growth, rise_time
 from toolchain.pipeline import design_for, generate, load_and_analyze
 from toolchain.plant_model import CVODES_OPTIONS
-from toolchain.simulation import DIVERGENCE_FACTOR, SimulationResult, simulate
+from toolchain.simulation import SimulationResult, simulate
 from toolchain.spec import PlantSpec
 
 from . import pneumatic_experiment

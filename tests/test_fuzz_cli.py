@@ -105,9 +105,9 @@ def bounded_memory():
 @contextlib.contextmanager
 def counted_samples():
     """Count the plant's integration steps: a run sample by sample is one call of the function simulate
-    builds with _sampler per sample; a compiled run (rk4) is runs x samples x substeps of run_loops."""
+    builds with sampler per sample; a compiled run (rk4) is runs x samples x substeps of run_loops."""
     calls = [0]
-    real, real_loops = simulation_module._sampler, fastloop_module.run_loops
+    real, real_loops = simulation_module.sampler, fastloop_module.run_loops
 
     def sampler(*args, **kwargs):
         sample = real(*args, **kwargs)
@@ -120,11 +120,11 @@ def counted_samples():
     def loops(loop, x0, law_states, start_outputs, parameters, commands, noise, progress=None):
         calls[0] += commands.shape[0] * commands.shape[1] * loop.program.substeps
         return real_loops(loop, x0, law_states, start_outputs, parameters, commands, noise, progress)
-    simulation_module._sampler, fastloop_module.run_loops = sampler, loops
+    simulation_module.sampler, fastloop_module.run_loops = sampler, loops
     try:
         yield calls
     finally:
-        simulation_module._sampler, fastloop_module.run_loops = real, real_loops
+        simulation_module.sampler, fastloop_module.run_loops = real, real_loops
 
 
 def run(args: list[str]) -> tuple[int, str, str, int]:
@@ -220,7 +220,7 @@ def test_numeric_keys_end_in_exit_0_1_or_2(plant, max_steps):
 @pytest.mark.parametrize("integrator", ["rk4", "cvodes"])
 def test_the_template_plant_runs(integrator):
     """The values the properties start from work: the properties test the numbers, not a broken plant.
-    CVODES runs sample by sample, each sample one call of _sampler's function; rk4 runs compiled, each
+    CVODES runs sample by sample, each sample one call of sampler's function; rk4 runs compiled, each
     sample `substeps` steps (the template's 2)."""
     with tempfile.TemporaryDirectory() as folder:
         path = Path(folder) / "demo.yaml"

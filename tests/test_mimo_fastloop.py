@@ -13,12 +13,12 @@ import yaml
 import toolchain
 from toolchain import fastloop
 from toolchain.analysis import analyze
+from toolchain.closed_loop import measurement_noise
 from toolchain.commands import command, initial_state
 from toolchain.mimo.reference import mimo_law_initial_state
 from toolchain.mimo.simulation import simulate_mimo, steady_inputs
 from toolchain.pipeline import design_for
 from toolchain.plant_model import output_function, parameter_values
-from toolchain.simulation import measurement_noise
 from toolchain.spec import channel_simulation
 
 import toolchain.mimo.simulation as mimo_simulate

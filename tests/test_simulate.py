@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from toolchain.closed_loop import tail_swing
 from toolchain.commands import initial_state
 from toolchain.design import Design
 from toolchain.errors import PlantError
@@ -17,7 +18,7 @@ from toolchain.reference import law_state_layout, reference_law
 from toolchain.analysis import analyze
 from toolchain.pipeline import design_for
 from toolchain.simulation import (CONTRACT_KEYS, _NumericalDifferentiation, plot_result, result_json,
-                                  saturated_fraction, simulate, steady_input, tail_swing, write_csv)
+                                  saturated_fraction, simulate, steady_input, write_csv)
 from toolchain.verification import load_python_controller, write_fresh
 from toolchain.spec import load_plant, parse_plant
 from conftest import paper_design

@@ -54,6 +54,7 @@ import numpy as np
 from .compiler import COMPILER_SECONDS, check_compiler, compiler_words
 from .design import Design
 from .errors import CompilerError, OutputError
+from .mimo.reference import law_estimates, mimo_law_initial_state, mimo_law_layout, mimo_reference_law
 from .plant_model import discretize_zoh, end_stops, output_function, parameter_values, plant_function, rk4_step
 from .reference import law_initial_state, law_state_layout, reference_law, reference_model_matrices
 from .spec import PlantSpec
@@ -130,7 +131,7 @@ def _tdo(plant: PlantSpec, design: Design) -> _Law:
 
 
 def _python_clip(u: ca.SX, limits: tuple[float, float] | None) -> ca.SX:
-    """simulate's _clip, min(max(u, low), high), as Python computes it (a NaN stays NaN)."""
+    """closed_loop.clip, min(max(u, low), high), as Python computes it (a NaN stays NaN)."""
     if limits is None:
         return u
     low, high = limits
@@ -139,7 +140,7 @@ def _python_clip(u: ca.SX, limits: tuple[float, float] | None) -> ca.SX:
 
 
 def _low_pass(cutoff: float, sample_time: float, last_input: ca.SX, last_output: ca.SX, value: ca.SX) -> ca.SX:
-    """simulate's _LowPass.step: the new output (the new last input is `value`)."""
+    """closed_loop's _LowPass.step: the new output (the new last input is `value`)."""
     c = cutoff * sample_time / 2.0
     gain, pole = c / (1.0 + c), (1.0 - c) / (1.0 + c)
     return pole * last_output + gain * (value + last_input)
@@ -184,7 +185,7 @@ def _filtered_derivatives(state: ca.SX, y: ca.SX, order: int, cutoff: float, ts:
 
 
 def _pid(plant: PlantSpec, design: Design) -> _Law:
-    """simulate's _Pid: [integral, last error, started, filter input, filter output]; no estimates."""
+    """closed_loop.Pid: [integral, last error, started, filter input, filter output]; no estimates."""
     return _pid_law(plant.design.pid, design.sample_time, design.input_limits)
 
 
@@ -208,8 +209,6 @@ LAWS = {"tdo": _tdo, "numdiff": _numdiff, "pid": _pid}
 def _mimo_tdo(plant: PlantSpec, design) -> _Law:
     """The MIMO reference law of toolchain.mimo.reference (a MimoDesign); estimates as mimo.simulation
     records them: per output zhat_i,1 .. zhat_i,r_i at k, then w_i,k."""
-    # local: mimo.reference imports mimo.design -> mimo.loop -> simulation, which imports this module
-    from .mimo.reference import law_estimates, mimo_law_layout, mimo_reference_law
     law, layout = mimo_reference_law(design), mimo_law_layout(design)
     m = layout.inputs
     state, y, r = ca.SX.sym("s", layout.size), ca.SX.sym("y", m), ca.SX.sym("r", m)
@@ -263,7 +262,6 @@ def start_state(plant: PlantSpec, design: Design, controller: str, y0: float, u0
     """The controller's state before the first sample, at rest at y0 with u0 held (simulate's start;
     for a MIMO plant y0 and u0 are vectors of m)."""
     if plant.is_mimo:
-        from .mimo.reference import mimo_law_initial_state      # local: the cycle of _mimo_tdo's import
         if controller == "tdo":
             return mimo_law_initial_state(design, y0, u0)
         if controller == "pid":
@@ -283,7 +281,7 @@ def start_state(plant: PlantSpec, design: Design, controller: str, y0: float, u0
 
 
 def _pid_start(pid, u0: float) -> np.ndarray:
-    """_pid_law's state at rest with u0 held: the integral holds u0 / ki (simulate's _Pid.start)."""
+    """_pid_law's state at rest with u0 held: the integral holds u0 / ki (closed_loop.Pid.start)."""
     return np.array([u0 / pid.ki if pid.ki else 0.0, 0.0, 0.0, 0.0, 0.0])
 
 

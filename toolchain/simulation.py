@@ -16,9 +16,7 @@ starts from y0 too, and the reference model y_m from y0 at rest follows the same
 """
 from __future__ import annotations
 
-import csv
 import io
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
@@ -26,21 +24,19 @@ from typing import Callable, Mapping, Sequence
 import casadi as ca
 import numpy as np
 
-from .commands import command, command_range, initial_state
+from .closed_loop import (CONTROLLERS, DIVERGENCE_FACTOR, MAX_STEPS, Controller, FilteredDerivatives, Pid, at_limit,
+                          clip, closed_loop_run, measurement_noise, quantizer, sample_count, sampler, settle_tolerance,
+                          tail_swing, write_columns)
+from .commands import command, initial_state
 from .design import Design, json_number
-from .fastloop import fits, simulate_run
+from .fastloop import fits
 from .loop import equilibrium_input
+from .mimo.simulation import simulate_mimo
 from .output import write_file
-from .plant_model import make_integrator, output_function, plant_function
+from .plant_model import output_function, plant_function
 from .reference import law_initial_state, law_state_layout, reference_law, reference_model_response
-from .spec import PidSpec, PlantSpec, SimulationSpec
+from .spec import PlantSpec, SimulationSpec
 
-DIVERGENCE_FACTOR = 1e6
-SETTLE_WINDOW = 0.1        # settled: y - y_m over the last tenth of the run ...
-SETTLE_SWING = 0.01        # ... swings (max - min) by at most 1 % of the command's range
-AT_LIMIT = 1e-6            # u within this share of max(high - low, |limit|) of a limit is at it
-MAX_STEPS = 1_000_000      # integration steps of one run: samples x substeps (rk4), samples (cvodes)
-CONTROLLERS = ("tdo", "numdiff", "pid")
 CONTRACT_KEYS = ("controller", "diverged", "tracking_rms", "tracking_max", "final_output",
                  "max_abs_input", "samples", "settled", "saturated_fraction")
 
@@ -75,19 +71,7 @@ class SimulationResult:
     output_state: int | None     # index of the state that h(x) is, when it is one (not replotted)
 
 
-class _Controller:
-    """One sample of a discrete controller; `estimates` holds its last y, y', ..., y^(r) estimates.
-    `start(y0, u0)`, before the first sample, puts it at rest at the output y0 with the input u0."""
-    estimates: tuple[float, ...] = ()
-
-    def start(self, y0: float, u0: float) -> None:
-        raise NotImplementedError
-
-    def step(self, y: float, r: float) -> float:
-        raise NotImplementedError
-
-
-class _ReferenceTdo(_Controller):
+class _ReferenceTdo(Controller):
     """The CasADi reference law; estimates (zhat_1 .. zhat_r at k, w_k)."""
 
     def __init__(self, design: Design):
@@ -107,49 +91,7 @@ class _ReferenceTdo(_Controller):
         return float(u)
 
 
-class _LowPass:
-    """First-order low-pass wc / (s + wc), discretised by Tustin, starting at rest at `initial`."""
-
-    def __init__(self, cutoff: float, sample_time: float, initial: float = 0.0):
-        c = cutoff * sample_time / 2.0
-        self.gain = c / (1.0 + c)
-        self.pole = (1.0 - c) / (1.0 + c)
-        self.last_input = initial
-        self.last_output = initial
-
-    def step(self, value: float) -> float:
-        self.last_output = self.pole * self.last_output + self.gain * (value + self.last_input)
-        self.last_input = value
-        return self.last_output
-
-
-class FilteredDerivatives:
-    """y and its first `order` derivatives from low-passed y and filtered backward differences:
-    v_0 = LowPass(y); v_i = LowPass((v_{i-1,k} - v_{i-1,k-1}) / Ts) for i = 1 .. order: each order
-    differentiates the filtered signal of the previous one. The filters start at rest at the first
-    measurement (the plant is taken as at rest there)."""
-
-    def __init__(self, order: int, cutoff: float, sample_time: float):
-        self.order = order
-        self.cutoff = cutoff
-        self.sample_time = sample_time
-        self.filters: list[_LowPass] = []
-        self.previous: list[float] = []                          # v_{i,k-1}, i = 0 .. order-1
-
-    def step(self, y: float) -> list[float]:
-        """(v_0, ..., v_order) at this sample."""
-        if not self.filters:
-            self.filters = [_LowPass(self.cutoff, self.sample_time, initial=y)]
-            self.filters += [_LowPass(self.cutoff, self.sample_time) for _ in range(self.order)]
-            self.previous = [y] + [0.0] * (self.order - 1)
-        signals = [self.filters[0].step(y)]
-        for i, lowpass in enumerate(self.filters[1:]):
-            signals.append(lowpass.step((signals[i] - self.previous[i]) / self.sample_time))
-        self.previous = signals[:-1]
-        return signals
-
-
-class _NumericalDifferentiation(_Controller):
+class _NumericalDifferentiation(Controller):
     """TDC (the u formula of ERRATA.md) fed with FilteredDerivatives of y (order r): v_r,k-d plays the
     role of w_{k-d}. The delay line of u starts holding u0.
     """
@@ -161,46 +103,21 @@ class _NumericalDifferentiation(_Controller):
         self.top_past = [0.0] * design.tdc_delay_samples         # v_r at k-1-j
 
     def start(self, y0: float, u0: float) -> None:
-        self.u_past = [_clip(u0, self.design.input_limits)] * self.design.tdc_delay_samples
+        self.u_past = [clip(u0, self.design.input_limits)] * self.design.tdc_delay_samples
 
     def step(self, y: float, r: float) -> float:
         design = self.design
         signals = self.derivatives.step(y)
         d = design.tdc_delay_samples
         model = sum(a * v for a, v in zip(design.reference_coefficients, signals)) + design.reference_gain * r
-        u = _clip(self.u_past[d - 1] + (-self.top_past[d - 1] + model) / design.b_hat, design.input_limits)
+        u = clip(self.u_past[d - 1] + (-self.top_past[d - 1] + model) / design.b_hat, design.input_limits)
         self.u_past = [u] + self.u_past[:-1]
         self.top_past = [signals[-1]] + self.top_past[:-1]
         self.estimates = tuple(signals)
         return u
 
 
-class _Pid(_Controller):
-    """u = kp e + ki sum(e) Ts + kd LowPass(backward difference of e), e = r - y; clipped, no anti-windup.
-    Started at u0: the integral holds u0 / ki (a PID without integral action cannot hold u0 at e = 0)."""
-
-    def __init__(self, pid: PidSpec, sample_time: float, input_limits: tuple[float, float] | None):
-        self.pid = pid
-        self.sample_time = sample_time
-        self.input_limits = input_limits
-        self.filter = _LowPass(pid.cutoff, sample_time)
-        self.integral = 0.0
-        self.last_error: float | None = None
-
-    def start(self, y0: float, u0: float) -> None:
-        self.integral = u0 / self.pid.ki if self.pid.ki else 0.0
-
-    def step(self, y: float, r: float) -> float:
-        error = r - y
-        previous = error if self.last_error is None else self.last_error
-        self.last_error = error
-        self.integral += self.sample_time * error
-        derivative = self.filter.step((error - previous) / self.sample_time)
-        return _clip(self.pid.kp * error + self.pid.ki * self.integral + self.pid.kd * derivative,
-                     self.input_limits)
-
-
-class _External(_Controller):
+class _External(Controller):
     def __init__(self, step: Callable[[float, float], float], start: Callable[[float, float], None] | None):
         self._step = step
         self._start = start
@@ -213,11 +130,7 @@ class _External(_Controller):
         return float(self._step(y, r))
 
 
-def _clip(u: float, limits: tuple[float, float] | None) -> float:
-    return u if limits is None else min(max(u, limits[0]), limits[1])
-
-
-def _controller(plant: PlantSpec, design: Design, controller: str) -> _Controller:
+def _controller(plant: PlantSpec, design: Design, controller: str) -> Controller:
     if controller == "tdo":
         return _ReferenceTdo(design)
     if plant.design is None:
@@ -226,35 +139,7 @@ def _controller(plant: PlantSpec, design: Design, controller: str) -> _Controlle
         return _NumericalDifferentiation(design, plant.design.numdiff_cutoff)
     if plant.design.pid is None:
         raise plant.error("design.pid", "the pid controller needs design.pid (kp, and optionally ki, kd, cutoff)")
-    return _Pid(plant.design.pid, design.sample_time, design.input_limits)
-
-
-def _sampler(plant: PlantSpec, sample_time: float, method: str, substeps: int,
-             parameter_overrides: Mapping[str, float] | None) -> ca.Function:
-    """(x_k, u_k) -> (x_{k+1}, y_{k+1}): one sample of the plant and its output, in one call."""
-    plant_step = make_integrator(plant, sample_time, method, substeps, parameter_overrides, simulated=True)
-    output = output_function(plant, parameter_overrides, simulated=True)
-    x, u = ca.MX.sym("x", len(plant.states)), ca.MX.sym("u", len(plant.inputs))
-    x_next = plant_step(x, u)
-    return ca.Function("sample", [x, u], [x_next, output(x_next)])
-
-
-def _quantizer(step: float | None) -> Callable[[float], float]:
-    """Rounding of the measured output to a multiple of `step` (none without one); a value too large
-    to count in steps, or not finite, is left as it is."""
-    def quantize(value: float) -> float:
-        level = float(value) / step              # a Python float: inf, not a warning, on overflow
-        return step * round(level) if math.isfinite(level) else value
-    return quantize if step else (lambda value: value)
-
-
-def measurement_noise(kind: str, amplitude: float, seed: int, samples: int) -> np.ndarray:
-    if amplitude == 0:                   # -0.0 too, which numpy's uniform(0.0, -0.0) refuses
-        return np.zeros(samples)
-    rng = np.random.default_rng(seed)
-    if kind == "uniform":
-        return rng.uniform(-amplitude, amplitude, samples)
-    return rng.normal(0.0, amplitude, samples)
+    return Pid(plant.design.pid, design.sample_time, design.input_limits)
 
 
 def steady_input(plant: PlantSpec, x: np.ndarray) -> float | None:
@@ -267,60 +152,16 @@ def steady_input(plant: PlantSpec, x: np.ndarray) -> float | None:
     return equilibrium_input(f, g)
 
 
-def settle_tolerance(simulation: SimulationSpec, y0: float) -> float:
-    """How far y - y_m may still swing over the last tenth of a settled run: SETTLE_SWING of the command's
-    range (of |y0| for a command that does not move, a step to y0)."""
-    return SETTLE_SWING * (command_range(simulation, y0) or abs(y0))
-
-
 def input_limits(design: Design, simulation: SimulationSpec) -> list[tuple[float, float]]:
     """The limits the applied input meets: the controller's clipping and the simulated actuator's."""
     return [pair for pair in (design.input_limits, simulation.plant.input_limits if simulation.plant else None)
             if pair is not None]
 
 
-def tail_swing(error: np.ndarray) -> float:
-    """max - min of y - y_m over the last SETTLE_WINDOW of the run (at least two samples); inf where it
-    is not finite there."""
-    tail = error[-max(2, math.ceil(SETTLE_WINDOW * len(error))):]
-    return float(np.ptp(tail)) if len(tail) and np.all(np.isfinite(tail)) else math.inf
-
-
 def saturated_fraction(u: np.ndarray, limits: Sequence[tuple[float, float]]) -> float:
     """The share of the samples where u is at (or beyond) one of the `limits`, within AT_LIMIT (a float
     build's rounded limit counts; beyond an actuator's limit the applied input is at it)."""
     return float(np.mean(at_limit(u, limits))) if len(u) else 0.0
-
-
-def at_limit(u: np.ndarray, limits: Sequence[tuple[float, float]]) -> np.ndarray:
-    """Per sample: u at (or beyond) one of the `limits`, within AT_LIMIT (see saturated_fraction)."""
-    at = np.zeros(len(u), dtype=bool)
-    for low, high in limits:
-        slack = AT_LIMIT * max(high - low, abs(low), abs(high))
-        at |= (u <= low + slack) | (u >= high - slack)
-    return at
-
-
-def sample_count(plant: PlantSpec, sample_time: float, max_steps: int = MAX_STEPS) -> int:
-    """The samples of simulation.duration, N = round(duration / Ts), checked against the bound on the
-    run's work: N x simulation.substeps RK4 steps (N CVODES calls) at most `max_steps`. The trajectory
-    is kept, so the bound also bounds the memory (about N x (n + r + 7) numbers). A PlantError at
-    `simulation` where the file has no simulation block."""
-    simulation = plant.simulation
-    if simulation is None:
-        raise plant.error("simulation", "simulating needs the simulation block (duration, ...)")
-    ratio = simulation.duration / sample_time                       # inf when Ts is tiny: int() only below the bound
-    samples = int(round(ratio)) if ratio <= max_steps + 1 else None
-    substeps = simulation.substeps if simulation.integrator == "rk4" else 1
-    if samples is None or samples * substeps > max_steps:
-        work = f" x {substeps} RK4 substeps" if substeps > 1 else ""
-        raise plant.error("simulation.duration", f"{simulation.duration:g} s at the sample time {sample_time:g} s "
-                                                 f"is about {ratio:.4g} samples{work}, more than the bound of "
-                                                 f"{max_steps} integration steps (raise it with --max-steps)")
-    if samples < 1:
-        raise plant.error("simulation.duration", f"{simulation.duration:g} s is shorter than one sample "
-                                                 f"({sample_time:g} s)")
-    return samples
 
 
 def simulate(plant: PlantSpec, design: Design, controller: str = "tdo", noise_amplitude: float | None = None,
@@ -337,7 +178,6 @@ def simulate(plant: PlantSpec, design: Design, controller: str = "tdo", noise_am
     `max_steps` bounds the work (`sample_count`); a longer run is a PlantError before it starts.
     """
     if plant.is_mimo:                    # vectors of m: toolchain.mimo.simulation (its result has lists per output)
-        from .mimo.simulation import simulate_mimo
         return simulate_mimo(plant, design, controller, noise_amplitude, parameter_overrides, step, progress,
                              max_steps, start)
     if controller not in CONTROLLERS:
@@ -346,8 +186,8 @@ def simulate(plant: PlantSpec, design: Design, controller: str = "tdo", noise_am
     samples = sample_count(plant, design.sample_time, max_steps)
     law = _External(step, start) if step is not None else _controller(plant, design, controller)
     compiled = step is None and fits(plant, controller, simulation.integrator)    # the run in one compiled call
-    sample = None if compiled else _sampler(plant, design.sample_time, simulation.integrator, simulation.substeps,
-                                            parameter_overrides)
+    sample = None if compiled else sampler(plant, design.sample_time, simulation.integrator, simulation.substeps,
+                                           parameter_overrides)
 
     amplitude = simulation.noise_amplitude if noise_amplitude is None else noise_amplitude
     noise = measurement_noise(simulation.noise_kind, amplitude, simulation.noise_seed, samples)
@@ -362,7 +202,7 @@ def simulate(plant: PlantSpec, design: Design, controller: str = "tdo", noise_am
     r = command(simulation, design.sample_time, samples, y)
     with np.errstate(invalid="ignore"):
         bound = DIVERGENCE_FACTOR * (1.0 + float(np.max(np.abs(r))))
-    quantize = _quantizer(simulation.plant.quantization if simulation.plant is not None else None)
+    quantize = quantizer(simulation.plant.quantization if simulation.plant is not None else None)
     xs, ys, measured, us, estimates, run, diverged = closed_loop_run(
         plant, design, controller, parameter_overrides, law, sample, x, y, start_input, r, noise, quantize, bound,
         progress)
@@ -390,60 +230,6 @@ def simulate(plant: PlantSpec, design: Design, controller: str = "tdo", noise_am
         state_names=tuple(s.name for s in plant.states), output_name=plant.outputs[0],
         output_state=plant.states.index(plant.h[0]) if plant.h[0] in plant.states else None,
     )
-
-
-def closed_loop_run(plant: PlantSpec, design, controller: str, parameter_overrides, law: _Controller,
-                    sample: ca.Function | None, x: np.ndarray, y, u0, r: np.ndarray, noise: np.ndarray,
-                    quantize: Callable[[float], float], bound: float, progress: Callable[[float], None] | None):
-    """The run of simulate (and simulate_mimo) from x(0) = x, y(0) = y, the law started at u0: the compiled loop
-    where `sample` is None (fastloop.fits), else sample_loop; progress reaches 1. Returns sample_loop's tuple."""
-    if sample is None:
-        run = simulate_run(plant, design, controller, parameter_overrides, x, y, u0, r, noise, bound, progress)
-    else:
-        run = sample_loop(law, sample, x, y, r, noise, quantize, bound, progress)
-    if progress is not None:
-        progress(1.0)
-    return run
-
-
-def sample_loop(law: _Controller, sample: ca.Function, x: np.ndarray, y, r: np.ndarray, noise: np.ndarray,
-                quantize: Callable[[float], float], bound: float, progress: Callable[[float], None] | None):
-    """The closed loop one sample at a time from x(0) = x and y(0) = y (`sample`: _sampler's function).
-    One output: y a float, r and noise of shape (N,); m outputs (MIMO): y, the rows of r and of noise and
-    the law's u vectors of m. Returns (xs, ys, measured, us, estimates, samples run, diverged)."""
-    samples, vector = len(r), np.ndim(r) > 1
-    xs = np.empty((samples, len(x)))                       # allocated once: the run's memory is known
-    ys, measured, us = np.empty(r.shape), np.empty(r.shape), np.empty(r.shape)
-    estimates = None                     # (samples, how many the law estimates), once its first step says
-    diverged = False
-    run = 0
-    report_every = max(1, samples // 10)
-    for k in range(samples):
-        if progress is not None and k % report_every == 0:
-            progress(k / samples)
-        if vector:
-            y_measured = np.array([quantize(value) for value in y + noise[k]])
-            u = law.step(y_measured, r[k])
-        else:
-            y_measured = quantize(y + noise[k])
-            u = law.step(y_measured, float(r[k]))
-        if estimates is None:
-            estimates = np.empty((samples, len(law.estimates)))
-        xs[k], ys[k], measured[k], us[k], estimates[k] = x, y, y_measured, u, law.estimates
-        run = k + 1
-        if not (np.all(np.isfinite(u)) and np.max(np.abs(u)) <= bound):
-            diverged = True
-            break
-        try:
-            x_next, y_next = sample(x, u)
-        except RuntimeError:             # CVODES gives up, e.g. at a finite escape time
-            diverged = True
-            break
-        x, y = x_next.full().ravel(), (y_next.full().ravel() if vector else float(y_next))
-        if not (np.all(np.isfinite(x)) and np.max(np.abs(x)) <= bound):
-            diverged = True
-            break
-    return xs, ys, measured, us, estimates, run, diverged
 
 
 # ---------------------------------------------------------------- outputs
@@ -476,16 +262,6 @@ def write_csv(result: SimulationResult, path: str | Path) -> None:
     columns = [result.t, result.r, result.y, result.y_measured, result.y_m, result.u,
                *result.x.T, *result.derivative_estimates.T]
     write_columns(header, columns, path)
-
-
-def write_columns(header: Sequence[str], columns: Sequence[np.ndarray], path: str | Path) -> None:
-    """A CSV of one row per sample (`columns`, each of one number per sample), written atomically."""
-    text = io.StringIO(newline="")
-    writer = csv.writer(text)
-    writer.writerow(header)
-    for row in zip(*columns):
-        writer.writerow([repr(float(v)) for v in row])
-    write_file(text.getvalue(), path)
 
 
 def plot_result(results: SimulationResult | Sequence[SimulationResult], path: str | Path) -> None:

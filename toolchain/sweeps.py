@@ -47,6 +47,8 @@ from typing import Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 
+from .closed_loop import (DIVERGENCE_FACTOR, MAX_STEPS, at_limit, measurement_noise, sample_count, settle_tolerance,
+                          tail_swing)
 from .commands import command, initial_state
 from .dag import DOUBLE_MIN
 from .design import Design, json_number
@@ -55,8 +57,7 @@ from .fastloop import LANES, LoopProgram, compile_loop, fits, loop_program, run_
 from .mimo.simulation import input_limits_per_input, plottable, steady_inputs
 from .output import write_file
 from .plant_model import output_function, parameter_values
-from .simulation import (DIVERGENCE_FACTOR, MAX_STEPS, at_limit, input_limits, measurement_noise, sample_count,
-                         settle_tolerance, steady_input, tail_swing)
+from .simulation import input_limits, steady_input
 from .spec import PlantSpec, channel_simulation, underflows
 
 CHUNK_RUNS = 64                          # the most runs per task (a multiple of fastloop.LANES)

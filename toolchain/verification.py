@@ -26,12 +26,13 @@ from typing import Sequence
 import numpy as np
 
 from .analysis import Analysis
+from .closed_loop import MAX_STEPS, sample_count
 from .compiler import C_FLAGS, check_compiler, compile_library, compiler_words, numbered
 from .design import Design, json_number
 from .errors import CompilerError, PlantError
 from .pipeline import design_for, generate
 from .reference import law_linearization, law_state_layout
-from .simulation import MAX_STEPS, SimulationResult, sample_count, simulate
+from .simulation import SimulationResult, simulate
 from .spec import PlantSpec
 
 DOUBLE_RELATIVE_TOLERANCE = 1e-9        # of the largest |u_ref|: double arithmetic

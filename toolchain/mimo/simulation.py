@@ -23,15 +23,15 @@ from typing import Callable, Mapping, Sequence
 import casadi as ca
 import numpy as np
 
+from ..closed_loop import (CONTROLLERS, DIVERGENCE_FACTOR, MAX_STEPS, Controller, FilteredDerivatives, Pid, at_limit,
+                           clip, closed_loop_run, measurement_noise, quantizer, sample_count, sampler, settle_tolerance,
+                           tail_swing, write_columns)
 from ..commands import command, initial_state
 from ..design import json_number
 from ..fastloop import fits
 from ..output import write_file
 from ..plant_model import output_function, plant_function
 from ..reference import reference_model_response
-from ..simulation import (CONTROLLERS, DIVERGENCE_FACTOR, MAX_STEPS, FilteredDerivatives, _clip, _Controller, _Pid,
-                          _quantizer, _sampler, at_limit, closed_loop_run, measurement_noise, sample_count,
-                          settle_tolerance, tail_swing, write_columns)
 from ..spec import PlantSpec, channel_simulation
 from .design import MimoDesign
 from .loop import equilibrium_inputs
@@ -73,7 +73,7 @@ class MimoSimulationResult:
 
 # ---------------------------------------------------------------- the controllers (vectors of m)
 
-class _MimoReferenceTdo(_Controller):
+class _MimoReferenceTdo(Controller):
     """The CasADi reference of the MIMO law; estimates per output: zhat_i,1 .. zhat_i,r_i at k, w_i,k."""
 
     def __init__(self, design: MimoDesign):
@@ -93,7 +93,7 @@ class _MimoReferenceTdo(_Controller):
         return u.full().ravel()
 
 
-class _MimoNumericalDifferentiation(_Controller):
+class _MimoNumericalDifferentiation(Controller):
     """The MIMO TDC, u_k = u_{k-d} + B_hat^-1 (-v_top,k-d + v_k), fed with FilteredDerivatives of each output
     (order r_i): v_i,r_i plays the role of w_i. Estimates per output: v_i,0 .. v_i,r_i."""
 
@@ -123,12 +123,12 @@ class _MimoNumericalDifferentiation(_Controller):
         return u
 
 
-class _MimoPid(_Controller):
+class _MimoPid(Controller):
     """One PID per output: output i's PID (design.pid[i]) drives input i, clipped to input i's limits."""
 
     def __init__(self, pids, design: MimoDesign):
         limits = design.input_limits or (None,) * design.num_outputs
-        self.loops = [_Pid(pid, design.sample_time, limit) for pid, limit in zip(pids, limits)]
+        self.loops = [Pid(pid, design.sample_time, limit) for pid, limit in zip(pids, limits)]
 
     def start(self, y0, u0) -> None:
         for loop, y_i, u_i in zip(self.loops, y0, u0):
@@ -138,7 +138,7 @@ class _MimoPid(_Controller):
         return np.array([loop.step(float(y_i), float(r_i)) for loop, y_i, r_i in zip(self.loops, y, r)])
 
 
-class _MimoExternal(_Controller):
+class _MimoExternal(Controller):
     def __init__(self, step: Callable[[list, list], Sequence[float]], start: Callable[[list, list], None] | None):
         self._step = step
         self._start = start
@@ -152,10 +152,10 @@ class _MimoExternal(_Controller):
 
 
 def _clip_inputs(u: np.ndarray, limits: Sequence[tuple[float, float]] | None) -> np.ndarray:
-    return u if limits is None else np.array([_clip(float(u_j), pair) for u_j, pair in zip(u, limits)])
+    return u if limits is None else np.array([clip(float(u_j), pair) for u_j, pair in zip(u, limits)])
 
 
-def _mimo_controller(plant: PlantSpec, design: MimoDesign, controller: str) -> _Controller:
+def _mimo_controller(plant: PlantSpec, design: MimoDesign, controller: str) -> Controller:
     if controller == "tdo":
         return _MimoReferenceTdo(design)
     if plant.design is None:
@@ -216,8 +216,8 @@ def simulate_mimo(plant: PlantSpec, design: MimoDesign, controller: str = "tdo",
     m = design.num_outputs
     law = _MimoExternal(step, start) if step is not None else _mimo_controller(plant, design, controller)
     compiled = step is None and fits(plant, controller, simulation.integrator)    # the run in one compiled call
-    sample = None if compiled else _sampler(plant, design.sample_time, simulation.integrator, simulation.substeps,
-                                            parameter_overrides)
+    sample = None if compiled else sampler(plant, design.sample_time, simulation.integrator, simulation.substeps,
+                                           parameter_overrides)
 
     amplitude = simulation.noise_amplitude if noise_amplitude is None else noise_amplitude
     noise = np.column_stack([measurement_noise(simulation.noise_kind, amplitude, simulation.noise_seed + i, samples)
@@ -233,7 +233,7 @@ def simulate_mimo(plant: PlantSpec, design: MimoDesign, controller: str = "tdo",
     r = np.column_stack([command(channels[i], design.sample_time, samples, float(y[i])) for i in range(m)])
     with np.errstate(invalid="ignore"):
         bound = DIVERGENCE_FACTOR * (1.0 + float(np.max(np.abs(r))))
-    quantize = _quantizer(simulation.plant.quantization if simulation.plant is not None else None)
+    quantize = quantizer(simulation.plant.quantization if simulation.plant is not None else None)
     xs, ys, measured, us, estimates, run, diverged = closed_loop_run(
         plant, design, controller, parameter_overrides, law, sample, x, y, start_input, r, noise, quantize, bound,
         progress)

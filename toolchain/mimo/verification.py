@@ -23,9 +23,9 @@ from typing import Sequence
 
 import numpy as np
 
+from ..closed_loop import MAX_STEPS
 from ..design import json_number
 from ..reference import law_jacobians
-from ..simulation import MAX_STEPS
 from ..spec import PlantSpec
 from ..verification import (CONFIDENCE, DOUBLE_RELATIVE_TOLERANCE, FLOAT_NOISE_REFUSED, FLOAT_NOISE_WARNING,
                             FLOAT_UNIT_ROUNDOFF, CompiledController, FloatBound, GeneratedCodeError, check_verifiable,
