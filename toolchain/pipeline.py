@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import __version__           # the package's metadata (toolchain/__init__ reads it on first use)
 from .analysis import Analysis, AnalysisLimits, analyze
 from .design import Design, DesignChecks, checks_json, json_number, make_design
 from .expr import Limits
@@ -121,7 +122,6 @@ def design_for(plant: PlantSpec, analysis: Analysis | MimoAnalysis, force: bool 
 def generate(plant: PlantSpec, analysis: Analysis | MimoAnalysis, templates_dir: Path | None = None,
              force: bool = False) -> Generation:
     """Design, lower and render; nothing is written (see Generation.write)."""
-    from . import __version__        # the package's metadata; toolchain/__init__ imports this module
     design = design_for(plant, analysis, force)
     spec = lower(design, plant.sha256)
     files = render(spec, templates_dir)
