@@ -39,7 +39,7 @@ import pytest
 import yaml
 
 from toolchain.cli import main
-from toolchain.figures import differences
+from toolchain.figures import FIGURE_FLOOR, differences
 
 ROOT = Path(__file__).resolve().parent.parent
 SNAPSHOTS = ROOT / "tests" / "snapshots"
@@ -95,19 +95,42 @@ def normalised(command: str, document: dict) -> dict:
     """`document` with what differs between machines written the same way everywhere (module docstring)."""
     if command == "verify" and isinstance(document["stdout"], dict):
         document["stdout"] = _verify_normalised(document["stdout"])
-    return document
+    return _noise_as_zero(document)
 
 
 def _verify_normalised(result: dict) -> dict:
-    """A verify result with each u error of the C code within its tolerance written as "within tolerance_c"
-    (the Python code's errors are rounding noise too, but the same on every machine: they are kept)."""
+    """A verify result with each u error within its tolerance written "within tolerance_c" ("_python"): rounding
+    noise that moves with the C compiler and, for a MIMO plant, with the BLAS kernel (two_link_arm: 2.748e-12
+    here, 2.716e-12 with OPENBLAS_CORETYPE=Sandybridge). A MIMO result's top level is within where each
+    channel is within its own tolerance. An error beyond its tolerance stays a figure."""
     result = dict(result)
-    if isinstance(result.get("max_abs_u_error_c"), float) and isinstance(result.get("tolerance_c"), float) \
-            and result["max_abs_u_error_c"] <= result["tolerance_c"]:
-        result["max_abs_u_error_c"] = "within tolerance_c"
-    if "channels" in result:
-        result["channels"] = [_verify_normalised(channel) for channel in result["channels"]]
+    channels = [_verify_normalised(channel) for channel in result.get("channels", [])]
+    for code in ("c", "python"):
+        error, tolerance = result.get(f"max_abs_u_error_{code}"), result.get(f"tolerance_{code}")
+        within = f"within tolerance_{code}"
+        if (isinstance(error, float) and isinstance(tolerance, float) and error <= tolerance) or \
+                (error is not None and tolerance is None and channels
+                 and all(channel.get(f"max_abs_u_error_{code}") == within for channel in channels)):
+            result[f"max_abs_u_error_{code}"] = within
+    if channels:
+        result["channels"] = channels
     return result
+
+
+NOISE = re.compile(r"(?<![\w.])[-+]?\d+(?:\.\d*)?e-\d+(?![\w.])")
+
+
+def _noise_as_zero(value):
+    """`value` with every number a text writes in e-notation within FIGURE_FLOOR of 0 written as 0: a residue
+    that is 0 in exact arithmetic, its digits the BLAS kernel's (the report's u0 = (6.00863, 3.21865e-16) of
+    two_link_arm, 3.40879e-16 with OPENBLAS_CORETYPE=Sandybridge). Figures in JSON are compared as figures."""
+    if isinstance(value, str):
+        return NOISE.sub(lambda match: "0" if abs(float(match.group())) <= FIGURE_FLOOR else match.group(), value)
+    if isinstance(value, dict):
+        return {key: _noise_as_zero(item) for key, item in value.items()}
+    if isinstance(value, list):
+        return [_noise_as_zero(item) for item in value]
+    return value
 
 
 # ---------------------------------------------------------------- the report's sections as text
