@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 from itertools import product
-from typing import TYPE_CHECKING, Callable, Mapping, Sequence
+from typing import Any, Callable, Mapping, Protocol, Sequence
 
 import numpy as np
 
@@ -25,9 +25,6 @@ from .commands import command, initial_state
 from .errors import PlantError
 from .plant_model import output_function, plant_function
 from .spec import PlantSpec
-
-if TYPE_CHECKING:
-    from .design import Design
 
 REGION_MARGIN = 0.25          # the default: the ideal run's states moved by up to this fraction of each state's range
 RUN_STEPS = 20_000            # the ideal run takes at most this many RK4 steps (of the sample time, or longer) ...
@@ -43,6 +40,15 @@ RANDOM_SEED = 0
 AXIS_POINTS = 257             # points on each axis through a box's centre, to name the state where b(x) is bad
 PROBES = np.concatenate((10.0 ** np.arange(-6, 7), -10.0 ** np.arange(-6, 7)))   # values of a held state tried
 GIVEN = "design.check_region"  # Region.source of a box the plant file gives
+
+
+class ReferenceDesign(Protocol):
+    """What the ideal run reads of a design (toolchain.design.Design has it; the region needs no more)."""
+    relative_degree: int
+    sample_time: float
+    reference_coefficients: tuple[float, ...]
+    reference_gain: float
+
 
 BFunction = Callable[[np.ndarray], np.ndarray]
 
@@ -80,7 +86,7 @@ class Region:
         return bad_axes(self.box, b_function, bad, anchor)
 
 
-def check_region(plant: PlantSpec, design: Design, run: Callable[..., np.ndarray | str] | None = None) -> Region:
+def check_region(plant: PlantSpec, design: Any, run: Callable[..., np.ndarray | str] | None = None) -> Region:
     """The plant file's design.check_region (states not named held at the operating point), or the default
     around `run(plant, design)` (default ideal_run; a MIMO design passes its own), the states of the ideal run
     (one row per step) or why there is none."""
@@ -154,7 +160,7 @@ def _tube(run: np.ndarray, x0: Sequence[float]) -> tuple[np.ndarray, np.ndarray]
 _RUNS: dict[tuple, np.ndarray | str] = {}
 
 
-def ideal_run(plant: PlantSpec, design: Design) -> np.ndarray | str:
+def ideal_run(plant: PlantSpec, design: ReferenceDesign) -> np.ndarray | str:
     """The states of the ideal run (one row per step, the initial state first), or why there is none.
 
     The design model (nominal parameters) under u = (v - a(x)) / b(x), v = sum_i a_mi y^(i-1) + b_m r_k: the
@@ -177,7 +183,7 @@ def ideal_run(plant: PlantSpec, design: Design) -> np.ndarray | str:
     return _RUNS[key]
 
 
-def _run(plant: PlantSpec, design: Design) -> np.ndarray | str:
+def _run(plant: PlantSpec, design: ReferenceDesign) -> np.ndarray | str:
     import casadi as ca
 
     simulation = plant.simulation

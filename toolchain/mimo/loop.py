@@ -6,7 +6,7 @@ for the check of toolchain.mimo.design; and the ideal run whose states make the 
 """
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import Protocol, Sequence
 
 import casadi as ca
 import numpy as np
@@ -16,11 +16,19 @@ from ..design import PlantLinearization, PlantPoint, SampledPlant
 from ..errors import PlantError
 from ..loop import EQUILIBRIUM_TOLERANCE, newton_root, same_point
 from ..plant_model import discretize_zoh, output_function, plant_function
-from ..region import RUN_NODES, rk4_function, run_steps
+from ..region import RUN_NODES, ReferenceDesign, rk4_function, run_steps
 from ..spec import PlantSpec, channel_simulation
 
-if TYPE_CHECKING:
-    from .design import MimoDesign
+
+class ChannelDesigns(Protocol):
+    """What the MIMO ideal run and linearization read of a design (toolchain.mimo.design.MimoDesign has it): the
+    sample time, and per output the reference model of a single-input design."""
+
+    @property
+    def sample_time(self) -> float: ...
+
+    @property
+    def channels(self) -> Sequence[ReferenceDesign]: ...
 
 
 def equilibrium_inputs(f: np.ndarray, g: np.ndarray) -> np.ndarray | None:
@@ -45,7 +53,7 @@ def mimo_steady_state(plant: PlantSpec, commands: np.ndarray, x_guess: np.ndarra
     return None if point is None else (point[:n], point[n:])
 
 
-def mimo_plant_linearization(plant: PlantSpec, design: MimoDesign) -> PlantLinearization:
+def mimo_plant_linearization(plant: PlantSpec, design: ChannelDesigns) -> PlantLinearization:
     """The points where the MIMO law is checked around the plant itself, each linearized (x' = A x + B u,
     y = C x: A = d(f + G u)/dx at (x*, u*), B = G(x*) with one column per input, C = dh/dx) and sampled at the
     design's sample time (ZOH, column by column):
@@ -105,7 +113,7 @@ def mimo_plant_linearization(plant: PlantSpec, design: MimoDesign) -> PlantLinea
     return PlantLinearization(tuple(points), tuple(notes))
 
 
-def mimo_ideal_run(plant: PlantSpec, design: MimoDesign) -> np.ndarray | str:
+def mimo_ideal_run(plant: PlantSpec, design: ChannelDesigns) -> np.ndarray | str:
     """The states of the ideal run (one row per step, the initial state first), or why there is none: the design
     model under u = b(x)^-1 (v - a(x)), v_i = sum_j a_mi,j y_i^(j-1) + b_mi r_i, so that every output obeys its
     reference model; the simulation block's command per output, RK4 as toolchain.region.ideal_run."""
@@ -116,7 +124,7 @@ def mimo_ideal_run(plant: PlantSpec, design: MimoDesign) -> np.ndarray | str:
     if isinstance(steps, str):
         return steps
     steps, step = steps
-    n, m = len(plant.states), design.num_outputs
+    n, m = len(plant.states), len(design.channels)
     x, u, r = ca.SX.sym("x", n), ca.SX.sym("u", m), ca.SX.sym("r", m)
     try:
         xdot, outputs = plant_function(plant)(x, u), output_function(plant)(x)
