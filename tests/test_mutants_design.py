@@ -8,7 +8,7 @@ import math
 import pytest
 import yaml
 
-from toolchain.design import checks_json, format_checks, make_design
+from toolchain.design import Margin, checks_json, code_constants, format_checks, make_design, margin_warning
 from toolchain.errors import PlantError
 from toolchain.mimo.design import mimo_checks_json
 from toolchain.pipeline import design_for, load_and_analyze
@@ -125,3 +125,50 @@ def test_poles_whose_polynomial_overflows_are_refused_with_the_double_range():
     assert caught.value.key == "design.reference_model.poles"
     assert caught.value.message == ("the polynomial of these poles has a coefficient beyond the range of a double "
                                     "(about 1.8e308); use smaller poles")
+
+
+def test_the_constants_of_the_generated_code_are_the_design_s():
+    """motor_shaft (r = 3, input limits): each constant's name in the code, its meaning, its value and the key it
+    comes from. Mutants: SAMPLE_TIME spelt sample_time, 1 / b_hat made b_hat (a gain 3.1e12 times too large),
+    the K_i numbered from 2, and the keys and meanings of B_M, ALPHA_B_HAT and U_MIN upper-cased; test_design,
+    test_loop and test_blind_spots never read them (the generated code's tests do)."""
+    design = design_of("motor_shaft")
+    b_hat = 3.1e6
+    assert code_constants(design) == (
+        ("SAMPLE_TIME", "Ts [s]", 1e-4, "design.sample_time"),
+        ("INV_B_HAT", "1 / b_hat", 1 / b_hat, "design.tdc.b_hat"),
+        ("A_M1", "a_m1", -1e6, "design.reference_model"), ("A_M2", "a_m2", -3e4, "design.reference_model"),
+        ("A_M3", "a_m3", -300.0, "design.reference_model"), ("B_M", "b_m", 1e6, "design.reference_model"),
+        ("ALPHA", "alpha", 0.95, "design.tdo.alpha"), ("ALPHA_B_HAT", "alpha * b_hat", 0.95 * b_hat, "design.tdc.b_hat"),
+        ("K_1", "K_1", -15000.0, "design.tdo.gains"), ("K_2", "K_2", -7.5e7, "design.tdo.gains"),
+        ("K_3", "K_3", -1.25e11, "design.tdo.gains"),
+        ("U_MIN", "lower input limit", -24.0, "design.input_limits"),
+        ("U_MAX", "upper input limit", 24.0, "design.input_limits"))
+
+
+@pytest.mark.parametrize("margin, warned", [
+    (Margin(1.05, 3.0, False, False), ["fall by a factor 1.05"]),
+    (Margin(1.2, 3.0, False, False), []),                       # 1.2 * 0.9 >= 1: not within 10 %
+    (Margin(1.05, 3.0, True, False), []),                       # at the scan's end: at least 1.05, no edge seen
+    (Margin(3.0, 1.05, False, False), ["rise by a factor 1.05"]),
+    (Margin(3.0, 1.05, False, True), []),
+    (Margin(1.05, 1.05, False, False), ["fall by a factor 1.05", "rise by a factor 1.05"]),
+])
+def test_a_margin_within_ten_percent_of_an_edge_is_warned_of_unless_it_reaches_the_scan_s_end(margin, warned):
+    """Mutant: `not margin.down_to_scan_limit` made `margin.down_to_scan_limit` (the warning given where the scan
+    ended, and not where an edge is near)."""
+    expected = ([f"The loop is within 10% of a stability edge: b may only {' and '.join(warned)} before it is "
+                 "unstable."] if warned else [])
+    assert margin_warning("the loop", margin) == expected
+
+
+def test_a_constant_a_float_cannot_hold_is_an_error_at_its_key():
+    """The paper plant in float with b_hat = 1e40: 1 / b_hat = 1e-40 is below the normal floats. Mutant: the
+    error's message None."""
+    design = dict(PAPER_DESIGN, precision="float", tdc={"b_hat": 1e40, "delay": 0.01})
+    plant = parse_plant(PAPER_PLANT + yaml.safe_dump({"design": design}), "test.yaml")
+    with pytest.raises(PlantError) as caught:
+        make_design(plant, 2, lambda p: 3 * p[:, 1] ** 2 + 1, "minimum_phase", force=True)
+    assert caught.value.key == "design.tdc.b_hat"
+    assert caught.value.message == ("gives 1 / b_hat = 1e-40, which a float cannot hold (nonzero magnitudes "
+                                    "1.175e-38 to 3.403e+38); rescale the design")
