@@ -13,11 +13,17 @@ command refuses gets its message and exit code (plants/unicycle.yaml: exit 2). E
 command, its exit code, its stdout (the JSON object, or the text's lines) and its stderr's lines.
 
 Compared as the project compares figures (toolchain.figures.differences: floats to 1e-8 relative, or
-both within 1e-12 of 0; keys, strings, counts and verdicts exactly). Text is compared exactly: what it
-prints it prints to 4-6 significant digits. What differs between machines is normalised (`normalised`):
-the temporary output folder, the progress lines a long run prints after 2 s, the report's figures (SVG), versions and Cortex-M4F sizes (present only
-where arm-none-eabi-gcc is installed), and the C code's u error below its tolerance in verify.json
-(rounding noise of the C compiler and libm, not a figure of the design).
+both within 1e-12 of 0; keys, strings, counts and verdicts exactly). Text is compared exactly: it prints its
+figures to 4-6 significant digits. What differs between machines is written the same way everywhere:
+- the temporary output folder as OUT, and the progress lines a run longer than 2 s prints left out;
+- in verify.json, a u error within its tolerance as "within tolerance_c" ("_python"): rounding noise of
+  the C compiler and, for a MIMO plant, of the BLAS kernel (`_verify_normalised`);
+- in a text, a number in e-notation within 1e-12 of 0 as 0: a residue of Newton's method or least squares
+  that is 0 in exact arithmetic (`_noise_as_zero`);
+- in the report, the SVG figures as "[figure]", the versions and the Cortex-M4F sizes (measured only where
+  arm-none-eabi-gcc is installed) left out, its summary.json compared as JSON and its size in bytes not
+  (`page_sections`).
+They pass with numpy's OpenBLAS on other kernels too (OPENBLAS_CORETYPE=Prescott, =Sandybridge).
 
 Regenerate after a change that is meant to change an output (and review `git diff tests/snapshots`):
 
@@ -29,6 +35,7 @@ import contextlib
 import io
 import json
 import re
+import shutil
 import sys
 import tempfile
 from html import unescape
@@ -54,9 +61,10 @@ def plant_file(name: str) -> dict:
     return yaml.safe_load((ROOT / "plants" / f"{name}.yaml").read_text(encoding="utf-8"))
 
 
-def commands(name: str) -> dict[str, list[str]]:
-    """The snapshotted commands of plant `name`, by snapshot name (the output folder written as OUT)."""
-    plant = f"plants/{name}.yaml"
+def commands(name: str, plant: str | None = None) -> dict[str, list[str]]:
+    """The snapshotted commands of plant `name`, by snapshot name (the output folder written as OUT), run on
+    plants/NAME.yaml or on `plant`, a file in its place."""
+    plant = plant or f"plants/{name}.yaml"
     listed = {"analyze": ["analyze", plant, "--json"], "analyze_text": ["analyze", plant]}
     data = plant_file(name)
     if "design" in data and "simulation" in data:
@@ -79,9 +87,9 @@ def run(argv: list[str]) -> tuple[int, str, str, dict[str, str]]:
         return code, out.getvalue().replace(scratch, OUT), err.getvalue().replace(scratch, OUT), pages
 
 
-def snapshot(name: str, command: str) -> dict:
-    """What the snapshot file of `command` on plant `name` holds, made fresh."""
-    argv = commands(name)[command]
+def snapshot(name: str, command: str, plant: str | None = None) -> dict:
+    """What the snapshot file of `command` on plant `name` holds, made fresh (on `plant` in its place)."""
+    argv = commands(name, plant)[command]
     code, stdout, stderr, pages = run(argv)
     document = {"command": " ".join(["iol-gen", *argv]), "exit_code": code,
                 "stdout": json.loads(stdout) if "--json" in argv and code in (0, 1) else stdout.splitlines(),
@@ -224,7 +232,7 @@ SUMMARY_BYTES = re.compile(r"(<tr><td><code>summary\.json</code></td><td class=\
 def page_sections(html: str) -> dict[str, list[str] | dict]:
     """The report page's sections as lines of text, and the summary.json it shows as JSON (its figures compared
     as figures, its size in bytes not: a figure's last digit may differ); what differs between machines
-    normalised (module docstring): the provenance's versions, the Cortex-M4F sizes."""
+    normalised (module docstring): the versions, the Cortex-M4F sizes."""
     summary = SUMMARY.search(html)
     if summary:
         html = html[:summary.start(1)] + "[summary.json: below]" + html[summary.end(1):]
@@ -234,13 +242,12 @@ def page_sections(html: str) -> dict[str, list[str] | dict]:
     parser.close()
     sections: dict = parser.sections
     if summary:
-        sections["summary.json"] = json.loads(unescape(summary.group(1)))
+        sections["summary.json"] = {key: value for key, value in json.loads(unescape(summary.group(1))).items()
+                                    if key != "iol_gen_version"}
+    sections["header"] = [re.sub(r", iol-gen \S+\.$", ".", line) for line in sections["header"]]
     if "provenance" in sections:
         sections["provenance"] = [line for line in sections["provenance"]
                                   if not line.startswith(("iol-gen |", "libraries |"))]
-    for key in ("header",):
-        if key in sections:
-            sections[key] = [re.sub(r", iol-gen \S+\.$", ".", line) for line in sections[key]]
     if "code" in sections:
         sections["code"] = [re.sub(r"^Cortex-M4F: .*", "Cortex-M4F: (not compared)", line) for line in sections["code"]]
     return sections
@@ -252,10 +259,12 @@ CASES = [(name, command) for name in PLANTS for command in commands(name)]
 
 
 def path_of(name: str, command: str) -> Path:
+    """The snapshot file of `command` on plant `name`."""
     return SNAPSHOTS / name / f"{command}.json"
 
 
 def dumped(document: dict) -> str:
+    """A snapshot file's text."""
     return json.dumps(document, indent=2, ensure_ascii=False) + "\n"
 
 
@@ -270,14 +279,41 @@ def test_snapshot(name: str, command: str):
                        f"(make snapshots rewrites it):\n  " + "\n  ".join(found[:40]))
 
 
+OUTPUTS = ("exit_code", "stdout", "stderr")
+
+
 def test_every_snapshot_is_a_case():
     """No stale snapshot file lies around for a plant or command that is no longer snapshotted."""
     files = {path.relative_to(SNAPSHOTS).as_posix() for path in SNAPSHOTS.glob("*/*.json")}
     assert files == {f"{name}/{command}.json" for name, command in CASES}
 
 
+@pytest.mark.parametrize("wider, caught", [
+    (False, []), (True, ["stdout.max_abs_input", "stdout.tracking_max", "stdout.tracking_rms"])])
+def test_a_changed_constant_is_caught(tmp_path, wider: bool, caught: list[str]):
+    """A copy of tank_level.yaml gives its snapshot's simulate output; with the lower tank's cross-section A2
+    wider by 1e-6 relative, three figures of the run differ beyond the figures' tolerance."""
+    text = (ROOT / "plants" / "tank_level.yaml").read_text(encoding="utf-8")
+    assert "\n  A2: 0.02 " in text
+    copy = tmp_path / "tank_level.yaml"
+    copy.write_text(text.replace("\n  A2: 0.02 ", "\n  A2: 0.02000002 ") if wider else text, encoding="utf-8")
+    old = json.loads(path_of("tank_level", "simulate").read_text(encoding="utf-8"))
+    new = snapshot("tank_level", "simulate", str(copy))
+    found = differences({key: old[key] for key in OUTPUTS}, {key: new[key] for key in OUTPUTS})
+    assert [line.split(":")[0] for line in found] == caught
+
+
 def update(names: list[str]) -> None:
-    """Rewrite the snapshot files of the plants `names` (every plant when empty)."""
+    """Rewrite the snapshot files of the plants `names` (every plant when empty; then the folders of plants
+    no longer in plants/ are removed), each file atomically."""
+    unknown = sorted(set(names) - set(PLANTS))
+    if unknown:
+        print(f"tests.test_snapshots: no plants/{unknown[0]}.yaml (the plants: {', '.join(PLANTS)})", file=sys.stderr)
+        sys.exit(2)
+    if not names:
+        for folder in SNAPSHOTS.glob("*/"):
+            if folder.name not in PLANTS:
+                shutil.rmtree(folder)
     for name in names or PLANTS:
         folder = SNAPSHOTS / name
         folder.mkdir(parents=True, exist_ok=True)
@@ -286,8 +322,11 @@ def update(names: list[str]) -> None:
             if stale.stem not in wanted:
                 stale.unlink()
         for command in wanted:
-            path_of(name, command).write_text(dumped(snapshot(name, command)), encoding="utf-8")
-            print(path_of(name, command).relative_to(ROOT), file=sys.stderr)
+            path = path_of(name, command)
+            partial = path.with_suffix(".json.partial")
+            partial.write_text(dumped(snapshot(name, command)), encoding="utf-8")
+            partial.replace(path)
+            print(path.relative_to(ROOT), file=sys.stderr)
 
 
 if __name__ == "__main__":
