@@ -13,7 +13,7 @@ from typing import Callable
 
 from toolchain.pipeline import design_for, load_and_analyze
 from toolchain.simulation import simulate
-from toolchain.verification import generated_controller
+from toolchain.controllers import generated_controller
 
 ROOT = Path(__file__).resolve().parent.parent
 PLANT = ROOT / "plants" / "third_order.yaml"

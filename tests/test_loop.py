@@ -23,7 +23,8 @@ from toolchain.design import (SampledPlant, gain_stability, loop_spectrum, make_
 from toolchain.loop import plant_linearization, steady_state
 from toolchain.pipeline import design_for, generate, load_and_analyze
 from toolchain.spec import parse_plant
-from toolchain.verification import load_python_controller, noise_gains
+from toolchain.controllers import load_python_controller
+from toolchain.tolerances import noise_gains
 
 from conftest import PLANTS
 

@@ -19,7 +19,8 @@ from toolchain.mimo.verification import mimo_float_tolerance, mimo_law_lineariza
 from toolchain.reference import law_linearization
 from toolchain.simulation import CONTRACT_KEYS, simulate
 from toolchain.spec import load_plant
-from toolchain.verification import DOUBLE_RELATIVE_TOLERANCE, float_tolerance, verify
+from toolchain.tolerances import DOUBLE_RELATIVE_TOLERANCE
+from toolchain.verification import float_tolerance, verify
 
 GCC = shutil.which("gcc") or shutil.which("cc")
 needs_gcc = pytest.mark.skipif(GCC is None, reason="no C compiler")

@@ -19,7 +19,7 @@ from toolchain.analysis import analyze
 from toolchain.pipeline import design_for
 from toolchain.simulation import (CONTRACT_KEYS, _NumericalDifferentiation, plot_result, result_json,
                                   saturated_fraction, simulate, steady_input, write_csv)
-from toolchain.verification import load_python_controller, write_fresh
+from toolchain.controllers import load_python_controller, write_fresh
 from toolchain.spec import load_plant, parse_plant
 from conftest import paper_design
 

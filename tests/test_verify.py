@@ -21,9 +21,9 @@ from toolchain.pipeline import design_for, load_and_analyze
 from toolchain.reference import law_initial_state, law_linearization, law_state_layout, reference_law
 from toolchain.spec import parse_plant
 from toolchain.simulation import simulate
-from toolchain.verification import (DOUBLE_RELATIVE_TOLERANCE, FLOAT_NOISE_REFUSED, FLOAT_NOISE_WARNING,
-                                    compile_controller, float_tolerance, load_python_controller, noise_gains,
-                                    run_controller, verify, write_fresh)
+from toolchain.controllers import compile_controller, load_python_controller, write_fresh
+from toolchain.tolerances import DOUBLE_RELATIVE_TOLERANCE, FLOAT_NOISE_REFUSED, FLOAT_NOISE_WARNING, noise_gains
+from toolchain.verification import float_tolerance, run_controller, verify
 
 from conftest import PLANTS, ROOT
 

@@ -15,7 +15,8 @@ from pathlib import Path
 import pytest
 
 from toolchain.pipeline import load_and_analyze
-from toolchain.verification import write_fresh, verify
+from toolchain.controllers import write_fresh
+from toolchain.verification import verify
 
 from conftest import PLANTS, ROOT
 

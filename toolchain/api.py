@@ -37,6 +37,7 @@ from typing import TYPE_CHECKING, Any, Callable, Mapping, Sequence
 
 from .analysis import Analysis, AnalysisLimits
 from .analysis import analyze as _analyze
+from .controllers import generated_controller
 from .design import Design
 from .expr import Limits
 from .mimo.analysis import MimoAnalysis
@@ -55,7 +56,7 @@ from .sweeps import MAX_SWEEP_STEPS, ParameterRange, SweepResult
 from .tuning import PidOptions, PidTuning, TuneOptions, Tuning, read_source
 from .tuning import tune as _tune
 from .tuning import tune_pid as _tune_pid
-from .verification import Verification, generated_controller
+from .verification import Verification
 from .verification import verify as _verify
 
 if TYPE_CHECKING:                       # design_report imports firmware, which imports this module

@@ -14,10 +14,7 @@ Tolerances (max over the run of |u - u_ref|):
 """
 from __future__ import annotations
 
-import ctypes
-import importlib.util
 import math
-import shlex
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,127 +23,18 @@ from typing import Sequence
 import numpy as np
 
 from .analysis import Analysis
-from .closed_loop import MAX_STEPS, sample_count
-from .compiler import C_FLAGS, check_compiler, compile_library, compiler_words, numbered
+from .closed_loop import MAX_STEPS
+from .controllers import (GeneratedCodeError, check_verifiable, compile_controller, load_python_controller,
+                          probed_compiler, write_fresh)
 from .design import Design, json_number
-from .errors import CompilerError, PlantError
-from .pipeline import design_for, generate
+from .mimo.verification import MimoVerification, mimo_verification_text, verify_mimo
+from .pipeline import design_for
 from .reference import law_linearization, law_state_layout
 from .simulation import SimulationResult, simulate
 from .spec import PlantSpec
-
-DOUBLE_RELATIVE_TOLERANCE = 1e-9        # of the largest |u_ref|: double arithmetic
-FLOAT_NOISE_WARNING = 0.10              # float rounding noise at u (the tolerance) over this share of the
-FLOAT_NOISE_REFUSED = 0.50              # input range: a warning; over this, float is refused
-FLOAT_UNIT_ROUNDOFF = 2.0 ** -24        # IEEE single, round to nearest
-CONFIDENCE = 6.0                        # standard deviations of the rounding-noise model
-REAL_BYTES = {"double": 8, "float": 4}
-
-
-class GeneratedCodeError(Exception):
-    """The generated code could not be compiled, loaded or run (a failed verification, exit 1)."""
-
-
-# ---------------------------------------------------------------- loading the generated code
-
-class CompiledController:
-    """The generated C in a shared library, loaded with ctypes: `step(y, r) -> u`, and `reset(y0, u0)`
-    (NAME_init_at); it starts as NAME_init leaves it.
-
-    The state is a byte buffer of sizeof(NAME_state_t), which a two-line helper compiled beside the
-    generated file reports (the generated files are not touched).
-    """
-
-    def __init__(self, library: Path, name: str, precision: str):
-        try:
-            lib = ctypes.CDLL(str(library))
-            state_size, real_size = lib.iolgen_verify_state_size, lib.iolgen_verify_real_size
-            self._init = getattr(lib, f"{name}_init")
-            self._init_at = getattr(lib, f"{name}_init_at")
-            self._step = getattr(lib, f"{name}_step")
-        except (OSError, AttributeError) as exc:    # the probe's library loaded from here: the code's fault
-            raise GeneratedCodeError(f"the compiled C cannot be loaded: {exc}") from None
-        real = ctypes.c_double if precision == "double" else ctypes.c_float
-        state_size.restype = real_size.restype = ctypes.c_size_t
-        real_bytes = real_size()
-        if real_bytes != REAL_BYTES[precision]:
-            raise GeneratedCodeError(f"{name}_real_t has {real_bytes} bytes, but the design says "
-                                     f"precision: {precision} ({REAL_BYTES[precision]} bytes)")
-        self._init.argtypes, self._init.restype = [ctypes.c_void_p], None
-        self._init_at.argtypes, self._init_at.restype = [ctypes.c_void_p, real, real], None
-        self._step.argtypes, self._step.restype = [ctypes.c_void_p, real, real], real
-        self._state = ctypes.create_string_buffer(state_size())
-        self._init(self._state)
-
-    def reset(self, y0: float = 0.0, u0: float = 0.0) -> None:
-        self._init_at(self._state, y0, u0)
-
-    def step(self, y: float, r: float) -> float:
-        return float(self._step(self._state, y, r))
-
-
-def compile_controller(source_dir: Path, name: str, precision: str, build_dir: Path,
-                       compiler: str | Sequence[str] | None = None, outputs: int = 1) -> CompiledController:
-    """Compile source_dir/NAME.c with `$CC -std=c99 -O2 -ffp-contract=off -fPIC -shared` and load it
-    (`outputs` > 1: the MIMO API, toolchain.mimo.verification.CompiledMimoController).
-
-    The compiler is probed first (check_compiler): a broken toolchain is a CompilerError, code that
-    does not compile or load a GeneratedCodeError."""
-    build_dir = Path(build_dir)
-    words = compiler_words(compiler)
-    check_compiler(words, build_dir)
-    sizes = build_dir / "iolgen_verify_sizes.c"
-    sizes.write_text(f'#include <stddef.h>\n#include "{name}.h"\n'
-                     "size_t iolgen_verify_state_size(void);\n"
-                     "size_t iolgen_verify_real_size(void);\n"
-                     f"size_t iolgen_verify_state_size(void) {{ return sizeof({name}_state_t); }}\n"
-                     f"size_t iolgen_verify_real_size(void) {{ return sizeof({name}_real_t); }}\n", encoding="utf-8")
-    library = build_dir / f"lib{numbered(name)}.so"
-    built = compile_library(words, [Path(source_dir) / f"{name}.c", sizes], library, include=Path(source_dir))
-    if built.returncode != 0:
-        raise GeneratedCodeError(f"the C does not compile ({' '.join([shlex.join(words), *C_FLAGS])}):\n"
-                                 + "\n".join(built.stderr.strip().splitlines()[:10]))
-    if outputs > 1:
-        from .mimo.verification import CompiledMimoController
-        return CompiledMimoController(library, name, precision, outputs)
-    return CompiledController(library, name, precision)
-
-
-def load_python_controller(path: Path):
-    """A `Controller()` of the generated Python module at `path`."""
-    try:
-        spec = importlib.util.spec_from_file_location(numbered(f"iolgen_verify_{Path(path).stem}"), path)
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-        return module.Controller()
-    except Exception as exc:        # whatever the file does wrong is a verification failure
-        raise GeneratedCodeError(f"the generated Python fails to load: {type(exc).__name__}: {exc}") from None
-
-
-def write_fresh(plant: PlantSpec, analysis: Analysis, folder: Path) -> Design:
-    """Generate the code of `plant` into `folder` (also when the design checks fail); its design."""
-    generation = generate(plant, analysis, force=True)
-    folder.mkdir(parents=True, exist_ok=True)
-    for file_name, text in generation.files.items():
-        (folder / file_name).write_text(text, encoding="utf-8")
-    return generation.design
-
-
-def generated_controller(plant: PlantSpec, analysis: Analysis, language: str, build_dir: Path,
-                         compiler: str | Sequence[str] | None = None):
-    """Freshly generated code as a controller with `step(y, r) -> u` and `reset(y0, u0)` (MIMO: lists of m):
-    'c' (compiled, loaded with ctypes) or 'python'."""
-    source_dir = Path(build_dir) / "generated"
-    design = write_fresh(plant, analysis, source_dir)
-    if language == "c":
-        try:
-            return compile_controller(source_dir, plant.name, design.precision, Path(build_dir) / "build", compiler,
-                                      outputs=len(plant.outputs))
-        except CompilerError as exc:
-            raise exc.located(plant.file) from None
-    if language == "python":
-        return load_python_controller(source_dir / f"{plant.name}.py")
-    raise ValueError(f"language must be 'c' or 'python', got {language!r}")
+from .tolerances import (CONFIDENCE, DOUBLE_RELATIVE_TOLERANCE, FLOAT_NOISE_REFUSED, FLOAT_NOISE_WARNING,
+                         FLOAT_UNIT_ROUNDOFF, FloatBound, closing_lines, comparison_line, delayed, float_model_json,
+                         head_json, noise_gains)
 
 
 def run_controller(controller, ys: Sequence[float], rs: Sequence[float],
@@ -161,31 +49,10 @@ def run_controller(controller, ys: Sequence[float], rs: Sequence[float],
 
 # ---------------------------------------------------------------- the float tolerance
 
-@dataclass(frozen=True)
-class FloatBound:
-    """The rounding-noise model of a float step (see float_tolerance)."""
-    tolerance: float             # CONFIDENCE * sigma
-    sigma: float                 # standard deviation of u_C - u_ref at the last sample
-    roundings: int               # n: roundings counted per computed value
-    magnitudes: dict[str, float] # M of each computed value, and of y and r
-    noise_gains: dict[str, float]   # sqrt(sum_m g_m^2) from each source to u
 
 
-def noise_gains(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray, samples: int) -> np.ndarray:
-    """sqrt(d_j^2 + sum_{m=0}^{samples-2} (c A^m b_j)^2) for every column j of b: the l2 norm of the
-    response of u to a unit error entering at column j, over `samples` samples."""
-    row = np.atleast_2d(c)
-    total = np.asarray(d, dtype=float).ravel() ** 2
-    for _ in range(samples - 1):
-        total = total + (row @ b).ravel() ** 2
-        row = row @ a
-    return np.sqrt(total)
 
 
-def delayed(values: np.ndarray, delay: int, before: np.ndarray | float) -> np.ndarray:
-    """values[k - delay] (rows), `before` before the start (the delay lines start holding it: u0 for u, 0 for w)."""
-    head = np.broadcast_to(before, (min(delay, len(values)),) + values.shape[1:])
-    return np.concatenate((head, values[:len(values) - delay])) if delay < len(values) else np.array(head)
 
 
 def float_tolerance(design: Design, result: SimulationResult) -> FloatBound:
@@ -296,7 +163,6 @@ def verify(plant: PlantSpec, analysis: Analysis, generated: Path | None = None,
     (every input compared; a MimoVerification).
     """
     if plant.is_mimo:
-        from .mimo.verification import verify_mimo
         return verify_mimo(plant, analysis, generated, compiler, max_steps)
     design = design_for(plant, analysis, force=True)
     check_verifiable(plant, design.sample_time, generated, max_steps)
@@ -336,28 +202,8 @@ def verify(plant: PlantSpec, analysis: Analysis, generated: Path | None = None,
         checks_passed=design.checks.passed, check_failures=design.checks.failures, errors=tuple(errors))
 
 
-def check_verifiable(plant: PlantSpec, sample_time: float, generated: Path | None, max_steps: int) -> None:
-    """What verify needs before anything runs: the simulation block, a run within `max_steps`, and in the folder
-    `generated` (when given) NAME.h, NAME.c and NAME.py; a PlantError otherwise."""
-    if plant.simulation is None:
-        raise plant.error("simulation", "verify runs the closed loop of the simulation block; the file has none")
-    sample_count(plant, sample_time, max_steps)
-    if generated is not None:
-        for suffix in (".h", ".c", ".py"):
-            if not (Path(generated) / f"{plant.name}{suffix}").is_file():
-                raise PlantError(f"{Path(generated) / (plant.name + suffix)} does not exist (the folder should hold "
-                                 f"what `iol-gen generate {plant.file} -o DIR` writes)", plant.file, "--generated")
 
 
-def probed_compiler(plant: PlantSpec, compiler: str | Sequence[str] | None, build_dir: Path) -> list[str]:
-    """The compiler's words, probed in `build_dir` (check_compiler): a broken toolchain stops here, before the
-    run, as a CompilerError located at the plant file."""
-    words = compiler_words(compiler)
-    try:
-        check_compiler(words, build_dir)
-    except CompilerError as exc:
-        raise exc.located(plant.file) from None
-    return words
 
 
 def input_range(design: Design, result: SimulationResult) -> float:
@@ -409,23 +255,13 @@ def verification_json(verification: Verification) -> dict:
     return out
 
 
-def head_json(v) -> dict:
-    """The keys a verification's JSON (one input or MIMO: the largest over the inputs) opens with."""
-    return {"passed": v.passed, "max_abs_u_error_c": json_number(v.max_abs_u_error_c),
-            "max_abs_u_error_python": json_number(v.max_abs_u_error_python), "samples": v.samples, "name": v.name,
-            "generated": v.generated, "precision": v.precision, "max_abs_u": json_number(v.max_abs_u)}
 
 
-def float_model_json(bound: FloatBound, share: float | None) -> dict:
-    """The float rounding model behind a float C's tolerance."""
-    return {"sigma": bound.sigma, "confidence": CONFIDENCE, "share_of_input_range": share,
-            "roundings_per_value": bound.roundings, "magnitudes": bound.magnitudes, "noise_gains": bound.noise_gains}
 
 
 def verification_text(verification: Verification) -> str:
     """A few lines for people (a MIMO plant's: toolchain.mimo.verification.mimo_verification_text)."""
-    if not isinstance(verification, Verification):
-        from .mimo.verification import mimo_verification_text
+    if isinstance(verification, MimoVerification):
         return mimo_verification_text(verification)
     v = verification
     source = "freshly generated code" if v.generated == "fresh" else f"the code in {v.generated}/"
@@ -443,22 +279,5 @@ def verification_text(verification: Verification) -> str:
     return "\n".join(lines + closing_lines(v)) + "\n"
 
 
-def comparison_line(label: str, error: float, tolerance: float, rule: str, indent: str = "  ") -> str:
-    """One implementation's largest error against its tolerance, and the verdict."""
-    verdict = "ok" if error <= tolerance else "FAILED"
-    shown = f"{error:.3g}" if math.isfinite(error) else "not run"
-    return f"{indent}{label:<7} max |u - u_ref| = {shown:<9}  tolerance {tolerance:.3g} ({rule})  {verdict}"
 
 
-def closing_lines(v) -> list[str]:
-    """The end of a verification's text (one input or MIMO): warnings, errors, failed checks, PASSED or FAILED."""
-    lines = [f"  warning: {warning}" for warning in v.warnings]
-    lines += [f"  error: {error}" for error in v.errors]
-    if not v.checks_passed:
-        lines.append("  note: the design fails its checks (verified anyway):")
-        lines += [f"    - {failure}" for failure in v.check_failures]
-    if not v.passed and v.generated != "fresh":
-        lines.append(f"  (if {v.plant_file} changed since {v.generated}/ was generated, regenerate it: "
-                     f"iol-gen generate {v.plant_file} -o {v.generated} --force)")
-    lines.append("PASSED" if v.passed else "FAILED")
-    return lines

@@ -13,7 +13,6 @@ Tolerances, per input j (max over the run of |u_j - u_ref,j|):
 """
 from __future__ import annotations
 
-import ctypes
 import dataclasses
 import math
 import tempfile
@@ -27,37 +26,14 @@ from ..closed_loop import MAX_STEPS
 from ..design import json_number
 from ..reference import law_jacobians
 from ..spec import PlantSpec
-from ..verification import (CONFIDENCE, DOUBLE_RELATIVE_TOLERANCE, FLOAT_NOISE_REFUSED, FLOAT_NOISE_WARNING,
-                            FLOAT_UNIT_ROUNDOFF, CompiledController, FloatBound, GeneratedCodeError, check_verifiable,
-                            closing_lines, comparison_line, compile_controller, delayed, float_model_json, head_json,
-                            load_python_controller, noise_gains, probed_compiler, write_fresh)
+from ..controllers import (GeneratedCodeError, check_verifiable, compile_controller, load_python_controller,
+                           probed_compiler, write_fresh)
+from ..tolerances import (CONFIDENCE, DOUBLE_RELATIVE_TOLERANCE, FLOAT_NOISE_REFUSED, FLOAT_NOISE_WARNING,
+                          FLOAT_UNIT_ROUNDOFF, FloatBound, closing_lines, comparison_line, delayed, float_model_json,
+                          head_json, noise_gains)
 from .design import MimoDesign, make_mimo_design
 from .reference import mimo_law_layout, mimo_reference_law
 from .simulation import MimoSimulationResult, simulate_mimo
-
-
-class CompiledMimoController(CompiledController):
-    """The generated MIMO C loaded with ctypes: `step(y, r) -> list` (NAME_step with arrays of m) and
-    `reset(y0, u0)` (NAME_init_at with arrays of m)."""
-
-    def __init__(self, library: Path, name: str, precision: str, outputs: int):
-        super().__init__(library, name, precision)
-        self._vector = (ctypes.c_double if precision == "double" else ctypes.c_float) * outputs
-        pointer = ctypes.POINTER(self._vector._type_)
-        self._init_at.argtypes, self._init_at.restype = [ctypes.c_void_p, pointer, pointer], None
-        self._step.argtypes, self._step.restype = [ctypes.c_void_p, pointer, pointer, pointer], None
-
-    def reset(self, y0: Sequence[float] = (), u0: Sequence[float] = ()) -> None:
-        self._init_at(self._state, self._array(y0), self._array(u0))
-
-    def step(self, y: Sequence[float], r: Sequence[float]) -> list[float]:
-        u = self._vector()
-        self._step(self._state, self._array(y), self._array(r), u)
-        return [float(v) for v in u]
-
-    def _array(self, values: Sequence[float]):
-        values = list(values) or [0.0] * len(self._vector())
-        return self._vector(*values)
 
 
 def run_mimo_controller(controller, ys: np.ndarray, rs: np.ndarray, start: tuple[Sequence[float], Sequence[float]]
