@@ -46,7 +46,7 @@ import pytest
 import yaml
 
 from toolchain.cli import main
-from toolchain.figures import FIGURE_FLOOR, differences
+from toolchain.figures import FIGURE_FLOOR, differences, settled
 
 ROOT = Path(__file__).resolve().parent.parent
 SNAPSHOTS = ROOT / "tests" / "snapshots"
@@ -305,7 +305,9 @@ def test_a_changed_constant_is_caught(tmp_path, wider: bool, caught: list[str]):
 
 def update(names: list[str]) -> None:
     """Rewrite the snapshot files of the plants `names` (every plant when empty; then the folders of plants
-    no longer in plants/ are removed), each file atomically."""
+    no longer in plants/ are removed), each file atomically, with the figures it holds where the fresh ones
+    agree with them (toolchain.figures.settled): regenerated on another machine, a file changes no byte
+    unless an output really changed."""
     unknown = sorted(set(names) - set(PLANTS))
     if unknown:
         print(f"tests.test_snapshots: no plants/{unknown[0]}.yaml (the plants: {', '.join(PLANTS)})", file=sys.stderr)
@@ -324,7 +326,10 @@ def update(names: list[str]) -> None:
         for command in wanted:
             path = path_of(name, command)
             partial = path.with_suffix(".json.partial")
-            partial.write_text(dumped(snapshot(name, command)), encoding="utf-8")
+            fresh = snapshot(name, command)
+            if path.exists():                   # figures that agree keep their digits: no byte changes for nothing
+                fresh = settled(json.loads(path.read_text(encoding="utf-8")), fresh)
+            partial.write_text(dumped(fresh), encoding="utf-8")
             partial.replace(path)
             print(path.relative_to(ROOT), file=sys.stderr)
 
