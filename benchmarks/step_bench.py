@@ -29,8 +29,9 @@ from pathlib import Path
 import casadi as ca
 
 from toolchain.analysis import analyze
+from toolchain.c_flags import CORTEX_M4F_FLAGS, STRICT_FLAGS
 from toolchain.design import Design
-from toolchain.firmware import CORTEX_M4F_FLAGS, STRICT_FLAGS, firmware_plants
+from toolchain.firmware import firmware_plants
 from toolchain.lower import lower, operation_counts
 from toolchain.output import write_file
 from toolchain.pipeline import design_for, generate, load_and_analyze

@@ -12,8 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from toolchain.firmware import (CORTEX_M4F_FLAGS, STRICT_FLAGS, firmware_files,
-                                firmware_generation, firmware_plants)
+from toolchain.c_flags import CORTEX_M4F_FLAGS, STRICT_FLAGS
+from toolchain.firmware import firmware_files, firmware_generation, firmware_plants
 
 ROOT = Path(__file__).resolve().parent.parent
 PLANT_FILES = firmware_plants(ROOT / "plants")

@@ -29,17 +29,19 @@ SymPy call between two of those checks, which elsewhere can run past the limit u
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import tempfile
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 from .analysis import Analysis, AnalysisLimits
 from .analysis import analyze as _analyze
 from .controllers import generated_controller
 from .design import Design
+from .design_report import Report, SweepRequest, make_report
 from .expr import Limits
+from .keywords import KEYWORDS
+from .keywords import with_values as _with_values
 from .mimo.analysis import MimoAnalysis
 from .mimo.design import MimoDesign
 from .mimo.simulation import MimoSimulationResult, mimo_result_json
@@ -49,33 +51,17 @@ from .pipeline import generate as _generate
 from .plant_model import parameter_values
 from .simulation import CONTROLLERS, MAX_STEPS, SimulationResult, result_json, sample_count
 from .simulation import simulate as _simulate
-from .spec import PlantSpec, design_block, simulation_block, with_blocks
+from .spec import PlantSpec
 from .spec import load_plant as _load_plant
 from .spec import plant_from_dict as _plant_from_dict
-from .sweeps import MAX_SWEEP_STEPS, ParameterRange, SweepResult
+from .sweeps import MAX_SWEEP_STEPS, ParameterRange, SweepResult, run_sweep, sweep_job
 from .tuning import PidOptions, PidTuning, TuneOptions, Tuning, read_source
 from .tuning import tune as _tune
 from .tuning import tune_pid as _tune_pid
 from .verification import Verification
 from .verification import verify as _verify
 
-if TYPE_CHECKING:                       # design_report imports firmware, which imports this module
-    from .design_report import Report
-
 IMPLEMENTATIONS = ("reference", "c", "python")
-
-DESIGN_KEYS = ("sample_time", "reference_model.coefficients", "reference_model.poles", "reference_model.gain",
-               "tdc.b_hat", "tdc.delay", "tdo.gains", "tdo.poles", "tdo.alpha", "tdo.delay", "input_limits",
-               "precision", "check_region", "numdiff.cutoff", "pid.kp", "pid.ki", "pid.kd", "pid.cutoff")
-SIMULATION_KEYS = ("duration", "initial_state", "reference.kind", "reference.value", "noise.kind",
-                   "noise.amplitude", "noise.seed", "integrator", "substeps")
-# keyword -> (block, key path in the block): tdc_b_hat -> ("design", "tdc.b_hat")
-KEYWORDS = {path.replace(".", "_"): (block, path)
-            for block, paths in (("design", DESIGN_KEYS), ("simulation", SIMULATION_KEYS)) for path in paths}
-# keys of which a block holds exactly one: setting one removes the other
-ALTERNATIVES = {"reference_model.coefficients": "reference_model.poles",
-                "reference_model.poles": "reference_model.coefficients",
-                "tdo.gains": "tdo.poles", "tdo.poles": "tdo.gains"}
 
 # A mass on a spring, m p'' = -k p + u, with a design whose checks pass; for examples and first tries.
 EXAMPLE_PLANT = {
@@ -131,53 +117,7 @@ def with_values(plant: PlantSpec, **values: Any) -> PlantSpec:
     Traceback (most recent call last):
     toolchain.errors.PlantError: <plant>: design.tdo.alpha: must be a number, got 'high'...
     """
-    if not values:
-        return plant
-    blocks = {"design": None if plant.design is None else design_block(plant.design),
-              "simulation": None if plant.simulation is None else simulation_block(plant.simulation)}
-    changed = []
-    for keyword, value in values.items():
-        if keyword not in KEYWORDS:
-            raise TypeError(_unknown_keyword(keyword))
-        block, path = KEYWORDS[keyword]
-        if blocks[block] is None:
-            raise plant.error(block, f"the plant has no {block} block for {keyword} to change; "
-                                     f"write the block in the plant file (or the mapping of plant_from_dict)")
-        *parents, leaf = path.split(".")
-        node = blocks[block]
-        for parent in parents:
-            node = node.setdefault(parent, {})
-        other = ALTERNATIVES.get(path)
-        replaced = None if other is None or other.replace(".", "_") in values else other.split(".")[-1]
-        for output_block, output_value in _per_output(plant, f"{block}.{'.'.join(parents)}", keyword, node, value):
-            if output_value is None:
-                output_block.pop(leaf, None)
-            else:
-                output_block[leaf] = output_value
-                output_block.pop(replaced, None)
-        changed.append(f"{block}.{path}")
-    return with_blocks(plant, blocks["design"], blocks["simulation"], tuple(changed))
-
-
-def _per_output(plant: PlantSpec, key: str, keyword: str, node: dict | list, value: Any) -> list[tuple[dict, Any]]:
-    """(block, value) pairs to set: the one block, or, where a MIMO plant gives one block per output (a list
-    under `key`), each output's block with its entry of `value`, a list of one value per output (None: all)."""
-    if not isinstance(node, list):
-        return [(node, value)]
-    if value is None:
-        return [(output_block, None) for output_block in node]
-    if not isinstance(value, (list, tuple)) or len(value) != len(node):
-        example = "" if isinstance(value, (list, tuple)) else f" (e.g. {keyword}={[value] * len(node)!r})"
-        raise plant.error(key, f"is one block per output (a list of {len(node)}), so {keyword} is per output: give "
-                               f"a list of {len(node)} values, output by output{example}; got {value!r}")
-    return list(zip(node, value))
-
-
-def _unknown_keyword(keyword: str) -> str:
-    near = difflib.get_close_matches(keyword, KEYWORDS, n=1)
-    hint = f" (did you mean {near[0]!r}?)" if near else ""
-    return (f"unknown keyword {keyword!r}{hint}; the design and simulation values are: "
-            f"{', '.join(KEYWORDS)}")
+    return _with_values(plant, **values)
 
 
 # ---------------------------------------------------------------- the stages
@@ -308,7 +248,6 @@ def sweep(plant: PlantSpec, *, runs: int, parameters: Mapping[str, tuple[float, 
     >>> result.runs, int(result.diverged.sum()), sorted(result.to_json()["worst"]["parameters"])
     (16, 0, ['m'])
     """
-    from .sweeps import run_sweep, sweep_job
     plant = with_values(plant, **values)
     design = design_for(plant, _analysis_for(plant, analysis, limits), force=True)
     job = sweep_job(plant, design, runs, _ranges(parameters), seed, noise, max_steps, max_sweep_steps)
@@ -341,7 +280,6 @@ def report(plant: PlantSpec, path: str | Path | None = None, *, sweep_runs: int 
     >>> page.failures, page.html.startswith("<!DOCTYPE html>")
     ((), True)
     """
-    from .design_report import SweepRequest, make_report
     plant = with_values(plant, **values)
     analysis = _analysis_for(plant, analysis, limits)
     sweep = SweepRequest(sweep_runs, tuple(_ranges(sweep_parameters)), sweep_seed, sweep_noise, workers,

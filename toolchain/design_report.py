@@ -22,27 +22,23 @@ import tempfile
 import textwrap
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterable, Mapping, Sequence
+from typing import TYPE_CHECKING, Callable, Iterable, Mapping, Sequence
 
 import casadi
 import jinja2
-import matplotlib
 import numpy as np
 import sympy as sp
 from markupsafe import Markup, escape
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
-from matplotlib.ticker import FuncFormatter, NullFormatter
 from sympy.printing.mathml import MathMLPresentationPrinter
 
 from . import __version__, terminal
 from .analysis import Analysis
+from .c_flags import CORTEX_M4F_FLAGS, STRICT_FLAGS
 from .dag import shared_form
 from .design import (NON_MINIMUM_PHASE, NOT_COVERED, RATIO_SCAN, Design, code_constants, integrator_chain,
                      loop_spectrum, point_text, sampled_loop, stability_text)
 from .errors import PlantError
 from .expr import Limits, parse_expression
-from .firmware import CORTEX_M4F_FLAGS, STRICT_FLAGS
 from .loop import plant_linearization
 from .mimo.analysis import MimoAnalysis
 from .mimo.design import (Channel, MimoDesign, channel_design, channel_key, integrator_chains, mimo_code_constants,
@@ -57,6 +53,11 @@ from .render import BUILT_IN
 from .simulation import MAX_STEPS, SimulationResult, simulate
 from .spec import PlantSpec
 from .sweeps import ParameterRange, SweepResult, run_sweep, sweep_job
+
+# matplotlib takes over a second to import, and every command imports this module (through the API): the
+# functions that draw import it
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 TEMPLATE = ("report", "report.html.jinja")   # under templates/ (the package toolchain.templates)
 SPECTRUM_POINTS = 200          # b/b_hat values of the spectral-radius figure (log-spaced over RATIO_SCAN)
@@ -896,6 +897,7 @@ def _margin_texts(margin) -> tuple[str, str]:
 
 def svg_figure(figure, key: str, label: str) -> Markup:
     """A matplotlib figure as inline SVG: no XML prolog or metadata, every id prefixed with `key` (unique)."""
+    import matplotlib                # slow: see the top
     buffer = io.StringIO()
     with matplotlib.rc_context({"svg.fonttype": "none", "svg.hashsalt": key}):
         figure.savefig(buffer, format="svg", metadata={"Date": None, "Creator": None})
@@ -912,6 +914,8 @@ def svg_figure(figure, key: str, label: str) -> Markup:
 
 def _figure(width: float, height: float) -> Figure:
     """A figure of `width` x `height` inches drawn by Agg (no pyplot, no global state)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg      # slow: see the top
+    from matplotlib.figure import Figure
     figure = Figure(figsize=(width, height))
     FigureCanvasAgg(figure)
     return figure
@@ -937,6 +941,7 @@ def thinned(t: np.ndarray, trace: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def spectral_radius_figure(loop, intervals: Sequence[tuple[float, float]], shaded: tuple[float, float] | None,
                            label: str) -> Markup:
     """The spectral radius of a sampled loop against its gain (b/b_hat), where it is stable, the `shaded` range."""
+    from matplotlib.ticker import FuncFormatter, NullFormatter      # slow: see the top
     ends = [q for q in (shaded or ()) if math.isfinite(q) and q > 0]
     span = (min(RATIO_SCAN[0], *(q / 1.25 for q in ends)), max(RATIO_SCAN[1], *(q * 1.25 for q in ends)))
     ratios = np.unique(np.concatenate((np.geomspace(*span, SPECTRUM_POINTS), [1.0], ends,
@@ -1191,6 +1196,7 @@ def provenance_context(plant: PlantSpec, generation: Generation | None,
                        runs: Sequence[SimulationResult | MimoSimulationResult],
                        swept: SweepResult | None, sweep: SweepRequest | None, command: str | None) -> dict:
     """The plant file's name and SHA-256, the versions, and the command that reproduces each number shown."""
+    import matplotlib                # slow: see the top (here for its version)
     file = shlex.quote(plant.file)
     commands = [("the analysis", f"iol-gen analyze {file} --json")]
     if generation is not None:

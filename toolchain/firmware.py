@@ -17,21 +17,19 @@ import textwrap
 from pathlib import Path
 from typing import Sequence
 
-from .api import analyze, generate, load_plant
+from .analysis import analyze
+from .c_flags import CORTEX_M4F_FLAGS, REQUIRED_FLAGS, STRICT_FLAGS
 from .errors import PlantError
 from .freshness import FolderCheck, check_folder
+from .keywords import with_values
 from .lower import lower, operation_counts, state_bytes
 from .output import check_not_input, write_folder
-from .pipeline import Generation
+from .pipeline import Generation, generate
 from .render import built_in_template, render_template
-from .spec import input_files
+from .spec import input_files, load_plant
 
 EXAMPLE_TEMPLATE = ("c", "example_main.c.jinja")   # (target, file) under templates/
 EXAMPLE_SAMPLES = 1000                   # samples the example's main runs before it returns
-REQUIRED_FLAGS = ["-ffp-contract=off"]   # the generated numbers depend on it (see NAME.h)
-STRICT_FLAGS = ["-std=c99", "-pedantic", "-Wall", "-Wextra", "-Werror", "-Wconversion",
-                "-Wdouble-promotion", "-O2", *REQUIRED_FLAGS]
-CORTEX_M4F_FLAGS = ["-mcpu=cortex-m4", "-mthumb", "-mfpu=fpv4-sp-d16", "-mfloat-abi=hard"]
 NOTE_WIDTH = 90                          # characters of a wrapped line of the note
 
 
@@ -45,7 +43,8 @@ def firmware_plants(folder: Path) -> list[Path]:
 def firmware_generation(path: Path, precision: str | None = None, force: bool = False) -> Generation:
     """The generated controller of one plant file, in `precision` (default: the file's)."""
     values = {} if precision is None else {"precision": precision}
-    return generate(load_plant(path), force=force, **values)
+    plant = with_values(load_plant(path), **values)
+    return generate(plant, analyze(plant), None, force)
 
 
 def firmware_files(generation: Generation) -> dict[str, str]:
