@@ -14,6 +14,7 @@ import numpy as np
 from ..commands import command, initial_state
 from ..design import PlantLinearization, PlantPoint, SampledPlant
 from ..errors import PlantError
+from ..figures import snapped
 from ..loop import EQUILIBRIUM_TOLERANCE, newton_root, same_point
 from ..plant_model import discretize_zoh, output_function, plant_function
 from ..region import RUN_NODES, ReferenceDesign, rk4_function, run_steps
@@ -33,10 +34,11 @@ class ChannelDesigns(Protocol):
 
 def equilibrium_inputs(f: np.ndarray, g: np.ndarray) -> np.ndarray | None:
     """The u (m) with f + G u = 0 (least squares, G (n, m)), where it vanishes to EQUILIBRIUM_TOLERANCE of the size
-    of its terms (|f| + |G| |u|, at least 1); None elsewhere."""
+    of its terms (|f| + |G| |u|, at least 1); None elsewhere. An entry that is rounding noise next to the others
+    (toolchain.figures.snapped: 3e-16 beside 6, its digits the BLAS kernel's) is 0, so every machine starts alike."""
     if not (np.all(np.isfinite(f)) and np.all(np.isfinite(g))):
         return None
-    u = np.linalg.lstsq(g, -f, rcond=None)[0] + 0.0                    # + 0.0: no -0
+    u = np.array(snapped(np.linalg.lstsq(g, -f, rcond=None)[0] + 0.0))    # + 0.0: no -0
     scale = max(1.0, float(np.linalg.norm(f) + np.linalg.norm(g, 2) * np.linalg.norm(u)))
     return u if np.linalg.norm(f + g @ u) <= EQUILIBRIUM_TOLERANCE * scale else None
 
