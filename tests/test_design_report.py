@@ -16,9 +16,9 @@ import sympy as sp
 import toolchain
 from toolchain.api import EXAMPLE_PLANT, simulate_worst
 from toolchain.cli import main
-from toolchain.design_report import (ANALYSIS_NAMES, MAX_DEFINITIONS, WRAP_CHARS, equation_rows, math_markup,
-                                     readable_expressions, terms, unused_name)
 from toolchain.dag import Graph
+from toolchain.design_report import ANALYSIS_NAMES, MAX_DEFINITIONS, readable_expressions, unused_name
+from toolchain.mathml import WRAP_CHARS, equation_rows, math_markup, terms
 from toolchain.normal_form import READABLE_TREE_SIZE
 
 from conftest import PLANTS

@@ -1,7 +1,7 @@
 """Issue 21, the third hardening round: the report's names and the text that UTF-8 cannot hold.
 
 - Medium 6: the report's MathML wrote `x1` and `x_1` alike and `u__2` as u squared (SymPy's convention); each
-  name is now written as itself (design_report.symbol_parts, docs/report.md#how-names-are-written).
+  name is now written as itself (mathml.symbol_parts, docs/report.md#how-names-are-written).
 - Low 10: `report` of a plant whose path is not UTF-8, or whose description holds a lone surrogate, was an
   internal error (exit 3): the page now shows such a character as the terminal does (`\\xff`, `\\ud800`).
 """
@@ -19,8 +19,8 @@ from sympy.printing.mathml import mathml
 import toolchain
 from toolchain.api import EXAMPLE_PLANT
 from toolchain.cli import main
-from toolchain.design_report import GREEK, math_markup
 from toolchain.expr import check_name
+from toolchain.mathml import GREEK, math_markup
 
 from conftest import PLANTS
 
