@@ -172,3 +172,31 @@ def test_a_constant_a_float_cannot_hold_is_an_error_at_its_key():
     assert caught.value.key == "design.tdc.b_hat"
     assert caught.value.message == ("gives 1 / b_hat = 1e-40, which a float cannot hold (nonzero magnitudes "
                                     "1.175e-38 to 3.403e+38); rescale the design")
+
+
+def test_b_vanishing_in_the_region_names_only_the_state_that_takes_it_to_zero():
+    """b(x) = x2^2 over x1 in [-1, 1], x2 in [-0.5, 0.5]: x2 alone takes b to 0, so only its range is to narrow;
+    the whole message. Mutants: region_failures' `bool(b.size) and ...` made `or` (x1 named too) and its advice
+    told of None instead of b(x)."""
+    plant = paper({"x1": [-1, 1], "x2": [-0.5, 0.5]})
+    checks = make_design(plant, 2, lambda p: p[:, 1] ** 2, "minimum_phase", force=True).checks
+    assert checks.failures == (
+        "b(x) vanishes or changes sign in the check region (it ranges over [0, 0.25]): design.check_region.x2 = "
+        f"[-0.5, 0.5] (line {plant.lines['design.check_region.x2']}) holds a point where b(x) = 0, so no b_hat fits "
+        "and the law would divide by about 0; narrow design.check_region.x2 to a range where b(x) is of one sign.",)
+
+
+def test_the_nominal_loop_near_its_stability_edge_is_warned_of():
+    """b(x) = 3 x2^2 + 1 over x2 in [-0.62, 0.62]: b/b_hat up to 0.5383, 6.5 % below the edge 0.5734; and b/b_hat
+    at the edge itself, where the spectral radius is 1 to rounding. Mutants: either warning's subject
+    upper-cased."""
+    near = make_design(paper({"x2": [-0.62, 0.62]}), 2, lambda p: 3 * p[:, 1] ** 2 + 1, "minimum_phase",
+                       force=True).checks
+    assert near.warnings == ("The nominal loop y^(r) = b u over the check region is within 10% of a stability "
+                             "edge: b may only rise by a factor 1.065 before it is unstable.",) and near.passed
+    (_, edge), = near.stable_ratio_intervals
+    on = make_design(paper({"x2": [-0.5, 0.5]}), 2, lambda p: 0 * p[:, 1] + 4 * edge, "minimum_phase",
+                     force=True).checks
+    assert on.warnings == ("The nominal loop over the check region is at the edge of its verdict: the largest "
+                           "spectral radius 1 lies within 1e-06 of 1, so another machine (another BLAS kernel) may "
+                           "give the other verdict.",)
