@@ -8,6 +8,7 @@ import math
 import pytest
 import yaml
 
+from toolchain.analysis import analyze
 from toolchain.design import Margin, checks_json, code_constants, format_checks, make_design, margin_warning
 from toolchain.errors import PlantError
 from toolchain.mimo.design import mimo_checks_json
@@ -200,3 +201,41 @@ def test_the_nominal_loop_near_its_stability_edge_is_warned_of():
     assert on.warnings == ("The nominal loop over the check region is at the edge of its verdict: the largest "
                            "spectral radius 1 lies within 1e-06 of 1, so another machine (another BLAS kernel) may "
                            "give the other verdict.",)
+
+
+def design_error(design: dict | None, relative_degree: int = 2) -> PlantError:
+    text = PAPER_PLANT + (yaml.safe_dump({"design": design}) if design is not None else "")
+    with pytest.raises(PlantError) as caught:
+        make_design(parse_plant(text, "test.yaml"), relative_degree, lambda p: 3 * p[:, 1] ** 2 + 1, "minimum_phase",
+                    force=True)
+    return caught.value
+
+
+@pytest.mark.parametrize("design, relative_degree, key, message", [
+    (None, 2, "design", "the plant file has no design block; it is needed to generate a controller"),
+    (PAPER_DESIGN, 0, "design", "a controller needs a relative degree r >= 1; the analysis found 0"),
+    (dict(PAPER_DESIGN, tdc={"b_hat": 0, "delay": 0.01}), 2, "design.tdc.b_hat",
+     "must not be 0: the controller divides by b_hat"),
+    (dict(PAPER_DESIGN, reference_model={"poles": [-1, -2, -3], "gain": 1}), 2, "design.reference_model.poles",
+     "has 3 entries; the relative degree is r = 2, so give 2 poles"),
+    (dict(PAPER_DESIGN, tdo={"gains": [-100], "alpha": 0.8, "delay": 0.001}), 2, "design.tdo.gains",
+     "has 1 entries; the relative degree is r = 2, so give 2 gains (K_1 ... K_r)"),
+    (dict(PAPER_DESIGN, tdo={"poles": [-100], "alpha": 0.8, "delay": 0.001}), 2, "design.tdo.poles",
+     "has 1 entries; the relative degree is r = 2, so give 2 poles"),
+], ids=["no design", "r = 0", "b_hat = 0", "model poles", "tdo gains", "tdo poles"])
+def test_the_design_s_errors_name_their_key_and_say_what_to_give(design, relative_degree, key, message):
+    """Mutants: the messages of a missing design block and of b_hat = 0 changed, the relative degree's error
+    without its key, the tdo gains' and poles' count errors without what to give."""
+    error = design_error(design, relative_degree)
+    assert (error.key, error.message) == (key, message)
+
+
+def test_a_mimo_output_s_pole_count_error_names_its_relative_degree():
+    """quadruple_tank with two reference poles for outputs of relative degree 1. Mutant: the reference model's
+    count error without the output's degree (it said "the relative degree is r = 1")."""
+    text = (PLANTS / "quadruple_tank.yaml").read_text().replace("    poles: [-0.05]", "    poles: [-0.05, -0.1]")
+    plant = parse_plant(text, "q.yaml")
+    with pytest.raises(PlantError) as caught:
+        design_for(plant, analyze(plant), force=True)
+    assert (caught.value.key, caught.value.message) == (
+        "design.reference_model.poles", "has 2 entries; output level1 has relative degree r_1 = 1, so give 1 poles")
