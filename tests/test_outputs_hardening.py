@@ -73,6 +73,37 @@ def test_no_output_replaces_the_reference_samples(tmp_path, capsys, command, opt
     assert csv_path.read_text() == SAMPLES
 
 
+def test_a_hard_link_to_the_samples_is_the_input_too(tmp_path, capsys):
+    """Found by the review: the check compared resolved paths only; the same file under another name (here a
+    hard link; a bind mount likewise) was not told from it."""
+    plant, csv_path = samples_plant(tmp_path)
+    other = tmp_path / "elsewhere.csv"
+    os.link(csv_path, other)
+    assert main(["simulate", str(plant), "--csv", str(other)]) == 2
+    assert capsys.readouterr().err == (f"iol-gen: error: {other}: --csv: the output is the input {csv_path}: "
+                                       "give another path\n")
+    assert csv_path.read_text() == SAMPLES
+
+
+@as_root
+def test_the_samples_through_a_bind_mount_are_the_input(tmp_path, capsys):
+    """Reported by the review: `mount --bind p pb; simulate p/plant.yaml --csv pb/r.csv` replaced the CSV, exit 0.
+    The output (a file, or a folder holding the input) is compared by device and inode as well."""
+    plant, csv_path = samples_plant(tmp_path / "p")
+    mirror = tmp_path / "pb"
+    mirror.mkdir()
+    if subprocess.run(["mount", "--bind", str(tmp_path / "p"), str(mirror)], capture_output=True).returncode != 0:
+        pytest.skip("mount --bind is not allowed here")
+    try:
+        assert main(["simulate", str(plant), "--csv", str(mirror / "r.csv")]) == 2
+        assert "--csv: the output is the input" in capsys.readouterr().err
+        assert main(["generate", str(plant), "-o", str(mirror)]) == 2
+        assert "--output: the output holds the input" in capsys.readouterr().err
+        assert csv_path.read_text() == SAMPLES
+    finally:
+        subprocess.run(["umount", str(mirror)], check=True)
+
+
 def test_no_output_folder_holds_the_reference_samples(tmp_path, capsys, monkeypatch):
     """generate -o, the main job's generated/NAME/ and firmware's OUTDIR/NAME/ on the folder of the samples:
     refused, naming the input (these folders were refused before only as folders iol-gen did not write)."""
@@ -295,3 +326,18 @@ def test_tune_write_on_a_crlf_file_with_an_aliased_b_hat(tmp_path, capsys):
     line = next(line for line in data.decode().splitlines() if "b_hat:" in line)
     assert line.split("#")[0].rstrip() == f"    b_hat: {b_hat:g}" and line.endswith("# the paper's b_hat")
     assert line.index("#") == "    b_hat: *four   # ".index("#")        # the comment stays in its column
+
+
+@pytest.mark.parametrize("name, shown", [("r\\ud800.csv", r"'r\ud800.csv'"), ("r\\0.csv", r"'r\x00.csv'")])
+def test_a_samples_file_name_no_path_can_hold_is_a_located_error(tmp_path, capsys, name, shown):
+    """Found by the review: a lone surrogate or a NUL in simulation.reference.file was an internal error (exit 3:
+    UnicodeEncodeError, ValueError: embedded null byte) in analyze, simulate and report."""
+    plant, _ = samples_plant(tmp_path)
+    plant.write_text(plant.read_text().replace("file: r.csv", f'file: "{name}"'))
+    for command in (["analyze", str(plant)], ["simulate", str(plant)],
+                    ["report", str(plant), "-o", str(tmp_path / "r.html")]):
+        assert main(command) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"iol-gen: error: {plant}:") and err.endswith(
+            f": simulation.reference.file: {shown} cannot name a file: it holds a NUL character or a lone surrogate, "
+            "which no path can hold\n"), err

@@ -60,15 +60,27 @@ SYMLINK_HOPS = 40                 # as the kernel follows (MAXSYMLINKS)
 # ---------------------------------------------------------------- checks before writing
 
 def check_not_input(output: str | Path, inputs: Iterable[str | Path | None], option: str = "") -> None:
-    """OutputError when `output` is one of `inputs` or a folder holding one (it would be replaced)."""
+    """OutputError when `output` is one of `inputs` or a folder holding one (it would be replaced): by path, and
+    where the output exists, by identity (device and inode), which a bind mount or a hard link cannot hide."""
     where = Path(os.path.realpath(output))
+    output_id = _identity(where)
     for given in inputs:
         if given is None:
             continue
         path = Path(os.path.realpath(given))
-        if path == where or where in path.parents:
-            what = "is" if path == where else "holds"
+        same = path == where or (output_id is not None and _identity(path) == output_id)
+        if same or where in path.parents or (output_id is not None and output_id in map(_identity, path.parents)):
+            what = "is" if same else "holds"
             raise OutputError(f"the output {what} the input {given}: give another path", str(output), option)
+
+
+def _identity(path: Path) -> tuple[int, int] | None:
+    """(device, inode) of what `path` names; None where nothing is there (or it cannot be looked at)."""
+    try:
+        info = os.stat(path)
+    except OSError:
+        return None
+    return info.st_dev, info.st_ino
 
 
 def _refuse_current_folder(target: Path, shown: str) -> None:

@@ -855,6 +855,15 @@ def _reference(rd: _Reader, raw: Any, m: int = 1) -> dict[str, Any]:
     return out
 
 
+def _encodable_path(name: str) -> bool:
+    """Whether `name` can be a path here: the file system's encoding holds it (a lone surrogate it cannot)."""
+    try:
+        os.fsencode(name)
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
 def _reference_samples(rd: _Reader, name: Any, key: str, m: int = 1) -> tuple[tuple[float, ...], ...]:
     """The rows (t, r) of the CSV `name` (relative to the plant file's folder): a regular file of at most
     MAX_REFERENCE_FILE_BYTES, UTF-8, one `t, r` pair a line (`t, r1, ..., rm` for m outputs), optionally a
@@ -864,6 +873,9 @@ def _reference_samples(rd: _Reader, name: Any, key: str, m: int = 1) -> tuple[tu
     columns = ", ".join(labels)
     if not isinstance(name, str) or not name.strip():
         raise rd.error(key, f"must be the name of a CSV file of {columns} rows, got {_kind(name)}")
+    if "\0" in name or not _encodable_path(name):
+        raise rd.error(key, f"{quoted(name)} cannot name a file: it holds a NUL character or a lone surrogate, "
+                            "which no path can hold")
     path = reference_path(rd.file, name)
     try:
         raw = read_bounded(path, MAX_REFERENCE_FILE_BYTES, name, "a reference file")
