@@ -10,6 +10,7 @@ import os
 import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -99,21 +100,34 @@ def test_a_folder_above_the_cache_of_another_user_is_passed_over(tmp_path, monke
     assert loop.library.parent != loops and libraries(loops) == []
 
 
-def test_a_cache_folder_that_is_a_symbolic_link_is_passed_over(cache, tmp_path):
-    """iol-gen/ as a link to a folder elsewhere: the folders are opened without following links."""
+@pytest.mark.parametrize("linked", ["iol-gen", "loops"])
+def test_a_cache_folder_that_is_a_symbolic_link_is_passed_over(cache, tmp_path, capsys, linked):
+    """iol-gen/ or loops/ as a link to a folder elsewhere: the folders are opened without following links,
+    and the note says it is a link (Linux answers ENOTDIR, "Not a directory", for a link to a folder)."""
     elsewhere = tmp_path / "elsewhere"
     (elsewhere / "loops").mkdir(parents=True, mode=0o700)
-    cache.parent.parent.mkdir(parents=True)
-    cache.parent.symlink_to(elsewhere)
+    link = cache.parent if linked == "iol-gen" else cache
+    link.parent.mkdir(parents=True)
+    link.symlink_to(elsewhere if linked == "iol-gen" else elsewhere / "loops")
     loop = fastloop.closed_loop(*designed("third_order.yaml"))
     assert loop.library.parent != cache and libraries(elsewhere / "loops") == []
+    assert f"the compiled-loop cache is not used ({link} is a symbolic link)" in capsys.readouterr().err
+
+
+def without_proc(monkeypatch):
+    """As where /proc is not mounted: no /proc/self/fd/N reaches an open file."""
+    monkeypatch.setattr(fastloop, "_descriptor_path", lambda descriptor: None)
 
 
 @needs_gcc
-def test_the_library_loaded_is_the_library_checked(tmp_path, monkeypatch):
+@pytest.mark.parametrize("proc", [True, False])
+def test_the_library_loaded_is_the_library_checked(tmp_path, monkeypatch, proc):
     """Reported: the library was checked, then loaded again by its path, so that loops/ swapped for a
     folder of someone else's in between ran their constructor. Here loops/ becomes a link to a folder
-    of planted libraries (every name it holds) just before the load: the run loads what it checked."""
+    of planted libraries (every name it holds) just before the load: the run loads what it checked,
+    through its descriptor or, without /proc, from a private copy of the bytes checked."""
+    if not proc:
+        without_proc(monkeypatch)
     plant, design = designed("third_order.yaml")
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "built"))
     fresh_process(monkeypatch)
@@ -144,6 +158,82 @@ def test_the_library_loaded_is_the_library_checked(tmp_path, monkeypatch):
     assert swapped and again.compile_seconds == 0
     assert not marker.exists()
     assert np.array_equal(simulate(plant, design).y, expected.y)
+
+
+def test_without_proc_a_loop_is_loaded_from_a_private_copy(cache, tmp_path, monkeypatch, capsys):
+    """Reported: without /proc mounted every command that uses the compiled loop failed, exit 2, blaming
+    the C compiler ("/proc/self/fd/4: cannot open shared object file"). The library's checked bytes are
+    copied into a fresh 0700 folder, loaded from there, and the folder removed at once; the cache is used
+    as ever (built once, loaded from it next time), with no note."""
+    without_proc(monkeypatch)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
+    (tmp_path / "tmp").mkdir(mode=0o700)
+    plant, design = designed("third_order.yaml")
+    built = fastloop.closed_loop(plant, design)
+    expected = simulate(plant, design)
+    fresh_process(monkeypatch)
+    again = fastloop.closed_loop(plant, design)
+    assert built.compile_seconds > 0 and again.compile_seconds == 0
+    assert libraries(cache) == [built.library] == [again.library]
+    assert np.array_equal(simulate(plant, design).y, expected.y)
+    assert list((tmp_path / "tmp").iterdir()) == [] and capsys.readouterr().err == ""
+
+
+def test_without_proc_a_private_folder_that_others_may_swap_is_not_loaded_from(cache, tmp_path, monkeypatch,
+                                                                               capsys):
+    """The private copy is loaded by its path, so the folders above it are checked as the cache's are: a
+    TMPDIR that others may write (not sticky) is refused, exit 2, naming it and the loader, not CC."""
+    without_proc(monkeypatch)
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    shared.chmod(0o777)
+    monkeypatch.setattr(tempfile, "tempdir", str(shared))
+    monkeypatch.chdir(ROOT)
+    assert main(["simulate", PLANT]) == 2
+    error = capsys.readouterr().err.splitlines()[-1]          # (a file name over 80 characters is cut short)
+    assert error.startswith(f"iol-gen: error: {str(cache)[:60]}")
+    assert ": the compiled closed loop cannot be loaded (" in error and "CC" not in error
+    assert error.endswith(" may be written by others (mode 777)")
+
+
+def test_a_loop_that_does_not_load_is_not_blamed_on_the_compiler(cache, monkeypatch, capsys):
+    """Reported: a library built that did not load gave "<plant>: CC: gcc cannot compile the closed loop".
+    It is one error naming the cache folder and the loader's message (plainer builds tried first)."""
+    real_load = ctypes.CDLL
+
+    def failing(name, *args, **kwargs):
+        if "libiolgen_probe" not in str(name):
+            raise OSError(f"{name}: cannot open shared object file")
+        return real_load(name, *args, **kwargs)
+
+    monkeypatch.setattr(ctypes, "CDLL", failing)
+    monkeypatch.chdir(ROOT)
+    assert main(["simulate", PLANT]) == 2
+    error = capsys.readouterr().err.splitlines()[-1]          # (a file name over 80 characters is cut short)
+    assert error.startswith(f"iol-gen: error: {str(cache)[:60]}")
+    assert ": the compiled closed loop cannot be loaded (simulation.integrator: cvodes runs without it): loop-" in error
+    assert error.endswith(": cannot open shared object file") and "CC" not in error and "<plant>" not in error
+
+
+def test_without_proc_mounted_simulate_runs(tmp_path):
+    """The reported case itself: `unshare -m` (root only), /proc unmounted, simulate twice (built, then
+    from the cache) gives what it gives with /proc: exit 0, the same output, no note."""
+    if os.geteuid() != 0 or shutil.which("unshare") is None:
+        pytest.skip("unmounting /proc in a mount namespace needs root and unshare")
+    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "cache")}
+    command = [sys.executable, "-m", "toolchain.cli", "simulate", PLANT, "--json"]
+    probe = subprocess.run(["unshare", "-m", "sh", "-c", "umount -l /proc && test ! -e /proc/self"],
+                           capture_output=True)
+    if probe.returncode != 0:
+        pytest.skip(f"cannot unmount /proc in a mount namespace here: {probe.stderr.decode().strip()}")
+    with_proc = subprocess.run(command, cwd=ROOT, env={**env, "XDG_CACHE_HOME": str(tmp_path / "other")},
+                               capture_output=True, text=True)
+    assert with_proc.returncode == 0 and "compiled-loop cache" not in with_proc.stderr
+    for _ in range(2):
+        run = subprocess.run(["unshare", "-m", "sh", "-c", 'umount -l /proc && exec "$@"', "sh", *command],
+                             cwd=ROOT, env=env, capture_output=True, text=True)
+        assert (run.returncode, run.stdout, run.stderr) == (0, with_proc.stdout, with_proc.stderr)
+    assert len(libraries(tmp_path / "cache" / "iol-gen" / "loops")) == 1
 
 
 # ---------------------------------------------------------------- Medium 4: a library cut short or under another key
@@ -285,8 +375,9 @@ def test_a_loop_that_can_be_kept_nowhere_is_one_error_naming_the_cause(cache, mo
     monkeypatch.setattr(os, "write", full)
     monkeypatch.chdir(ROOT)
     assert main(["simulate", PLANT]) == 2
-    error = capsys.readouterr().err.splitlines()
-    assert error[-1].startswith(f"iol-gen: error: {cache}: the compiled loop can be kept nowhere: ")
+    error = capsys.readouterr().err.splitlines()           # (a file name over 80 characters is cut short)
+    assert error[-1].startswith(f"iol-gen: error: {str(cache)[:60]}")
+    assert ": the compiled loop can be kept nowhere: " in error[-1]
     assert error[-1].endswith(": No space left on device (free some space, or set XDG_CACHE_HOME and TMPDIR "
                               "to writable folders)")
     assert f"iol-gen: note: the compiled-loop cache is not used ({cache}: No space left on device)" in "\n".join(error)

@@ -39,6 +39,7 @@ import multiprocessing
 import os
 import platform
 import shlex
+import shutil
 import stat
 import subprocess
 import sys
@@ -525,6 +526,10 @@ class _BuildFailed(Exception):
     """A compile command that cannot build a library that loads; the message says why."""
 
 
+class _LoadFailed(_BuildFailed):
+    """A library built that does not load (from a folder of the run's own); the message says why."""
+
+
 @dataclasses.dataclass(frozen=True)
 class _Folder:
     """A folder libraries are kept in, open by descriptor (what is written and loaded goes through it)."""
@@ -581,9 +586,9 @@ class CompiledLoop:
 def compile_loop(program: LoopProgram, compiler: str | Sequence[str] | None = None) -> CompiledLoop:
     """The loop compiled (or found in the cache) and loaded; once per content and process.
     CompilerError when the C compiler cannot build even the probe of toolchain.compiler, or
-    builds no loop that loads; OutputError when the library can be kept in no folder."""
+    builds no loop; OutputError when the library can be kept in no folder, or loads from none."""
     words = compiler_words(compiler)
-    failure = ""
+    failure: _BuildFailed = _BuildFailed("")
     with _loading:
         for flags in _build_options():
             command = (*words, *flags)
@@ -592,9 +597,12 @@ def compile_loop(program: LoopProgram, compiler: str | Sequence[str] | None = No
                 try:
                     _loaded[key] = _load(program, words, command, key)
                 except _BuildFailed as exc:
-                    failure = str(exc)
+                    failure = exc
                     continue
             return _loaded[key]
+    if isinstance(failure, _LoadFailed):             # built, so not the compiler's fault: the loader's message
+        raise OutputError(f"the compiled closed loop cannot be loaded (simulation.integrator: cvodes runs "
+                          f"without it): {failure}", str(cache_folder()))
     raise CompilerError(f"{shlex.join(words)} cannot compile the closed loop that simulates rk4 runs "
                         f"(simulation.integrator: cvodes runs without it): {failure}", key="CC")
 
@@ -635,8 +643,8 @@ def _load(program: LoopProgram, compiler: list[str], command: tuple[str, ...], k
                           "XDG_CACHE_HOME and TMPDIR to writable folders)", str(folder)) from None
     try:
         function = _loaded_library(descriptor, library.name, key)
-    except _Unusable as exc:                     # in a temporary folder, where the probe loaded: the library itself
-        raise _BuildFailed(str(exc)) from None
+    except _Unusable as exc:                     # in a temporary folder, where the probe loaded: a plainer build may
+        raise _LoadFailed(str(exc)) from None
     return CompiledLoop(program, library, command, seconds, function)
 
 
@@ -679,7 +687,18 @@ def _subfolder(parent: int, name: str, shown: str) -> int:
                 os.mkdir(name, 0o700, dir_fd=parent)
             return os.open(name, _FOLDER, dir_fd=parent)
     except OSError as exc:
-        raise _Unusable(f"{shown} is a symbolic link" if exc.errno == errno.ELOOP else _reason(shown, exc)) from None
+        raise _Unusable(f"{shown} is a symbolic link" if _is_link(parent, name, exc) else _reason(shown, exc)) from None
+
+
+def _is_link(parent: int, name: str, exc: OSError) -> bool:
+    """Whether `exc`, from opening `name` as a folder without following links, says it is a symbolic link:
+    ELOOP, or ENOTDIR for a link to a folder (as Linux says for O_DIRECTORY|O_NOFOLLOW)."""
+    if exc.errno == errno.ELOOP:
+        return True
+    try:
+        return exc.errno == errno.ENOTDIR and stat.S_ISLNK(os.stat(name, dir_fd=parent, follow_symlinks=False).st_mode)
+    except OSError:
+        return False
 
 
 def _refusal(path: str, info: os.stat_result, cache: bool) -> str:
@@ -767,8 +786,8 @@ _held: list[int] = []                    # descriptors of the libraries loaded, 
 
 
 def _loaded_library(descriptor: int, name: str, key: str) -> object:
-    """iolgen_loop of the library open at `descriptor`, checked, then loaded through that descriptor
-    (/proc/self/fd/N: the file checked is the file loaded, whatever its folder holds by then). Checked:
+    """iolgen_loop of the library open at `descriptor`, checked, then loaded (_opened: the file checked is
+    the file loaded, whatever its folder holds by then). Checked:
     a regular file of this user's that nobody else may write, whose bytes match `name` for `key`
     (_library_name; before dlopen, which a truncated file kills with SIGBUS). On success the descriptor
     stays open (dlopen knows a library by its path: a number used again would give the first library);
@@ -781,9 +800,10 @@ def _loaded_library(descriptor: int, name: str, key: str) -> object:
         while chunk := os.pread(descriptor, 1 << 20, offset):
             chunks.append(chunk)
             offset += len(chunk)
-        if _library_name(key, b"".join(chunks)) != name:
+        data = b"".join(chunks)
+        if _library_name(key, data) != name:
             raise _Unusable(f"{name} does not match its check (cut short or changed)")
-        function = ctypes.CDLL(f"/proc/self/fd/{descriptor}").iolgen_loop
+        function = _opened(descriptor, key, data).iolgen_loop
     except (OSError, AttributeError) as exc:
         os.close(descriptor)
         raise _Unusable(f"{name} cannot be loaded: {exc}") from None
@@ -793,6 +813,39 @@ def _loaded_library(descriptor: int, name: str, key: str) -> object:
     _held.append(descriptor)
     function.restype = None
     return function
+
+
+def _opened(descriptor: int, key: str, data: bytes) -> ctypes.CDLL:
+    """The library open at `descriptor`, whose bytes `data` were checked, loaded: through the descriptor
+    (/proc/self/fd/N), else (no /proc) from a copy of `data` written into a fresh private folder, its
+    folders from / checked as the cache's are (nobody else can swap what the path names), removed as
+    soon as it is loaded. _Unusable where that folder cannot be made or used."""
+    path = _descriptor_path(descriptor)
+    if path is not None:
+        return ctypes.CDLL(path)
+    try:
+        private = Path(os.path.realpath(tempfile.mkdtemp(prefix="iol-gen-load-")))
+    except OSError as exc:
+        raise _Unusable(_reason(exc.filename or tempfile.gettempdir(), exc)) from None
+    try:
+        folder = _Folder(private, _open_cache(private))
+        try:
+            reader, name = _keep(folder, key, data)
+            os.close(reader)
+        finally:
+            os.close(folder.descriptor)
+        return ctypes.CDLL(str(private / name))
+    finally:
+        shutil.rmtree(private, ignore_errors=True)
+
+
+def _descriptor_path(descriptor: int) -> str | None:
+    """/proc/self/fd/N, where it reaches the file open at `descriptor`; None where it does not (no /proc)."""
+    path = f"/proc/self/fd/{descriptor}"
+    try:
+        return path if os.path.samestat(os.stat(path), os.fstat(descriptor)) else None
+    except OSError:
+        return None
 
 
 def _ours(info: os.stat_result) -> bool:
