@@ -9,7 +9,7 @@ import yaml
 
 from toolchain.api import EXAMPLE_PLANT
 from toolchain.cli import main
-from toolchain.errors import QUOTE_CHARS, quoted, shown
+from toolchain.errors import QUOTE_CHARS, PlantError, quoted, shown
 
 
 def test_quoted_cuts_a_long_text_and_gives_its_length():
@@ -86,3 +86,60 @@ def test_an_unknown_plant_param_is_quoted_short(tmp_path, capsys):
     assert main(["simulate", str(tmp_path / "plant.yaml"), "--plant-param", "q" * ARGUMENT + "=1"]) == 2
     _one_short_line(capsys.readouterr().err, "parameters: cannot override unknown parameter 'qqq",
                     f"({ARGUMENT} characters) (parameters: k, m)")
+
+
+def test_a_plant_error_cuts_a_long_file_and_key_short():
+    assert str(PlantError("bad", "plant.yaml", "design.tdc", 3)) == "plant.yaml:3: design.tdc: bad"
+    error = str(PlantError("bad", "d/" + "f" * 200, "k" * 100))
+    assert error == f"d/{'f' * 78}… (202 characters): {'k' * 80}… (100 characters): bad"
+
+
+@pytest.mark.parametrize("options, parts", [
+    (["--controller", "x" * ARGUMENT], ["argument --controller: invalid choice: 'xxx",
+                                        f"({ARGUMENT} characters) (choose from 'tdo', 'numdiff', 'pid')"]),
+    (["--controller=" + "x" * ARGUMENT], ["invalid choice: 'xxx", f"({ARGUMENT} characters) (choose from"]),
+    (["--controller", "a b " * (ARGUMENT // 4)], ["invalid choice: 'a b a b", f"({ARGUMENT} characters) (choose"]),
+    (["y" * ARGUMENT], [f"iol-gen: error: unrecognized arguments: {'y' * QUOTE_CHARS}… ({ARGUMENT} characters)"]),
+])
+def test_argparses_own_errors_quote_a_long_argument_short(capsys, options, parts):
+    with pytest.raises(SystemExit) as info:
+        main(["simulate", "plant.yaml", *options])
+    error = capsys.readouterr().err.splitlines()[-1]
+    assert info.value.code == 2 and len(error) < 300, error[:500]
+    for part in parts:
+        assert part in error, error
+
+
+def test_argparses_short_errors_are_unchanged(capsys):
+    with pytest.raises(SystemExit):
+        main(["simulate", "plant.yaml", "--controller", "bogus", "extra"])
+    assert capsys.readouterr().err.splitlines()[-1] == ("iol-gen simulate: error: argument --controller: invalid "
+                                                        "choice: 'bogus' (choose from 'tdo', 'numdiff', 'pid')")
+    with pytest.raises(SystemExit):
+        main(["simulate", "plant.yaml", "extra"])
+    assert capsys.readouterr().err.splitlines()[-1] == "iol-gen: error: unrecognized arguments: extra"
+
+
+def test_an_unknown_free_key_is_quoted_short(tmp_path, capsys):
+    (tmp_path / "plant.yaml").write_text(yaml.safe_dump(EXAMPLE_PLANT), encoding="utf-8")
+    assert main(["tune", str(tmp_path / "plant.yaml"), "--free", "x" * ARGUMENT]) == 2
+    _one_short_line(capsys.readouterr().err, "--free: unknown key 'xxx",
+                    f"({ARGUMENT} characters); the keys tune can search: tdc, tdo, pid")
+
+
+@pytest.mark.parametrize("command, parts", [
+    (["simulate", "{long}"], [f"({ARGUMENT} characters): cannot read the file"]),
+    (["simulate", "{plant}", "--csv", "{long}"], [f"({ARGUMENT} characters): --csv: cannot write"]),
+    (["generate", "{plant}", "-o", "{long}"], [f"({ARGUMENT} characters): --output: cannot write"]),
+    (["generate", "{plant}", "-o", "{out}", "--templates", "{long}"], [f"({ARGUMENT} characters): "]),
+    (["firmware", "{out}", "--plants", "{long}"], [f"({ARGUMENT} characters): cannot read the file"]),
+    (["firmware", "{long}", "--plants", "{plant}"],           # OUTDIR/NAME, and OUTDIR (made absolute) as the cause
+     ["characters): cannot write", "characters))"]),
+])
+def test_a_long_path_argument_is_shown_short(tmp_path, capsys, command, parts):
+    """The path is in the error once or twice, each cut short (it was 100 KB, 200 KB for firmware's folder)."""
+    plant = tmp_path / "plant.yaml"
+    plant.write_text(yaml.safe_dump(EXAMPLE_PLANT), encoding="utf-8")
+    names = {"long": "x" * ARGUMENT, "plant": str(plant), "out": str(tmp_path / "out")}
+    assert main([word.format(**names) for word in command]) == 2
+    _one_short_line(capsys.readouterr().err, *parts)

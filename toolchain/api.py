@@ -265,14 +265,15 @@ def report(plant: PlantSpec, path: str | Path | None = None, *, sweep_runs: int 
            sweep_parameters: Mapping[str, tuple[float, float]] | Sequence[ParameterRange] = (), sweep_seed: int = 0,
            sweep_noise: float | None = None, workers: int | None = None, scheduler: str | None = None,
            analysis: Analysis | None = None, limits: AnalysisLimits = AnalysisLimits(), max_steps: int = MAX_STEPS,
-           **values: Any) -> Report:
+           max_sweep_steps: int = MAX_SWEEP_STEPS, **values: Any) -> Report:
     """The design report (what `iol-gen report` writes): one self-contained HTML page, written atomically to
     `path` when given; returns the Report (`.html`, `.sections`, `.missing`, `.failures`).
 
     The analysis, the design and its checks (a design that fails them is reported, its failures first), one
     closed-loop run per controller the plant file defines, the generated code and the provenance; with
-    `sweep_runs` > 0 also the envelope of a sweep over `sweep_parameters` (as `sweep`). A plant without a
-    design block gets the analysis and says what is missing. Keywords change design and simulation values.
+    `sweep_runs` > 0 also the envelope of a sweep over `sweep_parameters` (as `sweep`: `max_steps` bounds each run,
+    `max_sweep_steps` the whole sweep). A plant without a design block gets the analysis and says what is missing.
+    Keywords change design and simulation values.
 
     >>> page = report(plant_from_dict(EXAMPLE_PLANT), duration=0.5)
     >>> page.sections
@@ -283,7 +284,7 @@ def report(plant: PlantSpec, path: str | Path | None = None, *, sweep_runs: int 
     plant = with_values(plant, **values)
     analysis = _analysis_for(plant, analysis, limits)
     sweep = SweepRequest(sweep_runs, tuple(_ranges(sweep_parameters)), sweep_seed, sweep_noise, workers,
-                         scheduler) if sweep_runs else None
+                         scheduler, max_sweep_steps) if sweep_runs else None
     page = make_report(plant, analysis, sweep, max_steps, path)
     if path is not None:
         page.write(path)

@@ -16,7 +16,7 @@ from .analysis import AnalysisLimits
 from .analysis_report import analysis_text
 from .dag import DOUBLE_MIN
 from .design import Design, format_checks
-from .errors import OutputError, PlantError, quoted
+from .errors import QUOTE_CHARS, OutputError, PlantError, quoted, shown
 from .expr import Limits
 from .firmware import check_package, firmware_plants, package
 from .freshness import FolderCheck
@@ -104,8 +104,36 @@ def _add_steps(parser: argparse.ArgumentParser) -> None:
                              "(default %(default)s)")
 
 
+def _add_sweep_steps(parser: argparse.ArgumentParser, sweep: str) -> None:
+    parser.add_argument("--max-sweep-steps", type=_count, default=MAX_SWEEP_STEPS, metavar="N",
+                        help=f"integration steps of {sweep}: runs x samples x simulation.substeps "
+                             "(default %(default)s)")
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse's parser, whose usage errors quote an argument of more than QUOTE_CHARS characters short, as
+    errors.quoted does (argparse quotes it whole: `invalid choice: 'xxx...'`, `unrecognized arguments: ...`)."""
+
+    def parse_known_args(self, args=None, namespace=None):
+        self.arguments = list(sys.argv[1:] if args is None else args)
+        return super().parse_known_args(self.arguments, namespace)
+
+    def error(self, message: str):
+        super().error(cut_arguments(message, self.arguments))
+
+
+def cut_arguments(message: str, arguments: Sequence[str]) -> str:
+    """`message` with each argument of more than QUOTE_CHARS characters (or the VALUE of such an --OPTION=VALUE)
+    in it, as written or as its repr, cut short as errors.shown and errors.quoted cut it."""
+    for argument in arguments:
+        for text in (argument, argument.partition("=")[2]):
+            if len(text) > QUOTE_CHARS:
+                message = message.replace(repr(text), quoted(text)).replace(text, shown(text))
+    return message
+
+
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="iol-gen", description=DESCRIPTION, epilog=EPILOG,
+    parser = _Parser(prog="iol-gen", description=DESCRIPTION, epilog=EPILOG,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--debug", action="store_true", help="show Python tracebacks of internal errors")
     parser.add_argument("--version", action="version", version=f"iol-gen {__version__}",
@@ -256,9 +284,7 @@ def _parser() -> argparse.ArgumentParser:
                      help="plot the envelopes of y, y - y_m and u over the runs, with the worst run (PNG)")
     _add_limits(swp)
     _add_steps(swp)
-    swp.add_argument("--max-sweep-steps", type=_count, default=MAX_SWEEP_STEPS, metavar="N",
-                     help="integration steps of the whole sweep: runs x samples x simulation.substeps "
-                          "(default %(default)s)")
+    _add_sweep_steps(swp, "the whole sweep")
     rep = commands.add_parser(
         "report", help="the design report: one self-contained HTML page (equations, checks, responses, code)",
         description="Write the design report of the plant to FILE.html, in the order a reviewer reads: the plant as\n"
@@ -282,6 +308,7 @@ def _parser() -> argparse.ArgumentParser:
                      help=f"the sweep's local processes, at most {MAX_WORKERS} (default: one per core)")
     _add_limits(rep)
     _add_steps(rep)
+    _add_sweep_steps(rep, "the sweep")
     fw = commands.add_parser(
         "firmware", help="per plant, a folder for a firmware project: NAME.h, NAME.c and an example main.c",
         description="For every plant file with a design block (default: plants/*.yaml), OUTDIR/NAME/ holds "
@@ -644,9 +671,13 @@ def _report(args: argparse.Namespace) -> int:
     try:
         page = api.report(plant, args.output, sweep_runs=args.sweep_runs or 0, sweep_parameters=args.sweep_param,
                           sweep_seed=args.sweep_seed, sweep_noise=args.sweep_noise, workers=args.workers,
-                          analysis=analysis, max_steps=args.max_steps)
+                          analysis=analysis, max_steps=args.max_steps, max_sweep_steps=args.max_sweep_steps)
     except OutputError as exc:
         raise exc.located("", "--output") from None
+    except PlantError as exc:
+        if exc.key not in REPORT_SWEEP_OPTIONS:
+            raise
+        raise type(exc)(exc.message, exc.file, REPORT_SWEEP_OPTIONS[exc.key], exc.line) from None
     print(f"wrote {args.output}")
     if page.failures:
         print(f"  the design fails {len(page.failures)} check{'s' if len(page.failures) > 1 else ''} (shown first)")
@@ -684,6 +715,9 @@ def _report_checks(checks: Sequence[FolderCheck], update: Sequence[str], as_json
     print("".join(check.diff for check in checks), end="")
     print(f"update it with: {shlex.join(update)}")
     return 1
+
+
+REPORT_SWEEP_OPTIONS = {"--runs": "--sweep-runs", "--param": "--sweep-param"}   # sweep's option: report's
 
 
 HANDLERS = {"run": _run, "analyze": _analyze, "generate": _generate, "simulate": _simulate, "verify": _verify,
@@ -739,8 +773,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("iol-gen: terminated", file=sys.stderr)
         return 128 + signal.SIGTERM
     except OSError as exc:  # the machine refused (no space, a temporary folder, permissions): not a bug
-        where = f"{exc.filename}: " if exc.filename else ""
-        print(f"iol-gen: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        where = f"{shown(str(exc.filename))}: " if exc.filename else ""
+        print(f"iol-gen: error: {where}{exc.strerror or shown(str(exc))}", file=sys.stderr)
         return 2
     except Exception as exc:  # a bug, not a user error: say so in one line unless --debug
         if debug:

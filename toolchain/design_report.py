@@ -52,7 +52,7 @@ from .region import region_text
 from .render import BUILT_IN
 from .simulation import MAX_STEPS, SimulationResult, simulate
 from .spec import PlantSpec
-from .sweeps import ParameterRange, SweepResult, run_sweep, sweep_job
+from .sweeps import MAX_SWEEP_STEPS, ParameterRange, SweepResult, run_sweep, sweep_job
 
 # matplotlib takes over a second to import, and every command imports this module (through the API): the
 # functions that draw import it
@@ -83,6 +83,7 @@ class SweepRequest:
     noise: float | None = None
     workers: int | None = None
     scheduler: str | None = None
+    max_steps: int = MAX_SWEEP_STEPS        # integration steps of the whole sweep (sweep --max-sweep-steps)
 
 
 @dataclass(frozen=True)
@@ -112,7 +113,8 @@ def make_report(plant: PlantSpec, analysis: Analysis | MimoAnalysis, sweep: Swee
     swept = None
     if generation is not None:
         design = generation.design
-        job = None if sweep is None else sweep_job(plant, design, sweep.runs, sweep.parameters, sweep.seed, sweep.noise)
+        job = None if sweep is None else sweep_job(plant, design, sweep.runs, sweep.parameters, sweep.seed, sweep.noise,
+                                                   max_steps, sweep.max_steps)
         say("checks")
         context["design"] = design_context(plant, design)
         context["checks"] = checks_context(plant, design, analysis)
@@ -1055,6 +1057,8 @@ def report_command(plant: PlantSpec, output: str | Path | None, sweep: SweepRequ
                   "--sweep-seed", str(sweep.seed)]
         if sweep.noise is not None:
             words += ["--sweep-noise", repr(sweep.noise)]
+        if sweep.max_steps != MAX_SWEEP_STEPS:
+            words += ["--max-sweep-steps", str(sweep.max_steps)]
     if max_steps != MAX_STEPS:
         words += ["--max-steps", str(max_steps)]
     return " ".join(map(shlex.quote, words))

@@ -42,13 +42,13 @@ class PlantError(Exception):
                           self.line if self.line is not None else line)
 
     def __str__(self) -> str:
-        """`FILE:LINE: KEY: message`; the file and the key (one line each, from outside) with every
-        unprintable character escaped, a newline too (the message's own lines are kept)."""
-        where = escape(self.file, keep="") if self.file else "<plant>"
+        """`FILE:LINE: KEY: message`; the file and the key (one line each, from outside) cut short as `shown`
+        cuts them, with every unprintable character escaped, a newline too (the message's own lines are kept)."""
+        where = escape(shown(self.file), keep="") if self.file else "<plant>"
         if self.line is not None:
             where += f":{self.line}"
         if self.key:
-            where += f": {escape(self.key, keep='')}"
+            where += f": {escape(shown(self.key), keep='')}"
         return f"{where}: {self.message}"
 
 

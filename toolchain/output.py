@@ -44,6 +44,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterable, Iterator, Mapping
 
+from . import errors
 from .errors import OutputError
 from .terminal import WriteFailed
 
@@ -539,5 +540,5 @@ def _os_error(exc: OSError, shown: str) -> OutputError:
     failed = os.fspath(exc.filename) if exc.filename else ""
     if STAGING in os.path.basename(failed):
         failed = os.path.dirname(failed)
-    where = f" ({failed})" if failed and failed != shown else ""
+    where = f" ({errors.shown(failed)})" if failed and failed != shown else ""
     return OutputError(f"cannot write: {exc.strerror or exc}{where}", shown)

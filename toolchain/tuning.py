@@ -45,7 +45,7 @@ from ruamel.yaml.comments import CommentedMap, CommentedSeq
 from .analysis import Analysis, AnalysisLimits, analyze
 from .design import (MARGIN_WARNING, RATIO_SCAN, Design, DesignChecks, make_design, measurement_noise_std,
                      stable_ratio_intervals)
-from .errors import PlantError
+from .errors import PlantError, quoted
 from .expr import Limits
 from .loop import plant_linearization
 from .metrics import itae
@@ -104,7 +104,7 @@ def read_source(source: str | Path | Mapping | PlantSpec, free: Iterable[str] = 
     free = tuple(free)
     for name in free:
         if name not in FREE_NAMES:
-            raise PlantError(f"unknown key {name!r}; the keys tune can search: {', '.join(FREE_NAMES)}",
+            raise PlantError(f"unknown key {quoted(name)}; the keys tune can search: {', '.join(FREE_NAMES)}",
                              _file_of(source), "--free")
     if isinstance(source, PlantSpec):
         if source.is_mimo:
