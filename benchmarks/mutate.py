@@ -29,11 +29,14 @@ BUILD = ROOT / "build" / "mutate"
 BIN = Path(sys.executable).parent
 # module -> the test files that exercise it (run whole once for the coverage map, then per mutant)
 MODULES = {                  # in the order run
-    "design": ("toolchain/design.py", ["tests/test_design.py", "tests/test_loop.py", "tests/test_blind_spots.py"]),
-    "analysis": ("toolchain/analysis.py", ["tests/test_analysis.py", "tests/test_blind_spots.py"]),
-    "normal_form": ("toolchain/normal_form.py", ["tests/test_analysis.py", "tests/test_blind_spots.py"]),
+    "design": ("toolchain/design.py", ["tests/test_design.py", "tests/test_loop.py", "tests/test_blind_spots.py",
+                                       "tests/test_mutants_design.py"]),
+    "analysis": ("toolchain/analysis.py", ["tests/test_analysis.py", "tests/test_blind_spots.py",
+                                           "tests/test_mutants_analysis.py"]),
+    "normal_form": ("toolchain/normal_form.py", ["tests/test_analysis.py", "tests/test_blind_spots.py",
+                                                 "tests/test_mutants_analysis.py"]),
     "region": ("toolchain/region.py", ["tests/test_design.py", "tests/test_blind_spots.py"]),
-    "lower": ("toolchain/lower.py", ["tests/test_codegen.py"]),
+    "lower": ("toolchain/lower.py", ["tests/test_codegen.py", "tests/test_mimo_codegen.py"]),
     "render": ("toolchain/render.py", ["tests/test_codegen.py", "tests/test_layout.py"]),
     "reference": ("toolchain/reference.py", ["tests/test_reference.py", "tests/test_references.py"]),
     "verification": ("toolchain/verification.py", ["tests/test_verify.py", "tests/test_verify_sensitivity.py"]),
