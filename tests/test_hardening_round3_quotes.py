@@ -9,7 +9,7 @@ import yaml
 
 from toolchain.api import EXAMPLE_PLANT
 from toolchain.cli import main
-from toolchain.errors import QUOTE_CHARS, PlantError, quoted, shown
+from toolchain.errors import PATH_CHARS, QUOTE_CHARS, PlantError, quoted, shown
 
 
 def test_quoted_cuts_a_long_text_and_gives_its_length():
@@ -21,9 +21,9 @@ def test_quoted_cuts_a_long_text_and_gives_its_length():
     assert shown("9" * 200) == "9" * QUOTE_CHARS + "… (200 characters)" and shown("1e999") == "1e999"
 
 
-def _one_short_line(error: str, *parts: str) -> None:
+def _one_short_line(error: str, *parts: str, limit: int = 600) -> None:
     assert error.startswith("iol-gen: error: ") and error.count("\n") == 1, error[:500]
-    assert len(error) < 600, error[:700]
+    assert len(error) < limit, error[:700]
     for part in parts:
         assert part in error, error[:700]
 
@@ -90,8 +90,11 @@ def test_an_unknown_plant_param_is_quoted_short(tmp_path, capsys):
 
 def test_a_plant_error_cuts_a_long_file_and_key_short():
     assert str(PlantError("bad", "plant.yaml", "design.tdc", 3)) == "plant.yaml:3: design.tdc: bad"
-    error = str(PlantError("bad", "d/" + "f" * 200, "k" * 100))
-    assert error == f"d/{'f' * 78}… (202 characters): {'k' * 80}… (100 characters): bad"
+    error = str(PlantError("bad", "d/" + "f" * 2000, "k" * 100))
+    assert error == f"d/{'f' * (PATH_CHARS - 2)}… (2002 characters): {'k' * 80}… (100 characters): bad"
+    # a deep path (a project's, a temporary folder's) is shown whole: a cut one cannot be opened or pasted
+    deep = "/tmp/pytest-of-root/pytest-476/test_a_failing_template_is_exi0/ours/controller.py.jinja"
+    assert str(PlantError("bad", deep, "", 2)) == f"{deep}:2: bad" and len(deep) > QUOTE_CHARS
 
 
 @pytest.mark.parametrize("options, parts", [
@@ -142,4 +145,4 @@ def test_a_long_path_argument_is_shown_short(tmp_path, capsys, command, parts):
     plant.write_text(yaml.safe_dump(EXAMPLE_PLANT), encoding="utf-8")
     names = {"long": "x" * ARGUMENT, "plant": str(plant), "out": str(tmp_path / "out")}
     assert main([word.format(**names) for word in command]) == 2
-    _one_short_line(capsys.readouterr().err, *parts)
+    _one_short_line(capsys.readouterr().err, *parts, limit=600 + 2 * PATH_CHARS)     # a path is cut at PATH_CHARS

@@ -16,7 +16,7 @@ from .analysis import AnalysisLimits
 from .analysis_report import analysis_text
 from .dag import DOUBLE_MIN
 from .design import Design, format_checks
-from .errors import QUOTE_CHARS, OutputError, PlantError, quoted, shown
+from .errors import QUOTE_CHARS, OutputError, PlantError, quoted, shown, shown_path
 from .expr import Limits
 from .firmware import check_package, firmware_plants, package
 from .freshness import FolderCheck
@@ -773,7 +773,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("iol-gen: terminated", file=sys.stderr)
         return 128 + signal.SIGTERM
     except OSError as exc:  # the machine refused (no space, a temporary folder, permissions): not a bug
-        where = f"{shown(str(exc.filename))}: " if exc.filename else ""
+        where = f"{shown_path(str(exc.filename))}: " if exc.filename else ""
         print(f"iol-gen: error: {where}{exc.strerror or shown(str(exc))}", file=sys.stderr)
         return 2
     except Exception as exc:  # a bug, not a user error: say so in one line unless --debug

@@ -9,6 +9,7 @@ from __future__ import annotations
 from .terminal import escape
 
 QUOTE_CHARS = 80               # an error quotes a text from outside (a field, a name, an argument) up to this long
+PATH_CHARS = 1000              # ... and a file name up to this long (PATH_MAX is 4096; 100 KB arguments exist)
 
 
 def quoted(value: object) -> str:
@@ -21,9 +22,15 @@ def quoted(value: object) -> str:
     return f"{value[:QUOTE_CHARS]!r}… ({len(value)} characters)"
 
 
-def shown(text: str) -> str:
-    """`text` written as it is, cut short as `quoted` cuts it (a number's digits, a file name in a message)."""
-    return text if len(text) <= QUOTE_CHARS else f"{text[:QUOTE_CHARS]}… ({len(text)} characters)"
+def shown(text: str, limit: int = QUOTE_CHARS) -> str:
+    """`text` written as it is, cut short after `limit` characters as `quoted` cuts it (a number's digits, a name)."""
+    return text if len(text) <= limit else f"{text[:limit]}… ({len(text)} characters)"
+
+
+def shown_path(path: str) -> str:
+    """A file name as an error shows it: whole up to PATH_CHARS (a deep project or temporary path is read whole),
+    a longer one cut as `shown` cuts a text."""
+    return shown(path, PATH_CHARS)
 
 
 class PlantError(Exception):
@@ -42,9 +49,10 @@ class PlantError(Exception):
                           self.line if self.line is not None else line)
 
     def __str__(self) -> str:
-        """`FILE:LINE: KEY: message`; the file and the key (one line each, from outside) cut short as `shown`
-        cuts them, with every unprintable character escaped, a newline too (the message's own lines are kept)."""
-        where = escape(shown(self.file), keep="") if self.file else "<plant>"
+        """`FILE:LINE: KEY: message`; the file (cut after PATH_CHARS) and the key (after QUOTE_CHARS), each
+        one line from outside, with every unprintable character escaped, a newline too (the message's own lines
+        are kept)."""
+        where = escape(shown_path(self.file), keep="") if self.file else "<plant>"
         if self.line is not None:
             where += f":{self.line}"
         if self.key:

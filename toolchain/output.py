@@ -540,5 +540,5 @@ def _os_error(exc: OSError, shown: str) -> OutputError:
     failed = os.fspath(exc.filename) if exc.filename else ""
     if STAGING in os.path.basename(failed):
         failed = os.path.dirname(failed)
-    where = f" ({errors.shown(failed)})" if failed and failed != shown else ""
+    where = f" ({errors.shown_path(failed)})" if failed and failed != shown else ""
     return OutputError(f"cannot write: {exc.strerror or exc}{where}", shown)
