@@ -26,17 +26,9 @@ from toolchain.region import (CORNER_STATES, GRID_POINTS, RANDOM_POINTS, REGION_
 from toolchain.spec import parse_plant
 
 from conftest import MINIMAL, PLANTS
+from test_design import PAPER_PLANT
 
-# plants/third_order.yaml's equations and design (Lee and Chang, Sec. 4), over a given box
-PAPER_PLANT = """\
-name: third_order
-states: [x1, x2, x3]
-inputs: [u]
-outputs: [y]
-f: [x3 - x2**3, -x2, x1**2 - x3]
-g: [0, -1, 1]
-h: [x1]
-"""
+# plants/third_order.yaml's equations (PAPER_PLANT, from test_design) and design, over a given box
 PAPER_DESIGN = {"sample_time": 0.001, "reference_model": {"coefficients": [-4, -2], "gain": 4},
                 "tdc": {"b_hat": 4, "delay": 0.01}, "tdo": {"gains": [-100, -1000], "alpha": 0.8, "delay": 0.001},
                 "precision": "double"}

@@ -71,6 +71,12 @@ ARGUMENT = 100_000                  # a command-line argument holds up to 128 Ki
     (["--noise", "9" * ARGUMENT], ["--noise: must be a finite number, got '999", f"({ARGUMENT} characters)"]),
     (["--noise", "-1." + "0" * 400], ["--noise: must be a number from 0", "(403 characters)"]),
     (["--plant-param", "m" * ARGUMENT], ["argument --plant-param: expected NAME=VALUE", f"({ARGUMENT} characters)"]),
+    # argparse's own errors
+    (["--controller", "x" * ARGUMENT], ["argument --controller: invalid choice: 'xxx",
+                                        f"({ARGUMENT} characters) (choose from 'tdo', 'numdiff', 'pid')"]),
+    (["--controller=" + "x" * ARGUMENT], ["invalid choice: 'xxx", f"({ARGUMENT} characters) (choose from"]),
+    (["--controller", "a b " * (ARGUMENT // 4)], ["invalid choice: 'a b a b", f"({ARGUMENT} characters) (choose"]),
+    (["y" * ARGUMENT], [f"iol-gen: error: unrecognized arguments: {'y' * QUOTE_CHARS}… ({ARGUMENT} characters)"]),
 ])
 def test_usage_errors_quote_a_long_argument_short(capsys, options, parts):
     with pytest.raises(SystemExit) as info:
@@ -95,22 +101,6 @@ def test_a_plant_error_cuts_a_long_file_and_key_short():
     # a deep path (a project's, a temporary folder's) is shown whole: a cut one cannot be opened or pasted
     deep = "/tmp/pytest-of-root/pytest-476/test_a_failing_template_is_exi0/ours/controller.py.jinja"
     assert str(PlantError("bad", deep, "", 2)) == f"{deep}:2: bad" and len(deep) > QUOTE_CHARS
-
-
-@pytest.mark.parametrize("options, parts", [
-    (["--controller", "x" * ARGUMENT], ["argument --controller: invalid choice: 'xxx",
-                                        f"({ARGUMENT} characters) (choose from 'tdo', 'numdiff', 'pid')"]),
-    (["--controller=" + "x" * ARGUMENT], ["invalid choice: 'xxx", f"({ARGUMENT} characters) (choose from"]),
-    (["--controller", "a b " * (ARGUMENT // 4)], ["invalid choice: 'a b a b", f"({ARGUMENT} characters) (choose"]),
-    (["y" * ARGUMENT], [f"iol-gen: error: unrecognized arguments: {'y' * QUOTE_CHARS}… ({ARGUMENT} characters)"]),
-])
-def test_argparses_own_errors_quote_a_long_argument_short(capsys, options, parts):
-    with pytest.raises(SystemExit) as info:
-        main(["simulate", "plant.yaml", *options])
-    error = capsys.readouterr().err.splitlines()[-1]
-    assert info.value.code == 2 and len(error) < 300, error[:500]
-    for part in parts:
-        assert part in error, error
 
 
 def test_argparses_short_errors_are_unchanged(capsys):

@@ -18,6 +18,8 @@ from __future__ import annotations
 import math
 from typing import Any, Callable, Iterable, Sequence
 
+from .errors import quoted
+
 FIGURE_DIGITS = 10        # significant digits written; the stability edges are bisected to 1e-9
 FIGURE_RTOL = 1e-8        # figures agreeing to this, relative to the larger, are the same figure
 FIGURE_FLOOR = 1e-12      # below this (times the point's scale, at least 1) a state or input is 0
@@ -86,7 +88,7 @@ def differences(old: Any, new: Any, path: str = "") -> list[str]:
         return lines
     if isinstance(old, list) and isinstance(new, list) and len(old) == len(new):
         return [line for i, (a, b) in enumerate(zip(old, new)) for line in differences(a, b, f"{path}[{i}]")]
-    return [] if old == new and type(old) is type(new) else [f"{path or '.'}: {_short(old)} -> {_short(new)}"]
+    return [] if old == new and type(old) is type(new) else [f"{path or '.'}: {quoted(old)} -> {quoted(new)}"]
 
 
 def settled(old: Any, new: Any) -> Any:
@@ -104,8 +106,3 @@ def settled(old: Any, new: Any) -> Any:
 def _is_figure(value: Any) -> bool:
     """A float: counts (ints), flags and text are compared exactly."""
     return isinstance(value, float)
-
-
-def _short(value: Any) -> str:
-    text = repr(value)
-    return text if len(text) <= 80 else text[:77] + "..."
